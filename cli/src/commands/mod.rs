@@ -1,0 +1,93 @@
+//! Subcommands of `vlngpt`, one file each, dispatched from [`Command`].
+
+mod baseline;
+mod data;
+mod demo;
+mod doctor;
+mod eval_preds;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use vlngpt_common::dataset::{DataSource, NavData};
+use vlngpt_common::metrics::{EpisodeMetrics, Summary};
+
+/// vlngpt: VLN-GPT agents for vision-and-language navigation, trained at scale.
+#[derive(Debug, Parser)]
+#[command(name = "vlngpt", version, about, long_about = None)]
+pub struct Cli {
+    /// Log filter (tracing syntax); RUST_LOG overrides it.
+    #[arg(long, global = true, default_value = "info")]
+    pub log_level: String,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Generate the embedded environment and run the baseline agents on it (the main job
+    /// for now), printing a metrics table.
+    Demo(demo::DemoArgs),
+    /// Data tools: check a data directory, generate the embedded environment.
+    #[command(subcommand)]
+    Data(data::DataCommand),
+    /// Score an official-format prediction file against a split.
+    EvalPreds(eval_preds::EvalPredsArgs),
+    /// Run a baseline agent on a split; writes predictions and metrics.
+    Baseline(baseline::BaselineArgs),
+    /// Report the libtorch build, CUDA availability and a libtorch computation.
+    Doctor(doctor::DoctorArgs),
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Demo(args) => demo::run(&args),
+        Command::Data(command) => data::run(command),
+        Command::EvalPreds(args) => eval_preds::run(&args),
+        Command::Baseline(args) => baseline::run(&args),
+        Command::Doctor(args) => doctor::run(&args),
+    }
+}
+
+/// Where a command reads navigation data from.
+#[derive(Debug, Clone, Args)]
+pub struct DataArgs {
+    /// Data directory in R2R's layout (connectivity/, tasks/); without it the embedded
+    /// environment is generated in memory.
+    #[arg(long, env = "VLNGPT_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Seed of the embedded environment (used without --data-dir).
+    #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().seed)]
+    pub env_seed: u64,
+}
+
+impl DataArgs {
+    /// Loads the data source.
+    pub fn load(&self) -> anyhow::Result<NavData> {
+        let source = DataSource::from_args(self.data_dir.as_deref(), self.env_seed);
+        NavData::load(&source).with_context(|| match &self.data_dir {
+            Some(dir) => format!("loading data directory {}", dir.display()),
+            None => "generating the embedded environment".to_string(),
+        })
+    }
+}
+
+/// Writes a metrics JSON file: split, summary and per-episode metrics.
+pub fn write_metrics(path: &Path, split: &str, summary: &Summary, episodes: &[EpisodeMetrics]) -> anyhow::Result<()> {
+    let value = serde_json::json!({ "split": split, "summary": summary, "episodes": episodes });
+    write_json(path, &value)
+}
+
+/// Writes pretty JSON, creating parent directories.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let bytes = serde_json::to_vec_pretty(value)?;
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}

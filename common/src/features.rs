@@ -1,0 +1,217 @@
+//! The feature store: one `[36, D]` f32 matrix of observation features per
+//! (scan, viewpoint), the 36 views in R2R order.
+//!
+//! Two on-disk formats:
+//! - the project's own, safetensors with one `[36, D]` F32 tensor per viewpoint named
+//!   `<scan>_<viewpoint>` and metadata (`format = vlngpt-features`, `source`, `dim`), which
+//!   Python reads with `safetensors.safe_open` and no code of ours;
+//! - HAMT's HDF5 files (datasets `<scan>_<viewpoint>` of shape `[36, >= D]`), read-only,
+//!   taking the first D columns (HAMT's `[36, 1768]` files carry logits after 768).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use crate::error::{read_file, write_file, Error, Result};
+use crate::geometry::NUM_VIEWS;
+
+/// Value of the `format` metadata key of our feature files.
+pub const FEATURE_FORMAT: &str = "vlngpt-features";
+
+/// Observation features of a set of viewpoints.
+#[derive(Debug, Clone, Default)]
+pub struct FeatureStore {
+    dim: usize,
+    rows: HashMap<String, HashMap<String, usize>>,
+    data: Vec<f32>,
+    metadata: BTreeMap<String, String>,
+}
+
+impl FeatureStore {
+    /// An empty store of `[36, dim]` matrices.
+    pub fn new(dim: usize) -> Self {
+        Self { dim, ..Self::default() }
+    }
+
+    /// Feature width D.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Number of viewpoints.
+    pub fn len(&self) -> usize {
+        self.data.len() / (NUM_VIEWS * self.dim.max(1))
+    }
+
+    /// Whether the store is empty.
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// Free-form metadata (source, encoder, seed...).
+    pub fn metadata(&self) -> &BTreeMap<String, String> {
+        &self.metadata
+    }
+
+    /// Sets a metadata entry.
+    pub fn set_metadata(&mut self, key: &str, value: &str) {
+        self.metadata.insert(key.to_string(), value.to_string());
+    }
+
+    /// Adds (or replaces) the `[36, D]` features of a viewpoint.
+    pub fn insert(&mut self, scan: &str, viewpoint: &str, features: &[f32]) -> Result<()> {
+        if features.len() != NUM_VIEWS * self.dim {
+            return Err(Error::features(
+                "<memory>",
+                format!("{scan}_{viewpoint}: {} values, expected 36 x {} = {}", features.len(), self.dim, NUM_VIEWS * self.dim),
+            ));
+        }
+        let next = self.len();
+        let row = *self.rows.entry(scan.to_string()).or_default().entry(viewpoint.to_string()).or_insert(next);
+        if row == next {
+            self.data.extend_from_slice(features);
+        } else {
+            let width = NUM_VIEWS * self.dim;
+            self.data[row * width..(row + 1) * width].copy_from_slice(features);
+        }
+        Ok(())
+    }
+
+    /// The `[36, D]` features of a viewpoint, row-major.
+    pub fn get(&self, scan: &str, viewpoint: &str) -> Option<&[f32]> {
+        let row = *self.rows.get(scan)?.get(viewpoint)?;
+        let width = NUM_VIEWS * self.dim;
+        Some(&self.data[row * width..(row + 1) * width])
+    }
+
+    /// Every (scan, viewpoint) key, sorted.
+    pub fn keys(&self) -> Vec<(String, String)> {
+        let mut keys: Vec<(String, String)> =
+            self.rows.iter().flat_map(|(s, vps)| vps.keys().map(move |v| (s.clone(), v.clone()))).collect();
+        keys.sort();
+        keys
+    }
+
+    /// Writes the store as safetensors.
+    pub fn save_safetensors(&self, path: &Path) -> Result<()> {
+        let keys = self.keys();
+        let mut buffers: Vec<(String, Vec<u8>)> = Vec::with_capacity(keys.len());
+        for (scan, viewpoint) in &keys {
+            let values = self.get(scan, viewpoint).unwrap_or_default();
+            let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            buffers.push((format!("{scan}_{viewpoint}"), bytes));
+        }
+        let views = buffers
+            .iter()
+            .map(|(name, bytes)| {
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![NUM_VIEWS, self.dim], bytes)
+                    .map(|view| (name.clone(), view))
+                    .map_err(|e| Error::features(path, format!("tensor {name}: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut metadata: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        metadata.insert("format".into(), FEATURE_FORMAT.into());
+        metadata.insert("dim".into(), self.dim.to_string());
+        let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| Error::features(path, e.to_string()))?;
+        write_file(path, &bytes)
+    }
+
+    /// Reads a safetensors feature file (tensors `<scan>_<viewpoint>`, `[36, D]` F32).
+    pub fn load_safetensors(path: &Path) -> Result<Self> {
+        let bytes = read_file(path)?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::features(path, format!("not a safetensors file: {e}")))?;
+        let tensors =
+            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::features(path, format!("not a safetensors file: {e}")))?;
+        let metadata: BTreeMap<String, String> =
+            header.metadata().clone().unwrap_or_default().into_iter().filter(|(k, _)| k != "format" && k != "dim").collect();
+        let mut names: Vec<String> = tensors.names().into_iter().map(|n| n.to_string()).collect();
+        names.sort();
+        let mut store: Option<FeatureStore> = None;
+        for name in names {
+            let view = tensors.tensor(&name).map_err(|e| Error::features(path, format!("tensor {name}: {e}")))?;
+            if view.dtype() != safetensors::Dtype::F32 {
+                return Err(Error::features(path, format!("tensor {name}: dtype {:?}, expected F32", view.dtype())));
+            }
+            let shape = view.shape();
+            if shape.len() != 2 || shape[0] != NUM_VIEWS || shape[1] == 0 {
+                return Err(Error::features(path, format!("tensor {name}: shape {shape:?}, expected [36, D]")));
+            }
+            let store = store.get_or_insert_with(|| FeatureStore::new(shape[1]));
+            if shape[1] != store.dim {
+                return Err(Error::features(path, format!("tensor {name}: width {}, other tensors have {}", shape[1], store.dim)));
+            }
+            let (scan, viewpoint) = split_key(&name).ok_or_else(|| {
+                Error::features(path, format!("tensor name '{name}' is not <scan>_<viewpoint>"))
+            })?;
+            let values: Vec<f32> =
+                view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            store.insert(scan, viewpoint, &values)?;
+        }
+        let mut store = store.ok_or_else(|| Error::features(path, "the file holds no tensors"))?;
+        store.metadata = metadata;
+        Ok(store)
+    }
+
+    /// Reads a HAMT-style HDF5 file: datasets `<scan>_<viewpoint>`, shape `[36, >= dim]`;
+    /// `dim` defaults to the width of the first dataset.
+    pub fn load_hdf5(path: &Path, dim: Option<usize>) -> Result<Self> {
+        if !path.exists() {
+            return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file")));
+        }
+        let h5 = |e: hdf5::Error| Error::features(path, e.to_string());
+        let file = hdf5::File::open(path).map_err(h5)?;
+        let mut names = file.member_names().map_err(h5)?;
+        names.sort();
+        let mut store: Option<FeatureStore> = None;
+        for name in names {
+            let dataset = file.dataset(&name).map_err(|e| Error::features(path, format!("member {name}: {e}")))?;
+            let shape = dataset.shape();
+            if shape.len() != 2 || shape[0] != NUM_VIEWS {
+                return Err(Error::features(path, format!("dataset {name}: shape {shape:?}, expected [36, D]")));
+            }
+            let width = dim.unwrap_or(shape[1]);
+            if width == 0 || shape[1] < width {
+                return Err(Error::features(path, format!("dataset {name}: width {} is less than the requested {width}", shape[1])));
+            }
+            let store = store.get_or_insert_with(|| FeatureStore::new(width));
+            let raw: Vec<f32> = dataset.read_raw::<f32>().map_err(|e| Error::features(path, format!("dataset {name}: {e}")))?;
+            let values: Vec<f32> = raw.chunks_exact(shape[1]).flat_map(|row| row[..store.dim].iter().copied()).collect();
+            let (scan, viewpoint) = split_key(&name)
+                .ok_or_else(|| Error::features(path, format!("dataset name '{name}' is not <scan>_<viewpoint>")))?;
+            store.insert(scan, viewpoint, &values)?;
+        }
+        let mut store = store.ok_or_else(|| Error::features(path, "the file holds no datasets"))?;
+        store.set_metadata("source", "hdf5");
+        Ok(store)
+    }
+
+    /// Writes the store as a HAMT-style HDF5 file (for interchange and tests).
+    pub fn save_hdf5(&self, path: &Path) -> Result<()> {
+        let h5 = |e: hdf5::Error| Error::features(path, e.to_string());
+        let file = hdf5::File::create(path).map_err(h5)?;
+        for (scan, viewpoint) in self.keys() {
+            let values = self.get(&scan, &viewpoint).unwrap_or_default();
+            let dataset = file
+                .new_dataset::<f32>()
+                .shape([NUM_VIEWS, self.dim])
+                .create(format!("{scan}_{viewpoint}").as_str())
+                .map_err(h5)?;
+            dataset.write_raw(values).map_err(h5)?;
+        }
+        Ok(())
+    }
+
+    /// Loads a feature file by extension: `.h5`/`.hdf5` as HAMT HDF5, else safetensors.
+    pub fn load(path: &Path) -> Result<Self> {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("h5" | "hdf5") => Self::load_hdf5(path, None),
+            _ => Self::load_safetensors(path),
+        }
+    }
+}
+
+/// Splits `<scan>_<viewpoint>` at the first underscore (scan ids have none).
+fn split_key(name: &str) -> Option<(&str, &str)> {
+    let (scan, viewpoint) = name.split_once('_')?;
+    (!scan.is_empty() && !viewpoint.is_empty()).then_some((scan, viewpoint))
+}

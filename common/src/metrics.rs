@@ -1,0 +1,238 @@
+//! The R2R metrics as the official evaluation defines them: TL, NE, SR, OSR, SPL, nDTW,
+//! SDTW and CLS, per episode and aggregated. Success is NE < 3 m (strict). Distances are
+//! shortest-path distances in the scan's graph.
+//!
+//! Where implementations differ we follow the official R2R script by default: SPL uses
+//! the shortest start-to-goal distance and `sp / max(TL, sp)` (with the official special
+//! case for a zero-length reference); [`SplLength::Reference`] gives HAMT's variant
+//! (reference-path length, `max(TL, L, 0.01)`). nDTW/SDTW/CLS follow the reference
+//! implementation of Ilharco et al. (2019) and Jain et al. (2019) as HAMT and DUET use
+//! it, on the predicted viewpoint sequence exactly as given.
+
+use serde::{Deserialize, Serialize};
+
+use crate::graph::NodeId;
+use crate::shortest_paths::ShortestPaths;
+
+/// Success threshold, metres.
+pub const SUCCESS_RADIUS: f64 = 3.0;
+
+/// Which length SPL divides by.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SplLength {
+    /// Shortest start-to-goal distance (official R2R evaluation).
+    #[default]
+    Shortest,
+    /// Length of the reference path, with `max(TL, L, 0.01)` (HAMT).
+    Reference,
+}
+
+/// Metrics of one episode. Rates are 0 or 1 here; [`Summary`] reports them x100.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    /// Instruction id.
+    pub instr_id: String,
+    /// Trajectory length (TL), metres.
+    pub trajectory_length: f64,
+    /// Navigation error (NE), metres.
+    pub nav_error: f64,
+    /// Distance to goal of the closest visited viewpoint, metres.
+    pub oracle_error: f64,
+    /// Success (NE < 3 m).
+    pub success: f64,
+    /// Oracle success.
+    pub oracle_success: f64,
+    /// Success weighted by path length.
+    pub spl: f64,
+    /// Normalised dynamic time warping.
+    pub ndtw: f64,
+    /// Success-weighted nDTW.
+    pub sdtw: f64,
+    /// Coverage weighted by length score.
+    pub cls: f64,
+    /// Number of moves (trajectory points minus one).
+    pub steps: usize,
+}
+
+/// Dynamic-time-warping cost between a predicted and a reference node sequence.
+pub fn dtw(paths: &ShortestPaths, prediction: &[NodeId], reference: &[NodeId]) -> f64 {
+    let cols = reference.len() + 1;
+    let mut prev = vec![f64::INFINITY; cols];
+    let mut cur = vec![f64::INFINITY; cols];
+    prev[0] = 0.0;
+    for &p in prediction {
+        cur[0] = f64::INFINITY;
+        for (j, &r) in reference.iter().enumerate() {
+            let best = prev[j + 1].min(cur[j]).min(prev[j]);
+            cur[j + 1] = paths.distance(p, r) + best;
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    prev[reference.len()]
+}
+
+/// nDTW = exp(-DTW / (3 * |reference|)).
+pub fn ndtw(paths: &ShortestPaths, prediction: &[NodeId], reference: &[NodeId]) -> f64 {
+    (-dtw(paths, prediction, reference) / (SUCCESS_RADIUS * reference.len() as f64)).exp()
+}
+
+/// CLS = PC * LS with PC the mean over reference nodes of exp(-min_v d(u, v) / 3),
+/// EPL = PC * L(reference), LS = EPL / (EPL + |EPL - L(prediction)|). When both lengths
+/// are zero LS is taken as 1 (a perfect length match; the reference code divides 0/0).
+pub fn cls(paths: &ShortestPaths, prediction: &[NodeId], reference: &[NodeId]) -> f64 {
+    let coverage = reference
+        .iter()
+        .map(|&u| {
+            let nearest = prediction.iter().map(|&v| paths.distance(u, v)).fold(f64::INFINITY, f64::min);
+            (-nearest / SUCCESS_RADIUS).exp()
+        })
+        .sum::<f64>()
+        / reference.len() as f64;
+    let expected = coverage * paths.path_length(reference);
+    let denominator = expected + (expected - paths.path_length(prediction)).abs();
+    let length_score = if denominator == 0.0 { 1.0 } else { expected / denominator };
+    coverage * length_score
+}
+
+/// Scores one predicted node sequence (start first) against a reference path.
+pub fn score_episode(
+    paths: &ShortestPaths,
+    instr_id: &str,
+    prediction: &[NodeId],
+    reference: &[NodeId],
+    spl_length: SplLength,
+) -> EpisodeMetrics {
+    let goal = *reference.last().expect("reference paths are never empty");
+    let start = reference[0];
+    let last = *prediction.last().expect("predictions are never empty");
+    let nav_error = paths.distance(last, goal);
+    let oracle_error = prediction.iter().map(|&v| paths.distance(v, goal)).fold(f64::INFINITY, f64::min);
+    let trajectory_length = paths.path_length(prediction);
+    let success = nav_error < SUCCESS_RADIUS;
+    let spl = if !success {
+        0.0
+    } else {
+        match spl_length {
+            SplLength::Shortest => {
+                let shortest = paths.distance(start, goal);
+                if shortest > 0.0 {
+                    shortest / trajectory_length.max(shortest)
+                } else if trajectory_length == 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            SplLength::Reference => {
+                let reference_length = paths.path_length(reference);
+                reference_length / trajectory_length.max(reference_length).max(0.01)
+            }
+        }
+    };
+    let ndtw = ndtw(paths, prediction, reference);
+    EpisodeMetrics {
+        instr_id: instr_id.to_string(),
+        trajectory_length,
+        nav_error,
+        oracle_error,
+        success: f64::from(u8::from(success)),
+        oracle_success: f64::from(u8::from(oracle_error < SUCCESS_RADIUS)),
+        spl,
+        ndtw,
+        sdtw: if success { ndtw } else { 0.0 },
+        cls: cls(paths, prediction, reference),
+        steps: prediction.len().saturating_sub(1),
+    }
+}
+
+/// Aggregated metrics: TL, NE and steps are means in metres/moves; the rest are means x100.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Number of episodes.
+    pub episodes: usize,
+    /// Mean trajectory length, metres.
+    pub tl: f64,
+    /// Mean navigation error, metres.
+    pub ne: f64,
+    /// Success rate, percent.
+    pub sr: f64,
+    /// Oracle success rate, percent.
+    pub osr: f64,
+    /// SPL, percent.
+    pub spl: f64,
+    /// nDTW, percent.
+    pub ndtw: f64,
+    /// SDTW, percent.
+    pub sdtw: f64,
+    /// CLS, percent.
+    pub cls: f64,
+    /// Mean number of moves.
+    pub steps: f64,
+}
+
+impl Summary {
+    /// Aggregates per-episode metrics.
+    pub fn from_episodes<'a>(metrics: impl IntoIterator<Item = &'a EpisodeMetrics>) -> Self {
+        let mut s = Summary::default();
+        for m in metrics {
+            s.episodes += 1;
+            s.tl += m.trajectory_length;
+            s.ne += m.nav_error;
+            s.sr += m.success;
+            s.osr += m.oracle_success;
+            s.spl += m.spl;
+            s.ndtw += m.ndtw;
+            s.sdtw += m.sdtw;
+            s.cls += m.cls;
+            s.steps += m.steps as f64;
+        }
+        if s.episodes > 0 {
+            let n = s.episodes as f64;
+            s.tl /= n;
+            s.ne /= n;
+            s.steps /= n;
+            for rate in [&mut s.sr, &mut s.osr, &mut s.spl, &mut s.ndtw, &mut s.sdtw, &mut s.cls] {
+                *rate *= 100.0 / n;
+            }
+        }
+        s
+    }
+}
+
+/// Renders summaries as an aligned text table, one row per labelled summary.
+pub fn format_table(rows: &[(String, Summary)]) -> String {
+    let header = ["", "episodes", "TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS"];
+    let mut cells: Vec<Vec<String>> = vec![header.iter().map(|s| s.to_string()).collect()];
+    for (label, s) in rows {
+        cells.push(vec![
+            label.clone(),
+            s.episodes.to_string(),
+            format!("{:.2}", s.tl),
+            format!("{:.2}", s.ne),
+            format!("{:.2}", s.sr),
+            format!("{:.2}", s.osr),
+            format!("{:.2}", s.spl),
+            format!("{:.2}", s.ndtw),
+            format!("{:.2}", s.sdtw),
+            format!("{:.2}", s.cls),
+        ]);
+    }
+    let widths: Vec<usize> =
+        (0..header.len()).map(|c| cells.iter().map(|row| row[c].len()).max().unwrap_or(0)).collect();
+    let mut out = String::new();
+    for (r, row) in cells.iter().enumerate() {
+        let line: Vec<String> = row
+            .iter()
+            .enumerate()
+            .map(|(c, cell)| if c == 0 { format!("{cell:<w$}", w = widths[c]) } else { format!("{cell:>w$}", w = widths[c]) })
+            .collect();
+        out.push_str(line.join("  ").trim_end());
+        out.push('\n');
+        if r == 0 {
+            out.push_str(&"-".repeat(widths.iter().sum::<usize>() + 2 * (widths.len() - 1)));
+            out.push('\n');
+        }
+    }
+    out
+}
