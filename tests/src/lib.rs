@@ -1,1 +1,82 @@
-//! Helpers shared by the integration tests.
+//! Helpers shared by the integration tests: locating the R2R reference data (required
+//! when `CI=true`), and small hand-built scenes for exact metric and reward cases.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use vlngpt_common::connectivity::ConnectivityRecord;
+use vlngpt_common::graph::NavGraph;
+use vlngpt_common::r2r::{Episode, NavEpisode};
+use vlngpt_common::scene::Scene;
+
+/// The R2R data directory: `$VLNGPT_R2R_DIR`, else `../shared/data/r2r` beside the
+/// workspace. `None` (test skipped) when it is missing, except under `CI=true`, where a
+/// missing directory fails the test.
+pub fn r2r_dir() -> Option<PathBuf> {
+    let dir = std::env::var_os("VLNGPT_R2R_DIR").map(PathBuf::from).unwrap_or_else(|| {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("..").join("shared").join("data").join("r2r")
+    });
+    if dir.join("connectivity").is_dir() {
+        return Some(dir);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("R2R data not found at {} (required when CI=true; set VLNGPT_R2R_DIR)", dir.display());
+    }
+    eprintln!("skipping: R2R data not found at {}", dir.display());
+    None
+}
+
+/// A connectivity record at `position` with the given unobstructed flags.
+pub fn record(id: &str, position: [f64; 3], unobstructed: Vec<bool>) -> ConnectivityRecord {
+    let [x, y, z] = position;
+    ConnectivityRecord {
+        image_id: id.to_string(),
+        pose: vec![1.0, 0.0, 0.0, x, 0.0, 1.0, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0],
+        included: true,
+        visible: unobstructed.clone(),
+        unobstructed,
+        height: Some(1.5),
+    }
+}
+
+/// Records of viewpoints at `positions` joined by undirected `edges`; ids "v0", "v1", ...
+pub fn records(positions: &[[f64; 3]], edges: &[(usize, usize)]) -> Vec<ConnectivityRecord> {
+    let n = positions.len();
+    let mut open = vec![vec![false; n]; n];
+    for &(a, b) in edges {
+        open[a][b] = true;
+        open[b][a] = true;
+    }
+    positions.iter().zip(open).enumerate().map(|(i, (p, row))| record(&format!("v{i}"), *p, row)).collect()
+}
+
+/// A scene built from positions and edges (scan "test").
+pub fn scene(positions: &[[f64; 3]], edges: &[(usize, usize)]) -> Arc<Scene> {
+    let graph = NavGraph::from_records("test", &records(positions, edges), Path::new("<test>"))
+        .expect("hand-built graphs are valid");
+    Arc::new(Scene::new(graph))
+}
+
+/// An episode on `scene` following `path` (node indices), starting with `heading`.
+pub fn episode(scene: &Arc<Scene>, instr_id: &str, path: &[u32], heading: f64) -> Arc<NavEpisode> {
+    let ids: Vec<String> = path.iter().map(|&n| scene.graph.id(n).to_string()).collect();
+    Arc::new(NavEpisode {
+        episode: Episode {
+            instr_id: instr_id.to_string(),
+            path_id: 0,
+            scan: "test".into(),
+            path: ids,
+            heading,
+            distance: None,
+            instruction: String::new(),
+        },
+        scene: scene.clone(),
+        path: path.to_vec(),
+    })
+}
+
+/// Asserts two floats agree to `tol`.
+#[track_caller]
+pub fn assert_close(actual: f64, expected: f64, tol: f64) {
+    assert!((actual - expected).abs() <= tol, "expected {expected}, got {actual} (tolerance {tol})");
+}

@@ -49,13 +49,6 @@ pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut imp
     let start_room = room;
     let mut turns = 0;
     for i in 1..path.len() {
-        if i + 1 < path.len() && turns < 2 {
-            let delta = wrap_signed(headings[i] - headings[i - 1]);
-            if delta.abs() > 50f64.to_radians() {
-                events.push(Event::Turn(delta));
-                turns += 1;
-            }
-        }
         if let Place::Room(r) = house.viewpoints[path[i]].place {
             if r != room {
                 events.push(if room == start_room { Event::Leave(room) } else { Event::Cross(room) });
@@ -69,6 +62,13 @@ pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut imp
                 (d[0] * d[0] + d[1] * d[1]).sqrt() < 1.6
             }) {
                 events.push(Event::Pass(o.name));
+            }
+        }
+        if i + 1 < path.len() && turns < 2 {
+            let delta = wrap_signed(headings[i] - headings[i - 1]);
+            if delta.abs() > 50f64.to_radians() {
+                events.push(Event::Turn(delta));
+                turns += 1;
             }
         }
     }

@@ -1,0 +1,116 @@
+//! Feature files (our safetensors layout, HAMT's HDF5 layout, read by Python too), angle
+//! features, and the libtorch smoke test.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use vlngpt_common::features::FeatureStore;
+use vlngpt_common::geometry::{angle_feature, view_angle_features};
+
+fn sample_store(dim: usize) -> FeatureStore {
+    let mut store = FeatureStore::new(dim);
+    for (s, scan) in ["scanA", "scanB"].iter().enumerate() {
+        for v in 0..3 {
+            let values: Vec<f32> = (0..36 * dim).map(|i| (s * 1000 + v * 100) as f32 + i as f32 * 0.5).collect();
+            store.insert(scan, &format!("vp{v}abc"), &values).expect("insert");
+        }
+    }
+    store.set_metadata("source", "test");
+    store
+}
+
+/// The project's venv Python (created by scripts/setup.sh); required when CI=true.
+fn venv_python() -> Option<PathBuf> {
+    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
+    if python.exists() {
+        return Some(python);
+    }
+    assert!(std::env::var("CI").map_or(true, |v| v != "true"), "the venv Python is required when CI=true");
+    eprintln!("skipping: no .venv (run scripts/setup.sh)");
+    None
+}
+
+#[test]
+fn safetensors_round_trip_keeps_values_and_metadata() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("f.safetensors");
+    let store = sample_store(5);
+    store.save_safetensors(&path).expect("save");
+    let back = FeatureStore::load_safetensors(&path).expect("load");
+    assert_eq!(back.dim(), 5);
+    assert_eq!(back.len(), 6);
+    assert_eq!(back.keys(), store.keys());
+    for (scan, vp) in store.keys() {
+        assert_eq!(back.get(&scan, &vp), store.get(&scan, &vp));
+    }
+    assert_eq!(back.metadata().get("source").map(String::as_str), Some("test"));
+}
+
+#[test]
+fn hdf5_round_trip_and_first_columns_of_wider_files() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("f.h5");
+    let store = sample_store(6);
+    store.save_hdf5(&path).expect("save hdf5");
+    let back = FeatureStore::load(&path).expect("load by extension");
+    assert_eq!(back.dim(), 6);
+    for (scan, vp) in store.keys() {
+        assert_eq!(back.get(&scan, &vp), store.get(&scan, &vp));
+    }
+    // HAMT's [36, 768 + 1000] files: readers take the first D columns.
+    let narrow = FeatureStore::load_hdf5(&path, Some(4)).expect("first 4 columns");
+    let full = store.get("scanA", "vp1abc").expect("present");
+    let cut = narrow.get("scanA", "vp1abc").expect("present");
+    for view in 0..36 {
+        assert_eq!(&cut[view * 4..view * 4 + 4], &full[view * 6..view * 6 + 4]);
+    }
+    assert!(FeatureStore::load_hdf5(&path, Some(7)).is_err(), "asking for more columns than stored fails");
+}
+
+#[test]
+fn python_reads_our_files_and_we_read_h5py_files() {
+    let Some(python) = venv_python() else { return };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ours = dir.path().join("ours.safetensors");
+    sample_store(3).save_safetensors(&ours).expect("save");
+    let theirs = dir.path().join("hamt.hdf5");
+    let script = r#"
+import sys, h5py, numpy as np
+from safetensors import safe_open
+with safe_open(sys.argv[1], framework="numpy") as f:
+    assert f.metadata()["format"] == "vlngpt-features", f.metadata()
+    t = f.get_tensor("scanB_vp2abc")
+    assert t.shape == (36, 3) and t.dtype == np.float32, (t.shape, t.dtype)
+    assert t[0, 0] == 1200.0 and t[35, 2] == 1200.0 + 107 * 0.5, t[35]
+with h5py.File(sys.argv[2], "w") as h:
+    for i in range(2):
+        h.create_dataset(f"scanZ_vp{i}", data=np.arange(36 * 10, dtype=np.float32).reshape(36, 10) + i)
+print("ok")
+"#;
+    let out = Command::new(&python).arg("-c").arg(script).arg(&ours).arg(&theirs).output().expect("python runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let store = FeatureStore::load_hdf5(&theirs, Some(8)).expect("reads h5py output");
+    assert_eq!(store.dim(), 8);
+    let f = store.get("scanZ", "vp1").expect("dataset");
+    assert_eq!(f[0], 1.0);
+    assert_eq!(f[8], 11.0, "row 1 starts at column 10 of the file");
+}
+
+#[test]
+fn angle_features_follow_hamt() {
+    let f = angle_feature(0.3, -0.2, 3);
+    assert_eq!(f.len(), 12);
+    assert!((f[0] - 0.3f32.sin()).abs() < 1e-6 && (f[3] - 0.2f32.cos()).abs() < 1e-6);
+    let views = view_angle_features(std::f64::consts::FRAC_PI_2, 1);
+    // view 15 (heading 90 deg, level) relative to an agent facing 90 deg: straight ahead
+    assert!((views[15 * 4] - 0.0).abs() < 1e-6 && (views[15 * 4 + 1] - 1.0).abs() < 1e-6);
+    // view 0 looks 30 deg down
+    assert!((views[2] - (-0.5)).abs() < 1e-6);
+}
+
+#[test]
+fn libtorch_is_linked_and_computes() {
+    let info = vlngpt_common::torch_check::torch_info().expect("libtorch works");
+    assert_eq!(info.matmul_check, vec![19.0, 22.0, 43.0, 50.0]);
+    assert!(info.cpu_threads >= 1);
+}
