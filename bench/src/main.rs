@@ -1,1 +1,182 @@
-fn main() {}
+//! `vlngpt-bench`: the foundation benchmarks. Prints figures and writes JSON under
+//! `bench-results/`:
+//! - building the graphs, all-pairs shortest paths and candidates of every R2R scan;
+//! - environment steps per second on one core with random actions over a batched
+//!   environment on the R2R graphs, and the same stepping in the plain-Python reference
+//!   (`bench/python/env_reference.py`) in the same run, with the ratio.
+//!
+//! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use clap::Parser;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde_json::json;
+use vlngpt_common::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
+use vlngpt_common::connectivity::{connectivity_path, list_scans, read_records};
+use vlngpt_common::graph::NavGraph;
+use vlngpt_common::r2r::{expand, read_task_file, resolve, task_path};
+use vlngpt_common::scene::{Scene, World};
+use vlngpt_common::sim::{Action, SimConfig};
+
+/// Benchmark arguments.
+#[derive(Debug, Parser)]
+#[command(about = "vlngpt foundation benchmarks")]
+struct Args {
+    /// R2R data directory.
+    #[arg(long, default_value = "../shared/data/r2r")]
+    r2r_dir: PathBuf,
+    /// Output directory for JSON results.
+    #[arg(long, default_value = "bench-results")]
+    out: PathBuf,
+    /// Seconds of stepping per measurement.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Episodes per batched environment.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Repetitions of the graph build.
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Python interpreter for the reference.
+    #[arg(long, default_value = "python3")]
+    python: String,
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    if !args.r2r_dir.join("connectivity").is_dir() {
+        bail!("R2R data not found at {} (use --r2r-dir)", args.r2r_dir.display());
+    }
+    let profile = if cfg!(debug_assertions) { "debug" } else { "release" };
+    println!("vlngpt-bench ({profile} build), R2R data at {}", args.r2r_dir.display());
+
+    // 1. Graph build: parse every connectivity file, validate, all-pairs Dijkstra, candidates.
+    let scans = list_scans(&args.r2r_dir)?;
+    let mut full = Vec::new();
+    let mut compute_only = Vec::new();
+    let parsed: Vec<_> = scans
+        .iter()
+        .map(|s| {
+            let path = connectivity_path(&args.r2r_dir, s);
+            read_records(&path).map(|r| (s.clone(), r, path))
+        })
+        .collect::<Result<_, _>>()?;
+    for _ in 0..args.repeats {
+        let t = Instant::now();
+        let world = World::load(&args.r2r_dir)?;
+        full.push(t.elapsed().as_secs_f64());
+        assert_eq!(world.len(), scans.len());
+        let t = Instant::now();
+        let built: Vec<Scene> =
+            parsed.iter().map(|(s, r, p)| NavGraph::from_records(s, r, p).map(Scene::new)).collect::<Result<_, _>>()?;
+        compute_only.push(t.elapsed().as_secs_f64());
+        assert_eq!(built.len(), scans.len());
+    }
+    let viewpoints: usize = World::load(&args.r2r_dir)?.scenes().map(|s| s.graph.len()).sum();
+    println!(
+        "graph build, {} scans / {viewpoints} viewpoints: {:.3} s median with JSON parsing (parallel), {:.3} s compute only (one core)",
+        scans.len(),
+        median(full.clone()),
+        median(compute_only.clone())
+    );
+
+    // 2. Environment stepping on one core.
+    let world = World::load(&args.r2r_dir)?;
+    let train_path = task_path(&args.r2r_dir, "train");
+    let episodes = resolve(&world, expand(&read_task_file(&train_path)?), &train_path)?;
+    let config = BatchEnvConfig {
+        batch_size: args.batch,
+        sim: SimConfig::default(),
+        order: EpisodeOrder::Cycle,
+        shuffle: true,
+        seed: 0,
+    };
+    let mut env = BatchEnv::new(episodes, config)?;
+    let mut rng = Pcg64Mcg::seed_from_u64(0);
+    let mut actions = vec![Action::Stop; args.batch];
+    let mut steps = 0u64;
+    let mut episodes_done = 0u64;
+    let deadline = Duration::from_secs_f64(args.seconds);
+    let start = Instant::now();
+    loop {
+        for round in 0..64 {
+            let _ = round;
+            for (slot, sim) in env.slots().iter().enumerate() {
+                let n = sim.as_ref().map_or(0, |s| s.candidates().len());
+                let k = rng.random_range(0..=n);
+                actions[slot] = if k == n { Action::Stop } else { Action::Move(k) };
+            }
+            env.step(&actions, |_, _| episodes_done += 1)?;
+            steps += args.batch as u64;
+        }
+        if start.elapsed() >= deadline {
+            break;
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let rust_rate = steps as f64 / elapsed;
+    println!(
+        "rust env: {:.2} M steps/s on one core ({steps} steps, {episodes_done} episodes, batch {})",
+        rust_rate / 1e6,
+        args.batch
+    );
+
+    // 3. The Python reference, same run.
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/env_reference.py");
+    let output = Command::new(&args.python)
+        .arg(&script)
+        .arg("--data-dir")
+        .arg(&args.r2r_dir)
+        .arg("--batch")
+        .arg(args.batch.to_string())
+        .arg("--seconds")
+        .arg(args.seconds.to_string())
+        .output()
+        .with_context(|| format!("running {} {}", args.python, script.display()))?;
+    if !output.status.success() {
+        bail!("python reference failed: {}", String::from_utf8_lossy(&output.stderr));
+    }
+    let python: serde_json::Value =
+        serde_json::from_slice(&output.stdout).context("parsing the python reference output")?;
+    let python_rate = python["steps_per_second"].as_f64().context("python steps_per_second")?;
+    let ratio = rust_rate / python_rate;
+    println!("python reference: {:.2} M steps/s; rust / python = {ratio:.1}x", python_rate / 1e6);
+
+    let result = json!({
+        "profile": profile,
+        "graph_build": {
+            "scans": scans.len(),
+            "viewpoints": viewpoints,
+            "seconds_with_parsing_median": median(full.clone()),
+            "seconds_with_parsing_all": full,
+            "seconds_compute_one_core_median": median(compute_only.clone()),
+            "seconds_compute_one_core_all": compute_only,
+            "target_seconds": 1.0,
+        },
+        "env_steps": {
+            "batch": args.batch,
+            "rust_steps_per_second_one_core": rust_rate,
+            "rust_episodes": episodes_done,
+            "python_reference": python,
+            "ratio_rust_over_python": ratio,
+            "target_steps_per_second": 1_000_000,
+            "target_ratio": 50.0,
+        },
+    });
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let path = args.out.join("foundation.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&result)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("results written to {}", path.display());
+    Ok(())
+}

@@ -108,7 +108,9 @@ pub fn check_data_dir(root: &Path) -> DataReport {
             }
         }
     } else {
-        report.notes.push(format!("no feature file at {} (features are supplied separately for R2R)", features_path.display()));
+        report
+            .notes
+            .push(format!("no feature file at {} (features are supplied separately for R2R)", features_path.display()));
         None
     };
     for split in splits {
@@ -120,19 +122,34 @@ pub fn check_data_dir(root: &Path) -> DataReport {
                 continue;
             }
         };
-        let mut sr = SplitReport { name: split.clone(), paths: paths.len(), episodes: expand(&paths).len(), ..SplitReport::default() };
+        let mut sr = SplitReport {
+            name: split.clone(),
+            paths: paths.len(),
+            episodes: expand(&paths).len(),
+            ..SplitReport::default()
+        };
         let mut scans_seen = std::collections::BTreeSet::new();
         let mut mismatched = Vec::new();
         let mut missing_features = 0usize;
         for p in &paths {
             scans_seen.insert(p.scan.clone());
             let Ok(scene) = world.scene(&p.scan) else {
-                report.problems.push(format!("{}: path_id {}: scan '{}' has no connectivity graph", path.display(), p.path_id, p.scan));
+                report.problems.push(format!(
+                    "{}: path_id {}: scan '{}' has no connectivity graph",
+                    path.display(),
+                    p.path_id,
+                    p.scan
+                ));
                 continue;
             };
             let nodes: Vec<_> = p.path.iter().map(|v| (v, scene.graph.try_node(v))).collect();
             if let Some((v, _)) = nodes.iter().find(|(_, n)| n.is_none()) {
-                report.problems.push(format!("{}: path_id {}: viewpoint '{v}' is not an included viewpoint of scan {}", path.display(), p.path_id, p.scan));
+                report.problems.push(format!(
+                    "{}: path_id {}: viewpoint '{v}' is not an included viewpoint of scan {}",
+                    path.display(),
+                    p.path_id,
+                    p.scan
+                ));
                 continue;
             }
             let nodes: Vec<_> = nodes.into_iter().filter_map(|(_, n)| n).collect();
@@ -145,10 +162,17 @@ pub fn check_data_dir(root: &Path) -> DataReport {
             sr.paths_with_goal += 1;
             let length = scene.paths.path_length(&nodes);
             if !length.is_finite() {
-                report.problems.push(format!("{}: path_id {}: consecutive viewpoints are not connected", path.display(), p.path_id));
+                report.problems.push(format!(
+                    "{}: path_id {}: consecutive viewpoints are not connected",
+                    path.display(),
+                    p.path_id
+                ));
                 continue;
             }
-            let edge_length: f64 = nodes.windows(2).map(|w| crate::geometry::euclidean(scene.graph.position(w[0]), scene.graph.position(w[1]))).sum();
+            let edge_length: f64 = nodes
+                .windows(2)
+                .map(|w| crate::geometry::euclidean(scene.graph.position(w[0]), scene.graph.position(w[1])))
+                .sum();
             if let Some(distance) = p.distance {
                 if (edge_length - distance).abs() > DISTANCE_TOLERANCE {
                     sr.distance_mismatches += 1;
@@ -172,7 +196,10 @@ pub fn check_data_dir(root: &Path) -> DataReport {
             report.notes.push(format!("{split}: {} reference path(s) are not a shortest path", sr.not_shortest));
         }
         if missing_features > 0 {
-            report.problems.push(format!("{split}: {missing_features} path viewpoint(s) have no features in {}", features_path.display()));
+            report.problems.push(format!(
+                "{split}: {missing_features} path viewpoint(s) have no features in {}",
+                features_path.display()
+            ));
         }
         report.splits.push(sr);
     }

@@ -50,8 +50,8 @@ pub fn list_scans(data_dir: &Path) -> Result<Vec<String>> {
     let dir = data_dir.join("connectivity");
     let scans_txt = dir.join("scans.txt");
     if scans_txt.exists() {
-        let text = String::from_utf8(read_file(&scans_txt)?)
-            .map_err(|_| Error::invalid(&scans_txt, "not valid UTF-8"))?;
+        let text =
+            String::from_utf8(read_file(&scans_txt)?).map_err(|_| Error::invalid(&scans_txt, "not valid UTF-8"))?;
         return Ok(text.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect());
     }
     let entries = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;

@@ -99,10 +99,10 @@ impl NavData {
 
     /// Task paths of a split.
     pub fn paths(&self, split: &str) -> Result<&[R2rPath]> {
-        self.splits.get(split).map(Vec::as_slice).ok_or_else(|| Error::UnknownSplit {
-            split: split.to_string(),
-            available: self.split_names().join(", "),
-        })
+        self.splits
+            .get(split)
+            .map(Vec::as_slice)
+            .ok_or_else(|| Error::UnknownSplit { split: split.to_string(), available: self.split_names().join(", ") })
     }
 
     /// Episodes of a split (one per instruction), resolved against the world.

@@ -62,7 +62,12 @@ impl FeatureStore {
         if features.len() != NUM_VIEWS * self.dim {
             return Err(Error::features(
                 "<memory>",
-                format!("{scan}_{viewpoint}: {} values, expected 36 x {} = {}", features.len(), self.dim, NUM_VIEWS * self.dim),
+                format!(
+                    "{scan}_{viewpoint}: {} values, expected 36 x {} = {}",
+                    features.len(),
+                    self.dim,
+                    NUM_VIEWS * self.dim
+                ),
             ));
         }
         let next = self.len();
@@ -118,12 +123,17 @@ impl FeatureStore {
     /// Reads a safetensors feature file (tensors `<scan>_<viewpoint>`, `[36, D]` F32).
     pub fn load_safetensors(path: &Path) -> Result<Self> {
         let bytes = read_file(path)?;
-        let (_, header) =
-            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::features(path, format!("not a safetensors file: {e}")))?;
-        let tensors =
-            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::features(path, format!("not a safetensors file: {e}")))?;
-        let metadata: BTreeMap<String, String> =
-            header.metadata().clone().unwrap_or_default().into_iter().filter(|(k, _)| k != "format" && k != "dim").collect();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| Error::features(path, format!("not a safetensors file: {e}")))?;
+        let tensors = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| Error::features(path, format!("not a safetensors file: {e}")))?;
+        let metadata: BTreeMap<String, String> = header
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|(k, _)| k != "format" && k != "dim")
+            .collect();
         let mut names: Vec<String> = tensors.names().into_iter().map(|n| n.to_string()).collect();
         names.sort();
         let mut store: Option<FeatureStore> = None;
@@ -138,11 +148,13 @@ impl FeatureStore {
             }
             let store = store.get_or_insert_with(|| FeatureStore::new(shape[1]));
             if shape[1] != store.dim {
-                return Err(Error::features(path, format!("tensor {name}: width {}, other tensors have {}", shape[1], store.dim)));
+                return Err(Error::features(
+                    path,
+                    format!("tensor {name}: width {}, other tensors have {}", shape[1], store.dim),
+                ));
             }
-            let (scan, viewpoint) = split_key(&name).ok_or_else(|| {
-                Error::features(path, format!("tensor name '{name}' is not <scan>_<viewpoint>"))
-            })?;
+            let (scan, viewpoint) = split_key(&name)
+                .ok_or_else(|| Error::features(path, format!("tensor name '{name}' is not <scan>_<viewpoint>")))?;
             let values: Vec<f32> =
                 view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
             store.insert(scan, viewpoint, &values)?;
@@ -171,11 +183,16 @@ impl FeatureStore {
             }
             let width = dim.unwrap_or(shape[1]);
             if width == 0 || shape[1] < width {
-                return Err(Error::features(path, format!("dataset {name}: width {} is less than the requested {width}", shape[1])));
+                return Err(Error::features(
+                    path,
+                    format!("dataset {name}: width {} is less than the requested {width}", shape[1]),
+                ));
             }
             let store = store.get_or_insert_with(|| FeatureStore::new(width));
-            let raw: Vec<f32> = dataset.read_raw::<f32>().map_err(|e| Error::features(path, format!("dataset {name}: {e}")))?;
-            let values: Vec<f32> = raw.chunks_exact(shape[1]).flat_map(|row| row[..store.dim].iter().copied()).collect();
+            let raw: Vec<f32> =
+                dataset.read_raw::<f32>().map_err(|e| Error::features(path, format!("dataset {name}: {e}")))?;
+            let values: Vec<f32> =
+                raw.chunks_exact(shape[1]).flat_map(|row| row[..store.dim].iter().copied()).collect();
             let (scan, viewpoint) = split_key(&name)
                 .ok_or_else(|| Error::features(path, format!("dataset name '{name}' is not <scan>_<viewpoint>")))?;
             store.insert(scan, viewpoint, &values)?;

@@ -101,12 +101,7 @@ pub fn closest_view(heading: f64, elevation: f64) -> usize {
 
 /// Writes `repeat` copies of `[sin h, cos h, sin e, cos e]` into `out`.
 pub fn write_angle_feature(heading: f64, elevation: f64, repeat: usize, out: &mut [f32]) {
-    let block = [
-        heading.sin() as f32,
-        heading.cos() as f32,
-        elevation.sin() as f32,
-        elevation.cos() as f32,
-    ];
+    let block = [heading.sin() as f32, heading.cos() as f32, elevation.sin() as f32, elevation.cos() as f32];
     for chunk in out[..repeat * ANGLE_BLOCK].chunks_exact_mut(ANGLE_BLOCK) {
         chunk.copy_from_slice(&block);
     }

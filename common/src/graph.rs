@@ -135,10 +135,10 @@ impl NavGraph {
 
     /// The node of a viewpoint id.
     pub fn node(&self, viewpoint: &str) -> Result<NodeId> {
-        self.index.get(viewpoint).copied().ok_or_else(|| Error::UnknownViewpoint {
-            scan: self.scan.clone(),
-            viewpoint: viewpoint.to_string(),
-        })
+        self.index
+            .get(viewpoint)
+            .copied()
+            .ok_or_else(|| Error::UnknownViewpoint { scan: self.scan.clone(), viewpoint: viewpoint.to_string() })
     }
 
     /// The node of a viewpoint id, if it exists.

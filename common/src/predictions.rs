@@ -105,7 +105,10 @@ pub fn score_predictions(
                 graph.try_node(viewpoint).ok_or_else(|| {
                     Error::invalid(
                         source,
-                        format!("{}: trajectory viewpoint '{viewpoint}' is not in scan {}", episode.instr_id, episode.scan),
+                        format!(
+                            "{}: trajectory viewpoint '{viewpoint}' is not in scan {}",
+                            episode.instr_id, episode.scan
+                        ),
                     )
                 })
             })

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{read_file, write_file, Error, Result};
+use crate::geometry::{heading_step, VIEW_STEP};
 use crate::graph::NodeId;
 use crate::scene::{Scene, World};
 
@@ -77,7 +78,10 @@ pub fn read_task_file(path: &Path) -> Result<Vec<R2rPath>> {
             ));
         }
         if !p.heading.is_finite() {
-            return Err(Error::invalid(path, format!("entry {i} (path_id {}): field 'heading' is not finite", p.path_id)));
+            return Err(Error::invalid(
+                path,
+                format!("entry {i} (path_id {}): field 'heading' is not finite", p.path_id),
+            ));
         }
     }
     Ok(paths)
@@ -107,30 +111,49 @@ pub fn expand(paths: &[R2rPath]) -> Vec<Episode> {
         .collect()
 }
 
-/// An episode resolved against its scene: nodes instead of viewpoint ids.
+/// An episode resolved against its scene: nodes instead of viewpoint ids. The fields the
+/// simulator reads on every reset come first and together (`repr(C)`), so dealing a new
+/// episode touches one cache line.
 #[derive(Debug, Clone)]
+#[repr(C)]
 pub struct NavEpisode {
-    /// The episode data.
-    pub episode: Episode,
+    start: NodeId,
+    goal: NodeId,
+    start_heading: f64,
     /// Its scene.
     pub scene: Arc<Scene>,
     /// Reference path as nodes.
     pub path: Vec<NodeId>,
+    /// The episode data.
+    pub episode: Episode,
 }
 
 impl NavEpisode {
+    /// Resolves nothing itself: `path` must be nodes of `scene` (see [`resolve`]), non-empty.
+    pub fn new(episode: Episode, scene: Arc<Scene>, path: Vec<NodeId>) -> Self {
+        let start = path.first().copied().unwrap_or_default();
+        let goal = if path.len() > 1 { path[path.len() - 1] } else { NodeId::MAX };
+        let start_heading = heading_step(episode.heading) as f64 * VIEW_STEP;
+        Self { start, goal, start_heading, scene, path, episode }
+    }
+
     /// The start node.
+    #[inline]
     pub fn start(&self) -> NodeId {
-        self.path[0]
+        self.start
     }
 
     /// The goal node, when the episode has one.
+    #[inline]
     pub fn goal(&self) -> Option<NodeId> {
-        if self.path.len() > 1 {
-            self.path.last().copied()
-        } else {
-            None
-        }
+        (self.goal != NodeId::MAX).then_some(self.goal)
+    }
+
+    /// The start heading snapped to the nearest of the 12 discrete headings, as the
+    /// simulator starts the agent.
+    #[inline]
+    pub fn start_heading(&self) -> f64 {
+        self.start_heading
     }
 }
 
@@ -141,7 +164,12 @@ pub fn resolve(world: &World, episodes: Vec<Episode>, source: &Path) -> Result<V
         .map(|episode| {
             let scene = world
                 .scene(&episode.scan)
-                .map_err(|_| Error::invalid(source, format!("{}: scan '{}' has no connectivity graph", episode.instr_id, episode.scan)))?
+                .map_err(|_| {
+                    Error::invalid(
+                        source,
+                        format!("{}: scan '{}' has no connectivity graph", episode.instr_id, episode.scan),
+                    )
+                })?
                 .clone();
             let path = episode
                 .path
@@ -150,12 +178,18 @@ pub fn resolve(world: &World, episodes: Vec<Episode>, source: &Path) -> Result<V
                     scene.graph.try_node(v).ok_or_else(|| {
                         Error::invalid(
                             source,
-                            format!("{}: viewpoint '{v}' is not an included viewpoint of scan {}", episode.instr_id, episode.scan),
+                            format!(
+                                "{}: viewpoint '{v}' is not an included viewpoint of scan {}",
+                                episode.instr_id, episode.scan
+                            ),
                         )
                     })
                 })
                 .collect::<Result<Vec<_>>>()?;
-            Ok(Arc::new(NavEpisode { episode, scene, path }))
+            if path.is_empty() {
+                return Err(Error::invalid(source, format!("{}: empty path", episode.instr_id)));
+            }
+            Ok(Arc::new(NavEpisode::new(episode, scene, path)))
         })
         .collect()
 }

@@ -39,26 +39,28 @@ impl std::str::FromStr for RewardKind {
 #[derive(Debug, Clone)]
 pub struct RewardTracker {
     kind: RewardKind,
+    goal: NodeId,
     last_distance: f64,
     last_ndtw: f64,
 }
 
 impl RewardTracker {
-    /// Starts tracking an episode at `start` with reference path `reference`.
-    pub fn new(kind: RewardKind, paths: &ShortestPaths, start: NodeId, reference: &[NodeId]) -> Self {
-        let goal = *reference.last().unwrap_or(&start);
+    /// Starts tracking an episode at `start` towards `goal` with reference path `reference`.
+    pub fn new(kind: RewardKind, paths: &ShortestPaths, start: NodeId, goal: NodeId, reference: &[NodeId]) -> Self {
         let last_ndtw = match kind {
             RewardKind::EnvDrop => 0.0,
             RewardKind::Hamt => ndtw(paths, &[start], reference),
         };
-        Self { kind, last_distance: paths.distance(start, goal), last_ndtw }
+        Self { kind, goal, last_distance: paths.distance(goal, start), last_ndtw }
     }
 
     /// Reward of a move; `path` is the visited nodes including the one just reached.
     pub fn on_move(&mut self, paths: &ShortestPaths, path: &[NodeId], reference: &[NodeId]) -> f32 {
-        let Some(&goal) = reference.last() else { return 0.0 };
+        let goal = self.goal;
         let Some(&at) = path.last() else { return 0.0 };
-        let distance = paths.distance(at, goal);
+        // Graphs are undirected, so d(at, goal) = d(goal, at): reading the goal's row keeps
+        // an episode's lookups within one contiguous row.
+        let distance = paths.distance(goal, at);
         let progress = self.last_distance - distance;
         let sign = if progress > 0.0 {
             1.0
@@ -85,9 +87,9 @@ impl RewardTracker {
 
     /// Reward of STOP at the end of `path`.
     pub fn on_stop(&mut self, paths: &ShortestPaths, path: &[NodeId], reference: &[NodeId]) -> f32 {
-        let Some(&goal) = reference.last() else { return 0.0 };
+        let goal = self.goal;
         let Some(&at) = path.last() else { return 0.0 };
-        let success = paths.distance(at, goal) < SUCCESS_RADIUS;
+        let success = paths.distance(goal, at) < SUCCESS_RADIUS;
         let reward = match (self.kind, success) {
             (_, false) => -2.0,
             (RewardKind::EnvDrop, true) => 2.0,

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::candidates::Candidate;
 use crate::error::{Error, Result};
-use crate::geometry::{heading_step, view_elevation, view_heading, view_index, VIEW_STEP};
+use crate::geometry::{view_elevation, view_heading, view_index};
 use crate::graph::NodeId;
 use crate::metrics::{score_episode, EpisodeMetrics, SplLength};
 use crate::predictions::Prediction;
@@ -110,8 +110,7 @@ impl EpisodeSim {
 
     /// Restarts this simulator on another episode, reusing its buffers.
     pub fn reset(&mut self, episode: Arc<NavEpisode>) {
-        let heading = heading_step(episode.episode.heading) as f64 * VIEW_STEP;
-        self.state = AgentState { viewpoint: episode.start(), heading, elevation: 0.0 };
+        self.state = AgentState { viewpoint: episode.start(), heading: episode.start_heading(), elevation: 0.0 };
         self.trajectory.clear();
         self.trajectory.push(self.state);
         self.visited.clear();
@@ -120,9 +119,9 @@ impl EpisodeSim {
         self.stopped = false;
         self.done = self.config.max_steps == 0;
         self.total_reward = 0.0;
-        self.reward = episode
-            .goal()
-            .map(|_| RewardTracker::new(self.config.reward, &episode.scene.paths, episode.start(), &episode.path));
+        self.reward = episode.goal().map(|goal| {
+            RewardTracker::new(self.config.reward, &episode.scene.paths, episode.start(), goal, &episode.path)
+        });
         self.episode = episode;
     }
 
@@ -218,7 +217,11 @@ impl EpisodeSim {
                     )));
                 };
                 let view = candidate.view_index as usize;
-                self.state = AgentState { viewpoint: candidate.viewpoint, heading: view_heading(view), elevation: view_elevation(view) };
+                self.state = AgentState {
+                    viewpoint: candidate.viewpoint,
+                    heading: view_heading(view),
+                    elevation: view_elevation(view),
+                };
                 self.trajectory.push(self.state);
                 self.visited.push(self.state.viewpoint);
                 match self.reward.as_mut() {
@@ -240,7 +243,11 @@ impl EpisodeSim {
         let graph = &self.episode.scene.graph;
         Prediction {
             instr_id: self.episode.episode.instr_id.clone(),
-            trajectory: self.trajectory.iter().map(|s| (graph.id(s.viewpoint).to_string(), s.heading, s.elevation)).collect(),
+            trajectory: self
+                .trajectory
+                .iter()
+                .map(|s| (graph.id(s.viewpoint).to_string(), s.heading, s.elevation))
+                .collect(),
         }
     }
 

@@ -60,19 +60,16 @@ pub fn scene(positions: &[[f64; 3]], edges: &[(usize, usize)]) -> Arc<Scene> {
 /// An episode on `scene` following `path` (node indices), starting with `heading`.
 pub fn episode(scene: &Arc<Scene>, instr_id: &str, path: &[u32], heading: f64) -> Arc<NavEpisode> {
     let ids: Vec<String> = path.iter().map(|&n| scene.graph.id(n).to_string()).collect();
-    Arc::new(NavEpisode {
-        episode: Episode {
-            instr_id: instr_id.to_string(),
-            path_id: 0,
-            scan: "test".into(),
-            path: ids,
-            heading,
-            distance: None,
-            instruction: String::new(),
-        },
-        scene: scene.clone(),
-        path: path.to_vec(),
-    })
+    let episode = Episode {
+        instr_id: instr_id.to_string(),
+        path_id: 0,
+        scan: "test".into(),
+        path: ids,
+        heading,
+        distance: None,
+        instruction: String::new(),
+    };
+    Arc::new(NavEpisode::new(episode, scene.clone(), path.to_vec()))
 }
 
 /// Asserts two floats agree to `tol`.

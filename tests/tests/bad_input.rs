@@ -74,7 +74,8 @@ fn connectivity_asymmetric_edge() {
 #[test]
 fn world_load_names_the_bad_scan() {
     let dir = tempfile::tempdir().expect("tempdir");
-    write_records(&connectivity_path(dir.path(), "good"), &records(&[[0.0; 3], [1.0, 0.0, 0.0]], &[(0, 1)])).expect("write");
+    write_records(&connectivity_path(dir.path(), "good"), &records(&[[0.0; 3], [1.0, 0.0, 0.0]], &[(0, 1)]))
+        .expect("write");
     write(dir.path(), "connectivity/broken_connectivity.json", "not json");
     let e = err_text(World::load(dir.path()));
     assert!(e.contains("broken_connectivity.json"), "{e}");
@@ -124,12 +125,21 @@ fn prediction_errors() {
     let s = scene(&[[0.0; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], &[(0, 1), (1, 2)]);
     let episodes = vec![episode(&s, "1_0", &[0, 1, 2], 0.0), episode(&s, "1_1", &[0, 1, 2], 0.0)];
     let source = Path::new("preds.json");
-    let p = |id: &str, vps: &[&str]| Prediction { instr_id: id.into(), trajectory: vps.iter().map(|v| (v.to_string(), 0.0, 0.0)).collect() };
+    let p = |id: &str, vps: &[&str]| Prediction {
+        instr_id: id.into(),
+        trajectory: vps.iter().map(|v| (v.to_string(), 0.0, 0.0)).collect(),
+    };
     let e = err_text(score_predictions(&episodes, &[p("1_0", &["v0"])], SplLength::Shortest, source));
     assert!(e.contains("missing 1 of 2") && e.contains("1_1"), "{e}");
-    let e = err_text(score_predictions(&episodes, &[p("1_0", &["v1"]), p("1_1", &["v0"])], SplLength::Shortest, source));
+    let e =
+        err_text(score_predictions(&episodes, &[p("1_0", &["v1"]), p("1_1", &["v0"])], SplLength::Shortest, source));
     assert!(e.contains("1_0") && e.contains("starts at 'v1'"), "{e}");
-    let e = err_text(score_predictions(&episodes, &[p("1_0", &["v0", "nowhere"]), p("1_1", &["v0"])], SplLength::Shortest, source));
+    let e = err_text(score_predictions(
+        &episodes,
+        &[p("1_0", &["v0", "nowhere"]), p("1_1", &["v0"])],
+        SplLength::Shortest,
+        source,
+    ));
     assert!(e.contains("'nowhere'"), "{e}");
     // Unknown ids are ignored and the first of duplicates counts, as officially.
     let (metrics, report) = score_predictions(

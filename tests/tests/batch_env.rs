@@ -17,7 +17,8 @@ fn small_data() -> NavData {
 /// Runs `steps` random steps and returns every finished trajectory with its return.
 fn rollout(data: &NavData, seed: u64, policy_seed: u64, steps: usize) -> Vec<(String, Vec<u32>, f32)> {
     let episodes = data.episodes("train").expect("train");
-    let config = BatchEnvConfig { batch_size: 7, sim: SimConfig::default(), order: EpisodeOrder::Cycle, shuffle: true, seed };
+    let config =
+        BatchEnvConfig { batch_size: 7, sim: SimConfig::default(), order: EpisodeOrder::Cycle, shuffle: true, seed };
     let mut env = BatchEnv::new(episodes, config).expect("env");
     let mut rng = Pcg64Mcg::seed_from_u64(policy_seed);
     let mut finished = Vec::new();
@@ -52,7 +53,8 @@ fn once_order_runs_every_episode_exactly_once() {
     let data = small_data();
     let episodes = data.episodes("val_unseen").expect("split");
     let n = episodes.len();
-    let config = BatchEnvConfig { batch_size: 16, sim: SimConfig::default(), order: EpisodeOrder::Once, shuffle: true, seed: 3 };
+    let config =
+        BatchEnvConfig { batch_size: 16, sim: SimConfig::default(), order: EpisodeOrder::Once, shuffle: true, seed: 3 };
     let mut env = BatchEnv::new(episodes, config).expect("env");
     let mut seen = std::collections::HashMap::new();
     let stop = vec![Action::Stop; 16];

@@ -18,11 +18,19 @@ fn env() -> &'static EmbeddedEnv {
 
 #[test]
 fn generation_is_deterministic_and_seed_dependent() {
-    let a = EmbeddedEnv::generate(&EmbeddedConfig { train_houses: 2, unseen_houses: 1, ..EmbeddedConfig::default() }).expect("a");
-    let b = EmbeddedEnv::generate(&EmbeddedConfig { train_houses: 2, unseen_houses: 1, ..EmbeddedConfig::default() }).expect("b");
+    let a = EmbeddedEnv::generate(&EmbeddedConfig { train_houses: 2, unseen_houses: 1, ..EmbeddedConfig::default() })
+        .expect("a");
+    let b = EmbeddedEnv::generate(&EmbeddedConfig { train_houses: 2, unseen_houses: 1, ..EmbeddedConfig::default() })
+        .expect("b");
     assert_eq!(a.splits, b.splits);
     assert_eq!(a.connectivity(), b.connectivity());
-    let c = EmbeddedEnv::generate(&EmbeddedConfig { seed: 99, train_houses: 2, unseen_houses: 1, ..EmbeddedConfig::default() }).expect("c");
+    let c = EmbeddedEnv::generate(&EmbeddedConfig {
+        seed: 99,
+        train_houses: 2,
+        unseen_houses: 1,
+        ..EmbeddedConfig::default()
+    })
+    .expect("c");
     assert_ne!(a.splits["train"][0].path, c.splits["train"][0].path);
 }
 
@@ -67,7 +75,9 @@ fn unseen_houses_never_appear_in_train() {
     assert!(scans("val_seen").is_subset(&train));
     assert_eq!(train.len(), EmbeddedConfig::default().train_houses);
     // val_seen reuses train starts but never a train (start, goal) pair
-    let pairs = |split: &str| env.splits[split].iter().map(|p| (p.path[0].clone(), p.path[p.path.len() - 1].clone())).collect::<BTreeSet<_>>();
+    let pairs = |split: &str| {
+        env.splits[split].iter().map(|p| (p.path[0].clone(), p.path[p.path.len() - 1].clone())).collect::<BTreeSet<_>>()
+    };
     assert!(pairs("train").is_disjoint(&pairs("val_seen")));
 }
 
@@ -132,7 +142,8 @@ fn view_features_carry_the_room_and_objects_in_view() {
             }
             // the 12 level views are not all alike
             let level: Vec<&[f32]> = (12..24).map(|k| &f[k * d..(k + 1) * d]).collect();
-            let spread = level.iter().map(|x| dot(x, x)).fold(0.0f32, f32::max) - level.iter().map(|x| dot(x, x)).fold(f32::MAX, f32::min);
+            let spread = level.iter().map(|x| dot(x, x)).fold(0.0f32, f32::max)
+                - level.iter().map(|x| dot(x, x)).fold(f32::MAX, f32::min);
             if spread > 0.05 {
                 varying += 1;
             }
@@ -149,7 +160,14 @@ fn written_environment_reads_back_and_passes_the_data_check() {
     let config = EmbeddedConfig { train_houses: 4, unseen_houses: 2, feature_dim: 16, ..EmbeddedConfig::default() };
     let env = EmbeddedEnv::generate(&config).expect("generates");
     env.write(dir.path()).expect("writes");
-    for f in ["connectivity/scans.txt", "tasks/R2R_train.json", "tasks/R2R_val_seen.json", "tasks/R2R_val_unseen.json", "features/views.safetensors", "embedded.json"] {
+    for f in [
+        "connectivity/scans.txt",
+        "tasks/R2R_train.json",
+        "tasks/R2R_val_seen.json",
+        "tasks/R2R_val_unseen.json",
+        "features/views.safetensors",
+        "embedded.json",
+    ] {
         assert!(dir.path().join(f).is_file(), "{f}");
     }
     let report = check_data_dir(dir.path());
@@ -162,5 +180,8 @@ fn written_environment_reads_back_and_passes_the_data_check() {
     let disk_features = from_disk.features.as_ref().expect("features");
     let (scan, vp) = &disk_features.keys()[0];
     assert_eq!(disk_features.get(scan, vp), env.features.get(scan, vp));
-    assert_eq!(from_disk.episodes("val_unseen").expect("episodes").len(), in_memory.episodes("val_unseen").expect("episodes").len());
+    assert_eq!(
+        from_disk.episodes("val_unseen").expect("episodes").len(),
+        in_memory.episodes("val_unseen").expect("episodes").len()
+    );
 }

@@ -88,7 +88,8 @@ fn episodes_end_after_max_steps() {
     let mut sim = EpisodeSim::new(episode(&s, "1_0", &[0, 2, 3], 0.0), config);
     let mut dones = Vec::new();
     for _ in 0..3 {
-        let back_and_forth = sim.candidates().iter().position(|c| c.viewpoint != sim.state().viewpoint).expect("has candidates");
+        let back_and_forth =
+            sim.candidates().iter().position(|c| c.viewpoint != sim.state().viewpoint).expect("has candidates");
         dones.push(sim.step(Action::Move(back_and_forth)).expect("valid").done);
     }
     assert_eq!(dones, vec![false, false, true]);
@@ -100,7 +101,9 @@ fn episodes_end_after_max_steps() {
 fn envdrop_rewards_progress_and_stop() {
     let s = cross();
     let mut sim = EpisodeSim::new(episode(&s, "1_0", &[1, 0, 2, 3], 0.0), SimConfig::default());
-    let to = |sim: &EpisodeSim, v: u32| Action::Move(sim.candidates().iter().position(|c| c.viewpoint == v).expect("neighbour"));
+    let to = |sim: &EpisodeSim, v: u32| {
+        Action::Move(sim.candidates().iter().position(|c| c.viewpoint == v).expect("neighbour"))
+    };
     assert_eq!(sim.step(to(&sim, 0)).expect("move").reward, 1.0);
     assert_eq!(sim.step(to(&sim, 1)).expect("move").reward, -1.0);
     // stopping at v1, far from the goal
@@ -125,7 +128,9 @@ fn hamt_reward_adds_ndtw_shaping() {
     let mut sim = EpisodeSim::new(episode(&s, "1_0", &reference, 0.0), config);
     let paths = &s.paths;
     let ndtw = |p: &[u32]| vlngpt_common::metrics::ndtw(paths, p, &reference);
-    let to = |sim: &EpisodeSim, v: u32| Action::Move(sim.candidates().iter().position(|c| c.viewpoint == v).expect("neighbour"));
+    let to = |sim: &EpisodeSim, v: u32| {
+        Action::Move(sim.candidates().iter().position(|c| c.viewpoint == v).expect("neighbour"))
+    };
     let r1 = sim.step(to(&sim, 2)).expect("move").reward;
     assert_close(f64::from(r1), 1.0 + ndtw(&[0, 2]) - ndtw(&[0]), 1e-6);
     let r2 = sim.step(to(&sim, 3)).expect("move").reward;

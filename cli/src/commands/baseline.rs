@@ -96,7 +96,8 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let summary = Summary::from_episodes(&rollouts.metrics);
-    let mean_return = rollouts.returns.iter().map(|&r| f64::from(r)).sum::<f64>() / rollouts.returns.len().max(1) as f64;
+    let mean_return =
+        rollouts.returns.iter().map(|&r| f64::from(r)).sum::<f64>() / rollouts.returns.len().max(1) as f64;
     print!("{}", format_table(&[(format!("{name} / {}", args.split), summary.clone())]));
     println!("mean return ({:?} reward): {mean_return:.3}", sim.reward);
     let metrics_path = args.out.join(format!("{}_{name}_preds.metrics.json", args.split));

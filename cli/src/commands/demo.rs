@@ -51,7 +51,12 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
             let name = format!("{agent:?}").to_lowercase();
             write_predictions(&args.out.join(format!("{split}_{name}_preds.json")), &rollouts.predictions)?;
             let summary = Summary::from_episodes(&rollouts.metrics);
-            write_metrics(&args.out.join(format!("{split}_{name}_preds.metrics.json")), split, &summary, &rollouts.metrics)?;
+            write_metrics(
+                &args.out.join(format!("{split}_{name}_preds.metrics.json")),
+                split,
+                &summary,
+                &rollouts.metrics,
+            )?;
             all.insert(format!("{split}/{name}"), serde_json::to_value(&summary)?);
             rows.push((format!("{name} / {split}"), summary));
         }

@@ -91,24 +91,40 @@ pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut imp
     for event in &events {
         let clause = match *event {
             Event::Turn(delta) => turn_phrase(delta, rng),
-            Event::Leave(r) => format!("{} the {}", pick(rng, &["exit", "walk out of", "leave", "go out of"]), house.rooms[r].name()),
-            Event::Cross(r) => format!("{} the {}", pick(rng, &["go through", "walk across", "pass through", "cross"]), house.rooms[r].name()),
-            Event::Enter(r) => format!("{} the {}", pick(rng, &["enter", "go into", "walk into", "step into"]), house.rooms[r].name()),
+            Event::Leave(r) => {
+                format!("{} the {}", pick(rng, &["exit", "walk out of", "leave", "go out of"]), house.rooms[r].name())
+            }
+            Event::Cross(r) => format!(
+                "{} the {}",
+                pick(rng, &["go through", "walk across", "pass through", "cross"]),
+                house.rooms[r].name()
+            ),
+            Event::Enter(r) => {
+                format!("{} the {}", pick(rng, &["enter", "go into", "walk into", "step into"]), house.rooms[r].name())
+            }
             Event::Pass(name) => format!("{} the {name}", pick(rng, &["walk past", "go past", "pass"])),
         };
         clauses.push(clause);
     }
     if goal_room == start_room {
         let name = house.rooms[start_room].name();
-        let clause = format!("{} the {name}", pick(rng, &["walk across", "move through", "continue through", "walk along"]));
+        let clause =
+            format!("{} the {name}", pick(rng, &["walk across", "move through", "continue through", "walk along"]));
         clauses.insert(clauses.len().min(1), clause);
     }
     let ending = match landmark {
         Some((dist, name)) if dist < 2.0 => {
-            format!("{} the {name}", pick(rng, &["stop next to", "wait by", "stop in front of", "stop beside", "wait next to"]))
+            format!(
+                "{} the {name}",
+                pick(rng, &["stop next to", "wait by", "stop in front of", "stop beside", "wait next to"])
+            )
         }
         Some((_, name)) => {
-            format!("{} the {name} in the {}", pick(rng, &["stop near", "wait close to", "stop a few steps from"]), house.rooms[goal_room].name())
+            format!(
+                "{} the {name} in the {}",
+                pick(rng, &["stop near", "wait close to", "stop a few steps from"]),
+                house.rooms[goal_room].name()
+            )
         }
         None => format!("stop inside the {}", house.rooms[goal_room].name()),
     };

@@ -163,7 +163,11 @@ impl House {
             .enumerate()
             .map(|(i, &k)| {
                 let (p, place) = viewpoints[k];
-                HouseViewpoint { id: format!("{scan}{i:03x}{:08x}", rng.random::<u32>()), position: [p[0], p[1], CAMERA_HEIGHT], place }
+                HouseViewpoint {
+                    id: format!("{scan}{i:03x}{:08x}", rng.random::<u32>()),
+                    position: [p[0], p[1], CAMERA_HEIGHT],
+                    place,
+                }
             })
             .collect();
         let edges = connect(&viewpoints, &doors);

@@ -104,8 +104,15 @@ impl EmbeddedEnv {
     /// Generates the environment (deterministic in `config`).
     pub fn generate(config: &EmbeddedConfig) -> Result<Self> {
         let source = Path::new("<embedded>");
-        if config.feature_dim == 0 || config.train_houses == 0 || config.unseen_houses == 0 || config.instructions_per_path == 0 {
-            return Err(Error::invalid(source, "feature_dim, train_houses, unseen_houses and instructions_per_path must be positive"));
+        if config.feature_dim == 0
+            || config.train_houses == 0
+            || config.unseen_houses == 0
+            || config.instructions_per_path == 0
+        {
+            return Err(Error::invalid(
+                source,
+                "feature_dim, train_houses, unseen_houses and instructions_per_path must be positive",
+            ));
         }
         let total = config.train_houses + config.unseen_houses;
         let houses: Vec<House> = (0..total)
@@ -172,7 +179,8 @@ impl EmbeddedEnv {
                 }
             } else {
                 let per_start = config.goals_per_start.max(1);
-                let starts = pick_starts(house, &scene, config.val_unseen_paths_per_house.div_ceil(per_start), &mut rng);
+                let starts =
+                    pick_starts(house, &scene, config.val_unseen_paths_per_house.div_ceil(per_start), &mut rng);
                 let mut made = 0;
                 for &start in &starts {
                     for goal in pick_goals(house, &scene, start, per_start, &HashSet::new(), &mut rng) {
@@ -187,7 +195,10 @@ impl EmbeddedEnv {
         }
         for split in ["train", "val_seen", "val_unseen"] {
             if splits.get(split).is_none_or(Vec::is_empty) {
-                return Err(Error::invalid(source, format!("generation produced no {split} paths; use more houses or paths")));
+                return Err(Error::invalid(
+                    source,
+                    format!("generation produced no {split} paths; use more houses or paths"),
+                ));
             }
         }
         Ok(Self { config: config.clone(), houses, splits, features })
@@ -249,8 +260,16 @@ fn valid_goals(house: &House, scene: &Scene, start: NodeId) -> Vec<NodeId> {
 
 /// Up to `count` distinct goals from `start`, not in `exclude`, preferring goals in
 /// different rooms so that the start alone does not tell where to go.
-fn pick_goals(house: &House, scene: &Scene, start: NodeId, count: usize, exclude: &HashSet<NodeId>, rng: &mut impl Rng) -> Vec<NodeId> {
-    let mut goals: Vec<NodeId> = valid_goals(house, scene, start).into_iter().filter(|g| !exclude.contains(g)).collect();
+fn pick_goals(
+    house: &House,
+    scene: &Scene,
+    start: NodeId,
+    count: usize,
+    exclude: &HashSet<NodeId>,
+    rng: &mut impl Rng,
+) -> Vec<NodeId> {
+    let mut goals: Vec<NodeId> =
+        valid_goals(house, scene, start).into_iter().filter(|g| !exclude.contains(g)).collect();
     goals.shuffle(rng);
     let mut rooms_used: HashMap<usize, usize> = HashMap::new();
     let mut ranked: Vec<(usize, NodeId)> = goals

@@ -80,7 +80,13 @@ fn view_weight(dh: f64, de: f64) -> f64 {
 }
 
 /// The `[36, dim]` features of viewpoint `viewpoint` of `house`, row-major.
-pub fn viewpoint_features(house: &House, viewpoint: usize, codebook: &Codebook, noise: f64, rng: &mut impl Rng) -> Vec<f32> {
+pub fn viewpoint_features(
+    house: &House,
+    viewpoint: usize,
+    codebook: &Codebook,
+    noise: f64,
+    rng: &mut impl Rng,
+) -> Vec<f32> {
     let dim = codebook.dim();
     let v = &house.viewpoints[viewpoint];
     let p = [v.position[0], v.position[1]];

@@ -1,0 +1,31 @@
+# vlngpt: the two fresh-machine entry points are `make run` and `make test`.
+.PHONY: setup build run test bench lint fmt
+
+CARGO ?= cargo
+
+setup:
+	bash scripts/setup.sh
+
+build: setup
+	$(CARGO) build --workspace
+
+# The main job: local mode on the embedded default (for now the embedded-environment demo
+# with the baseline agents and a metrics table).
+run: setup
+	$(CARGO) run -p vlngpt -- demo
+
+# Sets up and runs every test (R2R data from ../shared/data/r2r; required when CI=true).
+test: setup
+	$(CARGO) fmt --all -- --check
+	$(CARGO) test --workspace
+
+# Benchmarks (release build): figures printed and written to bench-results/.
+bench: setup
+	$(CARGO) run --release -p vlngpt-bench
+
+lint:
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+fmt:
+	$(CARGO) fmt --all

@@ -1,0 +1,141 @@
+//! The `vlngpt` binary end to end: help on every subcommand, generating and checking the
+//! embedded environment, baselines and scoring, and agreement with an independent Python
+//! transcription of the official R2R scorer on real R2R predictions.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use vlngpt_tests::r2r_dir;
+
+fn vlngpt(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vlngpt")).args(args).output().expect("vlngpt runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = vlngpt(args);
+    assert!(
+        out.status.success(),
+        "vlngpt {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).expect("file exists")).expect("valid JSON")
+}
+
+#[test]
+fn every_subcommand_has_help() {
+    for args in [
+        vec!["--help"],
+        vec!["demo", "--help"],
+        vec!["data", "--help"],
+        vec!["data", "check", "--help"],
+        vec!["data", "gen-embedded", "--help"],
+        vec!["eval-preds", "--help"],
+        vec!["baseline", "--help"],
+        vec!["doctor", "--help"],
+    ] {
+        let text = ok(&args);
+        assert!(text.contains("Usage"), "{args:?}: {text}");
+    }
+}
+
+#[test]
+fn doctor_reports_libtorch() {
+    let text = ok(&["doctor"]);
+    assert!(text.contains("libtorch: linked") && text.contains("[19.0, 22.0, 43.0, 50.0]"), "{text}");
+}
+
+#[test]
+fn gen_embedded_then_check_baseline_and_score() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("data");
+    let data_s = data.to_str().expect("utf-8 path");
+    let text =
+        ok(&["data", "gen-embedded", "--out", data_s, "--seed", "3", "--train-houses", "4", "--unseen-houses", "2"]);
+    assert!(text.contains("goal diversity"), "{text}");
+    let text = ok(&["data", "check", "--data-dir", data_s]);
+    assert!(text.contains("check passed") && text.contains("scans: 6"), "{text}");
+
+    let out = dir.path().join("runs");
+    let out_s = out.to_str().expect("utf-8 path");
+    ok(&["baseline", "--agent", "shortest", "--split", "val_unseen", "--data-dir", data_s, "--out", out_s]);
+    let metrics = json(&out.join("val_unseen_shortest_preds.metrics.json"));
+    assert_eq!(metrics["summary"]["sr"], 100.0);
+    // Scoring the written predictions again gives the same summary.
+    let preds = out.join("val_unseen_shortest_preds.json");
+    let rescored = dir.path().join("rescored.json");
+    ok(&[
+        "eval-preds",
+        "--data-dir",
+        data_s,
+        "--split",
+        "val_unseen",
+        "--preds",
+        preds.to_str().expect("utf-8"),
+        "--out",
+        rescored.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(json(&rescored)["summary"], metrics["summary"]);
+    // Scoring against the wrong split names the missing ids.
+    let bad =
+        vlngpt(&["eval-preds", "--data-dir", data_s, "--split", "val_seen", "--preds", preds.to_str().expect("utf-8")]);
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("missing") && stderr.contains("instruction ids"), "{stderr}");
+}
+
+#[test]
+fn data_check_fails_on_a_broken_directory_and_names_the_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::create_dir_all(dir.path().join("connectivity")).expect("mkdir");
+    std::fs::create_dir_all(dir.path().join("tasks")).expect("mkdir");
+    std::fs::write(dir.path().join("connectivity/xyz_connectivity.json"), "{ nope").expect("write");
+    std::fs::write(dir.path().join("tasks/R2R_train.json"), "[]").expect("write");
+    let out = vlngpt(&["data", "check", "--data-dir", dir.path().to_str().expect("utf-8")]);
+    assert!(!out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("PROBLEM") && text.contains("xyz_connectivity.json"), "{text}");
+}
+
+#[test]
+fn scores_match_the_official_scorer_on_r2r_random_predictions() {
+    let Some(r2r) = r2r_dir() else { return };
+    let r2r_s = r2r.to_str().expect("utf-8 path");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out_s = dir.path().to_str().expect("utf-8 path");
+    ok(&["baseline", "--agent", "random", "--split", "val_unseen", "--data-dir", r2r_s, "--out", out_s, "--seed", "4"]);
+    let preds = dir.path().join("val_unseen_random_preds.json");
+    let ours = json(&dir.path().join("val_unseen_random_preds.metrics.json"));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/r2r_eval_reference.py");
+    let reference =
+        Command::new("python3").arg(&script).arg(&r2r).arg("val_unseen").arg(&preds).output().expect("python3 runs");
+    assert!(reference.status.success(), "{}", String::from_utf8_lossy(&reference.stderr));
+    let reference: serde_json::Value = serde_json::from_slice(&reference.stdout).expect("json");
+    let episodes = ours["episodes"].as_array().expect("episodes");
+    assert_eq!(episodes.len(), 2349);
+    let mut successes = 0.0;
+    for e in episodes {
+        let id = e["instr_id"].as_str().expect("instr_id");
+        let r = &reference[id];
+        for key in [
+            "trajectory_length",
+            "nav_error",
+            "oracle_error",
+            "success",
+            "oracle_success",
+            "spl",
+            "ndtw",
+            "sdtw",
+            "cls",
+        ] {
+            let (a, b) = (e[key].as_f64().expect("ours"), r[key].as_f64().expect("reference"));
+            assert!((a - b).abs() <= 1e-9 * (1.0 + b.abs()), "{id} {key}: ours {a}, official {b}");
+        }
+        successes += e["success"].as_f64().expect("success");
+    }
+    assert!(successes > 0.0, "random agent should succeed sometimes");
+}
