@@ -137,12 +137,12 @@ impl BatchEnv {
         if actions.len() != self.slots.len() {
             return Err(Error::InvalidAction(format!("{} actions for {} slots", actions.len(), self.slots.len())));
         }
-        for i in 0..self.slots.len() {
+        for (i, &action) in actions.iter().enumerate() {
             let Some(sim) = self.slots[i].as_mut() else {
                 self.outcomes[i] = None;
                 continue;
             };
-            let outcome = sim.step(actions[i])?;
+            let outcome = sim.step(action)?;
             self.outcomes[i] = Some(outcome);
             if outcome.done {
                 self.finished += 1;
