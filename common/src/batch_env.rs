@@ -103,6 +103,12 @@ impl BatchEnv {
         }
         let episode = self.episodes[self.order[self.cursor]].clone();
         self.cursor += 1;
+        // Read the episode after next now, so its cache line is on its way by the time it is
+        // dealt (episodes are dealt in shuffled order, so each one is a cold miss otherwise).
+        const LOOKAHEAD: usize = 2;
+        if let Some(&ahead) = self.order.get(self.cursor + LOOKAHEAD) {
+            std::hint::black_box(self.episodes[ahead].start());
+        }
         Some(episode)
     }
 

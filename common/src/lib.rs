@@ -23,6 +23,7 @@ pub mod reward;
 pub mod scene;
 pub mod shortest_paths;
 pub mod sim;
+pub mod text;
 pub mod torch_check;
 
 pub use error::{Error, Result};
