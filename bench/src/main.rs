@@ -34,8 +34,11 @@ struct Args {
     #[arg(long, default_value = "bench-results")]
     out: PathBuf,
     /// Seconds of stepping per measurement.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 2.0)]
     seconds: f64,
+    /// Alternating Rust / Python rounds of the stepping benchmark.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     /// Episodes per batched environment.
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -90,67 +93,82 @@ fn main() -> anyhow::Result<()> {
         median(compute_only.clone())
     );
 
-    // 2. Environment stepping on one core.
+    // 2. Environment stepping on one core, alternating with the Python reference so both
+    //    see the same machine conditions; medians over the rounds.
     let world = World::load(&args.r2r_dir)?;
     let train_path = task_path(&args.r2r_dir, "train");
     let episodes = resolve(&world, expand(&read_task_file(&train_path)?), &train_path)?;
-    let config = BatchEnvConfig {
-        batch_size: args.batch,
-        sim: SimConfig::default(),
-        order: EpisodeOrder::Cycle,
-        shuffle: true,
-        seed: 0,
-    };
-    let mut env = BatchEnv::new(episodes, config)?;
-    let mut rng = Pcg64Mcg::seed_from_u64(0);
-    let mut actions = vec![Action::Stop; args.batch];
-    let mut steps = 0u64;
-    let mut episodes_done = 0u64;
-    let deadline = Duration::from_secs_f64(args.seconds);
-    let start = Instant::now();
-    loop {
-        for round in 0..64 {
-            let _ = round;
-            for (slot, sim) in env.slots().iter().enumerate() {
-                let n = sim.as_ref().map_or(0, |s| s.candidates().len());
-                let k = rng.random_range(0..=n);
-                actions[slot] = if k == n { Action::Stop } else { Action::Move(k) };
-            }
-            env.step(&actions, |_, _| episodes_done += 1)?;
-            steps += args.batch as u64;
-        }
-        if start.elapsed() >= deadline {
-            break;
-        }
-    }
-    let elapsed = start.elapsed().as_secs_f64();
-    let rust_rate = steps as f64 / elapsed;
-    println!(
-        "rust env: {:.2} M steps/s on one core ({steps} steps, {episodes_done} episodes, batch {})",
-        rust_rate / 1e6,
-        args.batch
-    );
-
-    // 3. The Python reference, same run.
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/env_reference.py");
-    let output = Command::new(&args.python)
-        .arg(&script)
-        .arg("--data-dir")
-        .arg(&args.r2r_dir)
-        .arg("--batch")
-        .arg(args.batch.to_string())
-        .arg("--seconds")
-        .arg(args.seconds.to_string())
-        .output()
-        .with_context(|| format!("running {} {}", args.python, script.display()))?;
-    if !output.status.success() {
-        bail!("python reference failed: {}", String::from_utf8_lossy(&output.stderr));
+    let mut rust_rates = Vec::new();
+    let mut python_rates = Vec::new();
+    let mut python_runs = Vec::new();
+    let mut episodes_done = 0u64;
+    for round in 0..args.rounds {
+        let config = BatchEnvConfig {
+            batch_size: args.batch,
+            sim: SimConfig::default(),
+            order: EpisodeOrder::Cycle,
+            shuffle: true,
+            seed: round as u64,
+        };
+        let mut env = BatchEnv::new(episodes.clone(), config)?;
+        let mut rng = Pcg64Mcg::seed_from_u64(round as u64);
+        let mut actions = vec![Action::Stop; args.batch];
+        let mut steps = 0u64;
+        let deadline = Duration::from_secs_f64(args.seconds);
+        let start = Instant::now();
+        while start.elapsed() < deadline {
+            for _ in 0..64 {
+                for (slot, sim) in env.slots().iter().enumerate() {
+                    let n = sim.as_ref().map_or(0, |s| s.candidates().len());
+                    let k = rng.random_range(0..=n);
+                    actions[slot] = if k == n { Action::Stop } else { Action::Move(k) };
+                }
+                env.step(&actions, |_, _| episodes_done += 1)?;
+                steps += args.batch as u64;
+            }
+        }
+        let rate = steps as f64 / start.elapsed().as_secs_f64();
+        rust_rates.push(rate);
+
+        let output = Command::new(&args.python)
+            .arg(&script)
+            .arg("--data-dir")
+            .arg(&args.r2r_dir)
+            .arg("--batch")
+            .arg(args.batch.to_string())
+            .arg("--seconds")
+            .arg(args.seconds.to_string())
+            .arg("--seed")
+            .arg(round.to_string())
+            .output()
+            .with_context(|| format!("running {} {}", args.python, script.display()))?;
+        if !output.status.success() {
+            bail!("python reference failed: {}", String::from_utf8_lossy(&output.stderr));
+        }
+        let python: serde_json::Value =
+            serde_json::from_slice(&output.stdout).context("parsing the python reference output")?;
+        let python_rate = python["steps_per_second"].as_f64().context("python steps_per_second")?;
+        python_rates.push(python_rate);
+        python_runs.push(python);
+        println!(
+            "round {}: rust {:.2} M steps/s, python {:.3} M steps/s, ratio {:.1}x",
+            round + 1,
+            rate / 1e6,
+            python_rate / 1e6,
+            rate / python_rate
+        );
     }
-    let python: serde_json::Value =
-        serde_json::from_slice(&output.stdout).context("parsing the python reference output")?;
-    let python_rate = python["steps_per_second"].as_f64().context("python steps_per_second")?;
+    let rust_rate = median(rust_rates.clone());
+    let python_rate = median(python_rates.clone());
     let ratio = rust_rate / python_rate;
-    println!("python reference: {:.2} M steps/s; rust / python = {ratio:.1}x", python_rate / 1e6);
+    println!(
+        "env stepping (batch {}, one core): rust {:.2} M steps/s, python reference {:.3} M steps/s, ratio {ratio:.1}x (medians of {} rounds)",
+        args.batch,
+        rust_rate / 1e6,
+        python_rate / 1e6,
+        args.rounds
+    );
 
     let result = json!({
         "profile": profile,
@@ -165,9 +183,14 @@ fn main() -> anyhow::Result<()> {
         },
         "env_steps": {
             "batch": args.batch,
+            "rounds": args.rounds,
+            "seconds_per_round": args.seconds,
             "rust_steps_per_second_one_core": rust_rate,
+            "rust_steps_per_second_rounds": rust_rates,
             "rust_episodes": episodes_done,
-            "python_reference": python,
+            "python_steps_per_second": python_rate,
+            "python_steps_per_second_rounds": python_rates,
+            "python_reference_runs": python_runs,
             "ratio_rust_over_python": ratio,
             "target_steps_per_second": 1_000_000,
             "target_ratio": 50.0,

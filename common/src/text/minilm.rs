@@ -127,7 +127,12 @@ impl Layer {
         let ln = nn::LayerNormConfig { eps: c.layer_norm_eps, ..Default::default() };
         Self {
             attention: SelfAttention::new(&(p / "attention"), c),
-            intermediate: nn::linear(p / "intermediate" / "dense", c.hidden_size, c.intermediate_size, Default::default()),
+            intermediate: nn::linear(
+                p / "intermediate" / "dense",
+                c.hidden_size,
+                c.intermediate_size,
+                Default::default(),
+            ),
             output: nn::linear(p / "output" / "dense", c.intermediate_size, c.hidden_size, Default::default()),
             norm: nn::layer_norm(p / "output" / "LayerNorm", vec![c.hidden_size], ln),
         }
@@ -157,8 +162,18 @@ impl Bert {
         let ln = nn::LayerNormConfig { eps: c.layer_norm_eps, ..Default::default() };
         Self {
             word: nn::embedding(&e / "word_embeddings", c.vocab_size, c.hidden_size, Default::default()),
-            position: nn::embedding(&e / "position_embeddings", c.max_position_embeddings, c.hidden_size, Default::default()),
-            token_type: nn::embedding(&e / "token_type_embeddings", c.type_vocab_size, c.hidden_size, Default::default()),
+            position: nn::embedding(
+                &e / "position_embeddings",
+                c.max_position_embeddings,
+                c.hidden_size,
+                Default::default(),
+            ),
+            token_type: nn::embedding(
+                &e / "token_type_embeddings",
+                c.type_vocab_size,
+                c.hidden_size,
+                Default::default(),
+            ),
             norm: nn::layer_norm(&e / "LayerNorm", vec![c.hidden_size], ln),
             layers: (0..c.num_hidden_layers).map(|i| Layer::new(&(p / "encoder" / "layer" / i), c)).collect(),
         }
@@ -237,7 +252,10 @@ impl MiniLmEncoder {
                 if pooling.pooling_mode_cls_token {
                     mean_pooling = false;
                 } else if !pooling.pooling_mode_mean_tokens {
-                    return Err(Error::invalid(dir.join(&m.path).join("config.json"), "only mean or CLS pooling is supported"));
+                    return Err(Error::invalid(
+                        dir.join(&m.path).join("config.json"),
+                        "only mean or CLS pooling is supported",
+                    ));
                 }
             } else if m.kind.ends_with("Normalize") {
                 normalize = true;
@@ -246,14 +264,20 @@ impl MiniLmEncoder {
         let sbert: SentenceBertConfig = read_json(&dir.join("sentence_bert_config.json"))?;
         let config: BertConfig = read_json(&dir.join("config.json"))?;
         if config.hidden_act != "gelu" {
-            return Err(Error::invalid(dir.join("config.json"), format!("hidden_act '{}' is not supported", config.hidden_act)));
+            return Err(Error::invalid(
+                dir.join("config.json"),
+                format!("hidden_act '{}' is not supported", config.hidden_act),
+            ));
         }
         let tokenizer_path = dir.join("tokenizer.json");
         let mut tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
             .map_err(|e| Error::invalid(&tokenizer_path, format!("cannot load tokenizer: {e}")))?;
         tokenizer.with_padding(None);
         tokenizer
-            .with_truncation(Some(tokenizers::TruncationParams { max_length: sbert.max_seq_length, ..Default::default() }))
+            .with_truncation(Some(tokenizers::TruncationParams {
+                max_length: sbert.max_seq_length,
+                ..Default::default()
+            }))
             .map_err(|e| Error::invalid(&tokenizer_path, format!("truncation: {e}")))?;
         let mut vs = nn::VarStore::new(device);
         let model = Bert::new(&vs.root(), &config);
@@ -294,7 +318,8 @@ impl MiniLmEncoder {
             let states = self.model.forward(&ids, &mask);
             let pooled = if self.mean_pooling {
                 let m = mask.to_kind(Kind::Float).unsqueeze(-1);
-                (&states * &m).sum_dim_intlist(1, false, Kind::Float) / m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1e-9)
+                (&states * &m).sum_dim_intlist(1, false, Kind::Float)
+                    / m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1e-9)
             } else {
                 states.select(1, 0)
             };
