@@ -1,0 +1,105 @@
+//! Policy configuration (serde, mirrored in checkpoints and exports) and its presets.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Shape of the VLN-GPT policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    /// Transformer layers.
+    pub n_layer: i64,
+    /// Attention heads.
+    pub n_head: i64,
+    /// Width of the transformer.
+    pub n_embd: i64,
+    /// Dropout on embeddings, attention and residuals (GPT-2 style) and in f_SAP.
+    pub dropout: f64,
+    /// Context length K, in time steps (3 tokens each).
+    pub context_steps: i64,
+    /// Largest timestep the timestep embedding can represent.
+    pub max_timestep: i64,
+    /// Width of the instruction embedding.
+    pub text_dim: i64,
+    /// Width of a view feature.
+    pub view_dim: i64,
+    /// Repeats of the `[sin h, cos h, sin e, cos e]` angle block.
+    pub angle_repeat: i64,
+    /// Returns are divided by this before embedding.
+    pub return_scale: f64,
+}
+
+/// Named presets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// GPT-2 base as in the paper: 12 layers, 12 heads, 768 wide.
+    Paper,
+    /// The local-mode default, practical to train on 2 CPU cores.
+    Small,
+    /// For tests.
+    Tiny,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "paper" => Ok(Self::Paper),
+            "small" => Ok(Self::Small),
+            "tiny" => Ok(Self::Tiny),
+            other => Err(format!("unknown preset '{other}' (expected paper, small or tiny)")),
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// A preset for the given input widths.
+    pub fn preset(preset: Preset, text_dim: i64, view_dim: i64) -> Self {
+        let (n_layer, n_head, n_embd, dropout) = match preset {
+            Preset::Paper => (12, 12, 768, 0.1),
+            Preset::Small => (4, 4, 256, 0.1),
+            Preset::Tiny => (2, 2, 64, 0.0),
+        };
+        Self {
+            n_layer,
+            n_head,
+            n_embd,
+            dropout,
+            context_steps: 16,
+            max_timestep: 64,
+            text_dim,
+            view_dim,
+            angle_repeat: 4,
+            return_scale: 10.0,
+        }
+    }
+
+    /// Width of one angle feature.
+    pub fn angle_dim(&self) -> i64 {
+        4 * self.angle_repeat
+    }
+
+    /// Width of a fused view with its angles (`x ⊙ o` ⊕ angle).
+    pub fn view_in(&self) -> i64 {
+        self.view_dim + self.angle_dim()
+    }
+
+    /// Checks the shape is usable.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::invalid("<policy config>", m.to_string()));
+        if self.n_layer < 1 || self.n_head < 1 || self.n_embd < 1 || self.context_steps < 1 || self.max_timestep < 1 {
+            return bad("n_layer, n_head, n_embd, context_steps and max_timestep must be positive");
+        }
+        if self.n_embd % self.n_head != 0 {
+            return bad("n_embd must be a multiple of n_head");
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad("dropout must be in [0, 1)");
+        }
+        if self.text_dim < 1 || self.view_dim < 1 || self.angle_repeat < 1 || self.return_scale <= 0.0 {
+            return bad("text_dim, view_dim, angle_repeat and return_scale must be positive");
+        }
+        Ok(())
+    }
+}

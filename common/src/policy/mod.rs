@@ -1,0 +1,7 @@
+//! The VLN-GPT policy: configuration and presets, GPT-2 blocks, the decision-transformer
+//! model with f_SAP, and batched incremental inference with a key/value cache.
+
+pub mod config;
+pub mod gpt2;
+pub mod inference;
+pub mod model;

@@ -1,0 +1,231 @@
+//! The VLN-GPT policy (seed paper): a GPT-2 decoder over Decision-Transformer tokens
+//! `(R_t, s_t, a_t)` per time step, with a timestep embedding added to all three, a
+//! LayerNorm on the stacked embeddings and no position embedding; the action is predicted
+//! at the state token by f_SAP over the navigable candidates plus STOP.
+//!
+//! State: each of the 36 views is fused with the instruction, `s_{t,i} = x ⊙ o_{t,i}`
+//! (`x` linearly projected to the view width when the widths differ), and concatenated
+//! with its angle features relative to the agent. The 36 fused views are pooled into the
+//! state token by concatenating an attention pool (softmax of a learned score per view) and
+//! the mean: the attention pool lets the instruction pick out the views that matter, the
+//! mean keeps the whole panorama's context; a single linear layer then maps them to the
+//! model width. Candidates are fused the same way (their view's feature with their own
+//! angle features); STOP is a learned fused vector. f_SAP is HAMT's two-layer head
+//! (Linear, ReLU, LayerNorm, Dropout, Linear) applied to `h_t ⊙ W c_i`.
+//!
+//! Tensor names (exported as they are): `transformer.*` (HF GPT-2), `text_proj`,
+//! `view_pool`, `embed_state`, `embed_action`, `embed_return`, `embed_timestep`, `embed_ln`,
+//! `stop_feature`, `cand_proj`, `sap_head.{fc1,ln,fc2}`.
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+use super::config::PolicyConfig;
+use super::gpt2::{Gpt2, LayerCache};
+
+/// Additive mask value for disallowed attention and candidates (finite, so fully masked
+/// rows stay free of NaNs).
+pub const MASKED: f64 = -1e9;
+
+/// A batch of step sequences, left-padded to `T` steps and `C` candidates.
+#[derive(Debug)]
+pub struct SequenceBatch {
+    /// Instruction embeddings `[B, Dt]`.
+    pub text: Tensor,
+    /// View features `[B, T, 36, V]`.
+    pub views: Tensor,
+    /// View angle features relative to the agent `[B, T, 36, A]`.
+    pub view_angles: Tensor,
+    /// Candidate view features `[B, T, C, V]`.
+    pub cand_feats: Tensor,
+    /// Candidate angle features `[B, T, C, A]`.
+    pub cand_angles: Tensor,
+    /// Valid choices `[B, T, C + 1]` (bool; index 0 is STOP).
+    pub cand_mask: Tensor,
+    /// Actions taken `[B, T]` (int64; 0 = STOP, i + 1 = candidate i).
+    pub actions: Tensor,
+    /// Returns-to-go `[B, T]` (float).
+    pub returns: Tensor,
+    /// Timesteps `[B, T]` (int64).
+    pub timesteps: Tensor,
+    /// Real (not padding) steps `[B, T]` (bool).
+    pub step_mask: Tensor,
+}
+
+/// HAMT's action head.
+#[derive(Debug)]
+struct SapHead {
+    fc1: nn::Linear,
+    ln: nn::LayerNorm,
+    fc2: nn::Linear,
+    dropout: f64,
+}
+
+impl SapHead {
+    fn new(p: nn::Path, h: i64, dropout: f64) -> Self {
+        Self {
+            fc1: nn::linear(&p / "fc1", h, h, Default::default()),
+            ln: nn::layer_norm(&p / "ln", vec![h], Default::default()),
+            fc2: nn::linear(&p / "fc2", h, 1, Default::default()),
+            dropout,
+        }
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Tensor {
+        self.fc2.forward(&self.ln.forward(&self.fc1.forward(x).relu()).dropout(self.dropout, train)).squeeze_dim(-1)
+    }
+}
+
+/// The policy network.
+#[derive(Debug)]
+pub struct VlnGpt {
+    config: PolicyConfig,
+    text_proj: Option<nn::Linear>,
+    view_pool: nn::Linear,
+    embed_state: nn::Linear,
+    embed_action: nn::Linear,
+    embed_return: nn::Linear,
+    embed_timestep: nn::Embedding,
+    embed_ln: nn::LayerNorm,
+    stop_feature: Tensor,
+    cand_proj: nn::Linear,
+    sap_head: SapHead,
+    transformer: Gpt2,
+}
+
+/// Per-step token embeddings and candidate embeddings.
+#[derive(Debug)]
+pub struct StepEmbeddings {
+    /// Return tokens `[B, T, H]`.
+    pub returns: Tensor,
+    /// State tokens `[B, T, H]`.
+    pub states: Tensor,
+    /// Action tokens `[B, T, H]` (of the actions in the batch).
+    pub actions: Tensor,
+    /// Projected candidates `[B, T, C + 1, H]` (STOP first).
+    pub candidates: Tensor,
+    /// Fused candidates `[B, T, C + 1, V + A]`, for embedding an action chosen later.
+    pub fused_candidates: Tensor,
+}
+
+impl VlnGpt {
+    /// Declares the model's variables under `p`.
+    pub fn new(p: &nn::Path, config: &PolicyConfig) -> Self {
+        let h = config.n_embd;
+        let vin = config.view_in();
+        let text_proj = (config.text_dim != config.view_dim)
+            .then(|| nn::linear(p / "text_proj", config.text_dim, config.view_dim, Default::default()));
+        Self {
+            config: config.clone(),
+            text_proj,
+            view_pool: nn::linear(p / "view_pool", vin, 1, Default::default()),
+            embed_state: nn::linear(p / "embed_state", 2 * vin, h, Default::default()),
+            embed_action: nn::linear(p / "embed_action", vin, h, Default::default()),
+            embed_return: nn::linear(p / "embed_return", 1, h, Default::default()),
+            embed_timestep: nn::embedding(p / "embed_timestep", config.max_timestep, h, Default::default()),
+            embed_ln: nn::layer_norm(p / "embed_ln", vec![h], Default::default()),
+            stop_feature: p.var("stop_feature", &[vin], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            cand_proj: nn::linear(p / "cand_proj", vin, h, Default::default()),
+            sap_head: SapHead::new(p / "sap_head", h, config.dropout),
+            transformer: Gpt2::new(p / "transformer", config),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    /// Number of transformer blocks.
+    pub fn depth(&self) -> usize {
+        self.transformer.depth()
+    }
+
+    fn text_vector(&self, text: &Tensor) -> Tensor {
+        match &self.text_proj {
+            Some(proj) => proj.forward(text),
+            None => text.shallow_clone(),
+        }
+    }
+
+    /// Embeds steps `[B, T, ...]`; `actions` may be `None` (no action token needed yet).
+    pub fn embed_steps(&self, batch: &SequenceBatch, train: bool) -> StepEmbeddings {
+        let size = batch.views.size();
+        let (b, t) = (size[0], size[1]);
+        let x = self.text_vector(&batch.text).view([b, 1, 1, -1]);
+        // panorama: x ⊙ o_i ⊕ angle_i, pooled by attention and mean
+        let fused = Tensor::cat(&[&x * &batch.views, batch.view_angles.shallow_clone()], -1);
+        let weights = self.view_pool.forward(&fused).softmax(2, Kind::Float);
+        let attended = (&fused * weights).sum_dim_intlist(2, false, Kind::Float);
+        let mean = fused.mean_dim(2, false, Kind::Float);
+        let state_in = Tensor::cat(&[attended, mean], -1);
+        // candidates: STOP first
+        let cands = Tensor::cat(&[&x * &batch.cand_feats, batch.cand_angles.shallow_clone()], -1);
+        let vin = self.config.view_in();
+        let stop = self.stop_feature.view([1, 1, 1, vin]).expand([b, t, 1, vin], false);
+        let fused_candidates = Tensor::cat(&[stop, cands], 2);
+        let candidates = self.cand_proj.forward(&fused_candidates);
+        let chosen = fused_candidates
+            .gather(2, &batch.actions.view([b, t, 1, 1]).expand([b, t, 1, vin], false), false)
+            .squeeze_dim(2);
+        let time = self.embed_timestep.forward(&batch.timesteps.clamp(0, self.config.max_timestep - 1));
+        let returns = self.embed_return.forward(&(batch.returns.unsqueeze(-1) / self.config.return_scale)) + &time;
+        let states = self.embed_state.forward(&state_in) + &time;
+        let actions = self.embed_action.forward(&chosen) + &time;
+        let _ = train;
+        StepEmbeddings { returns, states, actions, candidates, fused_candidates }
+    }
+
+    /// The action token of a fused candidate `[B, V + A]` taken at `timesteps` `[B]`.
+    pub fn embed_action_token(&self, fused: &Tensor, timesteps: &Tensor) -> Tensor {
+        let time = self.embed_timestep.forward(&timesteps.clamp(0, self.config.max_timestep - 1));
+        self.embed_action.forward(fused) + time
+    }
+
+    /// Interleaves `(R, s, a)` tokens `[B, 3T, H]`, LayerNorm and dropout applied.
+    pub fn interleave(&self, e: &StepEmbeddings, train: bool) -> Tensor {
+        let size = e.states.size();
+        let (b, t, h) = (size[0], size[1], size[2]);
+        let stacked = Tensor::stack(&[&e.returns, &e.states, &e.actions], 2).view([b, 3 * t, h]);
+        self.token_norm(&stacked, train)
+    }
+
+    /// LayerNorm and dropout of stacked token embeddings.
+    pub fn token_norm(&self, tokens: &Tensor, train: bool) -> Tensor {
+        self.embed_ln.forward(tokens).dropout(self.config.dropout, train)
+    }
+
+    /// Runs token embeddings through the transformer with caches and an additive mask.
+    pub fn transform(&self, tokens: &Tensor, past: &[LayerCache], bias: &Tensor, train: bool) -> (Tensor, Vec<LayerCache>) {
+        self.transformer.forward(tokens, past, bias, train)
+    }
+
+    /// Candidate logits `[.., C + 1]` from state outputs `[.., H]` and candidates
+    /// `[.., C + 1, H]`, masked by `mask` `[.., C + 1]`.
+    pub fn action_logits(&self, state_out: &Tensor, candidates: &Tensor, mask: &Tensor, train: bool) -> Tensor {
+        let scores = self.sap_head.forward(&(state_out.unsqueeze(-2) * candidates), train);
+        scores.masked_fill(&mask.logical_not(), MASKED)
+    }
+
+    /// Full-sequence forward: candidate logits at every state token, `[B, T, C + 1]`.
+    pub fn forward(&self, batch: &SequenceBatch, train: bool) -> Tensor {
+        let e = self.embed_steps(batch, train);
+        let tokens = self.interleave(&e, train);
+        let size = e.states.size();
+        let (b, t, h) = (size[0], size[1], size[2]);
+        let valid = batch.step_mask.unsqueeze(-1).expand([b, t, 3], false).reshape([b, 3 * t]);
+        let bias = causal_bias(&valid, 3 * t);
+        let (out, _) = self.transform(&tokens, &[], &bias, train);
+        let state_out = out.view([b, t, 3, h]).select(2, 1);
+        self.action_logits(&state_out, &e.candidates, &batch.cand_mask, train)
+    }
+}
+
+/// Additive attention mask `[B, 1, N, N]` for `N` tokens: causal, keys restricted to
+/// `valid` `[B, N]` (bool).
+pub fn causal_bias(valid: &Tensor, n: i64) -> Tensor {
+    let device = valid.device();
+    let causal = Tensor::ones([n, n], (Kind::Bool, device)).tril(0);
+    let allowed = causal.unsqueeze(0).logical_and(&valid.unsqueeze(1));
+    Tensor::zeros(allowed.size(), (Kind::Float, device)).masked_fill(&allowed.logical_not(), MASKED).unsqueeze(1)
+}

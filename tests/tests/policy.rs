@@ -1,0 +1,165 @@
+//! The VLN-GPT policy: shapes and masking of the full forward, HF GPT-2 tensor names, and
+//! batched incremental decoding with a key/value cache equal to the full-sequence forward
+//! (to 1e-5), including episode resets and a sliding context window.
+
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+use vlngpt_common::policy::config::{PolicyConfig, Preset};
+use vlngpt_common::policy::inference::{ActionDistribution, IncrementalPolicy};
+use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
+
+const C: i64 = 3;
+
+fn config(context_steps: i64) -> PolicyConfig {
+    let mut c = PolicyConfig::preset(Preset::Tiny, 8, 6);
+    c.angle_repeat = 1;
+    c.context_steps = context_steps;
+    c.dropout = 0.0;
+    c
+}
+
+/// One random step of one episode.
+struct Step {
+    views: Tensor,
+    view_angles: Tensor,
+    cand_feats: Tensor,
+    cand_angles: Tensor,
+    cand_mask: Tensor,
+    action: i64,
+    ret: f32,
+    t: i64,
+}
+
+fn random_episode(len: usize, seed: i64, c: &PolicyConfig) -> (Tensor, Vec<Step>) {
+    tch::manual_seed(seed);
+    let text = Tensor::randn([c.text_dim], (Kind::Float, Device::Cpu));
+    let steps = (0..len)
+        .map(|t| {
+            let n = 1 + (seed + t as i64) % C; // 1..=C real candidates
+            let mask: Vec<bool> = (0..=C).map(|i| i <= n).collect();
+            Step {
+                views: Tensor::randn([36, c.view_dim], (Kind::Float, Device::Cpu)),
+                view_angles: Tensor::randn([36, c.angle_dim()], (Kind::Float, Device::Cpu)),
+                cand_feats: Tensor::randn([C, c.view_dim], (Kind::Float, Device::Cpu)),
+                cand_angles: Tensor::randn([C, c.angle_dim()], (Kind::Float, Device::Cpu)),
+                cand_mask: Tensor::from_slice(&mask),
+                action: (seed + 2 * t as i64) % (n + 1),
+                ret: (t as f32) * 0.5 - 1.0,
+                t: t as i64,
+            }
+        })
+        .collect();
+    (text, steps)
+}
+
+/// Stacks rows of steps (all rows the same length) into a batch.
+fn batch(rows: &[(&Tensor, &[Step])]) -> SequenceBatch {
+    let stack_rows = |f: &dyn Fn(&Step) -> Tensor| {
+        Tensor::stack(&rows.iter().map(|(_, s)| Tensor::stack(&s.iter().map(f).collect::<Vec<_>>(), 0)).collect::<Vec<_>>(), 0)
+    };
+    let t = rows[0].1.len() as i64;
+    SequenceBatch {
+        text: Tensor::stack(&rows.iter().map(|(x, _)| x.shallow_clone()).collect::<Vec<_>>(), 0),
+        views: stack_rows(&|s| s.views.shallow_clone()),
+        view_angles: stack_rows(&|s| s.view_angles.shallow_clone()),
+        cand_feats: stack_rows(&|s| s.cand_feats.shallow_clone()),
+        cand_angles: stack_rows(&|s| s.cand_angles.shallow_clone()),
+        cand_mask: stack_rows(&|s| s.cand_mask.shallow_clone()),
+        actions: stack_rows(&|s| Tensor::from(s.action)),
+        returns: stack_rows(&|s| Tensor::from(s.ret)),
+        timesteps: stack_rows(&|s| Tensor::from(s.t)),
+        step_mask: Tensor::ones([rows.len() as i64, t], (Kind::Bool, Device::Cpu)),
+    }
+}
+
+/// Logits of the last step of `steps` by the full forward over its K-step window.
+fn full_last(model: &VlnGpt, text: &Tensor, steps: &[Step]) -> Tensor {
+    let k = model.config().context_steps as usize;
+    let window = &steps[steps.len().saturating_sub(k)..];
+    let out = tch::no_grad(|| model.forward(&batch(&[(text, window)]), false));
+    out.select(0, 0).select(0, window.len() as i64 - 1)
+}
+
+#[test]
+fn full_forward_shapes_and_candidate_mask() {
+    let c = config(8);
+    let vs = VarStore::new(Device::Cpu);
+    let model = VlnGpt::new(&vs.root(), &c);
+    let (text, steps) = random_episode(5, 1, &c);
+    let logits = tch::no_grad(|| model.forward(&batch(&[(&text, &steps)]), false));
+    assert_eq!(logits.size(), vec![1, 5, C + 1]);
+    let dist = ActionDistribution::from_logits(&logits.select(0, 0));
+    let probs = dist.probs();
+    for (t, s) in steps.iter().enumerate() {
+        let p = probs.select(0, t as i64);
+        let total = p.sum(Kind::Float).double_value(&[]);
+        assert!((total - 1.0).abs() < 1e-5);
+        let masked = p.masked_select(&s.cand_mask.logical_not()).sum(Kind::Float).double_value(&[]);
+        assert!(masked < 1e-12, "masked candidates get no probability");
+    }
+    let entropy = dist.entropy();
+    assert!(entropy.min().double_value(&[]) >= 0.0);
+}
+
+#[test]
+fn tensor_names_follow_hf_gpt2() {
+    let c = config(8);
+    let vs = VarStore::new(Device::Cpu);
+    let _model = VlnGpt::new(&vs.root(), &c);
+    let vars = vs.variables();
+    for name in ["transformer.h.0.attn.c_attn.weight", "transformer.h.1.mlp.c_proj.bias", "transformer.ln_f.weight", "transformer.h.0.ln_1.bias"] {
+        assert!(vars.contains_key(name), "missing {name}");
+    }
+    // HF Conv1D layout: [in, out]
+    assert_eq!(vars["transformer.h.0.attn.c_attn.weight"].size(), vec![c.n_embd, 3 * c.n_embd]);
+    assert_eq!(vars["transformer.h.0.mlp.c_fc.weight"].size(), vec![c.n_embd, 4 * c.n_embd]);
+    assert!(!vars.keys().any(|k| k.contains("wpe")), "no position embedding");
+}
+
+#[test]
+fn incremental_decoding_equals_full_forward_with_resets_and_sliding_window() {
+    let c = config(4);
+    let vs = VarStore::new(Device::Cpu);
+    let model = VlnGpt::new(&vs.root(), &c);
+    // Row 0: one 7-step episode (slides past K = 4). Row 1: 2 steps, then a 5-step episode.
+    // Row 2: 3 steps, then a 4-step episode.
+    let plans: Vec<Vec<usize>> = vec![vec![7], vec![2, 5], vec![3, 4]];
+    let episodes: Vec<Vec<(Tensor, Vec<Step>)>> = plans
+        .iter()
+        .enumerate()
+        .map(|(r, lens)| lens.iter().enumerate().map(|(e, &len)| random_episode(len, (10 * r + e) as i64 + 3, &c)).collect())
+        .collect();
+    let mut inc = IncrementalPolicy::new(&model, 3, Device::Cpu);
+    let mut cursor = vec![(0usize, 0usize); 3]; // (episode, step)
+    let mut prev = vec![0i64; 3];
+    let mut worst = 0f64;
+    for _ in 0..7 {
+        let mut resets = Vec::new();
+        for (r, (e, s)) in cursor.iter_mut().enumerate() {
+            if *s == episodes[r][*e].1.len() {
+                *e += 1;
+                *s = 0;
+                resets.push(r);
+            }
+        }
+        inc.reset_rows(&resets);
+        let rows: Vec<(&Tensor, &[Step])> = cursor
+            .iter()
+            .enumerate()
+            .map(|(r, &(e, s))| (&episodes[r][e].0, &episodes[r][e].1[s..=s]))
+            .collect();
+        let logits = inc.step(&batch(&rows), &Tensor::from_slice(&prev));
+        for (r, &(e, s)) in cursor.iter().enumerate() {
+            let (text, steps) = &episodes[r][e];
+            let reference = full_last(&model, text, &steps[..=s]);
+            let diff = (logits.select(0, r as i64) - reference).abs().max().double_value(&[]);
+            worst = worst.max(diff);
+            prev[r] = steps[s].action;
+        }
+        for (_, s) in cursor.iter_mut() {
+            *s += 1;
+        }
+    }
+    eprintln!("max abs diff {worst}");
+    assert!(worst < 1e-5, "max |incremental - full| = {worst}");
+}
