@@ -1,5 +1,11 @@
-//! `vlngpt-learner`: offline Sequence-Action-Prediction pre-training and online
-//! entropy-regularised (ODT) fine-tuning of the GPT-2 policy, with versioned weight
-//! publication.
-//!
-//! Placeholder: implemented by the policy and runtime work that follows the foundation.
+//! `vlngpt-learner`: training of the VLN-GPT policy. Today: offline Sequence-Action-
+//! Prediction pre-training on expert trajectories ([`pretrain`]) with an AdamW whose
+//! state is checkpointed ([`optim`], [`checkpoint`]). Online ODT fine-tuning and weight
+//! publication arrive with the distributed runtime.
+
+pub mod checkpoint;
+pub mod error;
+pub mod optim;
+pub mod pretrain;
+
+pub use error::{Error, Result};

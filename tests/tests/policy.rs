@@ -55,7 +55,10 @@ fn random_episode(len: usize, seed: i64, c: &PolicyConfig) -> (Tensor, Vec<Step>
 /// Stacks rows of steps (all rows the same length) into a batch.
 fn batch(rows: &[(&Tensor, &[Step])]) -> SequenceBatch {
     let stack_rows = |f: &dyn Fn(&Step) -> Tensor| {
-        Tensor::stack(&rows.iter().map(|(_, s)| Tensor::stack(&s.iter().map(f).collect::<Vec<_>>(), 0)).collect::<Vec<_>>(), 0)
+        Tensor::stack(
+            &rows.iter().map(|(_, s)| Tensor::stack(&s.iter().map(f).collect::<Vec<_>>(), 0)).collect::<Vec<_>>(),
+            0,
+        )
     };
     let t = rows[0].1.len() as i64;
     SequenceBatch {
@@ -107,7 +110,12 @@ fn tensor_names_follow_hf_gpt2() {
     let vs = VarStore::new(Device::Cpu);
     let _model = VlnGpt::new(&vs.root(), &c);
     let vars = vs.variables();
-    for name in ["transformer.h.0.attn.c_attn.weight", "transformer.h.1.mlp.c_proj.bias", "transformer.ln_f.weight", "transformer.h.0.ln_1.bias"] {
+    for name in [
+        "transformer.h.0.attn.c_attn.weight",
+        "transformer.h.1.mlp.c_proj.bias",
+        "transformer.ln_f.weight",
+        "transformer.h.0.ln_1.bias",
+    ] {
         assert!(vars.contains_key(name), "missing {name}");
     }
     // HF Conv1D layout: [in, out]
@@ -127,7 +135,9 @@ fn incremental_decoding_equals_full_forward_with_resets_and_sliding_window() {
     let episodes: Vec<Vec<(Tensor, Vec<Step>)>> = plans
         .iter()
         .enumerate()
-        .map(|(r, lens)| lens.iter().enumerate().map(|(e, &len)| random_episode(len, (10 * r + e) as i64 + 3, &c)).collect())
+        .map(|(r, lens)| {
+            lens.iter().enumerate().map(|(e, &len)| random_episode(len, (10 * r + e) as i64 + 3, &c)).collect()
+        })
         .collect();
     let mut inc = IncrementalPolicy::new(&model, 3, Device::Cpu);
     let mut cursor = vec![(0usize, 0usize); 3]; // (episode, step)
@@ -143,11 +153,8 @@ fn incremental_decoding_equals_full_forward_with_resets_and_sliding_window() {
             }
         }
         inc.reset_rows(&resets);
-        let rows: Vec<(&Tensor, &[Step])> = cursor
-            .iter()
-            .enumerate()
-            .map(|(r, &(e, s))| (&episodes[r][e].0, &episodes[r][e].1[s..=s]))
-            .collect();
+        let rows: Vec<(&Tensor, &[Step])> =
+            cursor.iter().enumerate().map(|(r, &(e, s))| (&episodes[r][e].0, &episodes[r][e].1[s..=s])).collect();
         let logits = inc.step(&batch(&rows), &Tensor::from_slice(&prev));
         for (r, &(e, s)) in cursor.iter().enumerate() {
             let (text, steps) = &episodes[r][e];

@@ -151,7 +151,10 @@ pub struct Gpt2 {
 impl Gpt2 {
     /// Declares the transformer under `p` (conventionally `transformer`).
     pub fn new(p: nn::Path, c: &PolicyConfig) -> Self {
-        Self { blocks: (0..c.n_layer).map(|i| Block::new(&p / "h" / i, c)).collect(), ln_f: layer_norm(&p / "ln_f", c.n_embd) }
+        Self {
+            blocks: (0..c.n_layer).map(|i| Block::new(&p / "h" / i, c)).collect(),
+            ln_f: layer_norm(&p / "ln_f", c.n_embd),
+        }
     }
 
     /// Number of blocks.

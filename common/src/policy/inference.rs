@@ -129,7 +129,10 @@ impl<'m> IncrementalPolicy<'m> {
         };
         let new = Tensor::stack(&[action_token, e.returns.select(1, 0), e.states.select(1, 0)], 1);
         let new = model.token_norm(&new, false);
-        let new_valid = Tensor::stack(&[has_prev_t, Tensor::ones([b], (Kind::Bool, self.device)), Tensor::ones([b], (Kind::Bool, self.device))], 1);
+        let new_valid = Tensor::stack(
+            &[has_prev_t, Tensor::ones([b], (Kind::Bool, self.device)), Tensor::ones([b], (Kind::Bool, self.device))],
+            1,
+        );
         let past_len = self.tokens.as_ref().map_or(0, |t| t.size()[1]);
         let tokens = match &self.tokens {
             Some(t) => Tensor::cat(&[t, &new], 1),

@@ -5,3 +5,5 @@ pub mod config;
 pub mod gpt2;
 pub mod inference;
 pub mod model;
+pub mod observation;
+pub mod rollout;

@@ -196,7 +196,13 @@ impl VlnGpt {
     }
 
     /// Runs token embeddings through the transformer with caches and an additive mask.
-    pub fn transform(&self, tokens: &Tensor, past: &[LayerCache], bias: &Tensor, train: bool) -> (Tensor, Vec<LayerCache>) {
+    pub fn transform(
+        &self,
+        tokens: &Tensor,
+        past: &[LayerCache],
+        bias: &Tensor,
+        train: bool,
+    ) -> (Tensor, Vec<LayerCache>) {
         self.transformer.forward(tokens, past, bias, train)
     }
 

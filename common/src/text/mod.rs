@@ -8,6 +8,7 @@
 //!   the model;
 //! - [`precomputed`]: vectors looked up by instr_id from a file made elsewhere.
 
+pub mod cache;
 pub mod hash;
 pub mod minilm;
 pub mod precomputed;

@@ -1,0 +1,210 @@
+//! From simulator states to model inputs: a step record (where the agent stood, what it
+//! did, what it got), expert trajectories from the shortest-path teacher, and collation of
+//! step windows into a [`SequenceBatch`] with features looked up in the feature store.
+//!
+//! Action indices: 0 is STOP, `i + 1` is candidate `i` of the viewpoint (in the order of
+//! [`crate::candidates::CandidateTable`]).
+
+use std::sync::Arc;
+
+use tch::{Device, Tensor};
+
+use super::config::PolicyConfig;
+use super::model::SequenceBatch;
+use crate::error::{Error, Result};
+use crate::features::FeatureStore;
+use crate::geometry::{view_angle_features, write_angle_feature, NUM_VIEWS};
+use crate::graph::NodeId;
+use crate::r2r::NavEpisode;
+use crate::scene::Scene;
+use crate::sim::{Action, EpisodeSim, SimConfig};
+
+/// One step of a trajectory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepRecord {
+    /// Where the agent stood.
+    pub viewpoint: NodeId,
+    /// Its heading.
+    pub heading: f64,
+    /// Its elevation.
+    pub elevation: f64,
+    /// The action taken (0 = STOP, i + 1 = candidate i).
+    pub action: i64,
+    /// The reward received.
+    pub reward: f32,
+}
+
+/// Model action index of a simulator action.
+pub fn action_index(action: Action) -> i64 {
+    match action {
+        Action::Stop => 0,
+        Action::Move(i) => i as i64 + 1,
+    }
+}
+
+/// Simulator action of a model action index.
+pub fn action_of_index(index: i64) -> Action {
+    if index <= 0 {
+        Action::Stop
+    } else {
+        Action::Move(index as usize - 1)
+    }
+}
+
+/// A whole episode's steps.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    /// The episode.
+    pub episode: Arc<NavEpisode>,
+    /// Its steps, in order.
+    pub steps: Vec<StepRecord>,
+}
+
+impl Trajectory {
+    /// Return-to-go at every step (sum of this and later rewards).
+    pub fn returns_to_go(&self) -> Vec<f32> {
+        let mut out = vec![0f32; self.steps.len()];
+        let mut acc = 0f32;
+        for (i, s) in self.steps.iter().enumerate().rev() {
+            acc += s.reward;
+            out[i] = acc;
+        }
+        out
+    }
+
+    /// Sum of rewards.
+    pub fn total_return(&self) -> f32 {
+        self.steps.iter().map(|s| s.reward).sum()
+    }
+}
+
+/// Rolls the shortest-path teacher through an episode.
+pub fn expert_trajectory(episode: &Arc<NavEpisode>, sim: SimConfig) -> Result<Trajectory> {
+    let mut env = EpisodeSim::new(episode.clone(), sim);
+    let mut steps = Vec::new();
+    while !env.is_done() {
+        let state = env.state();
+        let action = env.expert_action().ok_or_else(|| {
+            Error::InvalidAction(format!(
+                "{}: no expert action (no goal, or goal unreachable)",
+                episode.episode.instr_id
+            ))
+        })?;
+        let outcome = env.step(action)?;
+        steps.push(StepRecord {
+            viewpoint: state.viewpoint,
+            heading: state.heading,
+            elevation: state.elevation,
+            action: action_index(action),
+            reward: outcome.reward,
+        });
+    }
+    Ok(Trajectory { episode: episode.clone(), steps })
+}
+
+/// A window of consecutive steps of one trajectory, with its instruction embedding.
+#[derive(Debug, Clone, Copy)]
+pub struct Window<'a> {
+    /// Instruction embedding.
+    pub text: &'a [f32],
+    /// The scene.
+    pub scene: &'a Scene,
+    /// Scan id (for features).
+    pub scan: &'a str,
+    /// The steps.
+    pub steps: &'a [StepRecord],
+    /// Return-to-go of each step.
+    pub returns: &'a [f32],
+    /// Timestep of the first step.
+    pub first_timestep: i64,
+}
+
+/// Collates windows into a left-padded batch on `device`.
+pub fn collate(
+    windows: &[Window<'_>],
+    features: &FeatureStore,
+    config: &PolicyConfig,
+    device: Device,
+) -> Result<SequenceBatch> {
+    let b = windows.len();
+    let t = windows.iter().map(|w| w.steps.len()).max().unwrap_or(1).max(1);
+    let v = config.view_dim as usize;
+    let a = config.angle_dim() as usize;
+    let repeat = config.angle_repeat as usize;
+    let td = config.text_dim as usize;
+    if features.dim() != v {
+        return Err(Error::features(
+            "<feature store>",
+            format!("features are {} wide, the policy expects {v}", features.dim()),
+        ));
+    }
+    let c = windows
+        .iter()
+        .flat_map(|w| w.steps.iter().map(move |s| w.scene.candidates_at(s.viewpoint).len()))
+        .max()
+        .unwrap_or(0)
+        .max(1);
+    let mut text = vec![0f32; b * td];
+    let mut views = vec![0f32; b * t * NUM_VIEWS * v];
+    let mut view_angles = vec![0f32; b * t * NUM_VIEWS * a];
+    let mut cand_feats = vec![0f32; b * t * c * v];
+    let mut cand_angles = vec![0f32; b * t * c * a];
+    let mut cand_mask = vec![false; b * t * (c + 1)];
+    let mut actions = vec![0i64; b * t];
+    let mut returns = vec![0f32; b * t];
+    let mut timesteps = vec![0i64; b * t];
+    let mut step_mask = vec![false; b * t];
+    for (i, w) in windows.iter().enumerate() {
+        if w.text.len() != td {
+            return Err(Error::invalid(
+                "<text embeddings>",
+                format!("embedding of width {}, the policy expects {td}", w.text.len()),
+            ));
+        }
+        text[i * td..(i + 1) * td].copy_from_slice(w.text);
+        let pad = t - w.steps.len();
+        for (k, s) in w.steps.iter().enumerate() {
+            let slot = i * t + pad + k;
+            let viewpoint = w.scene.graph.id(s.viewpoint);
+            let f = features
+                .get(w.scan, viewpoint)
+                .ok_or_else(|| Error::features("<feature store>", format!("no features for {}_{viewpoint}", w.scan)))?;
+            views[slot * NUM_VIEWS * v..(slot + 1) * NUM_VIEWS * v].copy_from_slice(f);
+            view_angles[slot * NUM_VIEWS * a..(slot + 1) * NUM_VIEWS * a]
+                .copy_from_slice(&view_angle_features(s.heading, repeat));
+            let candidates = w.scene.candidates_at(s.viewpoint);
+            cand_mask[slot * (c + 1)] = true;
+            for (j, cand) in candidates.iter().enumerate() {
+                let view = cand.view_index as usize;
+                let dst = (slot * c + j) * v;
+                cand_feats[dst..dst + v].copy_from_slice(&f[view * v..(view + 1) * v]);
+                let dst = (slot * c + j) * a;
+                write_angle_feature(
+                    cand.relative_heading(s.heading),
+                    cand.elevation,
+                    repeat,
+                    &mut cand_angles[dst..dst + a],
+                );
+                cand_mask[slot * (c + 1) + j + 1] = true;
+            }
+            actions[slot] = s.action;
+            returns[slot] = w.returns[k];
+            timesteps[slot] = w.first_timestep + k as i64;
+            step_mask[slot] = true;
+        }
+    }
+    let (b, t, c, v, a) = (b as i64, t as i64, c as i64, v as i64, a as i64);
+    let f = |data: &[f32], shape: &[i64]| Tensor::from_slice(data).view(shape).to_device(device);
+    Ok(SequenceBatch {
+        text: f(&text, &[b, td as i64]),
+        views: f(&views, &[b, t, NUM_VIEWS as i64, v]),
+        view_angles: f(&view_angles, &[b, t, NUM_VIEWS as i64, a]),
+        cand_feats: f(&cand_feats, &[b, t, c, v]),
+        cand_angles: f(&cand_angles, &[b, t, c, a]),
+        cand_mask: Tensor::from_slice(&cand_mask).view([b, t, c + 1]).to_device(device),
+        actions: Tensor::from_slice(&actions).view([b, t]).to_device(device),
+        returns: f(&returns, &[b, t]),
+        timesteps: Tensor::from_slice(&timesteps).view([b, t]).to_device(device),
+        step_mask: Tensor::from_slice(&step_mask).view([b, t]).to_device(device),
+    })
+}

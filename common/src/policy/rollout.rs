@@ -1,0 +1,155 @@
+//! Policy rollouts over a set of episodes: a batched environment in `Once` order driven by
+//! [`IncrementalPolicy`], conditioned on a target return that decreases by the rewards
+//! received (Decision-Transformer convention). Greedy for evaluation, sampled for
+//! exploration. Produces official-format predictions, metrics and the trajectories.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use tch::{Device, Tensor};
+
+use super::inference::{ActionDistribution, IncrementalPolicy};
+use super::model::VlnGpt;
+use super::observation::{action_of_index, collate, StepRecord, Trajectory, Window};
+use crate::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
+use crate::error::{Error, Result};
+use crate::features::FeatureStore;
+use crate::metrics::{EpisodeMetrics, SplLength};
+use crate::predictions::Prediction;
+use crate::r2r::NavEpisode;
+use crate::sim::{Action, SimConfig};
+
+/// How to roll out.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutConfig {
+    /// Episodes stepped together.
+    pub batch_size: usize,
+    /// Return-to-go the policy is conditioned on at the first step.
+    pub target_return: f32,
+    /// Greedy (evaluation) or sampled (exploration) actions.
+    pub greedy: bool,
+    /// Simulator settings.
+    pub sim: SimConfig,
+    /// Replace every instruction embedding by zeros (ablation: is language used?).
+    pub zero_text: bool,
+}
+
+/// What a rollout produced, in episode order.
+#[derive(Debug, Clone, Default)]
+pub struct RolloutResult {
+    /// Official-format predictions.
+    pub predictions: Vec<Prediction>,
+    /// Metrics (episodes with a goal).
+    pub metrics: Vec<EpisodeMetrics>,
+    /// The trajectories taken.
+    pub trajectories: Vec<Trajectory>,
+}
+
+/// Rolls `model` out once over every episode. `texts` maps instr_id to its embedding.
+pub fn rollout(
+    model: &VlnGpt,
+    episodes: &[Arc<NavEpisode>],
+    texts: &HashMap<String, Vec<f32>>,
+    features: &FeatureStore,
+    config: &RolloutConfig,
+    device: Device,
+) -> Result<RolloutResult> {
+    if episodes.is_empty() {
+        return Ok(RolloutResult::default());
+    }
+    let batch = config.batch_size.min(episodes.len()).max(1);
+    let env_config =
+        BatchEnvConfig { batch_size: batch, sim: config.sim, order: EpisodeOrder::Once, shuffle: false, seed: 0 };
+    let mut env = BatchEnv::new(episodes.to_vec(), env_config)?;
+    let index_of: HashMap<&str, usize> =
+        episodes.iter().enumerate().map(|(i, e)| (e.episode.instr_id.as_str(), i)).collect();
+    let zeros = vec![0f32; model.config().text_dim as usize];
+    let mut policy = IncrementalPolicy::new(model, batch, device);
+    let mut rtg = vec![config.target_return; batch];
+    let mut timestep = vec![0i64; batch];
+    let mut prev = vec![0i64; batch];
+    let mut steps: Vec<Vec<StepRecord>> = vec![Vec::new(); batch];
+    let mut predictions: Vec<Option<Prediction>> = vec![None; episodes.len()];
+    let mut metrics: Vec<Option<EpisodeMetrics>> = vec![None; episodes.len()];
+    let mut trajectories: Vec<Option<Trajectory>> = vec![None; episodes.len()];
+    let mut actions = vec![Action::Stop; batch];
+    while !env.is_exhausted() {
+        let stand_in =
+            env.slots().iter().flatten().next().ok_or_else(|| Error::InvalidAction("no active slot".into()))?;
+        let mut records = Vec::with_capacity(batch);
+        let mut windows = Vec::with_capacity(batch);
+        let returns: Vec<[f32; 1]> = rtg.iter().map(|&r| [r]).collect();
+        for sim in env.slots() {
+            let s = sim.as_ref().unwrap_or(stand_in).state();
+            records.push(StepRecord {
+                viewpoint: s.viewpoint,
+                heading: s.heading,
+                elevation: s.elevation,
+                action: 0,
+                reward: 0.0,
+            });
+        }
+        for (slot, sim) in env.slots().iter().enumerate() {
+            let sim = sim.as_ref().unwrap_or(stand_in);
+            let episode = &sim.episode().episode;
+            let text = if config.zero_text {
+                zeros.as_slice()
+            } else {
+                texts.get(&episode.instr_id).map(Vec::as_slice).ok_or_else(|| {
+                    Error::invalid("<text embeddings>", format!("no instruction embedding for {}", episode.instr_id))
+                })?
+            };
+            windows.push(Window {
+                text,
+                scene: sim.scene(),
+                scan: &episode.scan,
+                steps: std::slice::from_ref(&records[slot]),
+                returns: &returns[slot],
+                first_timestep: timestep[slot],
+            });
+        }
+        let inputs = collate(&windows, features, model.config(), device)?;
+        let logits = policy.step(&inputs, &Tensor::from_slice(&prev).to_device(device));
+        let dist = ActionDistribution::from_logits(&logits);
+        let chosen = if config.greedy { dist.greedy() } else { dist.sample() };
+        let chosen = Vec::<i64>::try_from(chosen.to_device(Device::Cpu))?;
+        for (slot, &a) in chosen.iter().enumerate() {
+            actions[slot] = action_of_index(a);
+            let mut record = records[slot];
+            record.action = a;
+            steps[slot].push(record);
+        }
+        let mut finished = Vec::new();
+        let outcomes: Vec<_> = env
+            .step(&actions, |slot, sim| {
+                let i = index_of[sim.episode().episode.instr_id.as_str()];
+                predictions[i] = Some(sim.prediction());
+                metrics[i] = sim.metrics(SplLength::Shortest);
+                finished.push((slot, i, sim.episode().clone()));
+            })?
+            .to_vec();
+        for (slot, outcome) in outcomes.iter().enumerate() {
+            if let Some(o) = outcome {
+                if let Some(last) = steps[slot].last_mut() {
+                    last.reward = o.reward;
+                }
+                rtg[slot] -= o.reward;
+                timestep[slot] += 1;
+                prev[slot] = chosen[slot];
+            }
+        }
+        let mut resets = Vec::new();
+        for (slot, i, episode) in finished {
+            trajectories[i] = Some(Trajectory { episode, steps: std::mem::take(&mut steps[slot]) });
+            rtg[slot] = config.target_return;
+            timestep[slot] = 0;
+            resets.push(slot);
+        }
+        policy.reset_rows(&resets);
+    }
+    Ok(RolloutResult {
+        predictions: predictions.into_iter().flatten().collect(),
+        metrics: metrics.into_iter().flatten().collect(),
+        trajectories: trajectories.into_iter().flatten().collect(),
+    })
+}

@@ -1,0 +1,37 @@
+//! The error type of `vlngpt-learner`.
+
+use std::path::PathBuf;
+
+/// Errors of training and checkpointing.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Simulator, data or model errors.
+    #[error(transparent)]
+    Common(#[from] vlngpt_common::Error),
+    /// libtorch errors.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// A checkpoint that cannot be used.
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Bad training settings.
+    #[error("invalid training configuration: {0}")]
+    Config(String),
+    /// File errors.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

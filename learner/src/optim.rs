@@ -1,0 +1,144 @@
+//! AdamW (decoupled weight decay) with a learning-rate schedule and gradient-norm clipping,
+//! written over libtorch tensors so its moment estimates can be checkpointed and a resumed
+//! run continues exactly. Following GPT-2 practice, biases, LayerNorm parameters and
+//! embeddings are not decayed.
+
+use std::collections::BTreeMap;
+
+use tch::nn::VarStore;
+use tch::{Kind, Tensor};
+
+/// AdamW state.
+#[derive(Debug)]
+pub struct AdamW {
+    names: Vec<String>,
+    params: Vec<Tensor>,
+    decay: Vec<bool>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    /// Steps taken.
+    pub step: i64,
+    /// Weight decay coefficient.
+    pub weight_decay: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+fn decays(name: &str) -> bool {
+    !(name.ends_with(".bias")
+        || name.contains(".ln_")
+        || name.contains("ln_f")
+        || name.contains("embed_ln")
+        || name.contains("sap_head.ln")
+        || name.contains("embed_timestep")
+        || name.ends_with("stop_feature"))
+}
+
+impl AdamW {
+    /// Optimises every trainable variable of `vs`.
+    pub fn new(vs: &VarStore, weight_decay: f64) -> Self {
+        let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+        let names: Vec<String> = vars.keys().cloned().collect();
+        let params: Vec<Tensor> = vars.into_values().collect();
+        let m = params.iter().map(Tensor::zeros_like).collect();
+        let v = params.iter().map(Tensor::zeros_like).collect();
+        let decay = names.iter().map(|n| decays(n)).collect();
+        Self { names, params, decay, m, v, step: 0, weight_decay, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+
+    /// Clears gradients.
+    pub fn zero_grad(&mut self) {
+        for p in &mut self.params {
+            p.zero_grad();
+        }
+    }
+
+    /// Scales gradients so their global L2 norm is at most `max_norm`; returns the norm
+    /// before clipping.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        tch::no_grad(|| {
+            let mut total = 0f64;
+            for p in &self.params {
+                let g = p.grad();
+                if g.defined() {
+                    total += g.pow_tensor_scalar(2).sum(Kind::Double).double_value(&[]);
+                }
+            }
+            let norm = total.sqrt();
+            if norm > max_norm && norm > 0.0 {
+                let scale = max_norm / norm;
+                for p in &self.params {
+                    let mut g = p.grad();
+                    if g.defined() {
+                        let _ = g.g_mul_scalar_(scale);
+                    }
+                }
+            }
+            norm
+        })
+    }
+
+    /// One update with learning rate `lr`.
+    pub fn step(&mut self, lr: f64) {
+        self.step += 1;
+        let t = self.step as f64;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powf(t);
+        let c2 = 1.0 - b2.powf(t);
+        tch::no_grad(|| {
+            for i in 0..self.params.len() {
+                let g = self.params[i].grad();
+                if !g.defined() {
+                    continue;
+                }
+                if self.decay[i] && self.weight_decay > 0.0 {
+                    let _ = self.params[i].g_mul_scalar_(1.0 - lr * self.weight_decay);
+                }
+                let m = &self.m[i] * b1 + &g * (1.0 - b1);
+                let v = &self.v[i] * b2 + (&g * &g) * (1.0 - b2);
+                let update = (&m / c1) / ((&v / c2).sqrt() + self.eps) * lr;
+                let _ = self.params[i].g_sub_(&update);
+                self.m[i].copy_(&m);
+                self.v[i].copy_(&v);
+            }
+        });
+    }
+
+    /// Moment tensors by name (`m.<param>`, `v.<param>`), for checkpoints.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        self.names
+            .iter()
+            .zip(&self.m)
+            .map(|(n, t)| (format!("m.{n}"), t.shallow_clone()))
+            .chain(self.names.iter().zip(&self.v).map(|(n, t)| (format!("v.{n}"), t.shallow_clone())))
+            .collect()
+    }
+
+    /// Restores moments saved by [`AdamW::state`]; returns the names that were missing.
+    pub fn load_state(&mut self, tensors: &BTreeMap<String, Tensor>) -> Vec<String> {
+        let mut missing = Vec::new();
+        tch::no_grad(|| {
+            for (i, name) in self.names.iter().enumerate() {
+                match (tensors.get(&format!("m.{name}")), tensors.get(&format!("v.{name}"))) {
+                    (Some(m), Some(v)) if m.size() == self.m[i].size() && v.size() == self.v[i].size() => {
+                        self.m[i].copy_(m);
+                        self.v[i].copy_(v);
+                    }
+                    _ => missing.push(name.clone()),
+                }
+            }
+        });
+        missing
+    }
+}
+
+/// Linear warm-up to `peak` over `warmup` steps, then cosine decay to 10 % of it at `total`.
+pub fn learning_rate(step: i64, peak: f64, warmup: i64, total: i64) -> f64 {
+    if warmup > 0 && step < warmup {
+        return peak * (step + 1) as f64 / warmup as f64;
+    }
+    let span = (total - warmup).max(1) as f64;
+    let progress = ((step - warmup) as f64 / span).clamp(0.0, 1.0);
+    peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+}

@@ -1,0 +1,421 @@
+//! Offline Sequence-Action-Prediction pre-training (the seed paper's first stage):
+//! expert trajectories from the shortest-path teacher on the train split, returns-to-go
+//! from the environment reward, windows of K steps, cross-entropy of the expert action at
+//! every state token, AdamW with warm-up, weight decay and gradient clipping.
+//!
+//! Reported during training: SAP accuracy (teacher-forced action accuracy, the paper's
+//! pre-training metric) on val_seen and val_unseen; at the end, greedy rollouts with the
+//! official metrics.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+use vlngpt_common::dataset::NavData;
+use vlngpt_common::features::FeatureStore;
+use vlngpt_common::metrics::Summary;
+use vlngpt_common::policy::config::{PolicyConfig, Preset};
+use vlngpt_common::policy::model::VlnGpt;
+use vlngpt_common::policy::observation::{collate, expert_trajectory, Trajectory, Window};
+use vlngpt_common::policy::rollout::{rollout, RolloutConfig, RolloutResult};
+use vlngpt_common::r2r::NavEpisode;
+use vlngpt_common::sim::SimConfig;
+
+use crate::checkpoint::{self, CheckpointState, RunIdentity, CHECKPOINT_VERSION};
+use crate::error::{Error, Result};
+use crate::optim::{learning_rate, AdamW};
+
+/// Pre-training settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainConfig {
+    /// Model preset.
+    pub preset: Preset,
+    /// Optimizer steps.
+    pub iterations: i64,
+    /// Windows per batch (paper: 64).
+    pub batch_size: usize,
+    /// Peak learning rate (paper: 5e-5 for GPT-2 base; smaller presets train faster
+    /// with larger rates).
+    pub lr: f64,
+    /// Warm-up steps.
+    pub warmup: i64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// Gradient-norm clip.
+    pub grad_clip: f64,
+    /// Steps between SAP-accuracy evaluations (0: only at the end).
+    pub eval_every: i64,
+    /// Steps between checkpoints (0: only at the end).
+    pub checkpoint_every: i64,
+    /// Seed of batch sampling, initialisation and dropout.
+    pub seed: u64,
+    /// Context length K in steps.
+    pub context_steps: i64,
+    /// Simulator settings for teacher and rollouts.
+    pub sim: SimConfig,
+    /// Dropout override (the preset's when `None`).
+    #[serde(default)]
+    pub dropout: Option<f64>,
+}
+
+impl PretrainConfig {
+    /// Defaults for a preset.
+    pub fn for_preset(preset: Preset) -> Self {
+        let (iterations, lr) = match preset {
+            Preset::Paper => (50_000, 5e-5),
+            Preset::Small => (1500, 5e-4),
+            Preset::Tiny => (300, 2e-3),
+        };
+        Self {
+            preset,
+            iterations,
+            batch_size: 64,
+            lr,
+            warmup: (iterations / 20).clamp(1, 1000),
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            eval_every: (iterations / 5).max(1),
+            checkpoint_every: 0,
+            seed: 0,
+            context_steps: 16,
+            sim: SimConfig::default(),
+            dropout: None,
+        }
+    }
+}
+
+/// An expert trajectory with its returns-to-go.
+#[derive(Debug, Clone)]
+struct Demo {
+    trajectory: Trajectory,
+    returns: Vec<f32>,
+}
+
+fn demos(episodes: &[Arc<NavEpisode>], sim: SimConfig) -> Result<Vec<Demo>> {
+    episodes
+        .iter()
+        .map(|e| {
+            let trajectory = expert_trajectory(e, sim)?;
+            let returns = trajectory.returns_to_go();
+            Ok(Demo { trajectory, returns })
+        })
+        .collect()
+}
+
+/// Identity of a data source for checkpoints: its name and a hash of its task paths.
+pub fn data_identity(data: &NavData) -> String {
+    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    for (split, paths) in &data.splits {
+        for byte in split.bytes().chain(serde_json::to_vec(paths).unwrap_or_default()) {
+            h ^= u64::from(byte);
+            h = h.wrapping_mul(0x0100_0000_01B3);
+        }
+    }
+    format!("{} tasks:{h:016x}", data.name)
+}
+
+/// Identity of a feature store.
+pub fn feature_identity(features: &FeatureStore) -> String {
+    let source = features.metadata().get("source").cloned().unwrap_or_else(|| "unknown".into());
+    format!("{source} [36, {}] x {}", features.dim(), features.len())
+}
+
+/// One training run (fresh or resumed).
+pub struct Pretrainer {
+    /// Training settings.
+    pub config: PretrainConfig,
+    /// Policy shape.
+    pub policy: PolicyConfig,
+    vs: VarStore,
+    model: VlnGpt,
+    optimizer: AdamW,
+    rng: Pcg64Mcg,
+    identity: RunIdentity,
+    train: Vec<Demo>,
+    val: BTreeMap<String, (Vec<Arc<NavEpisode>>, Vec<Demo>)>,
+    texts: HashMap<String, Vec<f32>>,
+    features: Arc<FeatureStore>,
+    device: Device,
+    /// Return-to-go that evaluation rollouts are conditioned on (the 90th percentile of
+    /// train expert returns).
+    pub target_return: f32,
+}
+
+impl std::fmt::Debug for Pretrainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pretrainer").field("config", &self.config).field("step", &self.optimizer.step).finish()
+    }
+}
+
+/// Evaluation figures at one step.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// Optimizer step.
+    pub step: i64,
+    /// SAP accuracy (percent) per split.
+    pub sap_accuracy: BTreeMap<String, f64>,
+    /// Greedy-rollout metrics per split (when rollouts were run).
+    pub rollouts: BTreeMap<String, Summary>,
+}
+
+impl Pretrainer {
+    /// A fresh run. `texts` holds the instruction embedding of every episode used.
+    pub fn new(
+        data: &NavData,
+        texts: HashMap<String, Vec<f32>>,
+        encoder_identity: &str,
+        config: PretrainConfig,
+        device: Device,
+    ) -> Result<Self> {
+        let features =
+            data.features.clone().ok_or_else(|| Error::Config("the data source has no view features".into()))?;
+        let text_dim =
+            texts.values().next().map(Vec::len).ok_or_else(|| Error::Config("no instruction embeddings".into()))?;
+        let mut policy = PolicyConfig::preset(config.preset, text_dim as i64, features.dim() as i64);
+        policy.context_steps = config.context_steps;
+        if let Some(dropout) = config.dropout {
+            policy.dropout = dropout;
+        }
+        policy.validate()?;
+        let identity = RunIdentity {
+            data: data_identity(data),
+            features: feature_identity(&features),
+            encoder: encoder_identity.to_string(),
+        };
+        tch::manual_seed(config.seed as i64);
+        let vs = VarStore::new(device);
+        let model = VlnGpt::new(&vs.root(), &policy);
+        let optimizer = AdamW::new(&vs, config.weight_decay);
+        let train = demos(&data.episodes("train")?, config.sim)?;
+        if train.is_empty() {
+            return Err(Error::Config("the train split is empty".into()));
+        }
+        let mut val = BTreeMap::new();
+        for split in ["val_seen", "val_unseen"] {
+            if data.splits.contains_key(split) {
+                let episodes = data.episodes(split)?;
+                let d = demos(&episodes, config.sim)?;
+                val.insert(split.to_string(), (episodes, d));
+            }
+        }
+        let mut returns: Vec<f32> = train.iter().map(|d| d.trajectory.total_return()).collect();
+        returns.sort_by(f32::total_cmp);
+        let target_return = returns[(returns.len() * 9 / 10).min(returns.len() - 1)];
+        Ok(Self {
+            rng: Pcg64Mcg::seed_from_u64(config.seed),
+            config,
+            policy,
+            vs,
+            model,
+            optimizer,
+            identity,
+            train,
+            val,
+            texts,
+            features: Arc::new(features),
+            device,
+            target_return,
+        })
+    }
+
+    /// Resumes from a checkpoint directory, refusing different data, features or encoder.
+    pub fn resume(
+        dir: &Path,
+        data: &NavData,
+        texts: HashMap<String, Vec<f32>>,
+        encoder_identity: &str,
+        device: Device,
+    ) -> Result<Self> {
+        let state = checkpoint::read_state(dir)?;
+        let mut run = Self::new(data, texts, encoder_identity, state.train.clone(), device)?;
+        checkpoint::check_identity(dir, &state.identity, &run.identity)?;
+        if state.policy != run.policy {
+            return Err(Error::Checkpoint {
+                path: dir.to_path_buf(),
+                message: "policy configuration differs from the data's widths".into(),
+            });
+        }
+        checkpoint::load_model(dir, &mut run.vs)?;
+        checkpoint::load_optimizer(dir, &mut run.optimizer)?;
+        run.optimizer.step = state.step;
+        run.rng = state.rng;
+        Ok(run)
+    }
+
+    /// Optimizer steps taken.
+    pub fn step(&self) -> i64 {
+        self.optimizer.step
+    }
+
+    /// The model.
+    pub fn model(&self) -> &VlnGpt {
+        &self.model
+    }
+
+    /// The variables.
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    /// The run identity.
+    pub fn identity(&self) -> &RunIdentity {
+        &self.identity
+    }
+
+    fn window<'a>(&'a self, demo: &'a Demo, start: usize, len: usize) -> Result<Window<'a>> {
+        let episode = &demo.trajectory.episode;
+        let text = self
+            .texts
+            .get(&episode.episode.instr_id)
+            .ok_or_else(|| Error::Config(format!("no instruction embedding for {}", episode.episode.instr_id)))?;
+        let end = (start + len).min(demo.trajectory.steps.len());
+        Ok(Window {
+            text,
+            scene: &episode.scene,
+            scan: &episode.episode.scan,
+            steps: &demo.trajectory.steps[start..end],
+            returns: &demo.returns[start..end],
+            first_timestep: start as i64,
+        })
+    }
+
+    /// One optimizer step on a sampled batch; returns the loss.
+    pub fn train_step(&mut self) -> Result<f64> {
+        let k = self.config.context_steps as usize;
+        let mut picks = Vec::with_capacity(self.config.batch_size);
+        for _ in 0..self.config.batch_size {
+            let d = self.rng.random_range(0..self.train.len());
+            let start = self.rng.random_range(0..self.train[d].trajectory.steps.len());
+            picks.push((d, start));
+        }
+        let windows = picks.iter().map(|&(d, s)| self.window(&self.train[d], s, k)).collect::<Result<Vec<_>>>()?;
+        let batch = collate(&windows, &self.features, &self.policy, self.device)?;
+        tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
+        let logits = self.model.forward(&batch, true);
+        let loss = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
+        self.optimizer.zero_grad();
+        loss.backward();
+        self.optimizer.clip_grad_norm(self.config.grad_clip);
+        let lr = learning_rate(self.optimizer.step, self.config.lr, self.config.warmup, self.config.iterations);
+        self.optimizer.step(lr);
+        Ok(loss.double_value(&[]))
+    }
+
+    /// Teacher-forced action accuracy (percent) on a validation split.
+    pub fn sap_accuracy(&self, split: &str) -> Result<f64> {
+        let Some((_, demos)) = self.val.get(split) else { return Ok(f64::NAN) };
+        let k = self.config.context_steps as usize;
+        let mut correct = 0f64;
+        let mut total = 0f64;
+        for chunk in demos.chunks(128) {
+            let windows = chunk.iter().map(|d| self.window(d, 0, k)).collect::<Result<Vec<_>>>()?;
+            let batch = collate(&windows, &self.features, &self.policy, self.device)?;
+            let logits = tch::no_grad(|| self.model.forward(&batch, false));
+            let hits = logits.argmax(-1, false).eq_tensor(&batch.actions).logical_and(&batch.step_mask);
+            correct += hits.sum(Kind::Float).double_value(&[]);
+            total += batch.step_mask.sum(Kind::Float).double_value(&[]);
+        }
+        Ok(100.0 * correct / total.max(1.0))
+    }
+
+    /// Greedy rollouts on a validation split (optionally the first `limit` episodes, and
+    /// optionally with the instruction zeroed).
+    pub fn rollouts(&self, split: &str, limit: Option<usize>, zero_text: bool) -> Result<RolloutResult> {
+        let Some((episodes, _)) = self.val.get(split) else { return Ok(RolloutResult::default()) };
+        let episodes = &episodes[..limit.unwrap_or(episodes.len()).min(episodes.len())];
+        let config = RolloutConfig {
+            batch_size: 64,
+            target_return: self.target_return,
+            greedy: true,
+            sim: self.config.sim,
+            zero_text,
+        };
+        Ok(rollout(&self.model, episodes, &self.texts, &self.features, &config, self.device)?)
+    }
+
+    /// Writes a checkpoint.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let state = CheckpointState {
+            version: CHECKPOINT_VERSION,
+            step: self.optimizer.step,
+            policy: self.policy.clone(),
+            train: self.config.clone(),
+            identity: self.identity.clone(),
+            rng: self.rng.clone(),
+        };
+        checkpoint::save(dir, &self.vs, &self.optimizer, &state)
+    }
+
+    /// Trains to `config.iterations`, evaluating SAP accuracy every `eval_every` steps and
+    /// greedy rollouts at the end; writes `metrics.jsonl` and checkpoints under `run_dir`.
+    pub fn run(&mut self, run_dir: &Path, progress: bool) -> Result<EvalRecord> {
+        std::fs::create_dir_all(run_dir).map_err(|source| Error::Io { path: run_dir.to_path_buf(), source })?;
+        let metrics_path = run_dir.join("metrics.jsonl");
+        let mut metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
+        let bar = if progress { ProgressBar::new(self.config.iterations as u64) } else { ProgressBar::hidden() };
+        bar.set_style(
+            ProgressStyle::with_template("pretrain [{bar:30}] {pos}/{len} {per_sec} eta {eta} {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar.set_position(self.optimizer.step as u64);
+        let mut smoothed = f64::NAN;
+        let mut last = EvalRecord::default();
+        while self.optimizer.step < self.config.iterations {
+            let loss = self.train_step()?;
+            smoothed = if smoothed.is_nan() { loss } else { 0.95 * smoothed + 0.05 * loss };
+            let step = self.optimizer.step;
+            bar.set_position(step as u64);
+            bar.set_message(format!("loss {smoothed:.3}"));
+            let lr = learning_rate(step - 1, self.config.lr, self.config.warmup, self.config.iterations);
+            let mut line = serde_json::json!({ "step": step, "loss": loss, "lr": lr });
+            let at_end = step == self.config.iterations;
+            if (self.config.eval_every > 0 && step % self.config.eval_every == 0) || at_end {
+                let mut record = EvalRecord { step, ..EvalRecord::default() };
+                for split in self.val.keys() {
+                    record.sap_accuracy.insert(split.clone(), self.sap_accuracy(split)?);
+                }
+                line["sap_accuracy"] = serde_json::to_value(&record.sap_accuracy).unwrap_or_default();
+                bar.println(format!(
+                    "step {step}: loss {smoothed:.3}, SAP accuracy {}",
+                    record.sap_accuracy.iter().map(|(s, a)| format!("{s} {a:.1}%")).collect::<Vec<_>>().join(", ")
+                ));
+                last = record;
+            }
+            writeln!(metrics, "{line}").map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
+            if self.config.checkpoint_every > 0 && step % self.config.checkpoint_every == 0 && !at_end {
+                self.save(&checkpoint::step_dir(run_dir, step))?;
+            }
+        }
+        bar.finish_and_clear();
+        self.save(&checkpoint::step_dir(run_dir, self.optimizer.step))?;
+        std::fs::write(run_dir.join("checkpoints").join("latest"), format!("step-{:07}\n", self.optimizer.step))
+            .map_err(|source| Error::Io { path: run_dir.join("checkpoints/latest"), source })?;
+        Ok(last)
+    }
+}
+
+/// Mean cross-entropy of `actions` under `logits` over real steps.
+pub fn masked_cross_entropy(logits: &Tensor, actions: &Tensor, step_mask: &Tensor) -> Tensor {
+    let log_probs = logits.log_softmax(-1, Kind::Float);
+    let nll = -log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
+    let mask = step_mask.to_kind(Kind::Float);
+    (nll * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
+}
+
+/// The latest checkpoint of a run directory (`checkpoints/latest`).
+pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
+    let name = std::fs::read_to_string(run_dir.join("checkpoints").join("latest")).ok()?;
+    Some(run_dir.join("checkpoints").join(name.trim()))
+}

@@ -1,0 +1,79 @@
+//! Evidence that SAP pre-training learns on the embedded environment (tiny preset, hash
+//! encoder): SAP accuracy well above chance, greedy SR well above the random baseline,
+//! and clearly lower SR with the instruction zeroed; see pretrain_resume.rs for checkpoints (libtorch's
+//! generator is process-global, so runs that must be reproducible get a process each).
+
+use std::collections::HashMap;
+
+use tch::Device;
+use vlngpt_common::agents::{run_baseline, Baseline};
+use vlngpt_common::dataset::NavData;
+use vlngpt_common::embedded::{EmbeddedConfig, EmbeddedEnv};
+use vlngpt_common::metrics::Summary;
+use vlngpt_common::policy::config::Preset;
+use vlngpt_common::r2r::Episode;
+use vlngpt_common::sim::SimConfig;
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_common::text::{cache::embed_episodes, TextEncoder};
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+
+fn data() -> NavData {
+    let config = EmbeddedConfig { train_houses: 8, unseen_houses: 3, feature_dim: 32, ..EmbeddedConfig::default() };
+    NavData::from_embedded(&EmbeddedEnv::generate(&config).expect("generates")).expect("loads")
+}
+
+fn texts(data: &NavData, encoder: &dyn TextEncoder) -> HashMap<String, Vec<f32>> {
+    let episodes: Vec<Episode> = data
+        .split_names()
+        .iter()
+        .flat_map(|s| data.episodes(s).expect("episodes"))
+        .map(|e| e.episode.clone())
+        .collect();
+    let refs: Vec<&Episode> = episodes.iter().collect();
+    embed_episodes(encoder, &refs, None).expect("embeds")
+}
+
+/// Mean over candidates of 1 / (choices) on the expert's states: the accuracy of guessing.
+fn chance_accuracy(data: &NavData, split: &str) -> f64 {
+    let mut total = 0.0;
+    let mut n = 0.0;
+    for e in data.episodes(split).expect("episodes") {
+        let t = vlngpt_common::policy::observation::expert_trajectory(&e, SimConfig::default()).expect("expert");
+        for s in &t.steps {
+            total += 1.0 / (e.scene.candidates_at(s.viewpoint).len() as f64 + 1.0);
+            n += 1.0;
+        }
+    }
+    100.0 * total / n
+}
+
+#[test]
+fn pretraining_learns_and_uses_language() {
+    let data = data();
+    let encoder = HashEncoder::new(64);
+    let texts = texts(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.iterations = std::env::var("PRETRAIN_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(1500);
+    config.batch_size = 32;
+    config.eval_every = 0;
+    let mut run = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("run");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let started = std::time::Instant::now();
+    let record = run.run(dir.path(), false).expect("trains");
+    eprintln!("trained in {:?}: {:?}", started.elapsed(), record.sap_accuracy);
+    let chance = chance_accuracy(&data, "val_unseen");
+    let sap = record.sap_accuracy["val_unseen"];
+    assert!(sap > chance + 25.0, "SAP accuracy {sap:.1}% vs chance {chance:.1}%");
+
+    let split = "val_seen";
+    let learned = Summary::from_episodes(&run.rollouts(split, None, false).expect("rollouts").metrics);
+    let blind = Summary::from_episodes(&run.rollouts(split, None, true).expect("rollouts").metrics);
+    let episodes = data.episodes(split).expect("episodes");
+    let random = Summary::from_episodes(
+        &run_baseline(&episodes, Baseline::Random, SimConfig::default(), 64, 0, false).expect("random").metrics,
+    );
+    eprintln!("SR learned {:.1}, zeroed instruction {:.1}, random {:.1}", learned.sr, blind.sr, random.sr);
+    assert!(learned.sr > random.sr + 15.0, "learned SR {:.1} vs random {:.1}", learned.sr, random.sr);
+    assert!(learned.sr > blind.sr + 8.0, "learned SR {:.1} vs zeroed instruction {:.1}", learned.sr, blind.sr);
+    assert!(dir.path().join("metrics.jsonl").exists());
+}

@@ -1,0 +1,69 @@
+//! Checkpoint resume: a resumed CPU run with a fixed seed continues bit-identically, and
+//! a resume with a different encoder is refused by name. (Its own test binary: libtorch's
+//! random generator, used by dropout, is process-global.)
+
+use std::collections::HashMap;
+
+use tch::Device;
+use vlngpt_common::dataset::NavData;
+use vlngpt_common::embedded::{EmbeddedConfig, EmbeddedEnv};
+use vlngpt_common::policy::config::Preset;
+use vlngpt_common::r2r::Episode;
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_common::text::{cache::embed_episodes, TextEncoder};
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+
+fn data() -> NavData {
+    let config = EmbeddedConfig { train_houses: 3, unseen_houses: 1, feature_dim: 16, ..EmbeddedConfig::default() };
+    NavData::from_embedded(&EmbeddedEnv::generate(&config).expect("generates")).expect("loads")
+}
+
+fn texts(data: &NavData, encoder: &dyn TextEncoder) -> HashMap<String, Vec<f32>> {
+    let episodes: Vec<Episode> = data
+        .split_names()
+        .iter()
+        .flat_map(|s| data.episodes(s).expect("episodes"))
+        .map(|e| e.episode.clone())
+        .collect();
+    let refs: Vec<&Episode> = episodes.iter().collect();
+    embed_episodes(encoder, &refs, None).expect("embeds")
+}
+
+#[test]
+fn resumed_run_continues_bit_identically_and_refuses_another_encoder() {
+    let data = data();
+    let encoder = HashEncoder::new(16);
+    let texts = texts(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.iterations = 40;
+    config.batch_size = 8;
+    config.dropout = Some(0.1);
+    let mut straight =
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config.clone(), Device::Cpu).expect("run");
+    for _ in 0..40 {
+        straight.train_step().expect("step");
+    }
+    let mut first = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Device::Cpu).expect("run");
+    for _ in 0..20 {
+        first.train_step().expect("step");
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = dir.path().join("ckpt");
+    first.save(&ckpt).expect("saves");
+    drop(first);
+    let mut resumed =
+        Pretrainer::resume(&ckpt, &data, texts.clone(), &encoder.identity(), Device::Cpu).expect("resumes");
+    assert_eq!(resumed.step(), 20);
+    for _ in 0..20 {
+        resumed.train_step().expect("step");
+    }
+    let a = straight.var_store().variables();
+    let b = resumed.var_store().variables();
+    assert_eq!(a.len(), b.len());
+    for (name, t) in &a {
+        assert!(t.equal(&b[name]), "{name} differs after resume");
+    }
+    let e = Pretrainer::resume(&ckpt, &data, texts, "hash-99", Device::Cpu).expect_err("different encoder");
+    let text = e.to_string();
+    assert!(text.contains("encoder") && text.contains("hash-99") && text.contains("ckpt"), "{text}");
+}
