@@ -139,3 +139,81 @@ fn scores_match_the_official_scorer_on_r2r_random_predictions() {
     }
     assert!(successes > 0.0, "random agent should succeed sometimes");
 }
+
+#[test]
+fn pretrain_then_eval_a_checkpoint() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = dir.path().join("run");
+    let run_s = run.to_str().expect("utf-8");
+    let cache = dir.path().join("cache");
+    let cache_s = cache.to_str().expect("utf-8");
+    let text = ok(&[
+        "pretrain",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "30",
+        "--batch-size",
+        "16",
+        "--encoder",
+        "hash",
+        "--hash-dim",
+        "32",
+        "--run-dir",
+        run_s,
+        "--cache-dir",
+        cache_s,
+        "--device",
+        "cpu",
+        "--eval-episodes",
+        "50",
+    ]);
+    assert!(text.contains("SAP accuracy val_unseen") && text.contains("val_seen"), "{text}");
+    for f in [
+        "config.json",
+        "metrics.jsonl",
+        "learning_curves.png",
+        "learning_curves.svg",
+        "summary.json",
+        "val_unseen_preds.json",
+        "checkpoints/latest",
+    ] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics").lines().count(), 30);
+    let out = dir.path().join("eval");
+    let text = ok(&[
+        "eval",
+        "--checkpoint",
+        run_s,
+        "--split",
+        "val_seen",
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--cache-dir",
+        cache_s,
+        "--device",
+        "cpu",
+    ]);
+    assert!(text.contains("val_seen (step 30)"), "{text}");
+    let metrics = json(&out.join("val_seen_preds.metrics.json"));
+    assert_eq!(
+        metrics["episodes"].as_array().expect("episodes").len(),
+        metrics["summary"]["episodes"].as_u64().expect("count") as usize
+    );
+    // a checkpoint evaluated against other features is refused
+    let bad = vlngpt(&[
+        "eval",
+        "--checkpoint",
+        run_s,
+        "--split",
+        "val_seen",
+        "--env-seed",
+        "8",
+        "--cache-dir",
+        cache_s,
+        "--device",
+        "cpu",
+    ]);
+    assert!(!bad.status.success());
+}

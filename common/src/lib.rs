@@ -17,6 +17,7 @@ pub mod features;
 pub mod geometry;
 pub mod graph;
 pub mod metrics;
+pub mod plot;
 pub mod policy;
 pub mod predictions;
 pub mod r2r;

@@ -46,6 +46,8 @@ pub struct CheckpointState {
     pub identity: RunIdentity,
     /// The batch-sampling generator.
     pub rng: Pcg64Mcg,
+    /// Return-to-go that evaluation rollouts condition on.
+    pub target_return: f32,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
@@ -134,4 +136,17 @@ pub fn check_identity(dir: &Path, saved: &RunIdentity, current: &RunIdentity) ->
 /// The checkpoint directory for `step` under a run directory.
 pub fn step_dir(run_dir: &Path, step: i64) -> PathBuf {
     run_dir.join("checkpoints").join(format!("step-{step:07}"))
+}
+
+/// Loads a checkpoint's policy for inference: its state and the model (frozen) on `device`.
+pub fn load_policy(
+    dir: &Path,
+    device: tch::Device,
+) -> Result<(CheckpointState, VarStore, vlngpt_common::policy::model::VlnGpt)> {
+    let state = read_state(dir)?;
+    let mut vs = VarStore::new(device);
+    let model = vlngpt_common::policy::model::VlnGpt::new(&vs.root(), &state.policy);
+    load_model(dir, &mut vs)?;
+    vs.freeze();
+    Ok((state, vs, model))
 }

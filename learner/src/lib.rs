@@ -4,6 +4,7 @@
 //! publication arrive with the distributed runtime.
 
 pub mod checkpoint;
+pub mod curves;
 pub mod error;
 pub mod optim;
 pub mod pretrain;

@@ -123,8 +123,10 @@ pub fn data_identity(data: &NavData) -> String {
 
 /// Identity of a feature store.
 pub fn feature_identity(features: &FeatureStore) -> String {
-    let source = features.metadata().get("source").cloned().unwrap_or_else(|| "unknown".into());
-    format!("{source} [36, {}] x {}", features.dim(), features.len())
+    let meta = features.metadata();
+    let source = meta.get("source").cloned().unwrap_or_else(|| "unknown".into());
+    let seed = meta.get("seed").map(|s| format!(" seed {s}")).unwrap_or_default();
+    format!("{source}{seed} [36, {}] x {}", features.dim(), features.len())
 }
 
 /// One training run (fresh or resumed).
@@ -349,6 +351,7 @@ impl Pretrainer {
             train: self.config.clone(),
             identity: self.identity.clone(),
             rng: self.rng.clone(),
+            target_return: self.target_return,
         };
         checkpoint::save(dir, &self.vs, &self.optimizer, &state)
     }
@@ -387,11 +390,19 @@ impl Pretrainer {
                     record.sap_accuracy.insert(split.clone(), self.sap_accuracy(split)?);
                 }
                 line["sap_accuracy"] = serde_json::to_value(&record.sap_accuracy).unwrap_or_default();
-                bar.println(format!(
+                let text = format!(
                     "step {step}: loss {smoothed:.3}, SAP accuracy {}",
                     record.sap_accuracy.iter().map(|(s, a)| format!("{s} {a:.1}%")).collect::<Vec<_>>().join(", ")
-                ));
+                );
+                if bar.is_hidden() {
+                    tracing::info!("{text}");
+                } else {
+                    bar.println(text);
+                }
                 last = record;
+            }
+            if bar.is_hidden() && progress && step % (self.config.iterations / 10).max(1) == 0 {
+                tracing::info!(step, total = self.config.iterations, loss = smoothed, "pre-training");
             }
             writeln!(metrics, "{line}").map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
             if self.config.checkpoint_every > 0 && step % self.config.checkpoint_every == 0 && !at_end {
@@ -402,6 +413,9 @@ impl Pretrainer {
         self.save(&checkpoint::step_dir(run_dir, self.optimizer.step))?;
         std::fs::write(run_dir.join("checkpoints").join("latest"), format!("step-{:07}\n", self.optimizer.step))
             .map_err(|source| Error::Io { path: run_dir.join("checkpoints/latest"), source })?;
+        if let Err(e) = crate::curves::plot_learning_curves(run_dir) {
+            tracing::warn!(error = %e, "learning curves not drawn");
+        }
         Ok(last)
     }
 }

@@ -140,7 +140,7 @@ fn incremental_decoding_equals_full_forward_with_resets_and_sliding_window() {
         })
         .collect();
     let mut inc = IncrementalPolicy::new(&model, 3, Device::Cpu);
-    let mut cursor = vec![(0usize, 0usize); 3]; // (episode, step)
+    let mut cursor = [(0usize, 0usize); 3]; // (episode, step)
     let mut prev = vec![0i64; 3];
     let mut worst = 0f64;
     for _ in 0..7 {

@@ -76,4 +76,10 @@ fn pretraining_learns_and_uses_language() {
     assert!(learned.sr > random.sr + 15.0, "learned SR {:.1} vs random {:.1}", learned.sr, random.sr);
     assert!(learned.sr > blind.sr + 8.0, "learned SR {:.1} vs zeroed instruction {:.1}", learned.sr, blind.sr);
     assert!(dir.path().join("metrics.jsonl").exists());
+    let png = std::fs::read(dir.path().join("learning_curves.png")).expect("learning curve drawn");
+    assert_eq!(&png[1..4], b"PNG");
+    assert!(vlngpt_learner::pretrain::latest_checkpoint(dir.path())
+        .expect("latest")
+        .join("model.safetensors")
+        .exists());
 }

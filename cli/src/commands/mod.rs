@@ -4,7 +4,11 @@ mod baseline;
 mod data;
 mod demo;
 mod doctor;
+mod encoder;
+mod eval;
 mod eval_preds;
+mod pretrain;
+mod text;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -41,6 +45,13 @@ pub enum Command {
     Baseline(baseline::BaselineArgs),
     /// Report the libtorch build, CUDA availability and a libtorch computation.
     Doctor(doctor::DoctorArgs),
+    /// Text encoder tools.
+    #[command(subcommand)]
+    Text(text::TextCommand),
+    /// Offline SAP pre-training of the policy on expert trajectories.
+    Pretrain(pretrain::PretrainArgs),
+    /// Greedy evaluation of a checkpoint on a split: metrics, predictions, table.
+    Eval(eval::EvalArgs),
 }
 
 /// Runs a parsed command line.
@@ -51,6 +62,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::EvalPreds(args) => eval_preds::run(&args),
         Command::Baseline(args) => baseline::run(&args),
         Command::Doctor(args) => doctor::run(&args),
+        Command::Text(command) => text::run(command),
+        Command::Pretrain(args) => pretrain::run(&args),
+        Command::Eval(args) => eval::run(&args),
     }
 }
 
@@ -64,16 +78,27 @@ pub struct DataArgs {
     /// Seed of the embedded environment (used without --data-dir).
     #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().seed)]
     pub env_seed: u64,
+    /// View features `[36, D]` per viewpoint: HAMT HDF5 (`.h5`/`.hdf5`) or our safetensors
+    /// (default: the data directory's `features/views.safetensors`, or the embedded ones).
+    #[arg(long)]
+    pub features: Option<PathBuf>,
 }
 
 impl DataArgs {
     /// Loads the data source.
     pub fn load(&self) -> anyhow::Result<NavData> {
         let source = DataSource::from_args(self.data_dir.as_deref(), self.env_seed);
-        NavData::load(&source).with_context(|| match &self.data_dir {
+        let mut data = NavData::load(&source).with_context(|| match &self.data_dir {
             Some(dir) => format!("loading data directory {}", dir.display()),
             None => "generating the embedded environment".to_string(),
-        })
+        })?;
+        if let Some(path) = &self.features {
+            data.features = Some(
+                vlngpt_common::features::FeatureStore::load(path)
+                    .with_context(|| format!("loading features {}", path.display()))?,
+            );
+        }
+        Ok(data)
     }
 }
 

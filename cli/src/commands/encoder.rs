@@ -1,0 +1,120 @@
+//! Choosing a text encoder and a device from the command line, shared by the commands that
+//! embed instructions or run the policy.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use clap::{Args, ValueEnum};
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_common::text::minilm::{find_model_dir, MiniLmEncoder};
+use vlngpt_common::text::precomputed::PrecomputedEncoder;
+use vlngpt_common::text::TextEncoder;
+
+/// Encoder choice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EncoderChoice {
+    /// `minilm` when the model is installed, else `hash`.
+    Auto,
+    /// Sentence-BERT all-MiniLM-L6-v2 in libtorch.
+    Minilm,
+    /// Weight-free hashed bag of words.
+    Hash,
+    /// Vectors from `--vectors`, keyed by instr_id.
+    Precomputed,
+}
+
+/// Text encoder arguments.
+#[derive(Debug, Clone, Args)]
+pub struct EncoderArgs {
+    /// Instruction encoder.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub encoder: EncoderChoice,
+    /// sentence-transformers model directory for `minilm` (default: the one installed in .venv).
+    #[arg(long, env = "VLNGPT_MINILM_DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// Width of the `hash` encoder.
+    #[arg(long, default_value_t = 384)]
+    pub hash_dim: usize,
+    /// Vector file for `precomputed` (JSON or safetensors, keyed by instr_id).
+    #[arg(long)]
+    pub vectors: Option<PathBuf>,
+}
+
+/// Device choice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DeviceChoice {
+    /// CUDA when available, else CPU.
+    Auto,
+    /// CPU.
+    Cpu,
+    /// The first CUDA device.
+    Cuda,
+}
+
+impl DeviceChoice {
+    /// The libtorch device.
+    pub fn device(self) -> anyhow::Result<tch::Device> {
+        Ok(match self {
+            DeviceChoice::Auto => tch::Device::cuda_if_available(),
+            DeviceChoice::Cpu => tch::Device::Cpu,
+            DeviceChoice::Cuda => {
+                if !tch::Cuda::is_available() {
+                    bail!("--device cuda: no CUDA device is available");
+                }
+                tch::Device::Cuda(0)
+            }
+        })
+    }
+}
+
+impl EncoderArgs {
+    /// Builds the encoder (on the CPU: embeddings are computed once and cached).
+    pub fn build(&self) -> anyhow::Result<Box<dyn TextEncoder>> {
+        let minilm = |dir: PathBuf| -> anyhow::Result<Box<dyn TextEncoder>> {
+            Ok(Box::new(
+                MiniLmEncoder::load(&dir, tch::Device::Cpu).with_context(|| format!("loading {}", dir.display()))?,
+            ))
+        };
+        match self.encoder {
+            EncoderChoice::Hash => Ok(Box::new(HashEncoder::new(self.hash_dim))),
+            EncoderChoice::Minilm => {
+                let dir = self.model_dir.clone().or_else(find_model_dir).context(
+                    "the MiniLM model was not found: run scripts/setup.sh, or pass --model-dir, or use --encoder hash",
+                )?;
+                minilm(dir)
+            }
+            EncoderChoice::Auto => match self.model_dir.clone().or_else(find_model_dir) {
+                Some(dir) => minilm(dir),
+                None => {
+                    tracing::warn!("MiniLM model not found; using the hash encoder");
+                    Ok(Box::new(HashEncoder::new(self.hash_dim)))
+                }
+            },
+            EncoderChoice::Precomputed => {
+                let path = self.vectors.clone().context("--encoder precomputed needs --vectors FILE")?;
+                Ok(Box::new(PrecomputedEncoder::load(&path)?))
+            }
+        }
+    }
+
+    /// The encoder a checkpoint was trained with, from its identity string.
+    pub fn from_identity(
+        identity: &str,
+        model_dir: Option<PathBuf>,
+        vectors: Option<PathBuf>,
+    ) -> anyhow::Result<Box<dyn TextEncoder>> {
+        let (kind, rest) = identity.split_once('-').unwrap_or((identity, ""));
+        let args = match kind {
+            "hash" => EncoderArgs {
+                encoder: EncoderChoice::Hash,
+                model_dir,
+                hash_dim: rest.parse().context("hash width")?,
+                vectors,
+            },
+            "minilm" => EncoderArgs { encoder: EncoderChoice::Minilm, model_dir, hash_dim: 384, vectors },
+            "precomputed" => EncoderArgs { encoder: EncoderChoice::Precomputed, model_dir, hash_dim: 384, vectors },
+            other => bail!("unknown encoder '{other}' in checkpoint identity '{identity}'"),
+        };
+        args.build()
+    }
+}

@@ -1,0 +1,146 @@
+//! `vlngpt pretrain`: offline SAP pre-training on the train split's expert trajectories,
+//! with SAP accuracy on val_seen/val_unseen during training, then greedy rollouts on the
+//! validation splits. Writes the run directory: `config.json`, `metrics.jsonl`,
+//! `learning_curves.{png,svg}`, `checkpoints/`, predictions and metrics per split, and
+//! `summary.json`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use vlngpt_common::metrics::{format_table, Summary};
+use vlngpt_common::policy::config::Preset;
+use vlngpt_common::predictions::write_predictions;
+use vlngpt_common::r2r::Episode;
+use vlngpt_common::text::cache::embed_episodes;
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+
+use super::encoder::{DeviceChoice, EncoderArgs};
+use super::{write_json, write_metrics, DataArgs};
+
+/// Arguments of `vlngpt pretrain`.
+#[derive(Debug, Args)]
+pub struct PretrainArgs {
+    /// Where the episodes come from.
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// The instruction encoder.
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+    /// Model preset: paper, small or tiny.
+    #[arg(long, default_value = "small")]
+    pub preset: Preset,
+    /// Optimizer steps (default: the preset's).
+    #[arg(long)]
+    pub iterations: Option<i64>,
+    /// Windows per batch.
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    /// Peak learning rate (default: the preset's).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Steps between SAP evaluations (default: a fifth of the run).
+    #[arg(long)]
+    pub eval_every: Option<i64>,
+    /// Steps between checkpoints (0: only at the end).
+    #[arg(long, default_value_t = 0)]
+    pub checkpoint_every: i64,
+    /// Run directory.
+    #[arg(long, default_value = "runs/pretrain")]
+    pub run_dir: PathBuf,
+    /// Resume from this checkpoint directory.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Where instruction embeddings are cached.
+    #[arg(long, default_value = "runs/cache")]
+    pub cache_dir: PathBuf,
+    /// Training device.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub device: DeviceChoice,
+    /// Evaluate rollouts on at most this many episodes per split (default: all).
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+}
+
+/// Runs the command.
+pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
+    let started = Instant::now();
+    let device = args.device.device()?;
+    let data = args.data.load()?;
+    let encoder = args.encoder.build()?;
+    let episodes: Vec<Episode> = data
+        .split_names()
+        .iter()
+        .filter(|s| s.as_str() != "test")
+        .map(|s| data.episodes(s))
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .flatten()
+        .map(|e| e.episode.clone())
+        .collect();
+    let refs: Vec<&Episode> = episodes.iter().collect();
+    tracing::info!(count = refs.len(), encoder = %encoder.identity(), "embedding instructions");
+    let texts = embed_episodes(encoder.as_ref(), &refs, Some(&args.cache_dir)).context("embedding instructions")?;
+    let mut run = match &args.resume {
+        Some(dir) => Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?,
+        None => {
+            let mut config = PretrainConfig::for_preset(args.preset);
+            if let Some(n) = args.iterations {
+                config.iterations = n;
+                config.warmup = (n / 20).clamp(1, 1000);
+                config.eval_every = (n / 5).max(1);
+            }
+            if let Some(lr) = args.lr {
+                config.lr = lr;
+            }
+            if let Some(e) = args.eval_every {
+                config.eval_every = e;
+            }
+            config.batch_size = args.batch_size;
+            config.seed = args.seed;
+            config.checkpoint_every = args.checkpoint_every;
+            Pretrainer::new(&data, texts, &encoder.identity(), config, device)?
+        }
+    };
+    write_json(
+        &args.run_dir.join("config.json"),
+        &serde_json::json!({ "train": run.config, "policy": run.policy, "identity": run.identity(), "device": format!("{device:?}") }),
+    )?;
+    println!(
+        "pre-training {:?} preset ({} layers, {} wide) on {} for {} steps, device {device:?}",
+        run.config.preset, run.policy.n_layer, run.policy.n_embd, data.name, run.config.iterations
+    );
+    let record = run.run(&args.run_dir, true)?;
+    let train_seconds = started.elapsed().as_secs_f64();
+    let mut rows = Vec::new();
+    let mut summary = serde_json::Map::new();
+    for split in ["val_seen", "val_unseen"] {
+        let result = run.rollouts(split, args.eval_episodes, false)?;
+        if result.metrics.is_empty() {
+            continue;
+        }
+        let s = Summary::from_episodes(&result.metrics);
+        write_predictions(&args.run_dir.join(format!("{split}_preds.json")), &result.predictions)?;
+        write_metrics(&args.run_dir.join(format!("{split}_preds.metrics.json")), split, &s, &result.metrics)?;
+        summary.insert(
+            split.to_string(),
+            serde_json::json!({ "sap_accuracy": record.sap_accuracy.get(split), "rollouts": s }),
+        );
+        rows.push((split.to_string(), s));
+    }
+    println!();
+    for (split, acc) in &record.sap_accuracy {
+        println!("SAP accuracy {split}: {acc:.2}%");
+    }
+    print!("{}", format_table(&rows));
+    summary.insert("train_seconds".into(), serde_json::json!(train_seconds));
+    summary.insert("step".into(), serde_json::json!(run.step()));
+    write_json(&args.run_dir.join("summary.json"), &summary)?;
+    println!("run directory: {} ({train_seconds:.0} s)", args.run_dir.display());
+    Ok(ExitCode::SUCCESS)
+}

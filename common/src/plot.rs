@@ -1,0 +1,129 @@
+//! Line charts as PNG or SVG (by file extension), for learning curves and other results
+//! people would rather look at. Text is drawn with a system TrueType font (DejaVu Sans, or
+//! `$VLNGPT_FONT`), registered once.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::error::{Error, Result};
+
+/// One chart: named series of (x, y) points.
+#[derive(Debug, Clone, Default)]
+pub struct LineChart {
+    /// Title above the chart.
+    pub title: String,
+    /// X axis label.
+    pub x_label: String,
+    /// Y axis label.
+    pub y_label: String,
+    /// Series: name and points.
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+const FONT_CANDIDATES: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+fn register_font() -> std::result::Result<(), String> {
+    static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let mut paths: Vec<String> = std::env::var("VLNGPT_FONT").ok().into_iter().collect();
+        paths.extend(FONT_CANDIDATES.iter().map(|s| s.to_string()));
+        for path in &paths {
+            if let Ok(bytes) = std::fs::read(path) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                return plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+                    .map_err(|_| format!("{path}: not a usable TrueType font"));
+            }
+        }
+        Err(format!("no TrueType font found (tried {}; set VLNGPT_FONT)", paths.join(", ")))
+    })
+    .clone()
+}
+
+const COLORS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+fn draw_one<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart) -> std::result::Result<(), String> {
+    let points = chart.series.iter().flat_map(|(_, p)| p.iter()).filter(|(x, y)| x.is_finite() && y.is_finite());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, y) in points {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if x0 > x1 {
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+    }
+    if x1 - x0 < 1e-12 {
+        x1 = x0 + 1.0;
+    }
+    let pad = ((y1 - y0) * 0.05).max(1e-6);
+    let mut ctx = ChartBuilder::on(area)
+        .caption(&chart.title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(52)
+        .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+        .map_err(|e| e.to_string())?;
+    ctx.configure_mesh()
+        .x_desc(chart.x_label.as_str())
+        .y_desc(chart.y_label.as_str())
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    for (i, (name, pts)) in chart.series.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        ctx.draw_series(LineSeries::new(
+            pts.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()),
+            color.stroke_width(2),
+        ))
+        .map_err(|e| e.to_string())?
+        .label(name.as_str())
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+    }
+    if chart.series.len() > 1 {
+        ctx.configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+fn render<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, charts: &[LineChart]) -> std::result::Result<(), String> {
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let areas = root.split_evenly((1, charts.len().max(1)));
+    for (area, chart) in areas.iter().zip(charts) {
+        draw_one(area, chart)?;
+    }
+    root.present().map_err(|e| e.to_string())
+}
+
+/// Draws charts side by side into `path` (`.svg` or `.png`).
+pub fn draw_charts(path: &Path, charts: &[LineChart]) -> Result<()> {
+    let fail = |m: String| Error::invalid(path, format!("cannot draw chart: {m}"));
+    register_font().map_err(fail)?;
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    }
+    let size = (560 * charts.len().max(1) as u32, 420);
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("svg") => render(SVGBackend::new(path, size).into_drawing_area(), charts).map_err(fail),
+        _ => render(BitMapBackend::new(path, size).into_drawing_area(), charts).map_err(fail),
+    }
+}

@@ -1,0 +1,54 @@
+//! Learning curves of a run directory: `metrics.jsonl` drawn as `learning_curves.png` and
+//! `.svg` (training loss, smoothed; SAP accuracy per validation split).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use vlngpt_common::plot::{draw_charts, LineChart};
+
+use crate::error::{Error, Result};
+
+/// Reads `metrics.jsonl` and draws the curves next to it.
+pub fn plot_learning_curves(run_dir: &Path) -> Result<()> {
+    let path = run_dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+    let mut loss = Vec::new();
+    let mut smoothed = Vec::new();
+    let mut sap: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    let mut ema = f64::NAN;
+    for (i, line) in text.lines().enumerate() {
+        let value: serde_json::Value = serde_json::from_str(line)
+            .map_err(|e| Error::Config(format!("{}: line {}: {e}", path.display(), i + 1)))?;
+        let Some(step) = value["step"].as_f64() else { continue };
+        if let Some(l) = value["loss"].as_f64() {
+            loss.push((step, l));
+            ema = if ema.is_nan() { l } else { 0.98 * ema + 0.02 * l };
+            smoothed.push((step, ema));
+        }
+        if let Some(acc) = value["sap_accuracy"].as_object() {
+            for (split, a) in acc {
+                if let Some(a) = a.as_f64() {
+                    sap.entry(split.clone()).or_default().push((step, a));
+                }
+            }
+        }
+    }
+    let charts = [
+        LineChart {
+            title: "SAP pre-training loss".into(),
+            x_label: "step".into(),
+            y_label: "cross-entropy".into(),
+            series: vec![("loss".into(), loss), ("smoothed".into(), smoothed)],
+        },
+        LineChart {
+            title: "SAP accuracy".into(),
+            x_label: "step".into(),
+            y_label: "accuracy (%)".into(),
+            series: sap.into_iter().collect(),
+        },
+    ];
+    for ext in ["png", "svg"] {
+        draw_charts(&run_dir.join(format!("learning_curves.{ext}")), &charts)?;
+    }
+    Ok(())
+}
