@@ -63,6 +63,10 @@ pub struct PretrainConfig {
     /// Dropout override (the preset's when `None`).
     #[serde(default)]
     pub dropout: Option<f64>,
+    /// Initialise the transformer blocks from an HF GPT-2 safetensors file (the paper's
+    /// language-pretraining ablation; widths and depth must match the preset).
+    #[serde(default)]
+    pub init_gpt2: Option<PathBuf>,
 }
 
 impl PretrainConfig {
@@ -87,6 +91,7 @@ impl PretrainConfig {
             context_steps: 16,
             sim: SimConfig::default(),
             dropout: None,
+            init_gpt2: None,
         }
     }
 }
@@ -194,6 +199,10 @@ impl Pretrainer {
         tch::manual_seed(config.seed as i64);
         let vs = VarStore::new(device);
         let model = VlnGpt::new(&vs.root(), &policy);
+        if let Some(path) = &config.init_gpt2 {
+            let copied = vlngpt_common::policy::hf_init::load_gpt2_blocks(&vs, path)?;
+            tracing::info!(path = %path.display(), tensors = copied, "transformer initialised from GPT-2");
+        }
         let optimizer = AdamW::new(&vs, config.weight_decay);
         let train = demos(&data.episodes("train")?, config.sim)?;
         if train.is_empty() {

@@ -170,3 +170,40 @@ fn incremental_decoding_equals_full_forward_with_resets_and_sliding_window() {
     eprintln!("max abs diff {worst}");
     assert!(worst < 1e-5, "max |incremental - full| = {worst}");
 }
+
+#[test]
+fn transformer_blocks_initialise_from_an_hf_gpt2_file() {
+    let c = config(8);
+    // An HF-style file: GPT2Model names without prefix, plus wte/wpe and mask buffers.
+    let src = VarStore::new(Device::Cpu);
+    let _donor = VlnGpt::new(&src.root(), &c);
+    let mut named: Vec<(String, Tensor)> = src
+        .variables()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("transformer."))
+        .map(|(n, t)| (n.trim_start_matches("transformer.").to_string(), t.detach() + 0.5))
+        .collect();
+    named.push(("wte.weight".into(), Tensor::zeros([10, c.n_embd], (Kind::Float, Device::Cpu))));
+    named.push(("wpe.weight".into(), Tensor::zeros([16, c.n_embd], (Kind::Float, Device::Cpu))));
+    named.push(("h.0.attn.bias".into(), Tensor::ones([1, 1, 16, 16], (Kind::Float, Device::Cpu))));
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("gpt2.safetensors");
+    let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    Tensor::write_safetensors(&refs, &path).expect("write");
+
+    let vs = VarStore::new(Device::Cpu);
+    let _model = VlnGpt::new(&vs.root(), &c);
+    let copied = vlngpt_common::policy::hf_init::load_gpt2_blocks(&vs, &path).expect("loads");
+    let vars = vs.variables();
+    assert_eq!(copied, vars.keys().filter(|k| k.starts_with("transformer.")).count());
+    let expected = named.iter().find(|(n, _)| n == "h.1.attn.c_attn.weight").expect("present");
+    assert!(vars["transformer.h.1.attn.c_attn.weight"].equal(&expected.1));
+
+    // a wider model cannot take these weights; the error names the tensor
+    let mut wide = c.clone();
+    wide.n_embd = 128;
+    let vs = VarStore::new(Device::Cpu);
+    let _model = VlnGpt::new(&vs.root(), &wide);
+    let e = vlngpt_common::policy::hf_init::load_gpt2_blocks(&vs, &path).expect_err("shape mismatch").to_string();
+    assert!(e.contains("gpt2.safetensors") && e.contains("shape"), "{e}");
+}

@@ -65,6 +65,9 @@ pub struct PretrainArgs {
     /// Evaluate rollouts on at most this many episodes per split (default: all).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// Initialise the transformer blocks from an HF GPT-2 `model.safetensors`.
+    #[arg(long)]
+    pub init_gpt2: Option<PathBuf>,
 }
 
 /// Runs the command.
@@ -104,6 +107,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
             config.batch_size = args.batch_size;
             config.seed = args.seed;
             config.checkpoint_every = args.checkpoint_every;
+            config.init_gpt2 = args.init_gpt2.clone();
             Pretrainer::new(&data, texts, &encoder.identity(), config, device)?
         }
     };

@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod gpt2;
+pub mod hf_init;
 pub mod inference;
 pub mod model;
 pub mod observation;
