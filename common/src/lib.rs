@@ -23,6 +23,7 @@ pub mod predictions;
 pub mod r2r;
 pub mod reward;
 pub mod scene;
+pub mod semantic_features;
 pub mod shortest_paths;
 pub mod sim;
 pub mod text;

@@ -7,6 +7,7 @@ mod doctor;
 mod encoder;
 mod eval;
 mod eval_preds;
+mod features;
 mod pretrain;
 mod text;
 
@@ -52,6 +53,9 @@ pub enum Command {
     Pretrain(pretrain::PretrainArgs),
     /// Greedy evaluation of a checkpoint on a split: metrics, predictions, table.
     Eval(eval::EvalArgs),
+    /// Observation feature files for R2R from object, caption or geometry annotations.
+    #[command(subcommand)]
+    Features(features::FeaturesCommand),
 }
 
 /// Runs a parsed command line.
@@ -65,6 +69,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Text(command) => text::run(command),
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Features(command) => features::run(command),
     }
 }
 

@@ -1,0 +1,243 @@
+//! Observation features for R2R built from real annotations, since the Matterport
+//! panoramas are licence-gated (see the R2R data README):
+//! - `objects`: per view, the text embeddings of the REVERIE object names visible in it,
+//!   each weighted by its box area over the 640x480 image area, summed;
+//! - `captions`: per view, the text embedding of its BLIP-2 caption — the caption of the
+//!   45-degree heading sector that contains the view's heading, at the view's elevation
+//!   level (down / middle / top);
+//! - `geometry`: navigability only — per view, whether a navigable neighbour is seen in it,
+//!   how many, the inverse distance of the nearest, and their mean elevation.
+//!
+//! Names and captions are embedded once each (deduplicated) with any [`TextEncoder`].
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::io::BufRead;
+use std::path::Path;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Deserialize;
+
+use crate::error::{Error, Result};
+use crate::features::FeatureStore;
+use crate::geometry::{view_heading, NUM_VIEWS};
+use crate::scene::World;
+use crate::text::TextEncoder;
+
+/// The annotation a feature file is built from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeatureSource {
+    /// REVERIE object boxes.
+    Objects,
+    /// BLIP-2 captions.
+    Captions,
+    /// Navigable-candidate geometry.
+    Geometry,
+}
+
+impl std::str::FromStr for FeatureSource {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "objects" => Ok(Self::Objects),
+            "captions" => Ok(Self::Captions),
+            "geometry" => Ok(Self::Geometry),
+            other => Err(format!("unknown feature source '{other}' (expected objects, captions or geometry)")),
+        }
+    }
+}
+
+/// Image area of a REVERIE box's view.
+const IMAGE_AREA: f64 = 640.0 * 480.0;
+/// Width of geometry features.
+pub const GEOMETRY_DIM: usize = 4;
+
+#[derive(Debug, Deserialize)]
+struct ObjectEntry {
+    name: String,
+    visible_pos: Vec<usize>,
+    bbox2d: Vec<[f64; 4]>,
+}
+
+#[derive(Debug, Deserialize)]
+struct ObjectLine {
+    scan: String,
+    viewpoint: String,
+    objects: BTreeMap<String, ObjectEntry>,
+}
+
+#[derive(Debug, Deserialize)]
+struct CaptionLine {
+    scan: String,
+    viewpoint: String,
+    sectors: Vec<[String; 3]>,
+}
+
+/// Reads a `.jsonl.zst` (or plain `.jsonl`) file into typed lines, keeping `scans` only
+/// when given; errors name the file and line.
+fn read_lines<T: serde::de::DeserializeOwned>(path: &Path, keep: impl Fn(&T) -> bool) -> Result<Vec<T>> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let reader: Box<dyn BufRead> = if path.extension().is_some_and(|e| e == "zst") {
+        Box::new(std::io::BufReader::new(zstd::stream::read::Decoder::new(file).map_err(|e| Error::io(path, e))?))
+    } else {
+        Box::new(std::io::BufReader::new(file))
+    };
+    let mut out = Vec::new();
+    for (i, line) in reader.lines().enumerate() {
+        let line = line.map_err(|e| Error::io(path, e))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let value: T = serde_json::from_str(&line).map_err(|e| Error::invalid(path, format!("line {}: {e}", i + 1)))?;
+        if keep(&value) {
+            out.push(value);
+        }
+    }
+    Ok(out)
+}
+
+fn bar(len: u64, what: &str, progress: bool) -> ProgressBar {
+    let bar = if progress { ProgressBar::new(len) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{what} [{{bar:30}}] {{pos}}/{{len}} {{per_sec}} eta {{eta}}"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+/// Embeds distinct texts in chunks, with progress.
+fn embed_unique(
+    encoder: &dyn TextEncoder,
+    texts: HashSet<String>,
+    progress: bool,
+) -> Result<HashMap<String, Vec<f32>>> {
+    let texts: Vec<String> = texts.into_iter().collect();
+    let b = bar(texts.len() as u64, "embedding texts", progress);
+    let mut out = HashMap::with_capacity(texts.len());
+    for chunk in texts.chunks(256) {
+        let refs: Vec<&str> = chunk.iter().map(String::as_str).collect();
+        for (t, v) in chunk.iter().zip(encoder.embed(&refs)?) {
+            out.insert(t.clone(), v);
+        }
+        b.inc(chunk.len() as u64);
+    }
+    b.finish_and_clear();
+    Ok(out)
+}
+
+/// Builds a feature store for the viewpoints of `world` (restricted to `scans` if given)
+/// from the R2R data directory's `semantics/` annotations.
+pub fn build_features(
+    data_dir: &Path,
+    world: &World,
+    source: FeatureSource,
+    encoder: Option<&dyn TextEncoder>,
+    scans: Option<&HashSet<String>>,
+    progress: bool,
+) -> Result<FeatureStore> {
+    let wanted = |scan: &str| scans.is_none_or(|s| s.contains(scan)) && world.scene(scan).is_ok();
+    let need_encoder = || encoder.ok_or_else(|| Error::invalid(data_dir, "this feature source needs a text encoder"));
+    match source {
+        FeatureSource::Objects => {
+            let path = data_dir.join("semantics").join("reverie_bbox.jsonl.zst");
+            let lines: Vec<ObjectLine> = read_lines(&path, |l: &ObjectLine| wanted(&l.scan))?;
+            let encoder = need_encoder()?;
+            let names: HashSet<String> =
+                lines.iter().flat_map(|l| l.objects.values().map(|o| o.name.replace('#', " "))).collect();
+            let vectors = embed_unique(encoder, names, progress)?;
+            let d = encoder.dim();
+            let mut store = FeatureStore::new(d);
+            store.set_metadata("source", &format!("reverie-objects {}", encoder.identity()));
+            let b = bar(lines.len() as u64, "objects", progress);
+            for l in &lines {
+                let mut f = vec![0f32; NUM_VIEWS * d];
+                for (id, o) in &l.objects {
+                    if o.visible_pos.len() != o.bbox2d.len() {
+                        return Err(Error::invalid(
+                            &path,
+                            format!(
+                                "{}_{} object {id}: {} views but {} boxes",
+                                l.scan,
+                                l.viewpoint,
+                                o.visible_pos.len(),
+                                o.bbox2d.len()
+                            ),
+                        ));
+                    }
+                    let v = &vectors[&o.name.replace('#', " ")];
+                    for (&view, bbox) in o.visible_pos.iter().zip(&o.bbox2d) {
+                        if view >= NUM_VIEWS {
+                            return Err(Error::invalid(
+                                &path,
+                                format!("{}_{} object {id}: view {view} out of range", l.scan, l.viewpoint),
+                            ));
+                        }
+                        let w = (bbox[2] * bbox[3] / IMAGE_AREA) as f32;
+                        for (x, y) in f[view * d..(view + 1) * d].iter_mut().zip(v) {
+                            *x += w * y;
+                        }
+                    }
+                }
+                store.insert(&l.scan, &l.viewpoint, &f)?;
+                b.inc(1);
+            }
+            b.finish_and_clear();
+            Ok(store)
+        }
+        FeatureSource::Captions => {
+            let path = data_dir.join("semantics").join("navgpt_captions.jsonl.zst");
+            let lines: Vec<CaptionLine> = read_lines(&path, |l: &CaptionLine| wanted(&l.scan))?;
+            let encoder = need_encoder()?;
+            for l in &lines {
+                if l.sectors.len() != 8 {
+                    return Err(Error::invalid(
+                        &path,
+                        format!("{}_{}: {} sectors, expected 8", l.scan, l.viewpoint, l.sectors.len()),
+                    ));
+                }
+            }
+            let captions: HashSet<String> = lines.iter().flat_map(|l| l.sectors.iter().flatten().cloned()).collect();
+            let vectors = embed_unique(encoder, captions, progress)?;
+            let d = encoder.dim();
+            let mut store = FeatureStore::new(d);
+            store.set_metadata("source", &format!("navgpt-captions {}", encoder.identity()));
+            for l in &lines {
+                let mut f = vec![0f32; NUM_VIEWS * d];
+                for view in 0..NUM_VIEWS {
+                    let sector = caption_sector(view);
+                    let level = view / 12;
+                    f[view * d..(view + 1) * d].copy_from_slice(&vectors[&l.sectors[sector][level]]);
+                }
+                store.insert(&l.scan, &l.viewpoint, &f)?;
+            }
+            Ok(store)
+        }
+        FeatureSource::Geometry => {
+            let mut store = FeatureStore::new(GEOMETRY_DIM);
+            store.set_metadata("source", "geometry");
+            for scene in world.scenes().filter(|s| wanted(s.scan())) {
+                for node in 0..scene.graph.len() as u32 {
+                    let mut f = vec![0f32; NUM_VIEWS * GEOMETRY_DIM];
+                    for c in scene.candidates_at(node) {
+                        let row = &mut f[c.view_index as usize * GEOMETRY_DIM..][..GEOMETRY_DIM];
+                        row[0] = 1.0;
+                        row[1] += 1.0;
+                        row[2] = row[2].max((1.0 / c.distance.max(0.1)) as f32);
+                        row[3] += c.elevation as f32;
+                    }
+                    // mean elevation of the neighbours seen in each view
+                    for row in f.chunks_exact_mut(GEOMETRY_DIM).filter(|r| r[1] > 0.0) {
+                        row[3] /= row[1];
+                    }
+                    store.insert(scene.scan(), scene.graph.id(node), &f)?;
+                }
+            }
+            Ok(store)
+        }
+    }
+}
+
+/// The caption sector (0..8, 45 degrees each) containing view `view`'s heading.
+pub fn caption_sector(view: usize) -> usize {
+    ((view_heading(view).to_degrees() + 1e-9) / 45.0).floor() as usize % 8
+}

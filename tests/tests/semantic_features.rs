@@ -1,0 +1,77 @@
+//! Feature files built from the real R2R annotations (REVERIE boxes, BLIP-2 captions,
+//! geometry), checked against values computed here from the raw annotation lines.
+
+use std::collections::HashSet;
+use std::io::BufRead;
+
+use vlngpt_common::geometry::NUM_VIEWS;
+use vlngpt_common::scene::World;
+use vlngpt_common::semantic_features::{build_features, caption_sector, FeatureSource, GEOMETRY_DIM};
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_tests::r2r_dir;
+
+const SCAN: &str = "17DRP5sb8fy";
+
+fn first_line(path: &std::path::Path) -> serde_json::Value {
+    let file = std::fs::File::open(path).expect("annotation file");
+    let reader = std::io::BufReader::new(zstd::stream::read::Decoder::new(file).expect("zstd"));
+    for line in reader.lines() {
+        let v: serde_json::Value = serde_json::from_str(&line.expect("line")).expect("json");
+        if v["scan"] == SCAN {
+            return v;
+        }
+    }
+    panic!("no line for {SCAN}");
+}
+
+#[test]
+fn objects_captions_and_geometry_features() {
+    let Some(dir) = r2r_dir() else { return };
+    let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
+    let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
+    let encoder = HashEncoder::new(16);
+    let n = world.scene(SCAN).expect("scene").graph.len();
+
+    let objects =
+        build_features(&dir, &world, FeatureSource::Objects, Some(&encoder), Some(&scans), false).expect("objects");
+    assert_eq!((objects.len(), objects.dim()), (n, 16));
+    let line = first_line(&dir.join("semantics/reverie_bbox.jsonl.zst"));
+    let vp = line["viewpoint"].as_str().expect("viewpoint");
+    let mut expected = vec![0f32; NUM_VIEWS * 16];
+    for o in line["objects"].as_object().expect("objects").values() {
+        let v = encoder.embed_one(&o["name"].as_str().expect("name").replace('#', " "));
+        for (view, b) in o["visible_pos"].as_array().expect("views").iter().zip(o["bbox2d"].as_array().expect("boxes"))
+        {
+            let view = view.as_u64().expect("view") as usize;
+            let area = (b[2].as_f64().expect("w") * b[3].as_f64().expect("h") / (640.0 * 480.0)) as f32;
+            for k in 0..16 {
+                expected[view * 16 + k] += area * v[k];
+            }
+        }
+    }
+    let got = objects.get(SCAN, vp).expect("viewpoint present");
+    let worst = got.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(worst < 1e-5, "objects feature differs by {worst}");
+    assert!(expected.iter().any(|&x| x != 0.0));
+
+    let captions =
+        build_features(&dir, &world, FeatureSource::Captions, Some(&encoder), Some(&scans), false).expect("captions");
+    let line = first_line(&dir.join("semantics/navgpt_captions.jsonl.zst"));
+    let vp = line["viewpoint"].as_str().expect("viewpoint");
+    let got = captions.get(SCAN, vp).expect("present");
+    for view in [0usize, 13, 35] {
+        // view 13: heading 30 deg -> sector 0, middle; view 35: heading 330 -> sector 7, top
+        let caption = line["sectors"][caption_sector(view)][view / 12].as_str().expect("caption");
+        assert_eq!(&got[view * 16..(view + 1) * 16], encoder.embed_one(caption).as_slice(), "view {view}");
+    }
+    assert_eq!((caption_sector(13), caption_sector(35), caption_sector(2)), (0, 7, 1));
+
+    let geometry = build_features(&dir, &world, FeatureSource::Geometry, None, Some(&scans), false).expect("geometry");
+    assert_eq!(geometry.dim(), GEOMETRY_DIM);
+    let scene = world.scene(SCAN).expect("scene");
+    for node in 0..scene.graph.len() as u32 {
+        let f = geometry.get(SCAN, scene.graph.id(node)).expect("present");
+        let seen: f32 = (0..NUM_VIEWS).map(|v| f[v * GEOMETRY_DIM + 1]).sum();
+        assert_eq!(seen as usize, scene.candidates_at(node).len());
+    }
+}
