@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
 use crate::error::Result;
+use crate::fingerprint::Fnv1a;
 use crate::metrics::{EpisodeMetrics, SplLength};
 use crate::predictions::Prediction;
 use crate::r2r::NavEpisode;
@@ -113,12 +114,11 @@ pub fn act(agent: Baseline, sim: &EpisodeSim, seed: u64) -> Action {
             if sim.actions_taken() >= RANDOM_MOVES || n == 0 {
                 return Action::Stop;
             }
-            let id = &sim.episode().episode.instr_id;
-            let mut h = seed ^ 0xA076_1D64_78BD_642F;
-            for b in id.bytes() {
-                h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01B3);
-            }
-            let mut rng = Pcg64Mcg::seed_from_u64(h ^ sim.actions_taken() as u64);
+            let h = Fnv1a::seeded(seed)
+                .field(sim.episode().episode.instr_id.as_bytes())
+                .update(&sim.actions_taken().to_le_bytes())
+                .finish();
+            let mut rng = Pcg64Mcg::seed_from_u64(h);
             Action::Move(rng.random_range(0..n))
         }
     }

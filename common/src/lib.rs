@@ -14,6 +14,7 @@ pub mod dataset;
 pub mod embedded;
 pub mod error;
 pub mod features;
+pub mod fingerprint;
 pub mod geometry;
 pub mod graph;
 pub mod metrics;

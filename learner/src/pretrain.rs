@@ -20,6 +20,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::features::FeatureStore;
+use vlngpt_common::fingerprint::Fnv1a;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::policy::config::{PolicyConfig, Preset};
 use vlngpt_common::policy::model::VlnGpt;
@@ -116,14 +117,11 @@ fn demos(episodes: &[Arc<NavEpisode>], sim: SimConfig) -> Result<Vec<Demo>> {
 
 /// Identity of a data source for checkpoints: its name and a hash of its task paths.
 pub fn data_identity(data: &NavData) -> String {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    let mut h = Fnv1a::new();
     for (split, paths) in &data.splits {
-        for byte in split.bytes().chain(serde_json::to_vec(paths).unwrap_or_default()) {
-            h ^= u64::from(byte);
-            h = h.wrapping_mul(0x0100_0000_01B3);
-        }
+        h.field(split.as_bytes()).field(&serde_json::to_vec(paths).unwrap_or_default());
     }
-    format!("{} tasks:{h:016x}", data.name)
+    format!("{} tasks:{:016x}", data.name, h.finish())
 }
 
 /// Identity of a feature store.

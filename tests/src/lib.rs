@@ -4,7 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use std::collections::HashMap;
+
 use vlngpt_common::connectivity::ConnectivityRecord;
+use vlngpt_common::dataset::NavData;
+use vlngpt_common::embedded::{EmbeddedConfig, EmbeddedEnv};
 use vlngpt_common::graph::NavGraph;
 use vlngpt_common::r2r::{Episode, NavEpisode};
 use vlngpt_common::scene::Scene;
@@ -76,4 +80,22 @@ pub fn episode(scene: &Arc<Scene>, instr_id: &str, path: &[u32], heading: f64) -
 #[track_caller]
 pub fn assert_close(actual: f64, expected: f64, tol: f64) {
     assert!((actual - expected).abs() <= tol, "expected {expected}, got {actual} (tolerance {tol})");
+}
+
+/// A small embedded environment (`train_houses` + `unseen_houses`, features `feature_dim` wide).
+pub fn small_embedded(train_houses: usize, unseen_houses: usize, feature_dim: usize) -> NavData {
+    let config = EmbeddedConfig { train_houses, unseen_houses, feature_dim, ..EmbeddedConfig::default() };
+    NavData::from_embedded(&EmbeddedEnv::generate(&config).expect("generates")).expect("loads")
+}
+
+/// Instruction embeddings of every episode of every split (no cache).
+pub fn embed_all(data: &NavData, encoder: &dyn vlngpt_common::text::TextEncoder) -> HashMap<String, Vec<f32>> {
+    let episodes: Vec<Episode> = data
+        .split_names()
+        .iter()
+        .flat_map(|s| data.episodes(s).expect("episodes"))
+        .map(|e| e.episode.clone())
+        .collect();
+    let refs: Vec<&Episode> = episodes.iter().collect();
+    vlngpt_common::text::cache::embed_episodes(encoder, &refs, None).expect("embeds")
 }

@@ -6,27 +6,18 @@ use std::collections::HashMap;
 
 use tch::Device;
 use vlngpt_common::dataset::NavData;
-use vlngpt_common::embedded::{EmbeddedConfig, EmbeddedEnv};
 use vlngpt_common::policy::config::Preset;
-use vlngpt_common::r2r::Episode;
 use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::{cache::embed_episodes, TextEncoder};
+use vlngpt_common::text::TextEncoder;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_tests::{embed_all, small_embedded};
 
 fn data() -> NavData {
-    let config = EmbeddedConfig { train_houses: 3, unseen_houses: 1, feature_dim: 16, ..EmbeddedConfig::default() };
-    NavData::from_embedded(&EmbeddedEnv::generate(&config).expect("generates")).expect("loads")
+    small_embedded(3, 1, 16)
 }
 
 fn texts(data: &NavData, encoder: &dyn TextEncoder) -> HashMap<String, Vec<f32>> {
-    let episodes: Vec<Episode> = data
-        .split_names()
-        .iter()
-        .flat_map(|s| data.episodes(s).expect("episodes"))
-        .map(|e| e.episode.clone())
-        .collect();
-    let refs: Vec<&Episode> = episodes.iter().collect();
-    embed_episodes(encoder, &refs, None).expect("embeds")
+    embed_all(data, encoder)
 }
 
 #[test]

@@ -9,25 +9,17 @@ use std::path::{Path, PathBuf};
 use super::precomputed::PrecomputedEncoder;
 use super::TextEncoder;
 use crate::error::{write_file, Error, Result};
+use crate::fingerprint::Fnv1a;
 use crate::r2r::Episode;
 
 /// FNV-1a over the encoder identity and the instructions.
 pub fn data_key(identity: &str, episodes: &[&Episode]) -> u64 {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
-    let mut feed = |bytes: &[u8]| {
-        for &b in bytes {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01B3);
-        }
-        h ^= 0xFF;
-        h = h.wrapping_mul(0x0100_0000_01B3);
-    };
-    feed(identity.as_bytes());
+    let mut h = Fnv1a::new();
+    h.field(identity.as_bytes());
     for e in episodes {
-        feed(e.instr_id.as_bytes());
-        feed(e.instruction.as_bytes());
+        h.field(e.instr_id.as_bytes()).field(e.instruction.as_bytes());
     }
-    h
+    h.finish()
 }
 
 /// Path of the cache file for an encoder and a set of episodes.

@@ -5,6 +5,7 @@
 
 use super::{l2_normalize, TextEncoder};
 use crate::error::Result;
+use crate::fingerprint::fnv1a;
 
 /// Hashed bag-of-words encoder.
 #[derive(Debug, Clone)]
@@ -39,15 +40,6 @@ impl HashEncoder {
         l2_normalize(&mut out);
         out
     }
-}
-
-fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01B3);
-    }
-    h
 }
 
 impl TextEncoder for HashEncoder {
