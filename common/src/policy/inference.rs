@@ -114,7 +114,7 @@ impl<'m> IncrementalPolicy<'m> {
         let cfg = model.config();
         let b = self.rows;
         let h = cfg.n_embd;
-        let e = model.embed_steps(batch, false);
+        let e = model.embed_steps(batch);
         let has_prev: Vec<bool> = self.steps.iter().map(|&s| s > 0).collect();
         let has_prev_t = Tensor::from_slice(&has_prev).to_device(self.device);
         // the previous action's token, embedded with the previous step's candidates

@@ -148,8 +148,8 @@ impl VlnGpt {
         }
     }
 
-    /// Embeds steps `[B, T, ...]`; `actions` may be `None` (no action token needed yet).
-    pub fn embed_steps(&self, batch: &SequenceBatch, train: bool) -> StepEmbeddings {
+    /// Embeds steps `[B, T, ...]` (the action tokens of the batch's actions included).
+    pub fn embed_steps(&self, batch: &SequenceBatch) -> StepEmbeddings {
         let size = batch.views.size();
         let (b, t) = (size[0], size[1]);
         let x = self.text_vector(&batch.text).view([b, 1, 1, -1]);
@@ -172,7 +172,6 @@ impl VlnGpt {
         let returns = self.embed_return.forward(&(batch.returns.unsqueeze(-1) / self.config.return_scale)) + &time;
         let states = self.embed_state.forward(&state_in) + &time;
         let actions = self.embed_action.forward(&chosen) + &time;
-        let _ = train;
         StepEmbeddings { returns, states, actions, candidates, fused_candidates }
     }
 
@@ -215,7 +214,7 @@ impl VlnGpt {
 
     /// Full-sequence forward: candidate logits at every state token, `[B, T, C + 1]`.
     pub fn forward(&self, batch: &SequenceBatch, train: bool) -> Tensor {
-        let e = self.embed_steps(batch, train);
+        let e = self.embed_steps(batch);
         let tokens = self.interleave(&e, train);
         let size = e.states.size();
         let (b, t, h) = (size[0], size[1], size[2]);
