@@ -138,7 +138,10 @@ pub fn rollout(
                 prev[slot] = chosen[slot];
             }
         }
-        let mut resets = Vec::new();
+        // Idle slots (no episodes left) restart every step, so their stand-in inputs
+        // never grow a history that would slide the window.
+        let mut resets: Vec<usize> =
+            env.slots().iter().enumerate().filter(|(_, s)| s.is_none()).map(|(i, _)| i).collect();
         for (slot, i, episode) in finished {
             trajectories[i] = Some(Trajectory { episode, steps: std::mem::take(&mut steps[slot]) });
             rtg[slot] = config.target_return;
