@@ -179,8 +179,12 @@ impl Pretrainer {
         config: PretrainConfig,
         device: Device,
     ) -> Result<Self> {
-        let features =
-            data.features.clone().ok_or_else(|| Error::Config("the data source has no view features".into()))?;
+        let features = data.features.clone().ok_or_else(|| {
+            Error::Config(
+                "the data source has no view features (pass --features FILE, e.g. one made by `vlngpt features build`)"
+                    .into(),
+            )
+        })?;
         let text_dim =
             texts.values().next().map(Vec::len).ok_or_else(|| Error::Config("no instruction embeddings".into()))?;
         let mut policy = PolicyConfig::preset(config.preset, text_dim as i64, features.dim() as i64);
