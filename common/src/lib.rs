@@ -2,8 +2,9 @@
 //! (graphs, shortest paths, panoramic candidates, rewards, batched environments), R2R data
 //! and the official metrics, the embedded environment, and the feature store.
 //!
-//! The policy model and text encoders will join this crate (they are used by both actors
-//! and the learner).
+//! It also holds what actors and the learner both run: the text encoders ([`text`]), the
+//! VLN-GPT policy with batched incremental inference ([`policy`]), observation features
+//! built from annotations ([`semantic_features`]) and charts ([`plot`]).
 
 pub mod agents;
 pub mod batch_env;
