@@ -7,6 +7,8 @@
 //!
 //! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
 
+mod decoding;
+
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -170,7 +172,27 @@ fn main() -> anyhow::Result<()> {
         args.rounds
     );
 
+    // 3. KV-cache decoding against full recompute, t = 1..=15, batch 64, small and paper.
+    let mut decoding_results = serde_json::Map::new();
+    for (name, preset) in [
+        ("small", vlngpt_common::policy::config::Preset::Small),
+        ("paper", vlngpt_common::policy::config::Preset::Paper),
+    ] {
+        let (incremental, full) = decoding::measure(preset, 64, 15, 2);
+        println!(
+            "decoding 15 steps x 64 episodes ({name}): kv-cache {:.3} s, full recompute {:.3} s, speed-up {:.1}x",
+            incremental,
+            full,
+            full / incremental
+        );
+        decoding_results.insert(
+            name.to_string(),
+            json!({ "kv_cache_seconds": incremental, "full_recompute_seconds": full, "speedup": full / incremental, "target_speedup": 3.0 }),
+        );
+    }
+
     let result = json!({
+        "decoding": decoding_results,
         "profile": profile,
         "graph_build": {
             "scans": scans.len(),
