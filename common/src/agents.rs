@@ -4,7 +4,6 @@
 
 use std::sync::Arc;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
@@ -14,6 +13,7 @@ use crate::error::Result;
 use crate::fingerprint::Fnv1a;
 use crate::metrics::{EpisodeMetrics, SplLength};
 use crate::predictions::Prediction;
+use crate::progress::progress_bar;
 use crate::r2r::NavEpisode;
 use crate::sim::{Action, EpisodeSim, SimConfig};
 
@@ -72,13 +72,7 @@ pub fn run_baseline(
     let mut predictions: Vec<Option<Prediction>> = vec![None; episodes.len()];
     let mut metrics: Vec<Option<EpisodeMetrics>> = vec![None; episodes.len()];
     let mut returns = vec![0f32; episodes.len()];
-    let bar = if progress { ProgressBar::new(episodes.len() as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes {per_sec}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar.set_prefix(format!("{agent:?}").to_lowercase());
+    let bar = progress_bar(episodes.len() as u64, &format!("{agent:?}").to_lowercase(), " episodes", progress);
     let mut actions = vec![Action::Stop; env.batch_size()];
     while !env.is_exhausted() {
         for (slot, sim) in env.slots().iter().enumerate() {

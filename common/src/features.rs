@@ -11,7 +11,8 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use crate::error::{read_file, write_file, Error, Result};
+use crate::error::{read_file, Error, Result};
+use crate::f32_safetensors::{f32_values, write_f32_tensors};
 use crate::geometry::NUM_VIEWS;
 
 /// Value of the `format` metadata key of our feature files.
@@ -98,26 +99,18 @@ impl FeatureStore {
 
     /// Writes the store as safetensors.
     pub fn save_safetensors(&self, path: &Path) -> Result<()> {
-        let keys = self.keys();
-        let mut buffers: Vec<(String, Vec<u8>)> = Vec::with_capacity(keys.len());
-        for (scan, viewpoint) in &keys {
-            let values = self.get(scan, viewpoint).unwrap_or_default();
-            let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-            buffers.push((format!("{scan}_{viewpoint}"), bytes));
-        }
-        let views = buffers
-            .iter()
-            .map(|(name, bytes)| {
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![NUM_VIEWS, self.dim], bytes)
-                    .map(|view| (name.clone(), view))
-                    .map_err(|e| Error::features(path, format!("tensor {name}: {e}")))
+        let tensors: Vec<(String, Vec<usize>, &[f32])> = self
+            .keys()
+            .into_iter()
+            .map(|(scan, viewpoint)| {
+                let values = self.get(&scan, &viewpoint).unwrap_or_default();
+                (format!("{scan}_{viewpoint}"), vec![NUM_VIEWS, self.dim], values)
             })
-            .collect::<Result<Vec<_>>>()?;
+            .collect();
         let mut metadata: HashMap<String, String> = self.metadata.clone().into_iter().collect();
         metadata.insert("format".into(), FEATURE_FORMAT.into());
         metadata.insert("dim".into(), self.dim.to_string());
-        let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| Error::features(path, e.to_string()))?;
-        write_file(path, &bytes)
+        write_f32_tensors(path, &tensors, metadata)
     }
 
     /// Reads a safetensors feature file (tensors `<scan>_<viewpoint>`, `[36, D]` F32).
@@ -155,8 +148,7 @@ impl FeatureStore {
             }
             let (scan, viewpoint) = split_key(&name)
                 .ok_or_else(|| Error::features(path, format!("tensor name '{name}' is not <scan>_<viewpoint>")))?;
-            let values: Vec<f32> =
-                view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            let values = f32_values(&view);
             store.insert(scan, viewpoint, &values)?;
         }
         let mut store = store.ok_or_else(|| Error::features(path, "the file holds no tensors"))?;

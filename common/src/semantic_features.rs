@@ -14,12 +14,12 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::BufRead;
 use std::path::Path;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::Deserialize;
 
 use crate::error::{Error, Result};
 use crate::features::FeatureStore;
 use crate::geometry::{view_heading, NUM_VIEWS};
+use crate::progress::progress_bar;
 use crate::scene::World;
 use crate::text::TextEncoder;
 
@@ -95,16 +95,6 @@ fn read_lines<T: serde::de::DeserializeOwned>(path: &Path, keep: impl Fn(&T) -> 
     Ok(out)
 }
 
-fn bar(len: u64, what: &str, progress: bool) -> ProgressBar {
-    let bar = if progress { ProgressBar::new(len) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template(&format!("{what} [{{bar:30}}] {{pos}}/{{len}} {{per_sec}} eta {{eta}}"))
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar
-}
-
 /// Embeds distinct texts in chunks, with progress.
 fn embed_unique(
     encoder: &dyn TextEncoder,
@@ -112,7 +102,7 @@ fn embed_unique(
     progress: bool,
 ) -> Result<HashMap<String, Vec<f32>>> {
     let texts: Vec<String> = texts.into_iter().collect();
-    let b = bar(texts.len() as u64, "embedding texts", progress);
+    let b = progress_bar(texts.len() as u64, "embedding texts", "", progress);
     let mut out = HashMap::with_capacity(texts.len());
     for chunk in texts.chunks(256) {
         let refs: Vec<&str> = chunk.iter().map(String::as_str).collect();
@@ -148,7 +138,7 @@ pub fn build_features(
             let d = encoder.dim();
             let mut store = FeatureStore::new(d);
             store.set_metadata("source", &format!("reverie-objects {}", encoder.identity()));
-            let b = bar(lines.len() as u64, "objects", progress);
+            let b = progress_bar(lines.len() as u64, "objects", "", progress);
             for l in &lines {
                 let mut f = vec![0f32; NUM_VIEWS * d];
                 for (id, o) in &l.objects {

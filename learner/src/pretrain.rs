@@ -12,7 +12,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
@@ -26,6 +25,7 @@ use vlngpt_common::policy::config::{PolicyConfig, Preset};
 use vlngpt_common::policy::model::VlnGpt;
 use vlngpt_common::policy::observation::{collate, expert_trajectory, Trajectory, Window};
 use vlngpt_common::policy::rollout::{rollout, RolloutConfig, RolloutResult};
+use vlngpt_common::progress::progress_bar;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::SimConfig;
 
@@ -377,12 +377,7 @@ impl Pretrainer {
             .append(true)
             .open(&metrics_path)
             .map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
-        let bar = if progress { ProgressBar::new(self.config.iterations as u64) } else { ProgressBar::hidden() };
-        bar.set_style(
-            ProgressStyle::with_template("pretrain [{bar:30}] {pos}/{len} {per_sec} eta {eta} {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
+        let bar = progress_bar(self.config.iterations as u64, "pretrain", " {msg}", progress);
         bar.set_position(self.optimizer.step as u64);
         let mut smoothed = f64::NAN;
         let mut last = EvalRecord::default();

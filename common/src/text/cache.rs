@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 
 use super::precomputed::PrecomputedEncoder;
 use super::TextEncoder;
-use crate::error::{write_file, Error, Result};
+use crate::error::{Error, Result};
+use crate::f32_safetensors::write_f32_tensors;
 use crate::fingerprint::Fnv1a;
 use crate::r2r::Episode;
 
@@ -57,19 +58,10 @@ pub fn embed_episodes(
     let out: HashMap<String, Vec<f32>> = episodes.iter().zip(vectors).map(|(e, v)| (e.instr_id.clone(), v)).collect();
     if let Some(dir) = cache_dir {
         let path = cache_path(dir, &identity, episodes);
-        let buffers: Vec<(String, Vec<u8>)> =
-            out.iter().map(|(k, v)| (k.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())).collect();
-        let views = buffers
-            .iter()
-            .map(|(k, bytes)| {
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![bytes.len() / 4], bytes)
-                    .map(|view| (k.clone(), view))
-                    .map_err(|e| Error::features(&path, e.to_string()))
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let tensors: Vec<(String, Vec<usize>, &[f32])> =
+            out.iter().map(|(k, v)| (k.clone(), vec![v.len()], v.as_slice())).collect();
         let metadata: HashMap<String, String> = [("encoder".to_string(), identity.clone())].into_iter().collect();
-        let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| Error::features(&path, e.to_string()))?;
-        write_file(&path, &bytes)?;
+        write_f32_tensors(&path, &tensors, metadata)?;
         tracing::info!(path = %path.display(), count = out.len(), "instruction embeddings cached");
     }
     Ok(out)

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use super::TextEncoder;
 use crate::error::{read_file, Error, Result};
+use crate::f32_safetensors::f32_values;
 
 /// Vectors keyed by instr_id (or text).
 #[derive(Debug, Clone)]
@@ -29,8 +30,7 @@ impl PrecomputedEncoder {
                 if view.dtype() != safetensors::Dtype::F32 || view.shape().len() != 1 {
                     return Err(Error::features(path, format!("tensor {name}: expected a 1-d F32 vector")));
                 }
-                let v = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-                out.insert(name.to_string(), v);
+                out.insert(name.to_string(), f32_values(&view));
             }
             out
         } else {
