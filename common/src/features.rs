@@ -163,7 +163,10 @@ impl FeatureStore {
             return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file")));
         }
         let h5 = |e: hdf5::Error| Error::features(path, e.to_string());
-        let file = hdf5::File::open(path).map_err(h5)?;
+        // Readers take no file lock: feature files are read-only inputs, often on shared or
+        // network filesystems where HDF5's locks fail, and a lock inherited by a child process
+        // (any fork while a writer had the file open) would otherwise block the read.
+        let file = hdf5::File::with_options().with_fapl(|fapl| fapl.file_locking(false)).open(path).map_err(h5)?;
         let mut names = file.member_names().map_err(h5)?;
         names.sort();
         let mut store: Option<FeatureStore> = None;
@@ -223,4 +226,29 @@ impl FeatureStore {
 fn split_key(name: &str) -> Option<(&str, &str)> {
     let (scan, viewpoint) = name.split_once('_')?;
     (!scan.is_empty() && !viewpoint.is_empty()).then_some((scan, viewpoint))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A child process started while a writer had the file open inherits HDF5's lock on it;
+    /// reading must still work once the writer has closed the file.
+    #[test]
+    fn hdf5_reads_while_a_child_holds_the_writers_lock() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("locked.h5");
+        let file = hdf5::File::create(&path).expect("create");
+        let values = vec![1.5f32; NUM_VIEWS * 2];
+        let dataset = file.new_dataset::<f32>().shape([NUM_VIEWS, 2]).create("scan_vp").expect("dataset");
+        dataset.write_raw(&values).expect("write");
+        let mut child = std::process::Command::new("sleep").arg("5").spawn().expect("spawn sleep");
+        drop(dataset);
+        drop(file);
+        let loaded = FeatureStore::load_hdf5(&path, None);
+        child.kill().ok();
+        child.wait().ok();
+        let store = loaded.expect("read despite the inherited lock");
+        assert_eq!(store.get("scan", "vp"), Some(values.as_slice()));
+    }
 }
