@@ -37,6 +37,11 @@ fn every_subcommand_has_help() {
         vec!["eval-preds", "--help"],
         vec!["baseline", "--help"],
         vec!["doctor", "--help"],
+        vec!["pretrain", "--help"],
+        vec!["eval", "--help"],
+        vec!["export", "--help"],
+        vec!["features", "build", "--help"],
+        vec!["text", "embed", "--help"],
     ] {
         let text = ok(&args);
         assert!(text.contains("Usage"), "{args:?}: {text}");
@@ -216,4 +221,15 @@ fn pretrain_then_eval_a_checkpoint() {
         "cpu",
     ]);
     assert!(!bad.status.success());
+    // the run exports as a bundle
+    let bundle = dir.path().join("bundle");
+    let text = ok(&["export", "--checkpoint", run_s, "--out", bundle.to_str().expect("utf-8")]);
+    assert!(text.contains("exported") && text.contains("tensors"), "{text}");
+    let config = json(&bundle.join("config.json"));
+    assert_eq!(config["step"], 30);
+    let tensors = json(&bundle.join("tensors.json"));
+    assert!(tensors.as_array().expect("list").iter().any(|t| t["name"] == "transformer.h.1.mlp.c_fc.weight"));
+    let missing = vlngpt(&["export", "--checkpoint", dir.path().join("nope").to_str().expect("utf-8"), "--out", "x"]);
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert!(!missing.status.success() && err.contains("nope"), "{err}");
 }

@@ -6,6 +6,7 @@
 pub mod checkpoint;
 pub mod curves;
 pub mod error;
+pub mod export;
 pub mod optim;
 pub mod pretrain;
 

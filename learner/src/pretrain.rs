@@ -22,7 +22,7 @@ use vlngpt_common::features::FeatureStore;
 use vlngpt_common::fingerprint::Fnv1a;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::policy::config::{PolicyConfig, Preset};
-use vlngpt_common::policy::model::VlnGpt;
+use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
 use vlngpt_common::policy::observation::{collate, expert_trajectory, Trajectory, Window};
 use vlngpt_common::policy::rollout::{rollout, RolloutConfig, RolloutResult};
 use vlngpt_common::progress::progress_bar;
@@ -299,8 +299,8 @@ impl Pretrainer {
         })
     }
 
-    /// One optimizer step on a sampled batch; returns the loss.
-    pub fn train_step(&mut self) -> Result<f64> {
+    /// Samples a training batch of K-step windows (advancing the run's generator).
+    pub fn sample_batch(&mut self) -> Result<SequenceBatch> {
         let k = self.config.context_steps as usize;
         let mut picks = Vec::with_capacity(self.config.batch_size);
         for _ in 0..self.config.batch_size {
@@ -309,7 +309,12 @@ impl Pretrainer {
             picks.push((d, start));
         }
         let windows = picks.iter().map(|&(d, s)| self.window(&self.train[d], s, k)).collect::<Result<Vec<_>>>()?;
-        let batch = collate(&windows, &self.features, &self.policy, self.device)?;
+        Ok(collate(&windows, &self.features, &self.policy, self.device)?)
+    }
+
+    /// One optimizer step on a sampled batch; returns the loss.
+    pub fn train_step(&mut self) -> Result<f64> {
+        let batch = self.sample_batch()?;
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
         let logits = self.model.forward(&batch, true);
         let loss = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);

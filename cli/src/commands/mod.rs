@@ -7,6 +7,7 @@ mod doctor;
 mod encoder;
 mod eval;
 mod eval_preds;
+mod export;
 mod features;
 mod pretrain;
 mod text;
@@ -53,6 +54,9 @@ pub enum Command {
     Pretrain(pretrain::PretrainArgs),
     /// Greedy evaluation of a checkpoint on a split: metrics, predictions, table.
     Eval(eval::EvalArgs),
+    /// Export a checkpoint's policy as a portable bundle (safetensors, config, tensor
+    /// descriptions, a PyTorch forward pass).
+    Export(export::ExportArgs),
     /// Observation feature files for R2R from object, caption or geometry annotations.
     #[command(subcommand)]
     Features(features::FeaturesCommand),
@@ -70,6 +74,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Features(command) => features::run(command),
+        Command::Export(args) => export::run(&args),
     }
 }
 

@@ -1,0 +1,93 @@
+"""The VLN-GPT policy in plain PyTorch, reading a `vlngpt export` bundle.
+
+    from vlngpt_policy import VlnGptPolicy
+    policy = VlnGptPolicy("bundle/")            # model.safetensors + config.json
+    logits = policy.forward(batch)              # [B, T, C + 1]; index 0 is STOP
+
+`batch` is a dict of tensors laid out as `config.json["inputs"]` describes (text, views,
+view_angles, cand_feats, cand_angles, cand_mask, actions, returns, timesteps, step_mask).
+Only torch and safetensors are needed. The computation mirrors the Rust model exactly:
+the Decision-Transformer token layout (return, state, action per step, timestep embedding
+added to each, LayerNorm, no position embedding), GPT-2 pre-LN blocks with HF tensor
+names and Conv1D weights `[in, out]`, and HAMT's f_SAP head over STOP + candidates.
+"""
+
+import json
+import math
+import os
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file
+
+MASKED = -1e9
+
+
+class VlnGptPolicy:
+    def __init__(self, bundle_dir, device="cpu"):
+        with open(os.path.join(bundle_dir, "config.json")) as f:
+            self.meta = json.load(f)
+        self.config = self.meta["policy"]
+        self.w = {k: v.to(device) for k, v in load_file(os.path.join(bundle_dir, "model.safetensors")).items()}
+
+    def _linear(self, name, x):
+        return F.linear(x, self.w[name + ".weight"], self.w[name + ".bias"])
+
+    def _conv1d(self, name, x):
+        return x @ self.w[name + ".weight"] + self.w[name + ".bias"]
+
+    def _ln(self, name, x):
+        n = x.shape[-1]
+        return F.layer_norm(x, (n,), self.w[name + ".weight"], self.w[name + ".bias"], 1e-5)
+
+    def _block(self, i, x, bias):
+        p = f"transformer.h.{i}"
+        b, n, h = x.shape
+        heads = self.config["n_head"]
+        hd = h // heads
+        q, k, v = self._conv1d(p + ".attn.c_attn", self._ln(p + ".ln_1", x)).split(h, dim=2)
+        q, k, v = (t.view(b, n, heads, hd).transpose(1, 2) for t in (q, k, v))
+        scores = q @ k.transpose(-1, -2) / math.sqrt(hd) + bias
+        y = (scores.softmax(-1) @ v).transpose(1, 2).contiguous().view(b, n, h)
+        x = x + self._conv1d(p + ".attn.c_proj", y)
+        m = F.gelu(self._conv1d(p + ".mlp.c_fc", self._ln(p + ".ln_2", x)), approximate="tanh")
+        return x + self._conv1d(p + ".mlp.c_proj", m)
+
+    @torch.no_grad()
+    def forward(self, batch):
+        c = self.config
+        views = batch["views"].float()
+        b, t = views.shape[0], views.shape[1]
+        x = batch["text"].float()
+        if "text_proj.weight" in self.w:
+            x = self._linear("text_proj", x)
+        x = x.view(b, 1, 1, -1)
+        fused = torch.cat([x * views, batch["view_angles"].float()], -1)
+        weights = self._linear("view_pool", fused).softmax(2)
+        state_in = torch.cat([(fused * weights).sum(2), fused.mean(2)], -1)
+        cands = torch.cat([x * batch["cand_feats"].float(), batch["cand_angles"].float()], -1)
+        vin = cands.shape[-1]
+        stop = self.w["stop_feature"].view(1, 1, 1, vin).expand(b, t, 1, vin)
+        fused_cands = torch.cat([stop, cands], 2)
+        candidates = self._linear("cand_proj", fused_cands)
+        actions = batch["actions"].long()
+        chosen = fused_cands.gather(2, actions.view(b, t, 1, 1).expand(b, t, 1, vin)).squeeze(2)
+        time = F.embedding(batch["timesteps"].long().clamp(0, c["max_timestep"] - 1), self.w["embed_timestep.weight"])
+        returns = self._linear("embed_return", batch["returns"].float().unsqueeze(-1) / c["return_scale"]) + time
+        states = self._linear("embed_state", state_in) + time
+        acts = self._linear("embed_action", chosen) + time
+        h = states.shape[-1]
+        tokens = self._ln("embed_ln", torch.stack([returns, states, acts], 2).view(b, 3 * t, h))
+        valid = batch["step_mask"].bool().unsqueeze(-1).expand(b, t, 3).reshape(b, 3 * t)
+        causal = torch.ones(3 * t, 3 * t, dtype=torch.bool).tril()
+        allowed = causal.unsqueeze(0) & valid.unsqueeze(1)
+        bias = torch.zeros(allowed.shape).masked_fill(~allowed, MASKED).unsqueeze(1)
+        out = tokens
+        for i in range(c["n_layer"]):
+            out = self._block(i, out, bias)
+        out = self._ln("transformer.ln_f", out)
+        state_out = out.view(b, t, 3, h)[:, :, 1]
+        z = state_out.unsqueeze(-2) * candidates
+        z = self._ln("sap_head.ln", F.relu(self._linear("sap_head.fc1", z)))
+        scores = self._linear("sap_head.fc2", z).squeeze(-1)
+        return scores.masked_fill(~batch["cand_mask"].bool(), MASKED)

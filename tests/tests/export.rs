@@ -1,0 +1,112 @@
+//! `vlngpt export`: the bundle's own PyTorch forward pass (run with the venv's torch and
+//! safetensors) reproduces Rust's action logits on a fixed batch, for f32 and f16 weights.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use tch::{Device, Tensor};
+use vlngpt_common::policy::config::Preset;
+use vlngpt_common::policy::model::SequenceBatch;
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_common::text::TextEncoder;
+use vlngpt_learner::export::{describe, export_checkpoint, ExportDtype};
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_tests::{embed_all, small_embedded};
+
+fn venv_python() -> Option<PathBuf> {
+    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
+    if python.exists() {
+        return Some(python);
+    }
+    assert!(std::env::var("CI").map_or(true, |v| v != "true"), "the venv Python is required when CI=true");
+    eprintln!("skipping: no .venv (run scripts/setup.sh)");
+    None
+}
+
+fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {
+    let named: Vec<(&str, &Tensor)> = vec![
+        ("text", &batch.text),
+        ("views", &batch.views),
+        ("view_angles", &batch.view_angles),
+        ("cand_feats", &batch.cand_feats),
+        ("cand_angles", &batch.cand_angles),
+        ("cand_mask", &batch.cand_mask),
+        ("actions", &batch.actions),
+        ("returns", &batch.returns),
+        ("timesteps", &batch.timesteps),
+        ("step_mask", &batch.step_mask),
+        ("logits", logits),
+    ];
+    Tensor::write_safetensors(&named, path).expect("write io file");
+}
+
+fn python_check(python: &Path, bundle: &Path, io: &Path, tolerance: f64) {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/check_export.py");
+    let out =
+        Command::new(python).arg(&script).arg(bundle).arg(io).arg(tolerance.to_string()).output().expect("python runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{stdout}");
+    assert!(out.status.success(), "python check failed: {stdout}{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn python_reproduces_rust_logits_from_the_bundle() {
+    let data = small_embedded(3, 1, 16);
+    // a text width different from the view width, so `text_proj` is exported too
+    let encoder = HashEncoder::new(24);
+    let texts = embed_all(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.batch_size = 6;
+    config.dropout = Some(0.1);
+    let mut trainer = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("trainer");
+    for _ in 0..5 {
+        trainer.train_step().expect("step");
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = dir.path().join("ckpt");
+    trainer.save(&ckpt).expect("save");
+    let batch = trainer.sample_batch().expect("batch");
+    let logits = tch::no_grad(|| trainer.model().forward(&batch, false));
+    let io = dir.path().join("io.safetensors");
+    write_io(&io, &batch, &logits);
+
+    let bundle = dir.path().join("bundle");
+    let summary = export_checkpoint(&ckpt, &bundle, ExportDtype::F32).expect("export");
+    assert_eq!(summary.tensors, trainer.var_store().variables().len());
+    for file in ["model.safetensors", "config.json", "tensors.json", "vlngpt_policy.py"] {
+        assert!(bundle.join(file).exists(), "{file} missing");
+    }
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(bundle.join("config.json")).expect("config")).expect("json");
+    assert_eq!(config["format"], "vlngpt-policy");
+    assert_eq!(config["step"], 5);
+    assert_eq!(config["policy"]["text_dim"], 24);
+    assert_eq!(config["identity"]["encoder"], encoder.identity());
+
+    let half = dir.path().join("bundle-f16");
+    let small = export_checkpoint(&ckpt, &half, ExportDtype::F16).expect("export f16");
+    assert!(small.weight_bytes * 10 < summary.weight_bytes * 6, "f16 weights are about half the size");
+
+    let Some(python) = venv_python() else { return };
+    python_check(&python, &bundle, &io, 1e-4);
+    // f16 weights (computed in f32 by the script) stay close
+    python_check(&python, &half, &io, 5e-2);
+}
+
+#[test]
+fn every_tensor_name_has_a_specific_description() {
+    for name in [
+        "transformer.h.3.attn.c_attn.weight",
+        "transformer.h.0.mlp.c_proj.bias",
+        "transformer.ln_f.weight",
+        "text_proj.weight",
+        "view_pool.bias",
+        "embed_timestep.weight",
+        "stop_feature",
+        "sap_head.fc2.weight",
+    ] {
+        let text = describe(name);
+        assert!(!text.contains("model tensor") && !text.contains("GPT-2 block tensor"), "{name}: {text}");
+    }
+    assert!(describe("transformer.h.3.attn.c_attn.weight").contains("block 3"));
+}
