@@ -8,6 +8,7 @@
 //! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
 
 mod decoding;
+mod training;
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -47,9 +48,21 @@ struct Args {
     /// Repetitions of the graph build.
     #[arg(long, default_value_t = 5)]
     repeats: usize,
-    /// Python interpreter for the reference.
+    /// Python interpreter for the environment reference.
     #[arg(long, default_value = "python3")]
     python: String,
+    /// Python with torch (the project venv) for the training reference.
+    #[arg(long, default_value = ".venv/bin/python")]
+    torch_python: PathBuf,
+    /// libtorch threads for the policy benchmarks (default: all cores).
+    #[arg(long)]
+    threads: Option<i32>,
+    /// Alternating Rust / PyTorch rounds per training preset.
+    #[arg(long, default_value_t = 3)]
+    training_rounds: usize,
+    /// Sections to run (env, policy); all when empty.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {
@@ -59,11 +72,33 @@ fn median(mut xs: Vec<f64>) -> f64 {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    let profile = if cfg!(debug_assertions) { "debug" } else { "release" };
+    println!("vlngpt-bench ({profile} build)");
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let wants = |section: &str| args.only.is_empty() || args.only.iter().any(|s| s == section);
+    if wants("env") {
+        let result = foundation(&args, profile)?;
+        write_result(&args.out.join("foundation.json"), &result)?;
+    }
+    if wants("policy") {
+        let result = policy(&args)?;
+        write_result(&args.out.join("policy.json"), &result)?;
+    }
+    Ok(())
+}
+
+fn write_result(path: &std::path::Path, value: &serde_json::Value) -> anyhow::Result<()> {
+    std::fs::write(path, serde_json::to_vec_pretty(value)?).with_context(|| format!("writing {}", path.display()))?;
+    println!("results written to {}", path.display());
+    Ok(())
+}
+
+/// Graph building and environment stepping against the Python reference.
+fn foundation(args: &Args, profile: &str) -> anyhow::Result<serde_json::Value> {
     if !args.r2r_dir.join("connectivity").is_dir() {
         bail!("R2R data not found at {} (use --r2r-dir)", args.r2r_dir.display());
     }
-    let profile = if cfg!(debug_assertions) { "debug" } else { "release" };
-    println!("vlngpt-bench ({profile} build), R2R data at {}", args.r2r_dir.display());
+    println!("R2R data at {}", args.r2r_dir.display());
 
     // 1. Graph build: parse every connectivity file, validate, all-pairs Dijkstra, candidates.
     let scans = list_scans(&args.r2r_dir)?;
@@ -172,27 +207,7 @@ fn main() -> anyhow::Result<()> {
         args.rounds
     );
 
-    // 3. KV-cache decoding against full recompute, t = 1..=15, batch 64, small and paper.
-    let mut decoding_results = serde_json::Map::new();
-    for (name, preset) in [
-        ("small", vlngpt_common::policy::config::Preset::Small),
-        ("paper", vlngpt_common::policy::config::Preset::Paper),
-    ] {
-        let (incremental, full) = decoding::measure(preset, 64, 15, 2);
-        println!(
-            "decoding 15 steps x 64 episodes ({name}): kv-cache {:.3} s, full recompute {:.3} s, speed-up {:.1}x",
-            incremental,
-            full,
-            full / incremental
-        );
-        decoding_results.insert(
-            name.to_string(),
-            json!({ "kv_cache_seconds": incremental, "full_recompute_seconds": full, "speedup": full / incremental, "target_speedup": 3.0 }),
-        );
-    }
-
-    let result = json!({
-        "decoding": decoding_results,
+    Ok(json!({
         "profile": profile,
         "graph_build": {
             "scans": scans.len(),
@@ -217,11 +232,39 @@ fn main() -> anyhow::Result<()> {
             "target_steps_per_second": 1_000_000,
             "target_ratio": 50.0,
         },
-    });
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let path = args.out.join("foundation.json");
-    std::fs::write(&path, serde_json::to_vec_pretty(&result)?)
-        .with_context(|| format!("writing {}", path.display()))?;
-    println!("results written to {}", path.display());
-    Ok(())
+    }))
+}
+
+/// Policy benchmarks: KV-cache decoding and actor decisions/s, training throughput against
+/// PyTorch with the fraction of matmul peak.
+fn policy(args: &Args) -> anyhow::Result<serde_json::Value> {
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as i32));
+    tch::set_num_threads(threads);
+    // KV-cache decoding against full recompute, t = 1..=15, batch 64, small and paper; the
+    // incremental side is exactly what an actor does per decision.
+    let mut decoding_results = serde_json::Map::new();
+    for (name, preset) in [
+        ("small", vlngpt_common::policy::config::Preset::Small),
+        ("paper", vlngpt_common::policy::config::Preset::Paper),
+    ] {
+        let (incremental, full) = decoding::measure(preset, 64, 15, 2);
+        println!(
+            "decoding 15 steps x 64 episodes ({name}): kv-cache {:.3} s, full recompute {:.3} s, speed-up {:.1}x",
+            incremental,
+            full,
+            full / incremental
+        );
+        let decisions = 64.0 * 15.0 / incremental;
+        println!("batched actor inference ({name}, 64 episodes): {decisions:.0} decisions/s");
+        decoding_results.insert(
+            name.to_string(),
+            json!({
+                "kv_cache_seconds": incremental, "full_recompute_seconds": full, "speedup": full / incremental,
+                "target_speedup": 3.0, "actor_decisions_per_second": decisions,
+            }),
+        );
+    }
+
+    let training = training::run(&args.torch_python, threads, args.training_rounds)?;
+    Ok(json!({ "threads": threads, "decoding": decoding_results, "training": training }))
 }

@@ -3,6 +3,7 @@
     from vlngpt_policy import VlnGptPolicy
     policy = VlnGptPolicy("bundle/")            # model.safetensors + config.json
     logits = policy.forward(batch)              # [B, T, C + 1]; index 0 is STOP
+    logits = policy.logits(batch, train=True)   # with dropout and autograd, for training
 
 `batch` is a dict of tensors laid out as `config.json["inputs"]` describes (text, views,
 view_angles, cand_feats, cand_angles, cand_mask, actions, returns, timesteps, step_mask).
@@ -30,6 +31,18 @@ class VlnGptPolicy:
         self.config = self.meta["policy"]
         self.w = {k: v.to(device) for k, v in load_file(os.path.join(bundle_dir, "model.safetensors")).items()}
 
+    @classmethod
+    def from_weights(cls, config, weights):
+        """A policy over given tensors (e.g. leaf tensors being trained)."""
+        policy = cls.__new__(cls)
+        policy.meta = {"policy": config}
+        policy.config = config
+        policy.w = weights
+        return policy
+
+    def _dropout(self, x, train):
+        return F.dropout(x, self.config["dropout"], training=train)
+
     def _linear(self, name, x):
         return F.linear(x, self.w[name + ".weight"], self.w[name + ".bias"])
 
@@ -40,7 +53,7 @@ class VlnGptPolicy:
         n = x.shape[-1]
         return F.layer_norm(x, (n,), self.w[name + ".weight"], self.w[name + ".bias"], 1e-5)
 
-    def _block(self, i, x, bias):
+    def _block(self, i, x, bias, train):
         p = f"transformer.h.{i}"
         b, n, h = x.shape
         heads = self.config["n_head"]
@@ -48,13 +61,19 @@ class VlnGptPolicy:
         q, k, v = self._conv1d(p + ".attn.c_attn", self._ln(p + ".ln_1", x)).split(h, dim=2)
         q, k, v = (t.view(b, n, heads, hd).transpose(1, 2) for t in (q, k, v))
         scores = q @ k.transpose(-1, -2) / math.sqrt(hd) + bias
-        y = (scores.softmax(-1) @ v).transpose(1, 2).contiguous().view(b, n, h)
-        x = x + self._conv1d(p + ".attn.c_proj", y)
+        probs = self._dropout(scores.softmax(-1), train)
+        y = (probs @ v).transpose(1, 2).contiguous().view(b, n, h)
+        x = x + self._dropout(self._conv1d(p + ".attn.c_proj", y), train)
         m = F.gelu(self._conv1d(p + ".mlp.c_fc", self._ln(p + ".ln_2", x)), approximate="tanh")
-        return x + self._conv1d(p + ".mlp.c_proj", m)
+        return x + self._dropout(self._conv1d(p + ".mlp.c_proj", m), train)
 
     @torch.no_grad()
     def forward(self, batch):
+        """Inference logits `[B, T, C + 1]` (no dropout, no autograd)."""
+        return self.logits(batch, train=False)
+
+    def logits(self, batch, train=False):
+        """Logits `[B, T, C + 1]`; `train` applies dropout as in training."""
         c = self.config
         views = batch["views"].float()
         b, t = views.shape[0], views.shape[1]
@@ -78,16 +97,17 @@ class VlnGptPolicy:
         acts = self._linear("embed_action", chosen) + time
         h = states.shape[-1]
         tokens = self._ln("embed_ln", torch.stack([returns, states, acts], 2).view(b, 3 * t, h))
+        tokens = self._dropout(tokens, train)
         valid = batch["step_mask"].bool().unsqueeze(-1).expand(b, t, 3).reshape(b, 3 * t)
-        causal = torch.ones(3 * t, 3 * t, dtype=torch.bool).tril()
+        causal = torch.ones(3 * t, 3 * t, dtype=torch.bool, device=views.device).tril()
         allowed = causal.unsqueeze(0) & valid.unsqueeze(1)
-        bias = torch.zeros(allowed.shape).masked_fill(~allowed, MASKED).unsqueeze(1)
+        bias = torch.zeros(allowed.shape, device=views.device).masked_fill(~allowed, MASKED).unsqueeze(1)
         out = tokens
         for i in range(c["n_layer"]):
-            out = self._block(i, out, bias)
+            out = self._block(i, out, bias, train)
         out = self._ln("transformer.ln_f", out)
         state_out = out.view(b, t, 3, h)[:, :, 1]
         z = state_out.unsqueeze(-2) * candidates
-        z = self._ln("sap_head.ln", F.relu(self._linear("sap_head.fc1", z)))
+        z = self._dropout(self._ln("sap_head.ln", F.relu(self._linear("sap_head.fc1", z))), train)
         scores = self._linear("sap_head.fc2", z).squeeze(-1)
         return scores.masked_fill(~batch["cand_mask"].bool(), MASKED)

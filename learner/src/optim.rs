@@ -58,14 +58,17 @@ impl AdamW {
     /// before clipping.
     pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
-            let mut total = 0f64;
-            for p in &self.params {
-                let g = p.grad();
-                if g.defined() {
-                    total += g.pow_tensor_scalar(2).sum(Kind::Double).double_value(&[]);
-                }
+            let squares: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(Tensor::grad)
+                .filter(Tensor::defined)
+                .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double))
+                .collect();
+            if squares.is_empty() {
+                return 0.0;
             }
-            let norm = total.sqrt();
+            let norm = Tensor::stack(&squares, 0).sum(Kind::Double).double_value(&[]).sqrt();
             if norm > max_norm && norm > 0.0 {
                 let scale = max_norm / norm;
                 for p in &self.params {
@@ -95,12 +98,15 @@ impl AdamW {
                 if self.decay[i] && self.weight_decay > 0.0 {
                     let _ = self.params[i].g_mul_scalar_(1.0 - lr * self.weight_decay);
                 }
-                let m = &self.m[i] * b1 + &g * (1.0 - b1);
-                let v = &self.v[i] * b2 + (&g * &g) * (1.0 - b2);
-                let update = (&m / c1) / ((&v / c2).sqrt() + self.eps) * lr;
-                let _ = self.params[i].g_sub_(&update);
-                self.m[i].copy_(&m);
-                self.v[i].copy_(&v);
+                // in place, as torch.optim.AdamW: m ← β1·m + (1-β1)·g, v ← β2·v + (1-β2)·g²,
+                // p ← p - lr · (m / c1) / (sqrt(v / c2) + ε)
+                let _ = self.m[i].lerp_(&g, 1.0 - b1);
+                let _ = self.v[i].g_mul_scalar_(b2);
+                let _ = self.v[i].addcmul_(&(&g * (1.0 - b2)), &g);
+                let mut denom = self.v[i].sqrt();
+                let _ = denom.g_div_scalar_(c2.sqrt());
+                let _ = denom.g_add_scalar_(self.eps);
+                let _ = self.params[i].addcdiv_(&(&self.m[i] * (-lr / c1)), &denom);
             }
         });
     }
@@ -141,4 +147,55 @@ pub fn learning_rate(step: i64, peak: f64, warmup: i64, total: i64) -> f64 {
     let span = (total - warmup).max(1) as f64;
     let progress = ((step - warmup) as f64 / span).clamp(0.0, 1.0);
     peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Three steps on `loss = Σ c_i · w_i` (constant gradients) against AdamW written out
+    /// in f64; the decayed weight and the undecayed bias follow their own formulas.
+    #[test]
+    fn adamw_matches_the_formula_and_clipping_bounds_the_norm() {
+        let vs = VarStore::new(tch::Device::Cpu);
+        let root = vs.root();
+        let w = (&root / "layer").var("weight", &[3], tch::nn::Init::Const(1.0));
+        let b = (&root / "layer").var("bias", &[1], tch::nn::Init::Const(0.5));
+        let mut opt = AdamW::new(&vs, 0.1);
+        let coef = [2.0f64, -1.0, 0.5];
+        let lr = 0.01;
+        let (mut wr, mut br) = (vec![1.0f64; 3], 0.5f64);
+        let (mut m, mut v) = (vec![0.0f64; 4], vec![0.0f64; 4]);
+        for step in 1..=3 {
+            opt.zero_grad();
+            let c = Tensor::from_slice(&coef.map(|x| x as f32));
+            let loss = (&w * &c).sum(Kind::Float) + b.sum(Kind::Float) * 3.0;
+            loss.backward();
+            opt.step(lr);
+            let (c1, c2) = (1.0 - 0.9f64.powi(step), 1.0 - 0.999f64.powi(step));
+            for (i, g) in coef.iter().chain(&[3.0]).enumerate() {
+                m[i] = 0.9 * m[i] + 0.1 * g;
+                v[i] = 0.999 * v[i] + 0.001 * g * g;
+                let update = lr * (m[i] / c1) / ((v[i] / c2).sqrt() + 1e-8);
+                if i < 3 {
+                    wr[i] = wr[i] * (1.0 - lr * 0.1) - update;
+                } else {
+                    br -= update;
+                }
+            }
+        }
+        let got: Vec<f64> = Vec::<f64>::try_from(w.to_kind(Kind::Double)).expect("values");
+        for (g, e) in got.iter().zip(&wr) {
+            assert!((g - e).abs() < 1e-6, "weight {g} vs {e}");
+        }
+        assert!((b.double_value(&[0]) - br).abs() < 1e-6, "bias {} vs {br}", b.double_value(&[0]));
+
+        opt.zero_grad();
+        ((&w * 100.0).sum(Kind::Float) + b.sum(Kind::Float)).backward();
+        let before = opt.clip_grad_norm(1.0);
+        assert!((before - (3.0 * 100f64.powi(2) + 1.0).sqrt()).abs() < 1e-3, "norm before clipping {before}");
+        let after: f64 =
+            [w.grad(), b.grad()].iter().map(|g| g.pow_tensor_scalar(2).sum(Kind::Double).double_value(&[])).sum();
+        assert!((after.sqrt() - 1.0).abs() < 1e-5, "norm after clipping {}", after.sqrt());
+    }
 }

@@ -1,0 +1,188 @@
+//! Training throughput: forward + backward + gradient clipping + AdamW step of the VLN-GPT
+//! policy on a fixed random batch, in Rust (the learner's model and optimizer) and in the
+//! PyTorch reference `bench/python/train_reference.py` (same shapes, loss, clipping and
+//! AdamW, same libtorch and thread count), plus the FLOP/s achieved as a fraction of a
+//! measured matmul peak.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use serde_json::{json, Value};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+use vlngpt_common::policy::config::{PolicyConfig, Preset};
+use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
+use vlngpt_learner::optim::AdamW;
+use vlngpt_learner::pretrain::masked_cross_entropy;
+
+/// Shapes of one measurement.
+#[derive(Debug, Clone, Copy)]
+pub struct Shape {
+    /// Sequences per batch.
+    pub batch: i64,
+    /// Steps per sequence (K).
+    pub steps: i64,
+    /// Navigable candidates per step (STOP comes on top).
+    pub candidates: i64,
+}
+
+/// The policy shape the benchmark uses for a preset: 384-d instructions (MiniLM), 768-d
+/// views (ViT-B features as in the paper).
+pub fn bench_config(preset: Preset, steps: i64) -> PolicyConfig {
+    let mut c = PolicyConfig::preset(preset, 384, 768);
+    c.context_steps = steps;
+    c.dropout = 0.1;
+    c
+}
+
+fn random_batch(s: Shape, c: &PolicyConfig) -> SequenceBatch {
+    let f = (Kind::Float, Device::Cpu);
+    let (b, t) = (s.batch, s.steps);
+    SequenceBatch {
+        text: Tensor::randn([b, c.text_dim], f),
+        views: Tensor::randn([b, t, 36, c.view_dim], f),
+        view_angles: Tensor::randn([b, t, 36, c.angle_dim()], f),
+        cand_feats: Tensor::randn([b, t, s.candidates, c.view_dim], f),
+        cand_angles: Tensor::randn([b, t, s.candidates, c.angle_dim()], f),
+        cand_mask: Tensor::ones([b, t, s.candidates + 1], (Kind::Bool, Device::Cpu)),
+        actions: Tensor::randint(s.candidates + 1, [b, t], (Kind::Int64, Device::Cpu)),
+        returns: Tensor::randn([b, t], f),
+        timesteps: Tensor::arange(t, (Kind::Int64, Device::Cpu)).unsqueeze(0).expand([b, t], false).contiguous(),
+        step_mask: Tensor::ones([b, t], (Kind::Bool, Device::Cpu)),
+    }
+}
+
+/// Multiply-add FLOPs (2 per MAC) of one forward pass, counting every matrix product of
+/// the model (embeddings, transformer, attention scores and mixing, candidate scoring).
+pub fn forward_flops(c: &PolicyConfig, s: Shape) -> f64 {
+    let (b, t, k) = (s.batch as f64, s.steps as f64, (s.candidates + 1) as f64);
+    let (h, vin) = (c.n_embd as f64, c.view_in() as f64);
+    let n = 3.0 * t;
+    let per_sequence = if c.text_dim != c.view_dim { (c.text_dim * c.view_dim) as f64 } else { 0.0 };
+    let per_step = 36.0 * vin + 2.0 * vin * h + vin * h + h + k * vin * h + k * h * h + k * h;
+    let transformer = c.n_layer as f64 * (n * 12.0 * h * h + 2.0 * n * n * h);
+    2.0 * b * (per_sequence + t * per_step + transformer)
+}
+
+/// Seconds per training step (median of `measured` after `warmup`) in Rust.
+pub fn rust_step_seconds(c: &PolicyConfig, s: Shape, warmup: usize, measured: usize) -> f64 {
+    tch::manual_seed(0);
+    let vs = VarStore::new(Device::Cpu);
+    let model = VlnGpt::new(&vs.root(), c);
+    let mut optimizer = AdamW::new(&vs, 0.01);
+    let batch = random_batch(s, c);
+    let mut step = || {
+        let logits = model.forward(&batch, true);
+        let loss = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
+        optimizer.zero_grad();
+        loss.backward();
+        optimizer.clip_grad_norm(1.0);
+        optimizer.step(1e-4);
+        loss.double_value(&[])
+    };
+    for _ in 0..warmup {
+        step();
+    }
+    let mut times: Vec<f64> = (0..measured)
+        .map(|_| {
+            let start = Instant::now();
+            step();
+            start.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// Runs the PyTorch reference; returns its JSON report.
+pub fn python_step(
+    python: &Path,
+    c: &PolicyConfig,
+    s: Shape,
+    threads: i32,
+    warmup: usize,
+    measured: usize,
+) -> anyhow::Result<Value> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/train_reference.py");
+    let output = Command::new(python)
+        .arg(&script)
+        .arg(serde_json::to_string(c)?)
+        .args([s.batch, s.steps, s.candidates].map(|x| x.to_string()))
+        .args([threads.to_string(), warmup.to_string(), measured.to_string()])
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    if !output.status.success() {
+        bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&output.stderr));
+    }
+    serde_json::from_slice(&output.stdout).context("parsing the PyTorch reference output")
+}
+
+/// Best-of-`repeats` GFLOP/s of an `n × n` f32 matmul on the current thread count.
+pub fn matmul_peak_flops(n: i64, repeats: usize) -> f64 {
+    let a = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
+    let b = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
+    let _ = a.matmul(&b);
+    let best = (0..repeats)
+        .map(|_| {
+            let start = Instant::now();
+            let _ = a.matmul(&b);
+            start.elapsed().as_secs_f64()
+        })
+        .fold(f64::MAX, f64::min);
+    2.0 * (n as f64).powi(3) / best
+}
+
+/// Runs the training-throughput comparison for every preset; prints and returns JSON.
+pub fn run(python: &Path, threads: i32, rounds: usize) -> anyhow::Result<Value> {
+    tch::set_num_threads(threads);
+    let peak = matmul_peak_flops(1024, 10);
+    println!("matmul peak (1024^2 f32, {threads} threads): {:.1} GFLOP/s", peak / 1e9);
+    let mut results = serde_json::Map::new();
+    for (name, preset, batch, measured) in
+        [("tiny", Preset::Tiny, 64, 10), ("small", Preset::Small, 64, 6), ("paper", Preset::Paper, 16, 3)]
+    {
+        let shape = Shape { batch, steps: 16, candidates: 6 };
+        let c = bench_config(preset, shape.steps);
+        let tokens = (shape.batch * 3 * shape.steps) as f64;
+        let mut rust = Vec::new();
+        let mut torch = Vec::new();
+        let mut reports = Vec::new();
+        for _ in 0..rounds {
+            rust.push(rust_step_seconds(&c, shape, 2, measured));
+            let report = python_step(python, &c, shape, threads, 2, measured)?;
+            torch.push(report["seconds_per_step_median"].as_f64().context("python seconds")?);
+            reports.push(report);
+        }
+        rust.sort_by(f64::total_cmp);
+        torch.sort_by(f64::total_cmp);
+        let (r, p) = (rust[rust.len() / 2], torch[torch.len() / 2]);
+        let flops = 3.0 * forward_flops(&c, shape);
+        println!(
+            "training {name} (batch {}, K {}): rust {:.0} tokens/s ({:.3} s/step), pytorch {:.0} tokens/s, ratio {:.2}, {:.1} GFLOP/s = {:.0}% of matmul peak",
+            shape.batch,
+            shape.steps,
+            tokens / r,
+            r,
+            tokens / p,
+            p / r,
+            flops / r / 1e9,
+            100.0 * flops / r / peak
+        );
+        results.insert(
+            name.to_string(),
+            json!({
+                "batch": shape.batch, "context_steps": shape.steps, "candidates": shape.candidates,
+                "tokens_per_step": tokens,
+                "rust_seconds_per_step": r, "rust_seconds_rounds": rust,
+                "pytorch_seconds_per_step": p, "pytorch_seconds_rounds": torch, "pytorch_reports": reports,
+                "rust_tokens_per_second": tokens / r, "pytorch_tokens_per_second": tokens / p,
+                "ratio_rust_over_pytorch": p / r, "target_ratio": 1.0,
+                "training_flops_per_step": flops, "rust_flops_per_second": flops / r,
+                "fraction_of_matmul_peak": flops / r / peak,
+            }),
+        );
+    }
+    Ok(json!({ "threads": threads, "matmul_peak_flops": peak, "presets": results }))
+}
