@@ -32,5 +32,6 @@ pub mod shortest_paths;
 pub mod sim;
 pub mod text;
 pub mod torch_check;
+pub mod trajectory;
 
 pub use error::{Error, Result};

@@ -1,9 +1,37 @@
 //! `vlngpt-proto`: the gRPC services and messages of vlngpt (replay inserts and samples,
-//! the learner's weight stream, health checks) and their validated domain types.
+//! the learner's weight stream; health checks use the standard `grpc.health.v1`) and the
+//! validated conversions between wire messages and domain types.
 //!
-//! Placeholder: the services are defined by the distributed-runtime work that follows the
-//! foundation; until then this crate only fixes the schema version the protocol will
-//! carry in every message.
+//! The generated code stays in OUT_DIR and is re-exported as [`pb`]. Every message carries
+//! [`SCHEMA_VERSION`]; [`check_schema`] rejects other versions. Trajectories travel as
+//! zstd-compressed prost bytes ([`codec`]); decoding validates every field ([`convert`]).
 
-/// Version of the wire schema that every message will carry.
+pub mod codec;
+pub mod convert;
+pub mod error;
+
+pub use error::{Result, WireError};
+
+/// The generated messages, clients and servers.
+#[allow(missing_docs, clippy::all, clippy::unwrap_used)]
+pub mod pb {
+    tonic::include_proto!("vlngpt.v1");
+}
+
+/// Version of the wire schema that every message carries.
 pub const SCHEMA_VERSION: u32 = 1;
+
+/// Largest gRPC message either side accepts (and the ceiling for weight chunks).
+pub const MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;
+
+/// Size of one weight-stream chunk (well under [`MAX_MESSAGE_BYTES`]).
+pub const WEIGHT_CHUNK_BYTES: usize = 1024 * 1024;
+
+/// Rejects a message of another schema version; `what` names the message.
+pub fn check_schema(what: &str, version: u32) -> Result<()> {
+    if version == SCHEMA_VERSION {
+        Ok(())
+    } else {
+        Err(WireError::Schema { message: what.to_string(), got: version })
+    }
+}
