@@ -61,6 +61,8 @@ pub struct TrajectoryRecord {
     pub steps: Vec<RecordedStep>,
     /// The end.
     pub outcome: EpisodeOutcome,
+    /// A demonstration from the offline dataset rather than policy data.
+    pub offline: bool,
 }
 
 impl TrajectoryRecord {

@@ -44,6 +44,7 @@ impl From<&TrajectoryRecord> for pb::Trajectory {
                 path_length: r.outcome.path_length,
                 total_return: r.outcome.total_return,
             }),
+            offline: r.offline,
         }
     }
 }
@@ -121,6 +122,7 @@ impl TryFrom<pb::Trajectory> for TrajectoryRecord {
                 path_length: finite("outcome.path_length".into(), outcome.path_length)?,
                 total_return: finite("outcome.total_return".into(), f64::from(outcome.total_return))? as f32,
             },
+            offline: m.offline,
         })
     }
 }
@@ -165,6 +167,7 @@ mod tests {
                     path_length: 9.0,
                     total_return: steps.iter().map(|s| s.reward).sum(),
                 },
+                offline: sequence % 3 == 0,
                 steps,
             })
     }

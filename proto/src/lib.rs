@@ -9,6 +9,7 @@
 pub mod codec;
 pub mod convert;
 pub mod error;
+pub mod telemetry;
 
 pub use error::{Result, WireError};
 

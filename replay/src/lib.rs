@@ -1,5 +1,23 @@
-//! `vlngpt-replay`: the sharded replay service (durable zstd segments, FIFO eviction,
-//! uniform and length-weighted samplers, rate limiting and a policy-lag bound).
+//! `vlngpt-replay`: the replay service of vlngpt.
 //!
-//! Placeholder: implemented by the distributed-runtime work that follows the foundation.
-//! It will store trajectories produced by `vlngpt_common::batch_env` rollouts.
+//! A shard ([`store::Store`]) keeps trajectories in memory in FIFO order under item and
+//! byte capacities, writes every accepted insert to an append-only log of zstd segment
+//! files before acknowledging it ([`wal`]), and recovers them after a crash. Inserts are
+//! idempotent by (actor id, sequence number). Sampling is uniform, length-weighted (ODT) or
+//! return-prioritized ([`sampler`]), gated by a Reverb-style rate limiter ([`rate_limiter`])
+//! and a policy-lag bound. [`service`] serves a shard over gRPC; [`client`] routes inserts
+//! over several shards by episode id and samples from all of them in proportion to their
+//! sizes.
+
+pub mod client;
+pub mod config;
+pub mod error;
+pub mod metrics;
+pub mod rate_limiter;
+pub mod sampler;
+pub mod server;
+pub mod service;
+pub mod store;
+pub mod wal;
+
+pub use error::{Error, Result};

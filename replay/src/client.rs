@@ -1,0 +1,437 @@
+//! Clients of a set of replay shards.
+//!
+//! - [`ShardSet`]: sampling for the learner. Each call has a deadline; a batch is split
+//!   over the shards in proportion to their sizes (refreshed by `Info`), and a shard that
+//!   is down or times out is skipped, so the learner keeps going on the others.
+//! - [`InsertWriter`]: inserts for an actor. Trajectories are routed by a hash of their
+//!   episode id; one task per shard keeps an insert stream open, and on any failure
+//!   reconnects with exponential backoff and resends everything not yet acknowledged
+//!   (inserts are idempotent, so a resend never duplicates). The queue in front of it is
+//!   bounded: when replay is unreachable long enough, `send` waits instead of growing
+//!   memory.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use bytes::Bytes;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::{Channel, Endpoint};
+use vlngpt_common::trajectory::TrajectoryRecord;
+use vlngpt_proto::pb::replay_client::ReplayClient;
+use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
+
+use crate::error::{Error, Result};
+
+/// Shard index of an episode id among `n` shards (a 64-bit mix, then modulo).
+pub fn shard_of(episode_id: u64, n: usize) -> usize {
+    let mut x = episode_id.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^= x >> 31;
+    (x % n.max(1) as u64) as usize
+}
+
+/// Splits `total` over shards in proportion to `sizes` (largest remainders); shards with
+/// size 0 get nothing. All zero → nothing.
+pub fn split_batch(total: usize, sizes: &[u64]) -> Vec<usize> {
+    let sum: u64 = sizes.iter().sum();
+    if sum == 0 {
+        return vec![0; sizes.len()];
+    }
+    let exact: Vec<f64> = sizes.iter().map(|&s| total as f64 * s as f64 / sum as f64).collect();
+    let mut out: Vec<usize> = exact.iter().map(|x| x.floor() as usize).collect();
+    let mut order: Vec<usize> = (0..sizes.len()).filter(|&i| sizes[i] > 0).collect();
+    order.sort_by(|&a, &b| (exact[b] - exact[b].floor()).total_cmp(&(exact[a] - exact[a].floor())));
+    let mut left = total - out.iter().sum::<usize>();
+    for i in order.into_iter().cycle() {
+        if left == 0 {
+            break;
+        }
+        out[i] += 1;
+        left -= 1;
+    }
+    out
+}
+
+/// A lazily connected channel to `endpoint` (`http://host:port`).
+pub fn channel(endpoint: &str, connect_timeout: Duration) -> Result<Channel> {
+    Ok(Endpoint::from_shared(endpoint.to_string())
+        .map_err(|e| Error::Config(format!("replay endpoint '{endpoint}': {e}")))?
+        .connect_timeout(connect_timeout)
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .connect_lazy())
+}
+
+fn client(channel: Channel) -> ReplayClient<Channel> {
+    ReplayClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// One sampled trajectory with its policy lag.
+#[derive(Debug, Clone)]
+pub struct Sampled {
+    /// The trajectory.
+    pub record: TrajectoryRecord,
+    /// Versions between the learner's current one and the trajectory's.
+    pub lag: u64,
+    /// Its compressed size.
+    pub compressed_bytes: usize,
+}
+
+/// Learner-side access to every shard.
+#[derive(Debug, Clone)]
+pub struct ShardSet {
+    endpoints: Vec<String>,
+    clients: Vec<ReplayClient<Channel>>,
+    rpc_timeout: Duration,
+}
+
+impl ShardSet {
+    /// Connects lazily to every endpoint; every call gets `rpc_timeout`.
+    pub fn new(endpoints: &[String], rpc_timeout: Duration) -> Result<Self> {
+        if endpoints.is_empty() {
+            return Err(Error::Config("no replay endpoints".into()));
+        }
+        let clients = endpoints.iter().map(|e| channel(e, rpc_timeout).map(client)).collect::<Result<_>>()?;
+        Ok(Self { endpoints: endpoints.to_vec(), clients, rpc_timeout })
+    }
+
+    /// The endpoints.
+    pub fn endpoints(&self) -> &[String] {
+        &self.endpoints
+    }
+
+    fn request<T>(&self, message: T, timeout: Duration) -> tonic::Request<T> {
+        let mut r = tonic::Request::new(message);
+        r.set_timeout(timeout);
+        r
+    }
+
+    /// `Info` of every shard (`Err` for shards that failed).
+    pub async fn info(&self) -> Vec<Result<pb::InfoResponse>> {
+        let calls = self.clients.iter().zip(&self.endpoints).map(|(c, e)| {
+            let mut c = c.clone();
+            let req = self.request(pb::InfoRequest { schema_version: SCHEMA_VERSION }, self.rpc_timeout);
+            async move {
+                c.info(req)
+                    .await
+                    .map(tonic::Response::into_inner)
+                    .map_err(|status| Error::Peer { endpoint: e.clone(), status: Box::new(status) })
+            }
+        });
+        futures::future::join_all(calls).await
+    }
+
+    /// Flushes every shard.
+    pub async fn flush(&self) -> Vec<Result<pb::FlushResponse>> {
+        let calls = self.clients.iter().zip(&self.endpoints).map(|(c, e)| {
+            let mut c = c.clone();
+            let req = self.request(pb::FlushRequest { schema_version: SCHEMA_VERSION }, self.rpc_timeout);
+            async move {
+                c.flush(req)
+                    .await
+                    .map(tonic::Response::into_inner)
+                    .map_err(|status| Error::Peer { endpoint: e.clone(), status: Box::new(status) })
+            }
+        });
+        futures::future::join_all(calls).await
+    }
+
+    /// Samples about `batch_size` trajectories over the shards in proportion to their
+    /// sizes; shards that fail are skipped (and reported in the second value). `wait`
+    /// bounds how long each shard may wait for its rate limiter.
+    pub async fn sample(
+        &self,
+        batch_size: usize,
+        sampler: pb::Sampler,
+        current_version: u64,
+        max_policy_lag: Option<u64>,
+        wait: Duration,
+    ) -> (Vec<Sampled>, Vec<Error>) {
+        let mut errors = Vec::new();
+        let sizes: Vec<u64> = self
+            .info()
+            .await
+            .into_iter()
+            .map(|r| match r {
+                Ok(info) => info.size,
+                Err(e) => {
+                    errors.push(e);
+                    0
+                }
+            })
+            .collect();
+        let split = split_batch(batch_size, &sizes);
+        let calls = split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
+            let mut c = self.clients[i].clone();
+            let endpoint = self.endpoints[i].clone();
+            let req = self.request(
+                pb::SampleRequest {
+                    schema_version: SCHEMA_VERSION,
+                    batch_size: n as u32,
+                    sampler: sampler as i32,
+                    current_version,
+                    max_policy_lag,
+                    wait_ms: wait.as_millis().min(u128::from(u32::MAX)) as u32,
+                },
+                wait + self.rpc_timeout,
+            );
+            async move { (endpoint.clone(), c.sample(req).await.map_err(|s| Error::Peer { endpoint, status: Box::new(s) })) }
+        });
+        let mut out = Vec::with_capacity(batch_size);
+        for (endpoint, result) in futures::future::join_all(calls).await {
+            match result {
+                Ok(resp) => {
+                    let resp = resp.into_inner();
+                    for (bytes, lag) in resp.trajectories.iter().zip(resp.policy_lags.iter().chain(std::iter::repeat(&0))) {
+                        match vlngpt_proto::codec::decode_trajectory(bytes) {
+                            Ok((record, _)) => out.push(Sampled { record, lag: *lag, compressed_bytes: bytes.len() }),
+                            Err(e) => errors.push(Error::Peer {
+                                endpoint: endpoint.clone(),
+                                status: Box::new(tonic::Status::data_loss(format!("sampled trajectory: {e}"))),
+                            }),
+                        }
+                    }
+                }
+                Err(e) => errors.push(e),
+            }
+        }
+        (out, errors)
+    }
+}
+
+/// Counters of an [`InsertWriter`].
+#[derive(Debug, Default)]
+pub struct WriterStats {
+    /// Trajectories acknowledged as stored.
+    pub acked: AtomicU64,
+    /// Acknowledged as duplicates (a resend of something already stored).
+    pub duplicates: AtomicU64,
+    /// Reconnections after a failure.
+    pub reconnects: AtomicU64,
+    /// Trajectories queued or in flight.
+    pub pending: AtomicU64,
+}
+
+/// Actor-side inserts into a set of shards, with retry, backoff and a bounded queue.
+#[derive(Debug)]
+pub struct InsertWriter {
+    queues: Vec<mpsc::Sender<pb::InsertRequest>>,
+    stats: Arc<WriterStats>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+/// Most unacknowledged inserts per shard stream.
+pub const MAX_IN_FLIGHT: usize = 256;
+
+impl InsertWriter {
+    /// Starts one writer task per endpoint; each queue holds at most `queue` trajectories.
+    pub fn start(endpoints: &[String], queue: usize, rpc_timeout: Duration, cancel: CancellationToken) -> Result<Self> {
+        if endpoints.is_empty() {
+            return Err(Error::Config("no replay endpoints".into()));
+        }
+        let stats = Arc::new(WriterStats::default());
+        let mut queues = Vec::new();
+        let mut tasks = Vec::new();
+        for endpoint in endpoints {
+            let ch = channel(endpoint, rpc_timeout)?;
+            let (tx, rx) = mpsc::channel(queue.max(1));
+            queues.push(tx);
+            tasks.push(tokio::spawn(shard_writer(endpoint.clone(), client(ch), rx, stats.clone(), cancel.clone())));
+        }
+        Ok(Self { queues, stats, tasks })
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> &Arc<WriterStats> {
+        &self.stats
+    }
+
+    /// Queues a trajectory for its shard; waits while that shard's queue is full.
+    pub async fn send(&self, record: &TrajectoryRecord) -> Result<()> {
+        let shard = shard_of(record.episode_id, self.queues.len());
+        let req = pb::InsertRequest {
+            schema_version: SCHEMA_VERSION,
+            actor_id: record.actor_id.clone(),
+            sequence: record.sequence,
+            trajectory: Bytes::from(vlngpt_proto::codec::encode_trajectory(record)),
+        };
+        self.stats.pending.fetch_add(1, Ordering::Relaxed);
+        self.queues[shard].send(req).await.map_err(|_| Error::Transport("the insert writer has stopped".into()))
+    }
+
+    /// Waits until everything queued so far is acknowledged, or `timeout` passes; returns
+    /// whether it all was.
+    pub async fn drain(&self, timeout: Duration) -> bool {
+        let deadline = tokio::time::Instant::now() + timeout;
+        while self.stats.pending.load(Ordering::Relaxed) > 0 {
+            if tokio::time::Instant::now() >= deadline {
+                return false;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        true
+    }
+
+    /// Stops the writer tasks (after the cancellation token fired, they end by themselves).
+    pub async fn close(self) {
+        drop(self.queues);
+        for t in self.tasks {
+            let _ = t.await;
+        }
+    }
+}
+
+async fn shard_writer(
+    endpoint: String,
+    client: ReplayClient<Channel>,
+    mut queue: mpsc::Receiver<pb::InsertRequest>,
+    stats: Arc<WriterStats>,
+    cancel: CancellationToken,
+) {
+    let mut unacked: VecDeque<pb::InsertRequest> = VecDeque::new();
+    let mut backoff = Duration::from_millis(50);
+    let mut queue_open = true;
+    loop {
+        if cancel.is_cancelled() || (!queue_open && unacked.is_empty()) {
+            return;
+        }
+        let (tx, rx) = mpsc::channel::<pb::InsertRequest>(MAX_IN_FLIGHT);
+        for req in &unacked {
+            if tx.try_send(req.clone()).is_err() {
+                break;
+            }
+        }
+        let mut c = client.clone();
+        let opened = tokio::select! {
+            r = c.insert(ReceiverStream::new(rx)) => r,
+            _ = cancel.cancelled() => return,
+        };
+        let mut acks = match opened {
+            Ok(r) => r.into_inner(),
+            Err(status) => {
+                tracing::warn!(%endpoint, %status, backoff_ms = backoff.as_millis() as u64, "replay insert stream failed; retrying");
+                stats.reconnects.fetch_add(1, Ordering::Relaxed);
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = cancel.cancelled() => return,
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+        };
+        let mut sent = unacked.len().min(MAX_IN_FLIGHT);
+        let failure = loop {
+            tokio::select! {
+                next = queue.recv(), if queue_open && unacked.len() < MAX_IN_FLIGHT => match next {
+                    Some(req) => {
+                        unacked.push_back(req.clone());
+                        if tx.send(req).await.is_err() {
+                            break Some("request stream closed".to_string());
+                        }
+                        sent += 1;
+                    }
+                    None => {
+                        queue_open = false;
+                        if unacked.is_empty() {
+                            return;
+                        }
+                    }
+                },
+                ack = acks.message() => match ack {
+                    Ok(Some(ack)) => {
+                        backoff = Duration::from_millis(50);
+                        if let Some(pos) = unacked.iter().position(|r| r.actor_id == ack.actor_id && r.sequence == ack.sequence) {
+                            unacked.remove(pos);
+                            stats.pending.fetch_sub(1, Ordering::Relaxed);
+                            if ack.stored {
+                                stats.acked.fetch_add(1, Ordering::Relaxed);
+                            } else {
+                                stats.duplicates.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                        // resend what did not fit into the stream's buffer at reconnect
+                        while sent < unacked.len() {
+                            if tx.send(unacked[sent].clone()).await.is_err() {
+                                break;
+                            }
+                            sent += 1;
+                        }
+                        if !queue_open && unacked.is_empty() {
+                            return;
+                        }
+                    }
+                    Ok(None) => break Some("the shard closed the stream".to_string()),
+                    Err(status) => {
+                        if status.code() == tonic::Code::InvalidArgument || status.code() == tonic::Code::FailedPrecondition {
+                            // the shard refuses the first unacknowledged insert: drop it, or it blocks the rest forever
+                            if let Some(bad) = unacked.pop_front() {
+                                stats.pending.fetch_sub(1, Ordering::Relaxed);
+                                tracing::error!(%endpoint, actor = %bad.actor_id, sequence = bad.sequence, %status, "replay refused a trajectory; dropped");
+                            }
+                        }
+                        break Some(status.to_string());
+                    }
+                },
+                _ = cancel.cancelled() => return,
+            }
+        };
+        if let Some(reason) = failure {
+            tracing::warn!(%endpoint, %reason, unacked = unacked.len(), "replay insert stream broke; reconnecting");
+            stats.reconnects.fetch_add(1, Ordering::Relaxed);
+            tokio::select! {
+                _ = tokio::time::sleep(backoff) => {}
+                _ = cancel.cancelled() => return,
+            }
+            backoff = (backoff * 2).min(Duration::from_secs(5));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use proptest::prelude::*;
+
+    use super::*;
+
+    proptest! {
+        #[test]
+        fn split_is_exact_and_proportional(total in 0usize..500, sizes in proptest::collection::vec(0u64..1000, 1..8)) {
+            let split = split_batch(total, &sizes);
+            let sum: u64 = sizes.iter().sum();
+            if sum == 0 {
+                prop_assert!(split.iter().all(|&n| n == 0));
+            } else {
+                prop_assert_eq!(split.iter().sum::<usize>(), total);
+                for (n, s) in split.iter().zip(&sizes) {
+                    let exact = total as f64 * *s as f64 / sum as f64;
+                    prop_assert!((*n as f64 - exact).abs() < 1.0 + 1e-9);
+                    if *s == 0 { prop_assert_eq!(*n, 0); }
+                }
+            }
+        }
+
+        #[test]
+        fn routing_is_stable_and_in_range(id in any::<u64>(), n in 1usize..16) {
+            let s = shard_of(id, n);
+            prop_assert!(s < n);
+            prop_assert_eq!(s, shard_of(id, n));
+        }
+    }
+
+    #[test]
+    fn routing_spreads_episodes_evenly() {
+        let mut counts = [0usize; 4];
+        for id in 0..40_000u64 {
+            counts[shard_of(id, 4)] += 1;
+        }
+        for c in counts {
+            assert!((9_000..11_000).contains(&c), "{counts:?}");
+        }
+    }
+}

@@ -1,0 +1,67 @@
+//! Prometheus metrics of a replay shard, served on `/metrics`.
+
+use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, Opts, Registry};
+
+/// The shard's metrics, registered in their own registry.
+#[derive(Debug, Clone)]
+pub struct ReplayMetrics {
+    /// The registry served on `/metrics`.
+    pub registry: Registry,
+    /// Items stored.
+    pub size: IntGauge,
+    /// Compressed bytes in memory.
+    pub bytes: IntGauge,
+    /// Accepted inserts.
+    pub inserts: IntCounter,
+    /// Dropped duplicates.
+    pub duplicates: IntCounter,
+    /// Items sampled.
+    pub samples: IntCounter,
+    /// Inserts that waited on the rate limiter.
+    pub insert_waits: IntCounter,
+    /// Samples that waited on the rate limiter or the lag bound.
+    pub sample_waits: IntCounter,
+    /// Rejected messages.
+    pub rejected: IntCounter,
+    /// Policy lag of sampled items.
+    pub sampled_lag: Histogram,
+}
+
+const STATIC: &str = "static metric definitions are valid";
+
+impl ReplayMetrics {
+    /// Creates and registers the metrics, labelled with the shard's name.
+    pub fn new(shard: &str) -> Self {
+        let registry = Registry::new_custom(Some("vlngpt_replay".into()), None).expect(STATIC);
+        let opts = |name: &str, help: &str| Opts::new(name, help).const_label("shard", shard);
+        let gauge = |name: &str, help: &str| {
+            let g = IntGauge::with_opts(opts(name, help)).expect(STATIC);
+            registry.register(Box::new(g.clone())).expect(STATIC);
+            g
+        };
+        let counter = |name: &str, help: &str| {
+            let c = IntCounter::with_opts(opts(name, help)).expect(STATIC);
+            registry.register(Box::new(c.clone())).expect(STATIC);
+            c
+        };
+        let sampled_lag = Histogram::with_opts(
+            HistogramOpts::new("sampled_policy_lag", "policy lag of sampled trajectories (versions)")
+                .const_label("shard", shard)
+                .buckets(vec![0.0, 1.0, 2.0, 3.0, 5.0, 8.0, 13.0, 21.0]),
+        )
+        .expect(STATIC);
+        registry.register(Box::new(sampled_lag.clone())).expect(STATIC);
+        Self {
+            size: gauge("size", "trajectories stored"),
+            bytes: gauge("bytes", "compressed bytes in memory"),
+            inserts: counter("inserts_total", "accepted inserts"),
+            duplicates: counter("duplicate_inserts_total", "retried inserts dropped as duplicates"),
+            samples: counter("samples_total", "trajectories sampled"),
+            insert_waits: counter("insert_waits_total", "inserts that waited on the rate limiter"),
+            sample_waits: counter("sample_waits_total", "samples that waited on the rate limiter or lag bound"),
+            rejected: counter("rejected_messages_total", "messages rejected as invalid"),
+            sampled_lag,
+            registry,
+        }
+    }
+}

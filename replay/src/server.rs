@@ -1,0 +1,101 @@
+//! Running a replay shard: open (and recover) the store, serve `Replay` and
+//! `grpc.health.v1` on the given listener, `/metrics` on another, run the periodic sync of
+//! the `IntervalMs` policy, and shut down when the token is cancelled (syncing the log).
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::Notify;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use vlngpt_proto::pb::replay_server::ReplayServer;
+use vlngpt_proto::MAX_MESSAGE_BYTES;
+
+use crate::config::ShardConfig;
+use crate::error::{Error, Result};
+use crate::metrics::ReplayMetrics;
+use crate::service::{ReplayService, Shard};
+use crate::store::Store;
+use crate::wal::SyncPolicy;
+
+/// Serves a shard until `cancel` fires.
+pub async fn run(
+    config: ShardConfig,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+    cancel: CancellationToken,
+) -> Result<()> {
+    let name = config.name.clone();
+    let sync = config.sync;
+    let (store, recovery) = tokio::task::spawn_blocking(move || Store::open(config))
+        .await
+        .map_err(|e| Error::Config(format!("opening the store: {e}")))??;
+    tracing::info!(
+        shard = %name,
+        items = recovery.items,
+        segments = recovery.segments,
+        damaged = recovery.damage.len(),
+        "replay shard opened"
+    );
+    let metrics = ReplayMetrics::new(&name);
+    let shard = Arc::new(Shard { store: Mutex::new(store), changed: Notify::new(), metrics, cancel: cancel.clone() });
+    if let SyncPolicy::IntervalMs(ms) = sync {
+        let shard = shard.clone();
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(ms.max(1)));
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = cancel.cancelled() => break,
+                }
+                let shard = shard.clone();
+                let _ = tokio::task::spawn_blocking(move || {
+                    if let Ok(mut store) = shard.store.lock() {
+                        if let Err(e) = store.sync() {
+                            tracing::error!(error = %e, "periodic replay sync failed");
+                        }
+                    }
+                })
+                .await;
+            }
+        });
+    }
+    if let Some(listener) = metrics_listener {
+        let registry = shard.metrics.registry.clone();
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            if let Err(e) = vlngpt_proto::telemetry::serve_metrics(listener, registry, cancel).await {
+                tracing::error!(error = %e, "metrics endpoint failed");
+            }
+        });
+    }
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_serving::<ReplayServer<ReplayService>>().await;
+    let service = ReplayServer::new(ReplayService::new(shard.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let addr = listener.local_addr().ok();
+    tracing::info!(shard = %name, addr = ?addr, "replay serving");
+    let shutdown = cancel.clone();
+    let served = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .add_service(health)
+        .add_service(service)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move { shutdown.cancelled().await })
+        .await;
+    let shard2 = shard.clone();
+    let _ = tokio::task::spawn_blocking(move || {
+        if let Ok(mut store) = shard2.store.lock() {
+            if let Err(e) = store.sync() {
+                tracing::error!(error = %e, "final replay sync failed");
+            }
+        }
+    })
+    .await;
+    served.map_err(|e| Error::Transport(format!("serving: {e}")))?;
+    tracing::info!(shard = %name, "replay shard stopped");
+    Ok(())
+}

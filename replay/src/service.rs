@@ -1,0 +1,350 @@
+//! The gRPC `Replay` service over one shard. The store sits behind a mutex and its I/O
+//! (log appends and syncs) runs on blocking threads; waits for the rate limiter or for
+//! fresh-enough data are bounded by the caller's deadline and wake on every change.
+//! Nothing a client sends can panic the server: invalid messages end that client's stream
+//! with `InvalidArgument` after everything before them was stored and acknowledged.
+
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use futures::{FutureExt, Stream};
+use prost::Message;
+use tokio::sync::{mpsc, Notify};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status, Streaming};
+use vlngpt_proto::pb::replay_server::Replay;
+use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
+
+
+use crate::metrics::ReplayMetrics;
+use crate::sampler::SamplerKind;
+use crate::store::{InsertOutcome, Item, SampleSpec, Store};
+
+/// Most inserts committed together.
+pub const MAX_INSERT_BATCH: usize = 128;
+/// Longest a client may ask a sample to wait.
+pub const MAX_WAIT: Duration = Duration::from_secs(60);
+/// Longest an insert waits on the rate limiter before the stream is failed.
+pub const INSERT_WAIT: Duration = Duration::from_secs(30);
+/// Most items one sample request may ask for.
+pub const MAX_SAMPLE_BATCH: u32 = 4096;
+
+/// A shard shared by the service's handlers.
+#[derive(Debug)]
+pub struct Shard {
+    /// The table.
+    pub store: Mutex<Store>,
+    /// Signalled after every insert, sample and flush.
+    pub changed: Notify,
+    /// Metrics.
+    pub metrics: ReplayMetrics,
+    /// Process shutdown.
+    pub cancel: CancellationToken,
+}
+
+impl Shard {
+    fn lock(&self) -> Result<std::sync::MutexGuard<'_, Store>, Status> {
+        self.store.lock().map_err(|_| Status::internal("replay store lock poisoned"))
+    }
+
+    fn refresh_gauges(&self, store: &Store) {
+        let s = store.stats();
+        self.metrics.size.set(s.size as i64);
+        self.metrics.bytes.set(s.bytes as i64);
+    }
+}
+
+/// The service.
+#[derive(Debug, Clone)]
+pub struct ReplayService {
+    shard: Arc<Shard>,
+}
+
+impl ReplayService {
+    /// Serves `shard`.
+    pub fn new(shard: Arc<Shard>) -> Self {
+        Self { shard }
+    }
+}
+
+/// Waits until `ready` holds (checked under the store lock) or `deadline` passes.
+async fn wait_until(
+    shard: &Shard,
+    deadline: Instant,
+    mut ready: impl FnMut(&Store) -> bool,
+) -> Result<bool, Status> {
+    loop {
+        let notified = shard.changed.notified();
+        tokio::pin!(notified);
+        notified.as_mut().enable();
+        if ready(&*shard.lock()?) {
+            return Ok(true);
+        }
+        let now = Instant::now();
+        if now >= deadline || shard.cancel.is_cancelled() {
+            return Ok(false);
+        }
+        tokio::select! {
+            _ = notified => {}
+            _ = tokio::time::sleep(deadline - now) => {}
+            _ = shard.cancel.cancelled() => return Ok(false),
+        }
+    }
+}
+
+async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<Vec<pb::InsertAck>, Status> {
+    let n = items.len() as u64;
+    let deadline = Instant::now() + INSERT_WAIT;
+    let mut waited = false;
+    let ready = wait_until(shard, deadline, |store| {
+        let ok = store.config().rate.can_insert(store.counters(), n);
+        waited |= !ok;
+        ok
+    })
+    .await?;
+    if waited {
+        shard.metrics.insert_waits.inc();
+    }
+    if !ready {
+        return Err(Status::resource_exhausted(format!(
+            "the rate limiter held this insert for {} s (samples are not keeping up)",
+            INSERT_WAIT.as_secs()
+        )));
+    }
+    let keys: Vec<(String, u64)> = items.iter().map(|(i, _)| (i.actor_id.clone(), i.sequence)).collect();
+    let worker = shard.clone();
+    let (outcomes, size) = tokio::task::spawn_blocking(move || {
+        let mut store = worker.store.lock().map_err(|_| Status::internal("replay store lock poisoned"))?;
+        let outcomes = store.insert_batch(items).map_err(|e| {
+            tracing::error!(error = %e, "replay log append failed");
+            Status::internal(format!("log append failed: {e}"))
+        })?;
+        worker.refresh_gauges(&store);
+        Ok::<_, Status>((outcomes, store.counters().size))
+    })
+    .await
+    .map_err(|e| Status::internal(format!("insert worker: {e}")))??;
+    shard.changed.notify_waiters();
+    Ok(keys
+        .into_iter()
+        .zip(outcomes)
+        .map(|((actor_id, sequence), outcome)| {
+            match outcome {
+                InsertOutcome::Stored => shard.metrics.inserts.inc(),
+                InsertOutcome::Duplicate => shard.metrics.duplicates.inc(),
+            }
+            pb::InsertAck {
+                schema_version: SCHEMA_VERSION,
+                actor_id,
+                sequence,
+                stored: outcome == InsertOutcome::Stored,
+                size,
+            }
+        })
+        .collect())
+}
+
+/// Validates the requests of a batch in order (decoding each trajectory); returns the
+/// valid prefix as items with their log records, and the first error.
+fn valid_prefix(batch: Vec<pb::InsertRequest>) -> (Vec<(Item, Bytes)>, Option<Status>) {
+    let mut ok = Vec::with_capacity(batch.len());
+    for req in batch {
+        match Item::from_insert(&req) {
+            Ok(item) => ok.push((item, Bytes::from(req.encode_to_vec()))),
+            Err(crate::Error::Wire(e)) => {
+                let status = Status::from(e);
+                return (ok, Some(Status::new(status.code(), format!("insert ({}, {}): {}", req.actor_id, req.sequence, status.message()))));
+            }
+            Err(e) => return (ok, Some(Status::invalid_argument(format!("insert ({}, {}): {e}", req.actor_id, req.sequence)))),
+        }
+    }
+    (ok, None)
+}
+
+async fn insert_stream(shard: Arc<Shard>, mut inbound: Streaming<pb::InsertRequest>, tx: mpsc::Sender<Result<pb::InsertAck, Status>>) {
+    loop {
+        let first = tokio::select! {
+            m = inbound.message() => m,
+            _ = shard.cancel.cancelled() => return,
+        };
+        let mut batch = match first {
+            Ok(Some(m)) => vec![m],
+            Ok(None) => return,
+            Err(status) => {
+                tracing::debug!(%status, "insert stream ended by the client");
+                return;
+            }
+        };
+        let mut ended = false;
+        while batch.len() < MAX_INSERT_BATCH {
+            match inbound.message().now_or_never() {
+                Some(Ok(Some(m))) => batch.push(m),
+                Some(Ok(None)) | Some(Err(_)) => {
+                    ended = true;
+                    break;
+                }
+                None => break,
+            }
+        }
+        let (valid, error) = valid_prefix(batch);
+        if !valid.is_empty() {
+            match insert_batch(&shard, valid).await {
+                Ok(acks) => {
+                    for ack in acks {
+                        if tx.send(Ok(ack)).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                Err(status) => {
+                    let _ = tx.send(Err(status)).await;
+                    return;
+                }
+            }
+        }
+        if let Some(status) = error {
+            shard.metrics.rejected.inc();
+            tracing::warn!(%status, "rejected insert");
+            let _ = tx.send(Err(status)).await;
+            return;
+        }
+        if ended {
+            return;
+        }
+    }
+}
+
+fn sampler_kind(sampler: i32, temperature: f64) -> Result<SamplerKind, Status> {
+    match pb::Sampler::try_from(sampler) {
+        Ok(pb::Sampler::Uniform) | Ok(pb::Sampler::Unspecified) => Ok(SamplerKind::Uniform),
+        Ok(pb::Sampler::LengthWeighted) => Ok(SamplerKind::LengthWeighted),
+        Ok(pb::Sampler::PrioritizedReturn) => Ok(SamplerKind::PrioritizedReturn { temperature }),
+        Err(_) => Err(Status::invalid_argument(format!("SampleRequest.sampler: unknown value {sampler}"))),
+    }
+}
+
+type AckStream = Pin<Box<dyn Stream<Item = Result<pb::InsertAck, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl Replay for ReplayService {
+    type InsertStream = AckStream;
+
+    async fn insert(&self, request: Request<Streaming<pb::InsertRequest>>) -> Result<Response<AckStream>, Status> {
+        let inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(2 * MAX_INSERT_BATCH);
+        tokio::spawn(insert_stream(self.shard.clone(), inbound, tx));
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn sample(&self, request: Request<pb::SampleRequest>) -> Result<Response<pb::SampleResponse>, Status> {
+        let req = request.into_inner();
+        check_schema("SampleRequest", req.schema_version)?;
+        if req.batch_size == 0 || req.batch_size > MAX_SAMPLE_BATCH {
+            return Err(Status::invalid_argument(format!(
+                "SampleRequest.batch_size: {} (expected 1..={MAX_SAMPLE_BATCH})",
+                req.batch_size
+            )));
+        }
+        let (temperature, rate) = {
+            let store = self.shard.lock()?;
+            (store.config().priority_temperature, store.config().rate)
+        };
+        if !rate.batch_possible(u64::from(req.batch_size)) {
+            return Err(Status::invalid_argument(format!(
+                "SampleRequest.batch_size: {} exceeds what the rate limiter's error buffer ({}) can ever grant",
+                req.batch_size, rate.error_buffer
+            )));
+        }
+        let spec = SampleSpec {
+            batch_size: req.batch_size as usize,
+            sampler: sampler_kind(req.sampler, temperature)?,
+            current_version: req.current_version,
+            max_policy_lag: req.max_policy_lag,
+        };
+        let wait = Duration::from_millis(u64::from(req.wait_ms)).min(MAX_WAIT);
+        let mut waited = false;
+        let mut reason = String::new();
+        let ready = wait_until(&self.shard, Instant::now() + wait, |store| {
+            let c = store.counters();
+            let ok = if !rate.can_sample(c, spec.batch_size as u64) {
+                reason = format!(
+                    "rate limiter: {} stored (min_size {}), {} inserts, {} samples",
+                    c.size, rate.min_size, c.inserts, c.samples
+                );
+                false
+            } else if !store.has_eligible(&spec) {
+                reason = format!(
+                    "no trajectory within the policy-lag bound (current version {}, max lag {:?})",
+                    spec.current_version, spec.max_policy_lag
+                );
+                false
+            } else {
+                true
+            };
+            waited |= !ok;
+            ok
+        })
+        .await?;
+        if waited {
+            self.shard.metrics.sample_waits.inc();
+        }
+        if !ready {
+            return Err(Status::deadline_exceeded(format!("no sample within {} ms: {reason}", wait.as_millis())));
+        }
+        let (picked, size) = {
+            let mut store = self.shard.lock()?;
+            let picked = store.sample(&spec);
+            (picked, store.counters().size)
+        };
+        self.shard.changed.notify_waiters();
+        self.shard.metrics.samples.inc_by(picked.len() as u64);
+        for (_, lag) in &picked {
+            self.shard.metrics.sampled_lag.observe(*lag as f64);
+        }
+        let (trajectories, policy_lags) = picked.into_iter().unzip();
+        Ok(Response::new(pb::SampleResponse { schema_version: SCHEMA_VERSION, trajectories, policy_lags, size }))
+    }
+
+    async fn info(&self, request: Request<pb::InfoRequest>) -> Result<Response<pb::InfoResponse>, Status> {
+        check_schema("InfoRequest", request.get_ref().schema_version)?;
+        let store = self.shard.lock()?;
+        let s = store.stats();
+        let c = store.config();
+        let (oldest, newest) = s.versions.unwrap_or((0, 0));
+        Ok(Response::new(pb::InfoResponse {
+            schema_version: SCHEMA_VERSION,
+            shard: c.name.clone(),
+            size: s.size,
+            capacity: c.capacity,
+            bytes_in_memory: s.bytes,
+            capacity_bytes: c.capacity_bytes,
+            bytes_on_disk: s.bytes_on_disk,
+            inserts: s.inserts,
+            duplicates: s.duplicates,
+            samples: s.samples,
+            evictions: s.evictions,
+            oldest_policy_version: oldest,
+            newest_policy_version: newest,
+            compression_ratio: if s.bytes > 0 { s.raw_bytes as f64 / s.bytes as f64 } else { 0.0 },
+            segments: s.segments,
+            insert_waits: self.shard.metrics.insert_waits.get(),
+            sample_waits: self.shard.metrics.sample_waits.get(),
+        }))
+    }
+
+    async fn flush(&self, request: Request<pb::FlushRequest>) -> Result<Response<pb::FlushResponse>, Status> {
+        check_schema("FlushRequest", request.get_ref().schema_version)?;
+        let shard = self.shard.clone();
+        let (segments, removed) = tokio::task::spawn_blocking(move || {
+            let mut store = shard.store.lock().map_err(|_| Status::internal("replay store lock poisoned"))?;
+            let removed = store.rotate().map_err(|e| Status::internal(format!("flush failed: {e}")))?;
+            Ok::<_, Status>((store.stats().segments, removed))
+        })
+        .await
+        .map_err(|e| Status::internal(format!("flush worker: {e}")))??;
+        Ok(Response::new(pb::FlushResponse { schema_version: SCHEMA_VERSION, segments, removed_segments: removed }))
+    }
+}
