@@ -3,8 +3,10 @@
 //! candidate viewpoint ids); view features are looked up in the feature store, never
 //! shipped. Every record carries the version of the policy that produced it.
 
-use crate::policy::observation::StepRecord;
+use crate::metrics::SUCCESS_RADIUS;
+use crate::policy::observation::{StepRecord, Trajectory};
 use crate::scene::Scene;
+use crate::sim::Action;
 
 /// One decision of an episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,7 +67,86 @@ pub struct TrajectoryRecord {
     pub offline: bool,
 }
 
+/// Identity of a record for [`TrajectoryRecord::from_trajectory`].
+#[derive(Debug, Clone)]
+pub struct RecordKey {
+    /// Producer.
+    pub actor_id: String,
+    /// Its sequence number.
+    pub sequence: u64,
+    /// Weight version that acted.
+    pub policy_version: u64,
+    /// Return-to-go of the first step.
+    pub target_return: f32,
+    /// Demonstration rather than policy data.
+    pub offline: bool,
+}
+
 impl TrajectoryRecord {
+    /// Records a simulator trajectory: candidate ids from the scene, the behaviour
+    /// log-probs and entropies when present, and the outcome measured on the graph (the
+    /// last action moves to its candidate unless it is STOP).
+    pub fn from_trajectory(t: &Trajectory, key: RecordKey) -> Self {
+        let scene = &t.episode.scene;
+        let graph = &scene.graph;
+        let steps: Vec<RecordedStep> = t
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let b = t.behaviour.get(i).copied().unwrap_or_default();
+                RecordedStep {
+                    viewpoint: graph.id(s.viewpoint).to_string(),
+                    heading: s.heading,
+                    elevation: s.elevation,
+                    candidates: scene
+                        .candidates_at(s.viewpoint)
+                        .iter()
+                        .map(|c| graph.id(c.viewpoint).to_string())
+                        .collect(),
+                    action: s.action.max(0) as u32,
+                    reward: s.reward,
+                    log_prob: b.log_prob,
+                    entropy: b.entropy,
+                }
+            })
+            .collect();
+        let mut nodes: Vec<_> = t.steps.iter().map(|s| s.viewpoint).collect();
+        if let Some(last) = t.steps.last() {
+            if let Action::Move(i) = crate::policy::observation::action_of_index(last.action) {
+                if let Some(c) = scene.candidates_at(last.viewpoint).get(i) {
+                    nodes.push(c.viewpoint);
+                }
+            }
+        }
+        nodes.dedup();
+        let goal = t.episode.goal();
+        let end = nodes.last().copied();
+        let nav_error = match (end, goal) {
+            (Some(e), Some(g)) => scene.paths.distance(e, g),
+            _ => f64::INFINITY,
+        };
+        let nav_error = if nav_error.is_finite() { nav_error } else { 1e6 };
+        let episode = &t.episode.episode;
+        Self {
+            episode_id: episode_id(&key.actor_id, key.sequence),
+            actor_id: key.actor_id,
+            sequence: key.sequence,
+            policy_version: key.policy_version,
+            instr_id: episode.instr_id.clone(),
+            scan: episode.scan.clone(),
+            target_return: key.target_return,
+            outcome: EpisodeOutcome {
+                success: nav_error < SUCCESS_RADIUS,
+                nav_error,
+                path_length: scene.paths.path_length(&nodes),
+                total_return: t.total_return(),
+            },
+            steps,
+            offline: key.offline,
+        }
+    }
+
     /// Returns-to-go recomputed from the stored rewards (hindsight relabelling).
     pub fn returns_to_go(&self) -> Vec<f32> {
         let mut out = vec![0f32; self.steps.len()];
@@ -107,4 +188,13 @@ impl TrajectoryRecord {
             })
             .collect()
     }
+}
+
+/// The episode id of an actor's `sequence`-th trajectory (FNV-1a of both; stable across
+/// retries, so a resent trajectory routes to the same shard).
+pub fn episode_id(actor_id: &str, sequence: u64) -> u64 {
+    let mut h = crate::fingerprint::Fnv1a::new();
+    h.field(actor_id.as_bytes());
+    h.field(&sequence.to_le_bytes());
+    h.finish()
 }

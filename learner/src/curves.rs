@@ -52,3 +52,69 @@ pub fn plot_learning_curves(run_dir: &Path) -> Result<()> {
     }
     Ok(())
 }
+
+/// Reads an online run's `metrics.jsonl` and `eval.jsonl` and draws
+/// `online_curves.png`/`.svg`: loss, entropy against its target and λ, policy lag, and SR
+/// per evaluation split.
+pub fn plot_online_curves(run_dir: &Path) -> Result<()> {
+    let read = |name: &str| -> Result<Vec<serde_json::Value>> {
+        let path = run_dir.join(name);
+        if !path.exists() {
+            return Ok(Vec::new());
+        }
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+        text.lines()
+            .enumerate()
+            .map(|(i, l)| {
+                serde_json::from_str(l).map_err(|e| Error::Config(format!("{}: line {}: {e}", path.display(), i + 1)))
+            })
+            .collect()
+    };
+    let series = |rows: &[serde_json::Value], key: &str| -> Vec<(f64, f64)> {
+        rows.iter().filter_map(|r| Some((r["step"].as_f64()?, r[key].as_f64()?))).collect()
+    };
+    let train = read("metrics.jsonl")?;
+    let evals = read("eval.jsonl")?;
+    let mut sr: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    for e in &evals {
+        if let (Some(step), Some(split), Some(v)) =
+            (e["step"].as_f64(), e["split"].as_str(), e["summary"]["sr"].as_f64())
+        {
+            sr.entry(split.to_string()).or_default().push((step, v));
+        }
+    }
+    let charts = [
+        LineChart {
+            title: "online loss".into(),
+            x_label: "step".into(),
+            y_label: "-(log-lik + λ H)".into(),
+            series: vec![("loss".into(), series(&train, "loss")), ("nll".into(), series(&train, "nll"))],
+        },
+        LineChart {
+            title: "policy entropy and temperature".into(),
+            x_label: "step".into(),
+            y_label: "nats / λ".into(),
+            series: vec![
+                ("entropy".into(), series(&train, "entropy")),
+                ("target".into(), series(&train, "target_entropy")),
+                ("λ".into(), series(&train, "temperature")),
+            ],
+        },
+        LineChart {
+            title: "policy lag of trained trajectories".into(),
+            x_label: "step".into(),
+            y_label: "versions".into(),
+            series: vec![("mean lag".into(), series(&train, "policy_lag_mean"))],
+        },
+        LineChart {
+            title: "greedy success rate".into(),
+            x_label: "step".into(),
+            y_label: "SR (%)".into(),
+            series: sr.into_iter().collect(),
+        },
+    ];
+    for ext in ["png", "svg"] {
+        draw_charts(&run_dir.join(format!("online_curves.{ext}")), &charts)?;
+    }
+    Ok(())
+}

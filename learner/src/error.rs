@@ -19,6 +19,15 @@ pub enum Error {
         /// What is wrong.
         message: String,
     },
+    /// A weight snapshot that cannot be made or used.
+    #[error("weights: {0}")]
+    Weights(String),
+    /// Replay failed.
+    #[error(transparent)]
+    Replay(#[from] vlngpt_replay::Error),
+    /// A transport failure.
+    #[error("transport: {0}")]
+    Transport(String),
     /// Bad training settings.
     #[error("invalid training configuration: {0}")]
     Config(String),

@@ -7,7 +7,13 @@ pub mod checkpoint;
 pub mod curves;
 pub mod error;
 pub mod export;
+pub mod metrics;
+pub mod online;
 pub mod optim;
 pub mod pretrain;
+pub mod server;
+pub mod service;
+pub mod subscriber;
+pub mod weights;
 
 pub use error::{Error, Result};

@@ -73,7 +73,11 @@ impl TryFrom<pb::Trajectory> for TrajectoryRecord {
     fn try_from(m: pb::Trajectory) -> Result<Self> {
         check_schema("Trajectory", m.schema_version)?;
         if m.steps.is_empty() || m.steps.len() > MAX_STEPS {
-            return Err(WireError::field("Trajectory", "steps", format!("{} steps, expected 1..={MAX_STEPS}", m.steps.len())));
+            return Err(WireError::field(
+                "Trajectory",
+                "steps",
+                format!("{} steps, expected 1..={MAX_STEPS}", m.steps.len()),
+            ));
         }
         let outcome = m.outcome.ok_or_else(|| WireError::field("Trajectory", "outcome", "missing"))?;
         let mut steps = Vec::with_capacity(m.steps.len());
@@ -199,7 +203,12 @@ mod tests {
             actor_id: "a".into(),
             instr_id: "1_0".into(),
             scan: "s".into(),
-            steps: vec![pb::Step { viewpoint: "v".into(), action: 2, candidates: vec!["w".into()], ..Default::default() }],
+            steps: vec![pb::Step {
+                viewpoint: "v".into(),
+                action: 2,
+                candidates: vec!["w".into()],
+                ..Default::default()
+            }],
             outcome: Some(pb::Outcome::default()),
             ..Default::default()
         };

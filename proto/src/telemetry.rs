@@ -19,7 +19,11 @@ pub fn render(registry: &Registry) -> String {
 }
 
 /// Serves `/metrics` and `/healthz` on `listener` until `cancel` fires.
-pub async fn serve_metrics(listener: TcpListener, registry: Registry, cancel: CancellationToken) -> std::io::Result<()> {
+pub async fn serve_metrics(
+    listener: TcpListener,
+    registry: Registry,
+    cancel: CancellationToken,
+) -> std::io::Result<()> {
     let app = Router::new()
         .route(
             "/metrics",

@@ -167,28 +167,33 @@ impl ShardSet {
             })
             .collect();
         let split = split_batch(batch_size, &sizes);
-        let calls = split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
-            let mut c = self.clients[i].clone();
-            let endpoint = self.endpoints[i].clone();
-            let req = self.request(
-                pb::SampleRequest {
-                    schema_version: SCHEMA_VERSION,
-                    batch_size: n as u32,
-                    sampler: sampler as i32,
-                    current_version,
-                    max_policy_lag,
-                    wait_ms: wait.as_millis().min(u128::from(u32::MAX)) as u32,
-                },
-                wait + self.rpc_timeout,
-            );
-            async move { (endpoint.clone(), c.sample(req).await.map_err(|s| Error::Peer { endpoint, status: Box::new(s) })) }
-        });
+        let calls =
+            split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
+                let mut c = self.clients[i].clone();
+                let endpoint = self.endpoints[i].clone();
+                let req = self.request(
+                    pb::SampleRequest {
+                        schema_version: SCHEMA_VERSION,
+                        batch_size: n as u32,
+                        sampler: sampler as i32,
+                        current_version,
+                        max_policy_lag,
+                        wait_ms: wait.as_millis().min(u128::from(u32::MAX)) as u32,
+                    },
+                    wait + self.rpc_timeout,
+                );
+                async move {
+                    (endpoint.clone(), c.sample(req).await.map_err(|s| Error::Peer { endpoint, status: Box::new(s) }))
+                }
+            });
         let mut out = Vec::with_capacity(batch_size);
         for (endpoint, result) in futures::future::join_all(calls).await {
             match result {
                 Ok(resp) => {
                     let resp = resp.into_inner();
-                    for (bytes, lag) in resp.trajectories.iter().zip(resp.policy_lags.iter().chain(std::iter::repeat(&0))) {
+                    for (bytes, lag) in
+                        resp.trajectories.iter().zip(resp.policy_lags.iter().chain(std::iter::repeat(&0)))
+                    {
                         match vlngpt_proto::codec::decode_trajectory(bytes) {
                             Ok((record, _)) => out.push(Sampled { record, lag: *lag, compressed_bytes: bytes.len() }),
                             Err(e) => errors.push(Error::Peer {

@@ -18,7 +18,6 @@ use tonic::{Request, Response, Status, Streaming};
 use vlngpt_proto::pb::replay_server::Replay;
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
-
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
 use crate::store::{InsertOutcome, Item, SampleSpec, Store};
@@ -71,11 +70,7 @@ impl ReplayService {
 }
 
 /// Waits until `ready` holds (checked under the store lock) or `deadline` passes.
-async fn wait_until(
-    shard: &Shard,
-    deadline: Instant,
-    mut ready: impl FnMut(&Store) -> bool,
-) -> Result<bool, Status> {
+async fn wait_until(shard: &Shard, deadline: Instant, mut ready: impl FnMut(&Store) -> bool) -> Result<bool, Status> {
     loop {
         let notified = shard.changed.notified();
         tokio::pin!(notified);
@@ -156,15 +151,30 @@ fn valid_prefix(batch: Vec<pb::InsertRequest>) -> (Vec<(Item, Bytes)>, Option<St
             Ok(item) => ok.push((item, Bytes::from(req.encode_to_vec()))),
             Err(crate::Error::Wire(e)) => {
                 let status = Status::from(e);
-                return (ok, Some(Status::new(status.code(), format!("insert ({}, {}): {}", req.actor_id, req.sequence, status.message()))));
+                return (
+                    ok,
+                    Some(Status::new(
+                        status.code(),
+                        format!("insert ({}, {}): {}", req.actor_id, req.sequence, status.message()),
+                    )),
+                );
             }
-            Err(e) => return (ok, Some(Status::invalid_argument(format!("insert ({}, {}): {e}", req.actor_id, req.sequence)))),
+            Err(e) => {
+                return (
+                    ok,
+                    Some(Status::invalid_argument(format!("insert ({}, {}): {e}", req.actor_id, req.sequence))),
+                )
+            }
         }
     }
     (ok, None)
 }
 
-async fn insert_stream(shard: Arc<Shard>, mut inbound: Streaming<pb::InsertRequest>, tx: mpsc::Sender<Result<pb::InsertAck, Status>>) {
+async fn insert_stream(
+    shard: Arc<Shard>,
+    mut inbound: Streaming<pb::InsertRequest>,
+    tx: mpsc::Sender<Result<pb::InsertAck, Status>>,
+) {
     loop {
         let first = tokio::select! {
             m = inbound.message() => m,

@@ -203,7 +203,8 @@ impl Store {
                             }
                         }
                         RecordKind::Item => {
-                            let corrupt = |reason: String| Error::Corrupt { path: path.clone(), offset: record.offset, reason };
+                            let corrupt =
+                                |reason: String| Error::Corrupt { path: path.clone(), offset: record.offset, reason };
                             let req = pb::InsertRequest::decode(record.payload.as_slice())
                                 .map_err(|e| corrupt(format!("insert record: {e}")))?;
                             let mut item = Item::from_insert(&req).map_err(|e| corrupt(e.to_string()))?;
@@ -241,7 +242,8 @@ impl Store {
 
     fn start_segment(&mut self, number: u64) -> Result<()> {
         let Some(dir) = self.config.dir.clone() else { return Ok(()) };
-        let writer = SegmentWriter::create(&dir, number, self.config.segment_bytes, self.config.sync, &self.watermarks)?;
+        let writer =
+            SegmentWriter::create(&dir, number, self.config.segment_bytes, self.config.sync, &self.watermarks)?;
         self.book.live.insert(number, (0, writer.bytes()));
         self.writer = Some(writer);
         Ok(())
@@ -273,7 +275,9 @@ impl Store {
         let mut outcomes = Vec::with_capacity(items.len());
         let mut fresh = Vec::new();
         for (mut item, record) in items {
-            if self.is_duplicate(&item) || fresh.iter().any(|f: &Item| f.actor_id == item.actor_id && f.sequence >= item.sequence) {
+            if self.is_duplicate(&item)
+                || fresh.iter().any(|f: &Item| f.actor_id == item.actor_id && f.sequence >= item.sequence)
+            {
                 self.stats.duplicates += 1;
                 outcomes.push(InsertOutcome::Duplicate);
                 continue;

@@ -315,7 +315,8 @@ mod tests {
     #[test]
     fn a_flipped_byte_is_a_checksum_mismatch() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let mut w = SegmentWriter::create(dir.path(), 7, 1 << 20, SyncPolicy::Never, &Watermarks::new()).expect("create");
+        let mut w =
+            SegmentWriter::create(dir.path(), 7, 1 << 20, SyncPolicy::Never, &Watermarks::new()).expect("create");
         w.append(RecordKind::Item, b"payload-bytes").expect("append");
         w.commit().expect("commit");
         drop(w);

@@ -58,6 +58,18 @@ pub struct Trajectory {
     pub episode: Arc<NavEpisode>,
     /// Its steps, in order.
     pub steps: Vec<StepRecord>,
+    /// The behaviour policy's log-probability of each action and its entropy (empty for
+    /// expert trajectories).
+    pub behaviour: Vec<Behaviour>,
+}
+
+/// What the behaviour policy knew when it acted.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Behaviour {
+    /// Log-probability of the action taken.
+    pub log_prob: f32,
+    /// Entropy of the action distribution.
+    pub entropy: f32,
 }
 
 impl Trajectory {
@@ -99,7 +111,7 @@ pub fn expert_trajectory(episode: &Arc<NavEpisode>, sim: SimConfig) -> Result<Tr
             reward: outcome.reward,
         });
     }
-    Ok(Trajectory { episode: episode.clone(), steps })
+    Ok(Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() })
 }
 
 /// A window of consecutive steps of one trajectory, with its instruction embedding.

@@ -10,7 +10,7 @@ use tch::{Device, Tensor};
 
 use super::inference::{ActionDistribution, IncrementalPolicy};
 use super::model::VlnGpt;
-use super::observation::{action_of_index, collate, StepRecord, Trajectory, Window};
+use super::observation::{action_of_index, collate, Behaviour, StepRecord, Trajectory, Window};
 use crate::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
 use crate::error::{Error, Result};
 use crate::features::FeatureStore;
@@ -69,6 +69,7 @@ pub fn rollout(
     let mut timestep = vec![0i64; batch];
     let mut prev = vec![0i64; batch];
     let mut steps: Vec<Vec<StepRecord>> = vec![Vec::new(); batch];
+    let mut behaviour: Vec<Vec<Behaviour>> = vec![Vec::new(); batch];
     let mut predictions: Vec<Option<Prediction>> = vec![None; episodes.len()];
     let mut metrics: Vec<Option<EpisodeMetrics>> = vec![None; episodes.len()];
     let mut trajectories: Vec<Option<Trajectory>> = vec![None; episodes.len()];
@@ -112,12 +113,15 @@ pub fn rollout(
         let logits = policy.step(&inputs, &Tensor::from_slice(&prev).to_device(device));
         let dist = ActionDistribution::from_logits(&logits);
         let chosen = if config.greedy { dist.greedy() } else { dist.sample() };
+        let log_probs = Vec::<f32>::try_from(dist.log_prob(&chosen).to_device(Device::Cpu))?;
+        let entropies = Vec::<f32>::try_from(dist.entropy().to_device(Device::Cpu))?;
         let chosen = Vec::<i64>::try_from(chosen.to_device(Device::Cpu))?;
         for (slot, &a) in chosen.iter().enumerate() {
             actions[slot] = action_of_index(a);
             let mut record = records[slot];
             record.action = a;
             steps[slot].push(record);
+            behaviour[slot].push(Behaviour { log_prob: log_probs[slot], entropy: entropies[slot] });
         }
         let mut finished = Vec::new();
         let outcomes: Vec<_> = env
@@ -143,7 +147,11 @@ pub fn rollout(
         let mut resets: Vec<usize> =
             env.slots().iter().enumerate().filter(|(_, s)| s.is_none()).map(|(i, _)| i).collect();
         for (slot, i, episode) in finished {
-            trajectories[i] = Some(Trajectory { episode, steps: std::mem::take(&mut steps[slot]) });
+            trajectories[i] = Some(Trajectory {
+                episode,
+                steps: std::mem::take(&mut steps[slot]),
+                behaviour: std::mem::take(&mut behaviour[slot]),
+            });
             rtg[slot] = config.target_return;
             timestep[slot] = 0;
             resets.push(slot);

@@ -1,0 +1,24 @@
+//! The error type of `vlngpt-actor`.
+
+/// Actor errors.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Simulator, data or model errors.
+    #[error(transparent)]
+    Common(#[from] vlngpt_common::Error),
+    /// Weights that cannot be used.
+    #[error(transparent)]
+    Learner(#[from] vlngpt_learner::Error),
+    /// Replay failed.
+    #[error(transparent)]
+    Replay(#[from] vlngpt_replay::Error),
+    /// libtorch errors.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// Bad settings or inputs.
+    #[error("actor: {0}")]
+    Config(String),
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

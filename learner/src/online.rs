@@ -1,0 +1,431 @@
+//! Online fine-tuning in the Online Decision Transformer style, for a categorical policy.
+//!
+//! Each step trains on a batch of trajectories sampled from replay: one uniformly placed
+//! window of K steps per trajectory, returns-to-go recomputed from the stored rewards
+//! (hindsight relabelling). The loss is `−(log-likelihood + λ·entropy)` with λ held fixed,
+//! and λ = exp(log_temperature) is learned by minimising `λ·(entropy − target)` with the
+//! entropy held fixed, so λ rises when the policy's entropy falls below its target. The
+//! target for a categorical policy is `target_entropy_fraction · ln(number of choices)`,
+//! averaged over the batch's steps (ODT's `−act_dim` is for continuous actions).
+//!
+//! The trainer is synchronous and owns its tensors; the learner process runs it on a
+//! dedicated thread fed by a channel.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind};
+use vlngpt_common::dataset::NavData;
+use vlngpt_common::features::FeatureStore;
+use vlngpt_common::metrics::Summary;
+use vlngpt_common::policy::model::VlnGpt;
+use vlngpt_common::policy::observation::{collate, expert_trajectory, StepRecord, Window};
+use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
+use vlngpt_common::r2r::NavEpisode;
+use vlngpt_common::scene::Scene;
+use vlngpt_common::trajectory::{RecordKey, TrajectoryRecord};
+
+use crate::checkpoint::{self, CheckpointState};
+use crate::error::{Error, Result};
+use crate::optim::{learning_rate, AdamW};
+use crate::pretrain::{data_identity, feature_identity, masked_cross_entropy};
+
+/// Online fine-tuning settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OnlineConfig {
+    /// Training steps.
+    pub iterations: u64,
+    /// Trajectories per step.
+    pub batch_size: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Warm-up steps.
+    pub warmup: i64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Gradient-norm clip (ODT: 0.25).
+    pub grad_clip: f64,
+    /// Initial λ (ODT: 0.1).
+    pub init_temperature: f64,
+    /// Adam learning rate of log λ (ODT: 1e-4).
+    pub temperature_lr: f64,
+    /// Target entropy as a fraction of ln(number of choices).
+    pub target_entropy_fraction: f64,
+    /// Publish weights every this many steps.
+    pub publish_every: u64,
+    /// Checkpoint every this many steps (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Evaluate every this many steps (0: only at the end).
+    pub eval_every: u64,
+    /// Episodes per evaluation split (all when `None`).
+    pub eval_episodes: Option<usize>,
+    /// Largest policy lag sampled (versions); `None` for no bound.
+    pub max_policy_lag: Option<u64>,
+    /// Publish f16 weights.
+    pub half_weights: bool,
+    /// Exploration target return = this × the evaluation target return (ODT: 2).
+    pub exploration_multiplier: f32,
+    /// Expert trajectories seeded into replay before fine-tuning starts.
+    pub seed_trajectories: usize,
+    /// Seed of window sampling.
+    pub seed: u64,
+}
+
+impl Default for OnlineConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 300,
+            batch_size: 32,
+            lr: 1e-4,
+            warmup: 20,
+            weight_decay: 0.01,
+            grad_clip: 0.25,
+            init_temperature: 0.1,
+            temperature_lr: 1e-4,
+            target_entropy_fraction: 0.3,
+            publish_every: 5,
+            checkpoint_every: 100,
+            eval_every: 100,
+            eval_episodes: None,
+            max_policy_lag: Some(8),
+            half_weights: false,
+            exploration_multiplier: 2.0,
+            seed_trajectories: 500,
+            seed: 0,
+        }
+    }
+}
+
+/// What a step did.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StepReport {
+    /// Step number after it.
+    pub step: u64,
+    /// Total loss.
+    pub loss: f64,
+    /// Negative log-likelihood of the actions.
+    pub nll: f64,
+    /// Mean policy entropy.
+    pub entropy: f64,
+    /// Its target.
+    pub target_entropy: f64,
+    /// λ after the step.
+    pub temperature: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Trajectories skipped (unknown instruction or scene mismatch).
+    pub skipped: usize,
+}
+
+/// `online.json` of an online checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OnlineState {
+    /// Steps taken.
+    pub step: u64,
+    /// Last published version.
+    pub version: u64,
+    /// log λ and its Adam moments.
+    pub log_temperature: f64,
+    /// First moment.
+    pub temperature_m: f64,
+    /// Second moment.
+    pub temperature_v: f64,
+    /// The settings.
+    pub config: OnlineConfig,
+}
+
+/// The online trainer.
+#[derive(Debug)]
+pub struct OnlineTrainer {
+    config: OnlineConfig,
+    state: CheckpointState,
+    vs: VarStore,
+    model: VlnGpt,
+    optimizer: AdamW,
+    log_temperature: f64,
+    temp_m: f64,
+    temp_v: f64,
+    step: u64,
+    version: u64,
+    features: Arc<FeatureStore>,
+    scenes: HashMap<String, Arc<Scene>>,
+    texts: HashMap<String, Vec<f32>>,
+    val: BTreeMap<String, Vec<Arc<NavEpisode>>>,
+    rng: Pcg64Mcg,
+    device: Device,
+}
+
+impl OnlineTrainer {
+    /// Starts from a checkpoint: a pre-training checkpoint (`--init`) or an online one
+    /// (resume: its `online.json` restores the step, version and temperature). Refuses a
+    /// checkpoint trained on other features or with another encoder.
+    pub fn from_checkpoint(
+        dir: &Path,
+        data: &NavData,
+        texts: HashMap<String, Vec<f32>>,
+        encoder_identity: &str,
+        config: OnlineConfig,
+        device: Device,
+    ) -> Result<Self> {
+        let state = checkpoint::read_state(dir)?;
+        let features =
+            data.features.clone().ok_or_else(|| Error::Config("the data source has no view features".into()))?;
+        let mut current = state.identity.clone();
+        current.features = feature_identity(&features);
+        current.encoder = encoder_identity.to_string();
+        checkpoint::check_identity(dir, &state.identity, &current)?;
+        if data_identity(data) != state.identity.data {
+            tracing::warn!(checkpoint = %state.identity.data, now = %data_identity(data), "fine-tuning on other data than the checkpoint was trained on");
+        }
+        tch::manual_seed(config.seed as i64);
+        let mut vs = VarStore::new(device);
+        let model = VlnGpt::new(&vs.root(), &state.policy);
+        checkpoint::load_model(dir, &mut vs)?;
+        let mut optimizer = AdamW::new(&vs, config.weight_decay);
+        let online_path = dir.join("online.json");
+        let (mut step, mut version, mut log_t, mut m, mut v) = (0, 0, config.init_temperature.ln(), 0.0, 0.0);
+        if online_path.exists() {
+            checkpoint::load_optimizer(dir, &mut optimizer)?;
+            let bytes = std::fs::read(&online_path).map_err(|e| Error::Io { path: online_path.clone(), source: e })?;
+            let s: OnlineState = serde_json::from_slice(&bytes)
+                .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("online.json: {e}") })?;
+            (step, version, log_t, m, v) = (s.step, s.version, s.log_temperature, s.temperature_m, s.temperature_v);
+            optimizer.step = s.step as i64;
+        }
+        let mut val = BTreeMap::new();
+        for split in ["val_seen", "val_unseen"] {
+            if data.splits.contains_key(split) {
+                val.insert(split.to_string(), data.episodes(split)?);
+            }
+        }
+        let scenes = data.world.scenes().map(|s| (s.scan().to_string(), s.clone())).collect();
+        Ok(Self {
+            rng: Pcg64Mcg::seed_from_u64(config.seed ^ step),
+            config,
+            state,
+            vs,
+            model,
+            optimizer,
+            log_temperature: log_t,
+            temp_m: m,
+            temp_v: v,
+            step,
+            version,
+            features: Arc::new(features),
+            scenes,
+            texts,
+            val,
+            device,
+        })
+    }
+
+    /// Steps taken.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// The last published version.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &OnlineConfig {
+        &self.config
+    }
+
+    /// The model.
+    pub fn model(&self) -> &VlnGpt {
+        &self.model
+    }
+
+    /// The variables.
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    /// Return-to-go evaluation rollouts condition on.
+    pub fn eval_return(&self) -> f32 {
+        self.state.target_return
+    }
+
+    /// Return-to-go exploration rollouts condition on.
+    pub fn exploration_return(&self) -> f32 {
+        self.state.target_return * self.config.exploration_multiplier
+    }
+
+    /// λ.
+    pub fn temperature(&self) -> f64 {
+        self.log_temperature.exp()
+    }
+
+    /// Records that `version` was published by the caller; returns it.
+    pub fn publish_version(&mut self, version: u64) -> u64 {
+        self.version = self.version.max(version);
+        self.version
+    }
+
+    /// One step on sampled trajectories.
+    pub fn train_step(&mut self, records: &[TrajectoryRecord]) -> Result<StepReport> {
+        let k = self.state.policy.context_steps as usize;
+        let mut resolved: Vec<(&TrajectoryRecord, Arc<Scene>, Vec<StepRecord>, Vec<f32>, usize)> = Vec::new();
+        let mut skipped = 0;
+        for r in records {
+            let Some(scene) = self.scenes.get(&r.scan) else {
+                skipped += 1;
+                continue;
+            };
+            if !self.texts.contains_key(&r.instr_id) {
+                skipped += 1;
+                continue;
+            }
+            match r.step_records(scene) {
+                Ok(steps) => {
+                    let start = self.rng.random_range(0..steps.len());
+                    resolved.push((r, scene.clone(), steps, r.returns_to_go(), start));
+                }
+                Err(reason) => {
+                    tracing::warn!(actor = %r.actor_id, sequence = r.sequence, %reason, "trajectory does not match the scene; skipped");
+                    skipped += 1;
+                }
+            }
+        }
+        if resolved.is_empty() {
+            return Err(Error::Config(format!("none of the {} sampled trajectories is usable", records.len())));
+        }
+        let windows: Vec<Window<'_>> = resolved
+            .iter()
+            .map(|(r, scene, steps, returns, start)| {
+                let end = (start + k).min(steps.len());
+                Window {
+                    text: &self.texts[&r.instr_id],
+                    scene,
+                    scan: &r.scan,
+                    steps: &steps[*start..end],
+                    returns: &returns[*start..end],
+                    first_timestep: *start as i64,
+                }
+            })
+            .collect();
+        let batch = collate(&windows, &self.features, &self.state.policy, self.device)?;
+        tch::manual_seed((self.config.seed as i64).wrapping_mul(7_919).wrapping_add(self.step as i64));
+        let logits = self.model.forward(&batch, true);
+        let nll = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
+        let log_probs = logits.log_softmax(-1, Kind::Float);
+        let step_entropy = -(log_probs.exp() * &log_probs).sum_dim_intlist(-1, false, Kind::Float);
+        let mask = batch.step_mask.to_kind(Kind::Float);
+        let count = mask.sum(Kind::Float).clamp_min(1.0);
+        let entropy = (&step_entropy * &mask).sum(Kind::Float) / &count;
+        let choices = batch.cand_mask.to_kind(Kind::Float).sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
+        let target =
+            ((choices.log() * &mask).sum(Kind::Float) / &count).double_value(&[]) * self.config.target_entropy_fraction;
+        let lambda = self.temperature();
+        let loss = &nll - &entropy * lambda;
+        self.optimizer.zero_grad();
+        loss.backward();
+        self.optimizer.clip_grad_norm(self.config.grad_clip);
+        let lr = learning_rate(
+            self.optimizer.step,
+            self.config.lr,
+            self.config.warmup,
+            self.config.iterations.max(1) as i64,
+        );
+        self.optimizer.step(lr);
+        // λ: minimise λ·(H − target) over log λ with Adam; d/d(log λ) = λ·(H − target)
+        let h = entropy.double_value(&[]);
+        let grad = lambda * (h - target);
+        let t = (self.step + 1) as f64;
+        self.temp_m = 0.9 * self.temp_m + 0.1 * grad;
+        self.temp_v = 0.999 * self.temp_v + 0.001 * grad * grad;
+        let update = (self.temp_m / (1.0 - 0.9f64.powf(t))) / ((self.temp_v / (1.0 - 0.999f64.powf(t))).sqrt() + 1e-8);
+        self.log_temperature -= self.config.temperature_lr * update;
+        self.step += 1;
+        Ok(StepReport {
+            step: self.step,
+            loss: loss.double_value(&[]),
+            nll: nll.double_value(&[]),
+            entropy: h,
+            target_entropy: target,
+            temperature: self.temperature(),
+            lr,
+            skipped,
+        })
+    }
+
+    /// Greedy evaluation on a validation split (the first `eval_episodes`).
+    pub fn evaluate(&self, split: &str) -> Result<Option<(Summary, vlngpt_common::policy::rollout::RolloutResult)>> {
+        let Some(episodes) = self.val.get(split) else { return Ok(None) };
+        let n = self.config.eval_episodes.unwrap_or(episodes.len()).min(episodes.len());
+        let config = RolloutConfig {
+            batch_size: 64,
+            target_return: self.eval_return(),
+            greedy: true,
+            sim: self.state.train.sim,
+            zero_text: false,
+        };
+        let result =
+            tch::no_grad(|| rollout(&self.model, &episodes[..n], &self.texts, &self.features, &config, self.device))?;
+        Ok(Some((Summary::from_episodes(&result.metrics), result)))
+    }
+
+    /// The evaluation splits available.
+    pub fn eval_splits(&self) -> Vec<String> {
+        self.val.keys().cloned().collect()
+    }
+
+    /// Writes an online checkpoint (loadable by `eval`, `export` and a resume).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let mut state = self.state.clone();
+        state.step = self.step as i64;
+        checkpoint::save(dir, &self.vs, &self.optimizer, &state)?;
+        let online = OnlineState {
+            step: self.step,
+            version: self.version,
+            log_temperature: self.log_temperature,
+            temperature_m: self.temp_m,
+            temperature_v: self.temp_v,
+            config: self.config.clone(),
+        };
+        let path = dir.join("online.json");
+        let bytes = serde_json::to_vec_pretty(&online)
+            .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: e.to_string() })?;
+        std::fs::write(&path, bytes).map_err(|e| Error::Io { path, source: e })
+    }
+}
+
+/// The `n` expert trajectories of the train split with the highest returns, as offline
+/// replay records (actor `offline-seed`, sequences 1..=n, so re-seeding is idempotent).
+pub fn seed_records(
+    data: &NavData,
+    n: usize,
+    sim: vlngpt_common::sim::SimConfig,
+    target_return: f32,
+) -> Result<Vec<TrajectoryRecord>> {
+    let episodes = data.episodes("train")?;
+    let mut experts = episodes.iter().map(|e| expert_trajectory(e, sim)).collect::<vlngpt_common::Result<Vec<_>>>()?;
+    experts.sort_by(|a, b| {
+        b.total_return().total_cmp(&a.total_return()).then(a.episode.episode.instr_id.cmp(&b.episode.episode.instr_id))
+    });
+    Ok(experts
+        .iter()
+        .take(n)
+        .enumerate()
+        .map(|(i, t)| {
+            TrajectoryRecord::from_trajectory(
+                t,
+                RecordKey {
+                    actor_id: "offline-seed".into(),
+                    sequence: i as u64 + 1,
+                    policy_version: 0,
+                    target_return,
+                    offline: true,
+                },
+            )
+        })
+        .collect())
+}

@@ -1,0 +1,351 @@
+//! The learner process: fine-tunes online from replay and broadcasts weights.
+//!
+//! `run` builds the trainer (resuming from the run directory's latest checkpoint when
+//! there is one, else from `--init`), publishes version 1, serves `Learner` and
+//! `grpc.health.v1`, seeds replay with the best expert trajectories, and then trains on a
+//! dedicated thread fed through a crossbeam channel by an async prefetch task that samples
+//! all shards. Every `publish_every` steps a new version goes out; checkpoints and
+//! evaluations are periodic; metrics go to `metrics.jsonl` / `eval.jsonl` in the run
+//! directory and to `/metrics`. Cancelling the token stops training at the next step and
+//! leaves a resumable checkpoint.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, RecvTimeoutError, TrySendError};
+use serde_json::json;
+use tch::Device;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use vlngpt_common::dataset::NavData;
+use vlngpt_common::metrics::Summary;
+use vlngpt_common::progress::progress_bar;
+use vlngpt_common::trajectory::TrajectoryRecord;
+use vlngpt_proto::pb::learner_server::LearnerServer;
+use vlngpt_proto::{pb, MAX_MESSAGE_BYTES};
+use vlngpt_replay::client::{InsertWriter, ShardSet};
+
+use crate::error::{Error, Result};
+use crate::metrics::LearnerMetrics;
+use crate::online::{seed_records, OnlineConfig, OnlineTrainer};
+use crate::service::{LearnerService, LearnerShared};
+
+/// Settings of a learner process.
+#[derive(Debug, Clone)]
+pub struct LearnerConfig {
+    /// Fine-tuning settings.
+    pub online: OnlineConfig,
+    /// Replay shard endpoints (`http://host:port`).
+    pub replay: Vec<String>,
+    /// Run directory (checkpoints, metrics).
+    pub run_dir: PathBuf,
+    /// Checkpoint to start from when the run directory has none.
+    pub init: Option<PathBuf>,
+    /// Sampler.
+    pub sampler: pb::Sampler,
+    /// How long one sample may wait on the shards.
+    pub sample_wait: Duration,
+    /// Deadline of every other call.
+    pub rpc_timeout: Duration,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Device.
+    pub device: Device,
+}
+
+/// What the learner needs of the data.
+#[derive(Debug)]
+pub struct LearnerInputs {
+    /// Scenes, splits and features.
+    pub data: NavData,
+    /// Instruction embeddings by instr_id.
+    pub texts: HashMap<String, Vec<f32>>,
+    /// Identity of the encoder that made them.
+    pub encoder_identity: String,
+}
+
+/// How a learner run ended.
+#[derive(Debug, Clone)]
+pub struct LearnerOutcome {
+    /// Steps taken in total.
+    pub steps: u64,
+    /// Last published version.
+    pub version: u64,
+    /// The final checkpoint.
+    pub checkpoint: PathBuf,
+    /// Evaluation at the end, per split.
+    pub summaries: Vec<(String, Summary)>,
+    /// Whether the run was stopped before its last step.
+    pub interrupted: bool,
+    /// Mean policy lag of the trajectories trained on.
+    pub mean_policy_lag: f64,
+}
+
+/// The checkpoint directory of a learner run.
+pub fn latest_checkpoint(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoints").join("latest")
+}
+
+fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
+    writeln!(f, "{value}").map_err(|e| Error::Io { path: path.to_path_buf(), source: e })
+}
+
+fn snapshot_metadata(trainer: &OnlineTrainer) -> HashMap<String, String> {
+    HashMap::from([
+        ("policy".to_string(), serde_json::to_string(trainer.model().config()).unwrap_or_default()),
+        ("exploration_return".to_string(), trainer.exploration_return().to_string()),
+        ("eval_return".to_string(), trainer.eval_return().to_string()),
+    ])
+}
+
+fn publish(trainer: &mut OnlineTrainer, shared: &LearnerShared) -> Result<()> {
+    let meta = snapshot_metadata(trainer);
+    let next = trainer.version() + 1;
+    let snap = crate::weights::snapshot_with(
+        trainer.var_store(),
+        next,
+        trainer.step(),
+        trainer.config().half_weights,
+        3,
+        Some(meta),
+    )?;
+    // keep the trainer's version in step with what was published
+    let _ = trainer.publish_version(next);
+    shared.publish(snap);
+    Ok(())
+}
+
+fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summary)>> {
+    let mut out = Vec::new();
+    for split in trainer.eval_splits() {
+        if let Some((summary, result)) = trainer.evaluate(&split)? {
+            append_jsonl(
+                &run_dir.join("eval.jsonl"),
+                &json!({ "step": trainer.step(), "version": trainer.version(), "split": split, "summary": summary }),
+            )?;
+            let preds = run_dir.join(format!("{split}_preds.json"));
+            vlngpt_common::predictions::write_predictions(&preds, &result.predictions)?;
+            out.push((split, summary));
+        }
+    }
+    Ok(out)
+}
+
+/// Runs the learner until its iterations are done or `cancel` fires.
+pub async fn run(
+    config: LearnerConfig,
+    inputs: LearnerInputs,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+    cancel: CancellationToken,
+) -> Result<LearnerOutcome> {
+    std::fs::create_dir_all(&config.run_dir).map_err(|e| Error::Io { path: config.run_dir.clone(), source: e })?;
+    let resume = latest_checkpoint(&config.run_dir);
+    let start_from = if resume.join("online.json").exists() {
+        tracing::info!(checkpoint = %resume.display(), "resuming online fine-tuning");
+        resume.clone()
+    } else {
+        config.init.clone().ok_or_else(|| {
+            Error::Config(
+                "no checkpoint to start from: pass --init (a pre-training checkpoint) or resume a run directory".into(),
+            )
+        })?
+    };
+    let LearnerInputs { data, texts, encoder_identity } = inputs;
+    let online = config.online.clone();
+    let device = config.device;
+    let (mut trainer, data) = tokio::task::spawn_blocking(move || {
+        OnlineTrainer::from_checkpoint(&start_from, &data, texts, &encoder_identity, online, device).map(|t| (t, data))
+    })
+    .await
+    .map_err(|e| Error::Transport(format!("trainer setup: {e}")))??;
+
+    let metrics = LearnerMetrics::new();
+    let serve_cancel = cancel.child_token();
+    let shared = LearnerShared::new(metrics.clone(), serve_cancel.clone());
+    publish(&mut trainer, &shared)?;
+    if let Some(listener) = metrics_listener {
+        let registry = metrics.registry.clone();
+        let c = serve_cancel.clone();
+        tokio::spawn(async move {
+            if let Err(e) = vlngpt_proto::telemetry::serve_metrics(listener, registry, c).await {
+                tracing::error!(error = %e, "metrics endpoint failed");
+            }
+        });
+    }
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_serving::<LearnerServer<LearnerService>>().await;
+    let service = LearnerServer::new(LearnerService::new(shared.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let c = serve_cancel.clone();
+    let server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(Duration::from_secs(10)))
+            .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+            .add_service(health)
+            .add_service(service)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move { c.cancelled().await }),
+    );
+
+    // seed replay with demonstrations (idempotent: fixed actor id and sequences)
+    if trainer.step() == 0 && config.online.seed_trajectories > 0 {
+        let records = seed_records(&data, config.online.seed_trajectories, Default::default(), trainer.eval_return())?;
+        let writer = InsertWriter::start(&config.replay, 256, config.rpc_timeout, cancel.child_token())?;
+        for r in &records {
+            writer.send(r).await?;
+        }
+        let all = writer.drain(Duration::from_secs(120)).await;
+        tracing::info!(trajectories = records.len(), acknowledged = all, "replay seeded with expert trajectories");
+        writer.close().await;
+    }
+
+    let shards = ShardSet::new(&config.replay, config.rpc_timeout)?;
+    let (batch_tx, batch_rx) = bounded::<Vec<(TrajectoryRecord, u64)>>(2);
+    let stop = Arc::new(AtomicBool::new(false));
+    let prefetch = {
+        let shared = shared.clone();
+        let cancel = cancel.clone();
+        let stop = stop.clone();
+        let (batch_size, sampler, lag, wait) =
+            (config.online.batch_size, config.sampler, config.online.max_policy_lag, config.sample_wait);
+        let metrics = metrics.clone();
+        tokio::spawn(async move {
+            while !cancel.is_cancelled() && !stop.load(Ordering::Relaxed) {
+                let (batch, errors) = shards.sample(batch_size, sampler, shared.version(), lag, wait).await;
+                for e in &errors {
+                    tracing::debug!(error = %e, "sample failed on a shard");
+                }
+                if batch.is_empty() {
+                    metrics.sample_failures.inc();
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+                let mut item: Vec<(TrajectoryRecord, u64)> = batch.into_iter().map(|s| (s.record, s.lag)).collect();
+                loop {
+                    match batch_tx.try_send(item) {
+                        Ok(()) => break,
+                        Err(TrySendError::Full(back)) => {
+                            item = back;
+                            if cancel.is_cancelled() || stop.load(Ordering::Relaxed) {
+                                return;
+                            }
+                            tokio::time::sleep(Duration::from_millis(5)).await;
+                        }
+                        Err(TrySendError::Disconnected(_)) => return,
+                    }
+                }
+            }
+        })
+    };
+
+    let run_dir = config.run_dir.clone();
+    let progress = config.progress;
+    let train_cancel = cancel.clone();
+    let train_shared = shared.clone();
+    let outcome = tokio::task::spawn_blocking(move || -> Result<LearnerOutcome> {
+        let total = trainer.config().iterations;
+        let bar = progress_bar(total, "fine-tuning", " {msg}", progress);
+        bar.set_position(trainer.step());
+        let mut lag_sum = 0f64;
+        let mut lag_count = 0u64;
+        let started = Instant::now();
+        let mut recent = Instant::now();
+        let mut interrupted = false;
+        while trainer.step() < total {
+            if train_cancel.is_cancelled() {
+                interrupted = true;
+                break;
+            }
+            let batch = match batch_rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(b) => b,
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => {
+                    interrupted = true;
+                    break;
+                }
+            };
+            let (records, lags): (Vec<TrajectoryRecord>, Vec<u64>) = batch.into_iter().unzip();
+            for &l in &lags {
+                train_shared.metrics.policy_lag.observe(l as f64);
+            }
+            lag_sum += lags.iter().sum::<u64>() as f64;
+            lag_count += lags.len() as u64;
+            let report = trainer.train_step(&records)?;
+            let m = &train_shared.metrics;
+            m.steps.inc();
+            m.loss.set(report.loss);
+            m.entropy.set(report.entropy);
+            m.temperature.set(report.temperature);
+            let per_s = 1.0 / recent.elapsed().as_secs_f64().max(1e-9);
+            recent = Instant::now();
+            m.steps_per_second.set(per_s);
+            train_shared.step.store(trainer.step(), Ordering::Relaxed);
+            let mean_lag = lags.iter().sum::<u64>() as f64 / lags.len().max(1) as f64;
+            append_jsonl(
+                &run_dir.join("metrics.jsonl"),
+                &json!({
+                    "step": report.step, "loss": report.loss, "nll": report.nll, "entropy": report.entropy,
+                    "target_entropy": report.target_entropy, "temperature": report.temperature, "lr": report.lr,
+                    "version": trainer.version(), "policy_lag_mean": mean_lag, "skipped": report.skipped,
+                    "wall_seconds": started.elapsed().as_secs_f64(),
+                }),
+            )?;
+            bar.set_position(trainer.step());
+            bar.set_message(format!(
+                "loss {:.3} H {:.2} λ {:.3} v{} lag {:.1}",
+                report.loss,
+                report.entropy,
+                report.temperature,
+                trainer.version(),
+                mean_lag
+            ));
+            let step = trainer.step();
+            if step % trainer.config().publish_every.max(1) == 0 {
+                publish(&mut trainer, &train_shared)?;
+            }
+            if trainer.config().checkpoint_every > 0 && step % trainer.config().checkpoint_every == 0 {
+                trainer.save(&latest_checkpoint(&run_dir))?;
+            }
+            if trainer.config().eval_every > 0 && step % trainer.config().eval_every == 0 && step < total {
+                let summaries = evaluate(&trainer, &run_dir)?;
+                for (split, s) in &summaries {
+                    tracing::info!(step, %split, sr = s.sr, spl = s.spl, "evaluation");
+                }
+            }
+        }
+        bar.finish_and_clear();
+        let checkpoint = latest_checkpoint(&run_dir);
+        trainer.save(&checkpoint)?;
+        let summaries = if interrupted { Vec::new() } else { evaluate(&trainer, &run_dir)? };
+        Ok(LearnerOutcome {
+            steps: trainer.step(),
+            version: trainer.version(),
+            checkpoint,
+            summaries,
+            interrupted,
+            mean_policy_lag: lag_sum / lag_count.max(1) as f64,
+        })
+    })
+    .await
+    .map_err(|e| Error::Transport(format!("training thread: {e}")));
+    stop.store(true, Ordering::Relaxed);
+    let _ = prefetch.await;
+    serve_cancel.cancel();
+    let _ = server.await;
+    let outcome = outcome??;
+    if let Err(e) = crate::curves::plot_online_curves(&config.run_dir) {
+        tracing::warn!(error = %e, "could not draw the online learning curves");
+    }
+    Ok(outcome)
+}

@@ -1,0 +1,126 @@
+//! The distributed runtime over real gRPC on loopback: a replay shard, the learner and an
+//! actor, all started for real; actors insert, the learner trains and publishes, actors
+//! pick up new versions, and the learner's lag bound holds.
+
+use std::path::Path;
+use std::time::Duration;
+
+use tch::Device;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use vlngpt_actor::runner::{ActorConfig, ActorInputs};
+use vlngpt_common::policy::config::Preset;
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_common::text::TextEncoder;
+use vlngpt_learner::online::OnlineConfig;
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
+use vlngpt_proto::pb;
+use vlngpt_replay::client::ShardSet;
+use vlngpt_replay::config::ShardConfig;
+use vlngpt_tests::{embed_all, small_embedded};
+
+async fn listener() -> (TcpListener, String) {
+    let l = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = format!("http://{}", l.local_addr().expect("addr"));
+    (l, addr)
+}
+
+fn pretrained(dir: &Path) -> std::path::PathBuf {
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.batch_size = 8;
+    let mut t = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("pretrainer");
+    for _ in 0..10 {
+        t.train_step().expect("step");
+    }
+    let ckpt = dir.join("pretrain");
+    t.save(&ckpt).expect("save");
+    ckpt
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn actor_replay_learner_round_trip() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = pretrained(dir.path());
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let cancel = CancellationToken::new();
+
+    let (replay_listener, replay_addr) = listener().await;
+    let shard = ShardConfig { dir: Some(dir.path().join("replay")), ..ShardConfig::default() };
+    let replay = tokio::spawn(vlngpt_replay::server::run(shard, replay_listener, None, cancel.clone()));
+
+    let (learner_listener, learner_addr) = listener().await;
+    let online = OnlineConfig {
+        iterations: 12,
+        batch_size: 8,
+        publish_every: 3,
+        checkpoint_every: 0,
+        eval_every: 0,
+        eval_episodes: Some(8),
+        seed_trajectories: 20,
+        max_policy_lag: Some(4),
+        ..OnlineConfig::default()
+    };
+    let learner_config = LearnerConfig {
+        online,
+        replay: vec![replay_addr.clone()],
+        run_dir: dir.path().join("learner"),
+        init: Some(ckpt),
+        sampler: pb::Sampler::LengthWeighted,
+        sample_wait: Duration::from_millis(500),
+        rpc_timeout: Duration::from_secs(5),
+        progress: false,
+        device: Device::Cpu,
+    };
+    let inputs =
+        LearnerInputs { data: small_embedded(3, 1, 16), texts: texts.clone(), encoder_identity: encoder.identity() };
+    let learner =
+        tokio::spawn(vlngpt_learner::server::run(learner_config, inputs, learner_listener, None, cancel.clone()));
+
+    let actor_cancel = cancel.child_token();
+    let actor_config = ActorConfig {
+        name: "actor-0".into(),
+        learner: learner_addr.clone(),
+        replay: vec![replay_addr.clone()],
+        slots: 4,
+        queue: 16,
+        rpc_timeout: Duration::from_secs(5),
+        stats_every: Duration::from_millis(200),
+        seed: 1,
+        max_episodes: None,
+        sim: Default::default(),
+    };
+    let actor_inputs = ActorInputs {
+        episodes: data.episodes("train").expect("train"),
+        texts,
+        features: data.features.clone().expect("features"),
+    };
+    let actor = tokio::spawn(vlngpt_actor::runner::run(actor_config, actor_inputs, None, actor_cancel.clone()));
+
+    let outcome = tokio::time::timeout(Duration::from_secs(240), learner)
+        .await
+        .expect("learner finishes")
+        .expect("join")
+        .expect("learner");
+    actor_cancel.cancel();
+    let actor = actor.await.expect("join").expect("actor");
+    assert_eq!(outcome.steps, 12);
+    assert_eq!(outcome.version, 1 + 12 / 3, "version 1 at start, one per 3 steps");
+    assert!(outcome.mean_policy_lag <= 4.0, "lag bound: {}", outcome.mean_policy_lag);
+    assert!(actor.episodes > 0 && actor.acknowledged > 0, "{actor:?}");
+    assert!(actor.versions_used.len() >= 2, "the actor picked up new versions: {:?}", actor.versions_used);
+    assert!(outcome.checkpoint.join("online.json").exists());
+    assert!(dir.path().join("learner/metrics.jsonl").exists());
+
+    let shards = ShardSet::new(&[replay_addr], Duration::from_secs(5)).expect("client");
+    let info = shards.info().await.remove(0).expect("info");
+    assert!(info.inserts >= 20 + actor.acknowledged, "{info:?}");
+    assert!(info.compression_ratio > 1.0, "{info:?}");
+    cancel.cancel();
+    replay.await.expect("join").expect("replay stops cleanly");
+}
