@@ -99,3 +99,41 @@ pub fn embed_all(data: &NavData, encoder: &dyn vlngpt_common::text::TextEncoder)
     let refs: Vec<&Episode> = episodes.iter().collect();
     vlngpt_common::text::cache::embed_episodes(encoder, &refs, None).expect("embeds")
 }
+
+/// A synthetic trajectory record of `steps` steps (for replay tests).
+pub fn synthetic_record(
+    actor: &str,
+    sequence: u64,
+    version: u64,
+    steps: usize,
+) -> vlngpt_common::trajectory::TrajectoryRecord {
+    use vlngpt_common::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
+    TrajectoryRecord {
+        episode_id: vlngpt_common::trajectory::episode_id(actor, sequence),
+        actor_id: actor.into(),
+        sequence,
+        policy_version: version,
+        instr_id: format!("{sequence}_0"),
+        scan: "scanA".into(),
+        target_return: 4.0,
+        steps: (0..steps)
+            .map(|i| RecordedStep {
+                viewpoint: format!("viewpoint{i:04}"),
+                heading: 0.25 * i as f64,
+                elevation: 0.0,
+                candidates: vec!["viewpointa".into(), "viewpointb".into(), "viewpointc".into()],
+                action: (i % 4) as u32,
+                reward: 0.5,
+                log_prob: -1.1,
+                entropy: 1.2,
+            })
+            .collect(),
+        outcome: EpisodeOutcome {
+            success: sequence % 2 == 0,
+            nav_error: 2.0,
+            path_length: 8.0,
+            total_return: 0.5 * steps as f32,
+        },
+        offline: false,
+    }
+}

@@ -1,5 +1,6 @@
 //! Subcommands of `vlngpt`, one file each, dispatched from [`Command`].
 
+mod actor;
 mod baseline;
 mod data;
 mod demo;
@@ -9,7 +10,10 @@ mod eval;
 mod eval_preds;
 mod export;
 mod features;
+mod learner;
+mod local;
 mod pretrain;
+mod replay;
 mod text;
 
 use std::path::{Path, PathBuf};
@@ -54,6 +58,16 @@ pub enum Command {
     Pretrain(pretrain::PretrainArgs),
     /// Greedy evaluation of a checkpoint on a split: metrics, predictions, table.
     Eval(eval::EvalArgs),
+    /// Replay service: serve a shard.
+    #[command(subcommand)]
+    Replay(replay::ReplayCommand),
+    /// The learner process: online fine-tuning from replay, weight broadcast.
+    Learner(learner::LearnerArgs),
+    /// An actor process: explores with the newest weights, streams trajectories to replay.
+    Actor(actor::ActorArgs),
+    /// Everything on one machine over loopback gRPC: pre-training, replay shards, the
+    /// learner and actors for online fine-tuning, then evaluation.
+    Local(local::LocalArgs),
     /// Export a checkpoint's policy as a portable bundle (safetensors, config, tensor
     /// descriptions, a PyTorch forward pass).
     Export(export::ExportArgs),
@@ -75,6 +89,10 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => eval::run(&args),
         Command::Features(command) => features::run(command),
         Command::Export(args) => export::run(&args),
+        Command::Replay(command) => replay::run(command),
+        Command::Learner(args) => learner::run(&args),
+        Command::Actor(args) => actor::run(&args),
+        Command::Local(args) => local::run(&args),
     }
 }
 
@@ -125,4 +143,59 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<
     }
     let bytes = serde_json::to_vec_pretty(value)?;
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Embeds the instructions of every split but `test` (cached on disk).
+pub fn embed_data(
+    data: &NavData,
+    encoder: &dyn vlngpt_common::text::TextEncoder,
+    cache_dir: &Path,
+) -> anyhow::Result<std::collections::HashMap<String, Vec<f32>>> {
+    let episodes: Vec<vlngpt_common::r2r::Episode> = data
+        .split_names()
+        .iter()
+        .filter(|s| s.as_str() != "test")
+        .map(|s| data.episodes(s))
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .flatten()
+        .map(|e| e.episode.clone())
+        .collect();
+    let refs: Vec<&vlngpt_common::r2r::Episode> = episodes.iter().collect();
+    tracing::info!(count = refs.len(), encoder = %encoder.identity(), "embedding instructions");
+    vlngpt_common::text::cache::embed_episodes(encoder, &refs, Some(cache_dir)).context("embedding instructions")
+}
+
+/// A multi-threaded runtime and a cancellation token that Ctrl-C (or SIGTERM) fires.
+pub fn runtime_with_shutdown() -> anyhow::Result<(tokio::runtime::Runtime, tokio_util::sync::CancellationToken)> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the async runtime")?;
+    let cancel = tokio_util::sync::CancellationToken::new();
+    let c = cancel.clone();
+    rt.spawn(async move {
+        #[cfg(unix)]
+        {
+            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    c.cancel();
+                    return;
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("shutting down");
+        c.cancel();
+    });
+    Ok((rt, cancel))
+}
+
+/// Binds a listener, naming the address on failure.
+pub async fn bind(addr: &str) -> anyhow::Result<tokio::net::TcpListener> {
+    tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))
 }

@@ -1,0 +1,152 @@
+//! `vlngpt learner`: online fine-tuning from replay, weight broadcast, checkpoints.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use vlngpt_common::metrics::format_table;
+use vlngpt_learner::online::OnlineConfig;
+use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
+use vlngpt_proto::pb;
+
+use super::encoder::{DeviceChoice, EncoderArgs};
+use super::{bind, embed_data, runtime_with_shutdown, DataArgs};
+
+/// Online fine-tuning settings shared by `learner` and `local`.
+#[derive(Debug, Clone, Args)]
+pub struct OnlineArgs {
+    /// Fine-tuning steps.
+    #[arg(long = "online-iterations", default_value_t = OnlineConfig::default().iterations)]
+    pub iterations: u64,
+    /// Trajectories per step.
+    #[arg(long = "online-batch-size", default_value_t = OnlineConfig::default().batch_size)]
+    pub batch_size: usize,
+    /// Peak learning rate.
+    #[arg(long = "online-lr", default_value_t = OnlineConfig::default().lr)]
+    pub lr: f64,
+    /// Publish weights every N steps.
+    #[arg(long, default_value_t = OnlineConfig::default().publish_every)]
+    pub publish_every: u64,
+    /// Largest policy lag trained on (versions).
+    #[arg(long, default_value_t = 8)]
+    pub max_policy_lag: u64,
+    /// Target entropy as a fraction of ln(number of choices).
+    #[arg(long, default_value_t = OnlineConfig::default().target_entropy_fraction)]
+    pub target_entropy_fraction: f64,
+    /// Expert trajectories seeded into replay.
+    #[arg(long, default_value_t = OnlineConfig::default().seed_trajectories)]
+    pub seed_trajectories: usize,
+    /// Publish f16 weights.
+    #[arg(long)]
+    pub half_weights: bool,
+    /// Checkpoint every N steps.
+    #[arg(long = "online-checkpoint-every", default_value_t = OnlineConfig::default().checkpoint_every)]
+    pub checkpoint_every: u64,
+    /// Evaluate every N steps (0: only at the end).
+    #[arg(long = "online-eval-every", default_value_t = 0)]
+    pub eval_every: u64,
+    /// Episodes per evaluation split (all when omitted).
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+}
+
+impl OnlineArgs {
+    /// The configuration.
+    pub fn config(&self) -> OnlineConfig {
+        OnlineConfig {
+            iterations: self.iterations,
+            batch_size: self.batch_size,
+            lr: self.lr,
+            warmup: (self.iterations as i64 / 15).clamp(1, 1000),
+            publish_every: self.publish_every,
+            max_policy_lag: Some(self.max_policy_lag),
+            target_entropy_fraction: self.target_entropy_fraction,
+            seed_trajectories: self.seed_trajectories,
+            half_weights: self.half_weights,
+            checkpoint_every: self.checkpoint_every,
+            eval_every: self.eval_every,
+            eval_episodes: self.eval_episodes,
+            ..OnlineConfig::default()
+        }
+    }
+}
+
+/// Arguments of `vlngpt learner`.
+#[derive(Debug, Args)]
+pub struct LearnerArgs {
+    /// Where the episodes come from.
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Instruction encoder (must match the checkpoint's).
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+    /// Fine-tuning settings.
+    #[command(flatten)]
+    pub online: OnlineArgs,
+    /// gRPC listen address (weight stream).
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    pub listen: String,
+    /// `/metrics` and `/healthz` listen address.
+    #[arg(long)]
+    pub metrics_listen: Option<String>,
+    /// Replay shard endpoints, comma separated (`http://host:port`).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub replay: Vec<String>,
+    /// Pre-training checkpoint to start from (a run directory takes its latest).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Run directory; an existing one is resumed.
+    #[arg(long, default_value = "runs/learner")]
+    pub run_dir: PathBuf,
+    /// Where instruction embeddings are cached.
+    #[arg(long, default_value = "runs/cache")]
+    pub cache_dir: PathBuf,
+    /// Device.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+/// Runs the learner.
+pub fn run(args: &LearnerArgs) -> anyhow::Result<ExitCode> {
+    let device = args.device.device()?;
+    let data = args.data.load()?;
+    let encoder = args.encoder.build()?;
+    let texts = embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
+    let init = args.init.as_ref().map(|p| vlngpt_learner::pretrain::latest_checkpoint(p).unwrap_or_else(|| p.clone()));
+    let config = LearnerConfig {
+        online: args.online.config(),
+        replay: args.replay.clone(),
+        run_dir: args.run_dir.clone(),
+        init,
+        sampler: pb::Sampler::LengthWeighted,
+        sample_wait: Duration::from_secs(1),
+        rpc_timeout: Duration::from_secs(10),
+        progress: true,
+        device,
+    };
+    let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };
+    let (rt, cancel) = runtime_with_shutdown()?;
+    let outcome = rt.block_on(async {
+        let listener = bind(&args.listen).await?;
+        let metrics = match &args.metrics_listen {
+            Some(a) => Some(bind(a).await?),
+            None => None,
+        };
+        println!("learner listening on {}", listener.local_addr()?);
+        vlngpt_learner::server::run(config, inputs, listener, metrics, cancel).await.context("learner")
+    })?;
+    println!(
+        "learner {} at step {} (version {}), mean policy lag {:.2}; checkpoint {}",
+        if outcome.interrupted { "stopped" } else { "finished" },
+        outcome.steps,
+        outcome.version,
+        outcome.mean_policy_lag,
+        outcome.checkpoint.display()
+    );
+    if !outcome.summaries.is_empty() {
+        print!("{}", format_table(&outcome.summaries));
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,275 @@
+//! `vlngpt local`: the whole system on one machine. Pre-training (skipped when the run
+//! directory already holds its checkpoint), then replay shard(s), the learner and N actors
+//! on 127.0.0.1 over real gRPC for online fine-tuning, then evaluation of pre-training
+//! alone against fine-tuning. Ctrl-C stops every part cleanly; the learner leaves a
+//! checkpoint that the same command resumes.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use vlngpt_actor::runner::{ActorConfig, ActorInputs};
+use vlngpt_common::metrics::{format_table, Summary};
+use vlngpt_common::policy::config::Preset;
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
+use vlngpt_proto::pb;
+use vlngpt_replay::client::ShardSet;
+use vlngpt_replay::config::ShardConfig;
+
+use super::encoder::{DeviceChoice, EncoderArgs};
+use super::learner::OnlineArgs;
+use super::{bind, embed_data, runtime_with_shutdown, write_json, DataArgs};
+
+/// Arguments of `vlngpt local`.
+#[derive(Debug, Args)]
+pub struct LocalArgs {
+    /// Where the episodes come from (the embedded environment by default).
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Instruction encoder.
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+    /// Fine-tuning settings.
+    #[command(flatten)]
+    pub online: OnlineArgs,
+    /// Model preset.
+    #[arg(long, default_value = "small")]
+    pub preset: Preset,
+    /// Pre-training steps.
+    #[arg(long, default_value_t = 400)]
+    pub pretrain_iterations: i64,
+    /// Replay shards.
+    #[arg(long, default_value_t = 2)]
+    pub shards: usize,
+    /// Actors.
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// Environment slots per actor.
+    #[arg(long, default_value_t = 8)]
+    pub slots: usize,
+    /// Run directory.
+    #[arg(long, default_value = "runs/local")]
+    pub run_dir: PathBuf,
+    /// Where instruction embeddings are cached.
+    #[arg(long, default_value = "runs/cache")]
+    pub cache_dir: PathBuf,
+    /// Learner device.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
+    value
+        .as_object()
+        .map(|m| m.iter().filter_map(|(k, v)| Some((k.clone(), serde_json::from_value(v.clone()).ok()?))).collect())
+        .unwrap_or_default()
+}
+
+fn pretrain_stage(
+    args: &LocalArgs,
+    data: &vlngpt_common::dataset::NavData,
+    texts: &std::collections::HashMap<String, Vec<f32>>,
+    identity: &str,
+) -> anyhow::Result<(PathBuf, Vec<(String, Summary)>)> {
+    let dir = args.run_dir.join("pretrain");
+    let ckpt = dir.join("checkpoints").join("latest");
+    let baseline_path = dir.join("baseline.json");
+    if ckpt.join("state.json").exists() && baseline_path.exists() {
+        println!("pre-training: reusing {}", ckpt.display());
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&baseline_path)?)?;
+        return Ok((ckpt, summaries_of(&v)));
+    }
+    let mut config = PretrainConfig::for_preset(args.preset);
+    config.iterations = args.pretrain_iterations;
+    config.warmup = (args.pretrain_iterations / 20).clamp(1, 1000);
+    config.eval_every = (args.pretrain_iterations / 4).max(1);
+    let mut trainer = Pretrainer::new(data, texts.clone(), identity, config, args.device.device()?)?;
+    println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
+    trainer.run(&dir, true)?;
+    let mut baseline = serde_json::Map::new();
+    let mut rows = Vec::new();
+    for split in ["val_seen", "val_unseen"] {
+        let r = trainer.rollouts(split, args.online.eval_episodes, false)?;
+        if !r.metrics.is_empty() {
+            let s = Summary::from_episodes(&r.metrics);
+            baseline.insert(split.to_string(), serde_json::to_value(&s)?);
+            rows.push((split.to_string(), s));
+        }
+    }
+    write_json(&baseline_path, &serde_json::Value::Object(baseline))?;
+    Ok((vlngpt_learner::pretrain::latest_checkpoint(&dir).unwrap_or(ckpt), rows))
+}
+
+async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel: tokio_util::sync::CancellationToken) {
+    let Ok(mut client) = vlngpt_learner::subscriber::learner_client(&learner, Duration::from_secs(5)) else { return };
+    let started = Instant::now();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(every) => {}
+            _ = cancel.cancelled() => return,
+        }
+        let infos: Vec<_> = shards.info().await.into_iter().flatten().collect();
+        let size: u64 = infos.iter().map(|i| i.size).sum();
+        let inserts: u64 = infos.iter().map(|i| i.inserts).sum();
+        let mut req = tonic_request(pb::VersionRequest { schema_version: vlngpt_proto::SCHEMA_VERSION });
+        req.set_timeout(Duration::from_secs(2));
+        let (version, step) = match client.latest_version(req).await {
+            Ok(r) => (r.get_ref().version, r.get_ref().step),
+            Err(_) => (0, 0),
+        };
+        let elapsed = started.elapsed().as_secs_f64();
+        tracing::info!(
+            learner_step = step,
+            learner_steps_per_s = format!("{:.2}", step as f64 / elapsed.max(1e-9)),
+            version,
+            replay_size = size,
+            inserted = inserts,
+            inserts_per_s = format!("{:.1}", inserts as f64 / elapsed.max(1e-9)),
+            "local mode"
+        );
+    }
+}
+
+fn tonic_request<T>(m: T) -> tonic::Request<T> {
+    tonic::Request::new(m)
+}
+
+/// Runs local mode.
+pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
+    let started = Instant::now();
+    let data = args.data.load()?;
+    let encoder = args.encoder.build()?;
+    let texts = embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
+    std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating {}", args.run_dir.display()))?;
+    let (init, baseline) = pretrain_stage(args, &data, &texts, &encoder.identity())?;
+    let (rt, cancel) = runtime_with_shutdown()?;
+    let features = data.features.clone().context("the data source has no view features (use --features)")?;
+    let train = data.episodes("train")?;
+    let run_dir = args.run_dir.clone();
+    let online = args.online.config();
+    let device = args.device.device()?;
+    let identity = encoder.identity();
+    let outcome = rt.block_on(async {
+        println!(
+            "stage 2/3: online fine-tuning with {} replay shard(s) and {} actor(s) on 127.0.0.1",
+            args.shards, args.actors
+        );
+        let mut replay_addrs = Vec::new();
+        let mut replays = Vec::new();
+        for i in 0..args.shards.max(1) {
+            let listener = bind("127.0.0.1:0").await?;
+            replay_addrs.push(format!("http://{}", listener.local_addr()?));
+            let config = ShardConfig {
+                name: format!("replay-{i}"),
+                dir: Some(run_dir.join(format!("replay-{i}"))),
+                capacity: 20_000,
+                ..ShardConfig::default()
+            };
+            replays.push(tokio::spawn(vlngpt_replay::server::run(config, listener, None, cancel.clone())));
+        }
+        let learner_listener = bind("127.0.0.1:0").await?;
+        let learner_addr = format!("http://{}", learner_listener.local_addr()?);
+        let config = LearnerConfig {
+            online,
+            replay: replay_addrs.clone(),
+            run_dir: run_dir.join("online"),
+            init: Some(init),
+            sampler: pb::Sampler::LengthWeighted,
+            sample_wait: Duration::from_secs(1),
+            rpc_timeout: Duration::from_secs(10),
+            progress: true,
+            device,
+        };
+        let inputs = LearnerInputs { data, texts: texts.clone(), encoder_identity: identity };
+        let learner = tokio::spawn(vlngpt_learner::server::run(config, inputs, learner_listener, None, cancel.clone()));
+        let actor_cancel = cancel.child_token();
+        let mut actors = Vec::new();
+        for i in 0..args.actors {
+            let config = ActorConfig {
+                name: format!("actor-{i}"),
+                learner: learner_addr.clone(),
+                replay: replay_addrs.clone(),
+                slots: args.slots,
+                queue: 256,
+                rpc_timeout: Duration::from_secs(10),
+                stats_every: Duration::from_secs(5),
+                seed: i as u64,
+                max_episodes: None,
+                sim: Default::default(),
+            };
+            let inputs = ActorInputs { episodes: train.clone(), texts: texts.clone(), features: features.clone() };
+            actors.push(tokio::spawn(vlngpt_actor::runner::run(config, inputs, None, actor_cancel.clone())));
+        }
+        let shards = ShardSet::new(&replay_addrs, Duration::from_secs(5))?;
+        let summary = tokio::spawn(live_summary(shards, learner_addr, Duration::from_secs(15), actor_cancel.clone()));
+        let outcome = learner.await.context("learner task")?.context("learner");
+        actor_cancel.cancel();
+        let mut actor_outcomes = Vec::new();
+        for a in actors {
+            match a.await {
+                Ok(Ok(o)) => actor_outcomes.push(o),
+                Ok(Err(e)) => tracing::error!(error = %e, "actor failed"),
+                Err(e) => tracing::error!(error = %e, "actor task failed"),
+            }
+        }
+        let _ = summary.await;
+        cancel.cancel();
+        for r in replays {
+            if let Ok(Err(e)) = r.await {
+                tracing::error!(error = %e, "replay shard failed");
+            }
+        }
+        Ok::<_, anyhow::Error>((outcome?, actor_outcomes))
+    })?;
+    let (learner, actors) = outcome;
+    let episodes: u64 = actors.iter().map(|a| a.episodes).sum();
+    let steps: u64 = actors.iter().map(|a| a.env_steps).sum();
+    let wall = started.elapsed().as_secs_f64();
+    println!("stage 3/3: evaluation");
+    let mut rows: Vec<(String, Summary)> =
+        baseline.iter().map(|(s, m)| (format!("{s} pre-trained"), m.clone())).collect();
+    rows.extend(learner.summaries.iter().map(|(s, m)| (format!("{s} fine-tuned"), m.clone())));
+    print!("{}", format_table(&rows));
+    println!(
+        "{} fine-tuning steps (weights version {}), {} actor episodes / {} environment steps, mean policy lag {:.2}, {:.0} s{}",
+        learner.steps,
+        learner.version,
+        episodes,
+        steps,
+        learner.mean_policy_lag,
+        wall,
+        if learner.interrupted { " (interrupted: run the same command to resume)" } else { "" }
+    );
+    write_summary(&args.run_dir, &rows, &learner, episodes, steps, wall)?;
+    println!("run directory: {}", args.run_dir.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn write_summary(
+    dir: &Path,
+    rows: &[(String, Summary)],
+    learner: &vlngpt_learner::server::LearnerOutcome,
+    episodes: u64,
+    steps: u64,
+    wall: f64,
+) -> anyhow::Result<()> {
+    let table: serde_json::Map<String, serde_json::Value> =
+        rows.iter().map(|(k, v)| (k.clone(), serde_json::to_value(v).unwrap_or_default())).collect();
+    write_json(
+        &dir.join("summary.json"),
+        &serde_json::json!({
+            "metrics": table,
+            "online_steps": learner.steps,
+            "weight_version": learner.version,
+            "mean_policy_lag": learner.mean_policy_lag,
+            "actor_episodes": episodes,
+            "actor_env_steps": steps,
+            "interrupted": learner.interrupted,
+            "wall_seconds": wall,
+            "checkpoint": learner.checkpoint,
+        }),
+    )
+}

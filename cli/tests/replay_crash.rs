@@ -1,0 +1,105 @@
+//! A real `vlngpt replay serve` process killed with SIGKILL while an insert stream is in
+//! flight: after a restart on the same directory every acknowledged trajectory is back,
+//! and resending them is recognised as duplicates.
+
+use std::collections::HashSet;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use tokio_stream::wrappers::ReceiverStream;
+use vlngpt_proto::pb::replay_client::ReplayClient;
+use vlngpt_proto::{pb, SCHEMA_VERSION};
+use vlngpt_replay::config::ShardConfig;
+use vlngpt_replay::store::Store;
+use vlngpt_tests::synthetic_record;
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}
+
+fn start(dir: &std::path::Path, port: u16) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+        .args(["replay", "serve", "--listen", &format!("127.0.0.1:{port}"), "--sync", "always", "--dir"])
+        .arg(dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start vlngpt replay serve")
+}
+
+async fn connect(port: u16) -> ReplayClient<tonic::transport::Channel> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(mut c) = ReplayClient::connect(format!("http://127.0.0.1:{port}")).await {
+            if c.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.is_ok() {
+                return c;
+            }
+        }
+        assert!(Instant::now() < deadline, "replay did not come up");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn request(seq: u64) -> pb::InsertRequest {
+    let r = synthetic_record("crash-test", seq, 1, 6);
+    pb::InsertRequest {
+        schema_version: SCHEMA_VERSION,
+        actor_id: r.actor_id.clone(),
+        sequence: seq,
+        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigkill_mid_stream_loses_nothing_acknowledged() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let shard_dir = dir.path().join("shard");
+    let port = free_port();
+    let mut child = start(&shard_dir, port);
+    let mut client = connect(port).await;
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    let feeder = tokio::spawn(async move {
+        for seq in 1..=5_000u64 {
+            if tx.send(request(seq)).await.is_err() {
+                return;
+            }
+        }
+    });
+    let mut acks = client.insert(ReceiverStream::new(rx)).await.expect("stream").into_inner();
+    let mut acked = HashSet::new();
+    while let Ok(Some(ack)) = acks.message().await {
+        assert!(ack.stored);
+        acked.insert(ack.sequence);
+        if acked.len() == 300 {
+            child.kill().expect("SIGKILL");
+            let _ = child.wait();
+        }
+    }
+    feeder.abort();
+    assert!(acked.len() >= 300, "acknowledged {}", acked.len());
+
+    // restart on the same directory: everything acknowledged is there, resends are duplicates
+    let port = free_port();
+    let mut child = start(&shard_dir, port);
+    let mut client = connect(port).await;
+    let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
+    assert!(info.size >= acked.len() as u64, "{} stored after restart, {} acknowledged", info.size, acked.len());
+    let mut some: Vec<u64> = acked.iter().copied().collect();
+    some.sort_unstable();
+    let resend: Vec<pb::InsertRequest> = some.iter().take(20).map(|&s| request(s)).collect();
+    let mut acks = client.insert(tokio_stream::iter(resend)).await.expect("stream").into_inner();
+    let mut duplicates = 0;
+    while let Ok(Some(ack)) = acks.message().await {
+        assert!(!ack.stored, "sequence {} stored twice", ack.sequence);
+        duplicates += 1;
+    }
+    assert_eq!(duplicates, 20);
+    child.kill().expect("stop");
+    let _ = child.wait();
+
+    // offline: the segments hold every acknowledged sequence
+    let (store, _) = Store::open(ShardConfig { dir: Some(shard_dir), ..ShardConfig::default() }).expect("open offline");
+    let stored: HashSet<u64> = store.items().map(|i| i.sequence).collect();
+    let missing: Vec<_> = acked.difference(&stored).collect();
+    assert!(missing.is_empty(), "acknowledged but lost: {missing:?}");
+}
