@@ -184,22 +184,33 @@ async fn insert_stream(
             Ok(Some(m)) => vec![m],
             Ok(None) => return,
             Err(status) => {
-                tracing::debug!(%status, "insert stream ended by the client");
+                // undecodable or oversized messages, or a client that went away
+                shard.metrics.rejected.inc();
+                tracing::warn!(%status, "insert stream failed on receipt");
+                let _ = tx.send(Err(status)).await;
                 return;
             }
         };
         let mut ended = false;
+        let mut receipt_error = None;
         while batch.len() < MAX_INSERT_BATCH {
             match inbound.message().now_or_never() {
                 Some(Ok(Some(m))) => batch.push(m),
-                Some(Ok(None)) | Some(Err(_)) => {
+                Some(Ok(None)) => {
                     ended = true;
+                    break;
+                }
+                Some(Err(status)) => {
+                    receipt_error = Some(status);
                     break;
                 }
                 None => break,
             }
         }
-        let (valid, error) = valid_prefix(batch);
+        let (valid, mut error) = valid_prefix(batch);
+        if error.is_none() {
+            error = receipt_error;
+        }
         if !valid.is_empty() {
             match insert_batch(&shard, valid).await {
                 Ok(acks) => {

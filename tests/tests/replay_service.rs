@@ -1,0 +1,196 @@
+//! The replay service over loopback gRPC: malformed, corrupted, oversized and
+//! wrong-version messages are refused with precise statuses while everything accepted
+//! before them is kept and other clients are served; the rate limiter makes samples wait
+//! (and time out with a reason) and wakes them on inserts; `/metrics` reports the shard.
+
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use vlngpt_proto::pb::replay_client::ReplayClient;
+use vlngpt_proto::{pb, SCHEMA_VERSION};
+use vlngpt_replay::config::ShardConfig;
+use vlngpt_replay::rate_limiter::RateLimiterConfig;
+use vlngpt_tests::synthetic_record;
+
+async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient<tonic::transport::Channel>, String) {
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let metrics = TcpListener::bind("127.0.0.1:0").await.expect("bind metrics");
+    let addr = format!("http://{}", listener.local_addr().expect("addr"));
+    let metrics_addr = metrics.local_addr().expect("addr").to_string();
+    tokio::spawn(vlngpt_replay::server::run(config, listener, Some(metrics), cancel.clone()));
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Ok(c) = ReplayClient::connect(addr.clone()).await {
+            return (c, metrics_addr);
+        }
+        assert!(Instant::now() < deadline, "server did not start");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn insert(seq: u64) -> pb::InsertRequest {
+    let r = synthetic_record("client-a", seq, 3, 5);
+    pb::InsertRequest {
+        schema_version: SCHEMA_VERSION,
+        actor_id: r.actor_id.clone(),
+        sequence: seq,
+        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+    }
+}
+
+async fn run_stream(
+    client: &mut ReplayClient<tonic::transport::Channel>,
+    requests: Vec<pb::InsertRequest>,
+) -> (Vec<pb::InsertAck>, Option<tonic::Status>) {
+    let mut stream = client.insert(tokio_stream::iter(requests)).await.expect("open").into_inner();
+    let mut acks = Vec::new();
+    loop {
+        match stream.message().await {
+            Ok(Some(a)) => acks.push(a),
+            Ok(None) => return (acks, None),
+            Err(s) => return (acks, Some(s)),
+        }
+    }
+}
+
+async fn size(client: &mut ReplayClient<tonic::transport::Channel>) -> u64 {
+    client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner().size
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_messages_are_refused_and_nothing_accepted_is_lost() {
+    let cancel = CancellationToken::new();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (mut client, metrics_addr) =
+        serve(ShardConfig { dir: Some(dir.path().to_path_buf()), ..ShardConfig::default() }, &cancel).await;
+
+    // corrupted payload after two good ones
+    let mut bad = insert(3);
+    bad.trajectory = Bytes::from_static(b"\x28\xb5\x2f\xfd garbage");
+    let (acks, status) = run_stream(&mut client, vec![insert(1), insert(2), bad, insert(4)]).await;
+    assert_eq!(acks.iter().map(|a| a.sequence).collect::<Vec<_>>(), vec![1, 2]);
+    let status = status.expect("refused");
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(status.message().contains("(client-a, 3)") && status.message().contains("zstd"), "{}", status.message());
+    assert_eq!(size(&mut client).await, 2);
+
+    // a well-formed trajectory whose fields are invalid (action beyond its candidates)
+    let mut r = synthetic_record("client-a", 5, 3, 2);
+    r.steps[1].action = 9;
+    let mut invalid = insert(5);
+    invalid.trajectory = vlngpt_proto::codec::encode_trajectory(&r).into();
+    let (_, status) = run_stream(&mut client, vec![invalid]).await;
+    let status = status.expect("refused");
+    assert!(status.message().contains("steps[1].action"), "{}", status.message());
+
+    // another schema version
+    let mut other = insert(6);
+    other.schema_version = 99;
+    let (_, status) = run_stream(&mut client, vec![other]).await;
+    assert_eq!(status.expect("refused").code(), tonic::Code::FailedPrecondition);
+
+    // oversized message: over the 4 MiB limit
+    let mut huge = insert(7);
+    huge.trajectory = Bytes::from(vec![7u8; 5 * 1024 * 1024]);
+    let (_, status) = run_stream(&mut client, vec![huge]).await;
+    let code = status.expect("refused").code();
+    assert!(
+        matches!(code, tonic::Code::OutOfRange | tonic::Code::ResourceExhausted | tonic::Code::Internal),
+        "{code:?}"
+    );
+
+    // bad sample requests
+    let e = client
+        .sample(pb::SampleRequest { schema_version: SCHEMA_VERSION, batch_size: 0, ..Default::default() })
+        .await
+        .expect_err("batch 0");
+    assert!(e.message().contains("batch_size"), "{}", e.message());
+    let e = client
+        .sample(pb::SampleRequest { schema_version: SCHEMA_VERSION, batch_size: 1, sampler: 42, ..Default::default() })
+        .await
+        .expect_err("sampler 42");
+    assert!(e.message().contains("sampler"), "{}", e.message());
+
+    // the server still serves, and a retry of stored items is a duplicate
+    let (acks, status) = run_stream(&mut client, vec![insert(2), insert(8)]).await;
+    assert!(status.is_none());
+    assert_eq!(acks.iter().map(|a| (a.sequence, a.stored)).collect::<Vec<_>>(), vec![(2, false), (8, true)]);
+    assert_eq!(size(&mut client).await, 3);
+    let sample = client
+        .sample(pb::SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            batch_size: 16,
+            sampler: pb::Sampler::LengthWeighted as i32,
+            current_version: 5,
+            max_policy_lag: Some(2),
+            wait_ms: 100,
+        })
+        .await
+        .expect("sample")
+        .into_inner();
+    assert_eq!(sample.trajectories.len(), 16);
+    assert!(sample.policy_lags.iter().all(|&l| l == 2));
+
+    // /metrics
+    let body = http_get(&metrics_addr, "/metrics").await;
+    assert!(
+        body.contains("vlngpt_replay_inserts_total") && body.contains("vlngpt_replay_rejected_messages_total"),
+        "{body}"
+    );
+    assert!(body.contains("vlngpt_replay_sampled_policy_lag_bucket"), "{body}");
+    cancel.cancel();
+}
+
+async fn http_get(addr: &str, path: &str) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect metrics");
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").as_bytes())
+        .await
+        .expect("write");
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.expect("read");
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rate_limiter_holds_samples_until_inserts_arrive() {
+    let cancel = CancellationToken::new();
+    let rate = RateLimiterConfig { min_size: 3, samples_per_insert: Some(2.0), error_buffer: 4.0 };
+    let (mut client, _) = serve(ShardConfig { rate, ..ShardConfig::default() }, &cancel).await;
+    let sample = |wait_ms: u32, n: u32| pb::SampleRequest {
+        schema_version: SCHEMA_VERSION,
+        batch_size: n,
+        sampler: pb::Sampler::Uniform as i32,
+        current_version: 3,
+        max_policy_lag: None,
+        wait_ms,
+    };
+    // below min_size: the sample waits its full deadline and says why
+    let started = Instant::now();
+    let e = client.sample(sample(300, 1)).await.expect_err("too few");
+    assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+    assert!(e.message().contains("min_size 3"), "{}", e.message());
+    assert!(started.elapsed() >= Duration::from_millis(300));
+    // a waiting sample is woken by the inserts that make it possible
+    let mut waiter = client.clone();
+    let pending = tokio::spawn(async move { waiter.sample(sample(10_000, 2)).await });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let (acks, _) = run_stream(&mut client, vec![insert(1), insert(2), insert(3)]).await;
+    assert_eq!(acks.len(), 3);
+    let got = pending.await.expect("join").expect("granted after the inserts");
+    assert_eq!(got.into_inner().trajectories.len(), 2);
+    // a batch the error buffer can never grant is refused at once
+    let e = client.sample(sample(100, 9)).await.expect_err("impossible batch");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    // spi 2: after 3 inserts (diff 6) and 2 samples (diff 4 = min_diff 2 + ...): sampling
+    // down to min_diff works, further samples wait for inserts
+    let ok = client.sample(sample(100, 2)).await.expect("within the buffer");
+    assert_eq!(ok.into_inner().trajectories.len(), 2);
+    let e = client.sample(sample(200, 1)).await.expect_err("ratio reached");
+    assert!(e.message().contains("rate limiter"), "{}", e.message());
+    let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
+    assert!(info.sample_waits >= 2, "{info:?}");
+    cancel.cancel();
+}
