@@ -12,7 +12,7 @@ build: setup
 # The main job: local mode on the embedded default (for now the embedded-environment demo
 # with the baseline agents and a metrics table).
 run: setup
-	$(CARGO) run -p vlngpt -- demo
+	$(CARGO) run -p vlngpt -- local
 
 # Sets up and runs every test (R2R data from ../shared/data/r2r; required when CI=true).
 test: setup

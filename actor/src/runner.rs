@@ -147,10 +147,13 @@ pub async fn run(
     let (traj_tx, mut traj_rx) = mpsc::channel::<TrajectoryRecord>(config.slots * 2);
     let forwarder = {
         let writer = writer.clone();
+        let forward_cancel = local.clone();
         tokio::spawn(async move {
             while let Some(record) = traj_rx.recv().await {
                 if let Err(e) = writer.send(&record).await {
-                    tracing::error!(error = %e, "cannot queue a trajectory for replay");
+                    if !forward_cancel.is_cancelled() {
+                        tracing::error!(error = %e, "cannot queue a trajectory for replay");
+                    }
                     break;
                 }
             }

@@ -8,6 +8,7 @@
 //! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
 
 mod decoding;
+mod runtime;
 mod training;
 
 use std::path::PathBuf;
@@ -60,7 +61,10 @@ struct Args {
     /// Alternating Rust / PyTorch rounds per training preset.
     #[arg(long, default_value_t = 3)]
     training_rounds: usize,
-    /// Sections to run (env, policy); all when empty.
+    /// Trajectories inserted by the replay benchmark.
+    #[arg(long, default_value_t = 20_000)]
+    replay_trajectories: u64,
+    /// Sections to run (env, runtime, policy); all when empty.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
 }
@@ -79,6 +83,10 @@ fn main() -> anyhow::Result<()> {
     if wants("env") {
         let result = foundation(&args, profile)?;
         write_result(&args.out.join("foundation.json"), &result)?;
+    }
+    if wants("runtime") {
+        let result = runtime::run(args.replay_trajectories)?;
+        write_result(&args.out.join("runtime.json"), &result)?;
     }
     if wants("policy") {
         let result = policy(&args)?;

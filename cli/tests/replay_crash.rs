@@ -76,6 +76,8 @@ async fn sigkill_mid_stream_loses_nothing_acknowledged() {
         }
     }
     feeder.abort();
+    let _ = child.kill();
+    let _ = child.wait();
     assert!(acked.len() >= 300, "acknowledged {}", acked.len());
 
     // restart on the same directory: everything acknowledged is there, resends are duplicates

@@ -1,7 +1,9 @@
-//! `vlngpt-learner`: training of the VLN-GPT policy. Today: offline Sequence-Action-
-//! Prediction pre-training on expert trajectories ([`pretrain`]) with an AdamW whose
-//! state is checkpointed ([`optim`], [`checkpoint`]). Online ODT fine-tuning and weight
-//! publication arrive with the distributed runtime.
+//! `vlngpt-learner`: training of the VLN-GPT policy. Offline Sequence-Action-Prediction
+//! pre-training on expert trajectories ([`pretrain`]) with an AdamW whose state is
+//! checkpointed ([`optim`], [`checkpoint`]); online ODT fine-tuning from replay
+//! ([`online`]) in the learner process ([`server`]), which broadcasts versioned weight
+//! snapshots ([`weights`], [`service`]; actors receive them with [`subscriber`]); and the
+//! portable export bundle ([`export`]).
 
 pub mod checkpoint;
 pub mod curves;

@@ -139,6 +139,10 @@ pub struct OnlineState {
     pub config: OnlineConfig,
 }
 
+/// A sampled trajectory resolved against its scene: the record, the scene, its steps,
+/// returns-to-go and the start of its training window.
+type Resolved<'a> = (&'a TrajectoryRecord, Arc<Scene>, Vec<StepRecord>, Vec<f32>, usize);
+
 /// The online trainer.
 #[derive(Debug)]
 pub struct OnlineTrainer {
@@ -273,7 +277,7 @@ impl OnlineTrainer {
     /// One step on sampled trajectories.
     pub fn train_step(&mut self, records: &[TrajectoryRecord]) -> Result<StepReport> {
         let k = self.state.policy.context_steps as usize;
-        let mut resolved: Vec<(&TrajectoryRecord, Arc<Scene>, Vec<StepRecord>, Vec<f32>, usize)> = Vec::new();
+        let mut resolved: Vec<Resolved<'_>> = Vec::new();
         let mut skipped = 0;
         for r in records {
             let Some(scene) = self.scenes.get(&r.scan) else {

@@ -276,6 +276,8 @@ pub async fn run(
                 }
             };
             let (records, lags): (Vec<TrajectoryRecord>, Vec<u64>) = batch.into_iter().unzip();
+            // lag is a property of policy data; seeded demonstrations have none
+            let lags: Vec<u64> = records.iter().zip(&lags).filter(|(r, _)| !r.offline).map(|(_, &l)| l).collect();
             for &l in &lags {
                 train_shared.metrics.policy_lag.observe(l as f64);
             }

@@ -322,10 +322,15 @@ impl Replay for ReplayService {
         };
         self.shard.changed.notify_waiters();
         self.shard.metrics.samples.inc_by(picked.len() as u64);
-        for (_, lag) in &picked {
-            self.shard.metrics.sampled_lag.observe(*lag as f64);
+        let mut trajectories = Vec::with_capacity(picked.len());
+        let mut policy_lags = Vec::with_capacity(picked.len());
+        for (bytes, lag, offline) in picked {
+            if !offline {
+                self.shard.metrics.sampled_lag.observe(lag as f64);
+            }
+            trajectories.push(bytes);
+            policy_lags.push(lag);
         }
-        let (trajectories, policy_lags) = picked.into_iter().unzip();
         Ok(Response::new(pb::SampleResponse { schema_version: SCHEMA_VERSION, trajectories, policy_lags, size }))
     }
 

@@ -349,9 +349,10 @@ impl Store {
         self.items.iter().any(|i| i.offline || i.policy_version >= floor)
     }
 
-    /// Samples `spec.batch_size` eligible items (with replacement); returns their payloads
-    /// and policy lags, counting them for the rate limiter. Empty when none is eligible.
-    pub fn sample(&mut self, spec: &SampleSpec) -> Vec<(Bytes, u64)> {
+    /// Samples `spec.batch_size` eligible items (with replacement); returns their payloads,
+    /// policy lags and whether each is a demonstration, counting them for the rate
+    /// limiter. Empty when none is eligible.
+    pub fn sample(&mut self, spec: &SampleSpec) -> Vec<(Bytes, u64, bool)> {
         let eligible = self.eligible(spec);
         if eligible.is_empty() {
             return Vec::new();
@@ -367,7 +368,7 @@ impl Store {
             .into_iter()
             .map(|p| {
                 let item = &self.items[eligible[p]];
-                (item.payload.clone(), spec.current_version.saturating_sub(item.policy_version))
+                (item.payload.clone(), spec.current_version.saturating_sub(item.policy_version), item.offline)
             })
             .collect()
     }
@@ -461,7 +462,7 @@ mod tests {
             SampleSpec { batch_size: 50, sampler: SamplerKind::Uniform, current_version: 10, max_policy_lag: Some(3) };
         let got = store.sample(&spec);
         assert_eq!(got.len(), 50);
-        assert!(got.iter().all(|(_, lag)| *lag <= 3));
+        assert!(got.iter().all(|(_, lag, _)| *lag <= 3));
         let tight = SampleSpec { max_policy_lag: Some(1), ..spec };
         assert!(store.sample(&tight).is_empty(), "nothing is fresh enough");
         drop(store);

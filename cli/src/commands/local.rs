@@ -75,10 +75,9 @@ fn pretrain_stage(
     identity: &str,
 ) -> anyhow::Result<(PathBuf, Vec<(String, Summary)>)> {
     let dir = args.run_dir.join("pretrain");
-    let ckpt = dir.join("checkpoints").join("latest");
     let baseline_path = dir.join("baseline.json");
-    if ckpt.join("state.json").exists() && baseline_path.exists() {
-        println!("pre-training: reusing {}", ckpt.display());
+    if let (Some(ckpt), true) = (vlngpt_learner::pretrain::latest_checkpoint(&dir), baseline_path.exists()) {
+        println!("stage 1/3: reusing the pre-training checkpoint {}", ckpt.display());
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&baseline_path)?)?;
         return Ok((ckpt, summaries_of(&v)));
     }
@@ -100,7 +99,9 @@ fn pretrain_stage(
         }
     }
     write_json(&baseline_path, &serde_json::Value::Object(baseline))?;
-    Ok((vlngpt_learner::pretrain::latest_checkpoint(&dir).unwrap_or(ckpt), rows))
+    let ckpt = vlngpt_learner::pretrain::latest_checkpoint(&dir)
+        .with_context(|| format!("pre-training left no checkpoint in {}", dir.display()))?;
+    Ok((ckpt, rows))
 }
 
 async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel: tokio_util::sync::CancellationToken) {

@@ -1,0 +1,235 @@
+//! Runtime benchmarks: replay insert and sample throughput per shard over loopback gRPC
+//! against the same store used in-process, and weight-broadcast time for the small and
+//! paper presets to 1, 4 and 8 subscribers.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use bytes::Bytes;
+use prost::Message;
+use serde_json::{json, Value};
+use tch::nn::VarStore;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use vlngpt_common::policy::config::{PolicyConfig, Preset};
+use vlngpt_common::policy::model::VlnGpt;
+use vlngpt_common::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
+use vlngpt_learner::metrics::LearnerMetrics;
+use vlngpt_learner::service::{LearnerService, LearnerShared};
+use vlngpt_learner::subscriber::run_subscriber;
+use vlngpt_learner::weights::snapshot;
+use vlngpt_proto::pb::learner_server::LearnerServer;
+use vlngpt_proto::pb::replay_client::ReplayClient;
+use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
+use vlngpt_replay::config::ShardConfig;
+use vlngpt_replay::sampler::SamplerKind;
+use vlngpt_replay::store::{Item, SampleSpec, Store};
+use vlngpt_replay::wal::SyncPolicy;
+
+fn record(seq: u64) -> TrajectoryRecord {
+    TrajectoryRecord {
+        episode_id: seq,
+        actor_id: "bench".into(),
+        sequence: seq,
+        policy_version: 1,
+        instr_id: format!("{}_{}", seq % 5000, seq % 3),
+        scan: "17DRP5sb8fy".into(),
+        target_return: 4.0,
+        steps: (0..7)
+            .map(|i| RecordedStep {
+                viewpoint: format!("{:032x}", (seq * 7 + i) % 10_000),
+                heading: 0.5 * i as f64,
+                elevation: 0.0,
+                candidates: (0..4).map(|c| format!("{:032x}", (seq + c) % 10_000)).collect(),
+                action: (i % 5) as u32,
+                reward: 0.7,
+                log_prob: -0.9,
+                entropy: 1.1,
+            })
+            .collect(),
+        outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 10.0, total_return: 4.9 },
+        offline: false,
+    }
+}
+
+fn request(seq: u64) -> pb::InsertRequest {
+    let r = record(seq);
+    pb::InsertRequest {
+        schema_version: SCHEMA_VERSION,
+        actor_id: r.actor_id.clone(),
+        sequence: seq,
+        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+    }
+}
+
+async fn replay_bench(n: u64, sync: SyncPolicy, sample_batch: u32, sample_calls: usize) -> anyhow::Result<Value> {
+    let requests: Vec<pb::InsertRequest> = (1..=n).map(request).collect();
+    let bytes: usize = requests.iter().map(|r| r.trajectory.len()).sum();
+    let raw: usize = (1..=n).map(|s| pb::Trajectory::from(&record(s)).encoded_len()).sum();
+
+    // in process
+    let dir = tempfile::tempdir()?;
+    let config = ShardConfig { dir: Some(dir.path().join("inproc")), sync, capacity: n + 1, ..ShardConfig::default() };
+    let (mut store, _) = Store::open(config)?;
+    let start = Instant::now();
+    for chunk in requests.chunks(128) {
+        let items = chunk
+            .iter()
+            .map(|r| Ok((Item::from_insert(r)?, Bytes::from(r.encode_to_vec()))))
+            .collect::<vlngpt_replay::Result<Vec<_>>>()?;
+        store.insert_batch(items)?;
+    }
+    let inproc_insert = n as f64 / start.elapsed().as_secs_f64();
+    let spec = SampleSpec {
+        batch_size: sample_batch as usize,
+        sampler: SamplerKind::LengthWeighted,
+        current_version: 1,
+        max_policy_lag: None,
+    };
+    let start = Instant::now();
+    for _ in 0..sample_calls {
+        std::hint::black_box(store.sample(&spec));
+    }
+    let inproc_sample = (sample_calls as f64 * f64::from(sample_batch)) / start.elapsed().as_secs_f64();
+    drop(store);
+
+    // over loopback gRPC
+    let cancel = CancellationToken::new();
+    let listener = TcpListener::bind("127.0.0.1:0").await?;
+    let addr = format!("http://{}", listener.local_addr()?);
+    let config = ShardConfig { dir: Some(dir.path().join("grpc")), sync, capacity: n + 1, ..ShardConfig::default() };
+    let server = tokio::spawn(vlngpt_replay::server::run(config, listener, None, cancel.clone()));
+    let mut client = loop {
+        if let Ok(c) = ReplayClient::connect(addr.clone()).await {
+            break c.max_decoding_message_size(MAX_MESSAGE_BYTES);
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    let start = Instant::now();
+    let mut acks = client.insert(tokio_stream::iter(requests)).await?.into_inner();
+    let mut acked = 0u64;
+    while let Some(a) = acks.message().await? {
+        acked += u64::from(a.stored);
+    }
+    let grpc_insert_secs = start.elapsed().as_secs_f64();
+    anyhow::ensure!(acked == n, "only {acked} of {n} acknowledged");
+    let start = Instant::now();
+    let mut sampled = 0usize;
+    let mut sampled_bytes = 0usize;
+    for _ in 0..sample_calls {
+        let r = client
+            .sample(pb::SampleRequest {
+                schema_version: SCHEMA_VERSION,
+                batch_size: sample_batch,
+                sampler: pb::Sampler::LengthWeighted as i32,
+                current_version: 1,
+                max_policy_lag: None,
+                wait_ms: 1000,
+            })
+            .await?
+            .into_inner();
+        sampled += r.trajectories.len();
+        sampled_bytes += r.trajectories.iter().map(|t| t.len()).sum::<usize>();
+    }
+    let grpc_sample_secs = start.elapsed().as_secs_f64();
+    cancel.cancel();
+    server.await??;
+    let mean = bytes as f64 / n as f64;
+    Ok(json!({
+        "trajectories": n, "sync": format!("{sync:?}"), "mean_compressed_bytes": mean,
+        "compression_ratio": raw as f64 / bytes as f64,
+        "grpc_inserts_per_second": n as f64 / grpc_insert_secs,
+        "grpc_insert_mb_per_second": bytes as f64 / grpc_insert_secs / 1e6,
+        "inprocess_inserts_per_second": inproc_insert,
+        "grpc_over_inprocess_insert": (n as f64 / grpc_insert_secs) / inproc_insert,
+        "sample_batch": sample_batch,
+        "grpc_samples_per_second": sampled as f64 / grpc_sample_secs,
+        "grpc_sample_mb_per_second": sampled_bytes as f64 / grpc_sample_secs / 1e6,
+        "inprocess_samples_per_second": inproc_sample,
+        "target_inserts_per_second": 20_000, "target_samples_per_second": 50_000,
+    }))
+}
+
+async fn broadcast_bench(preset: Preset, subscribers: usize) -> anyhow::Result<(f64, usize)> {
+    let config = PolicyConfig::preset(preset, 384, 768);
+    let vs = VarStore::new(tch::Device::Cpu);
+    let _model = VlnGpt::new(&vs.root(), &config);
+    let snap = snapshot(&vs, 2, 0, false, 1)?;
+    let bytes = snap.data.len();
+    let cancel = CancellationToken::new();
+    let shared = LearnerShared::new(LearnerMetrics::new(), cancel.clone());
+    let first = snapshot(&vs, 1, 0, false, 1)?;
+    shared.publish(first);
+    let listener = TcpListener::bind("127.0.0.1:0").await?;
+    let addr = format!("http://{}", listener.local_addr()?);
+    let service = LearnerServer::new(LearnerService::new(shared.clone()))
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES);
+    let c = cancel.clone();
+    let server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(service)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move { c.cancelled().await }),
+    );
+    let mut receivers = Vec::new();
+    for i in 0..subscribers {
+        let (tx, rx) = watch::channel(None);
+        tokio::spawn(run_subscriber(addr.clone(), format!("bench-{i}"), tx, cancel.clone()));
+        receivers.push(rx);
+    }
+    for rx in &mut receivers {
+        while rx.borrow().as_ref().is_none_or(|w: &Arc<_>| w.version < 1) {
+            rx.changed().await?;
+        }
+    }
+    let start = Instant::now();
+    shared.publish(snap);
+    for rx in &mut receivers {
+        while rx.borrow().as_ref().is_none_or(|w| w.version < 2) {
+            rx.changed().await?;
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    cancel.cancel();
+    let _ = server.await;
+    Ok((secs, bytes))
+}
+
+/// Runs the runtime benchmarks; prints and returns JSON.
+pub fn run(trajectories: u64) -> anyhow::Result<Value> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("runtime")?;
+    rt.block_on(async {
+        let mut replay = Vec::new();
+        for sync in [SyncPolicy::Never, SyncPolicy::Always] {
+            let r = replay_bench(trajectories, sync, 256, 200).await?;
+            println!(
+                "replay ({:?} sync, {} trajectories of {:.0} B, ratio {:.1}): inserts {:.0}/s ({:.1} MB/s) over gRPC vs {:.0}/s in process; samples {:.0}/s ({:.1} MB/s) over gRPC vs {:.0}/s in process",
+                sync,
+                trajectories,
+                r["mean_compressed_bytes"].as_f64().unwrap_or(0.0),
+                r["compression_ratio"].as_f64().unwrap_or(0.0),
+                r["grpc_inserts_per_second"].as_f64().unwrap_or(0.0),
+                r["grpc_insert_mb_per_second"].as_f64().unwrap_or(0.0),
+                r["inprocess_inserts_per_second"].as_f64().unwrap_or(0.0),
+                r["grpc_samples_per_second"].as_f64().unwrap_or(0.0),
+                r["grpc_sample_mb_per_second"].as_f64().unwrap_or(0.0),
+                r["inprocess_samples_per_second"].as_f64().unwrap_or(0.0),
+            );
+            replay.push(r);
+        }
+        let mut broadcast = serde_json::Map::new();
+        for (name, preset) in [("small", Preset::Small), ("paper", Preset::Paper)] {
+            let mut rows = serde_json::Map::new();
+            for n in [1usize, 4, 8] {
+                let (secs, bytes) = broadcast_bench(preset, n).await?;
+                println!("weight broadcast ({name}, {:.1} MB compressed) to {n} subscriber(s): {secs:.3} s", bytes as f64 / 1e6);
+                rows.insert(n.to_string(), json!({ "seconds": secs, "compressed_bytes": bytes }));
+            }
+            broadcast.insert(name.to_string(), Value::Object(rows));
+        }
+        Ok(json!({ "replay": replay, "broadcast": broadcast, "target_paper_broadcast_8_seconds": 3.0 }))
+    })
+}
