@@ -233,3 +233,62 @@ fn pretrain_then_eval_a_checkpoint() {
     let err = String::from_utf8_lossy(&missing.stderr);
     assert!(!missing.status.success() && err.contains("nope"), "{err}");
 }
+
+#[test]
+fn local_mode_runs_every_stage_and_resumes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = dir.path().join("local");
+    let cache = dir.path().join("cache");
+    let args = [
+        "local",
+        "--preset",
+        "tiny",
+        "--pretrain-iterations",
+        "20",
+        "--online-iterations",
+        "12",
+        "--online-batch-size",
+        "8",
+        "--publish-every",
+        "3",
+        "--seed-trajectories",
+        "30",
+        "--eval-episodes",
+        "20",
+        "--actors",
+        "2",
+        "--slots",
+        "4",
+        "--encoder",
+        "hash",
+        "--hash-dim",
+        "32",
+        "--device",
+        "cpu",
+        "--run-dir",
+        run.to_str().expect("utf-8"),
+        "--cache-dir",
+        cache.to_str().expect("utf-8"),
+    ];
+    let text = ok(&args);
+    assert!(text.contains("val_seen pre-trained") && text.contains("val_unseen fine-tuned"), "{text}");
+    let summary = json(&run.join("summary.json"));
+    assert_eq!(summary["online_steps"], 12);
+    assert_eq!(summary["weight_version"], 5);
+    assert!(summary["actor_episodes"].as_u64().expect("episodes") > 0);
+    for f in [
+        "pretrain/baseline.json",
+        "online/metrics.jsonl",
+        "online/eval.jsonl",
+        "online/online_curves.png",
+        "online/checkpoints/latest/online.json",
+        "replay-0",
+        "replay-1",
+    ] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    // the same command again reuses pre-training and resumes the finished learner
+    let text = ok(&args);
+    assert!(text.contains("reusing the pre-training checkpoint"), "{text}");
+    assert_eq!(json(&run.join("summary.json"))["online_steps"], 12);
+}
