@@ -375,6 +375,16 @@ impl Pretrainer {
     /// Trains to `config.iterations`, evaluating SAP accuracy every `eval_every` steps and
     /// greedy rollouts at the end; writes `metrics.jsonl` and checkpoints under `run_dir`.
     pub fn run(&mut self, run_dir: &Path, progress: bool) -> Result<EvalRecord> {
+        self.run_until(run_dir, progress, &std::sync::atomic::AtomicBool::new(false))
+    }
+
+    /// [`Pretrainer::run`] that stops early (after a checkpoint) once `stop` is set.
+    pub fn run_until(
+        &mut self,
+        run_dir: &Path,
+        progress: bool,
+        stop: &std::sync::atomic::AtomicBool,
+    ) -> Result<EvalRecord> {
         std::fs::create_dir_all(run_dir).map_err(|source| Error::Io { path: run_dir.to_path_buf(), source })?;
         let metrics_path = run_dir.join("metrics.jsonl");
         let mut metrics = std::fs::OpenOptions::new()
@@ -387,6 +397,10 @@ impl Pretrainer {
         let mut smoothed = f64::NAN;
         let mut last = EvalRecord::default();
         while self.optimizer.step < self.config.iterations {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                bar.println(format!("pre-training stopped at step {}", self.optimizer.step));
+                break;
+            }
             let loss = self.train_step()?;
             smoothed = if smoothed.is_nan() { loss } else { 0.95 * smoothed + 0.05 * loss };
             let step = self.optimizer.step;

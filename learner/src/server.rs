@@ -84,6 +84,10 @@ pub struct LearnerOutcome {
     pub interrupted: bool,
     /// Mean policy lag of the trajectories trained on.
     pub mean_policy_lag: f64,
+    /// How many trained-on trajectories had each lag (versions → count).
+    pub policy_lags: std::collections::BTreeMap<u64, u64>,
+    /// Seconds spent in the training loop.
+    pub train_seconds: f64,
 }
 
 /// The checkpoint directory of a learner run.
@@ -258,6 +262,7 @@ pub async fn run(
         let bar = progress_bar(total, "fine-tuning", " {msg}", progress);
         bar.set_position(trainer.step());
         let mut lag_sum = 0f64;
+        let mut lag_histogram = std::collections::BTreeMap::new();
         let mut lag_count = 0u64;
         let started = Instant::now();
         let mut recent = Instant::now();
@@ -280,6 +285,7 @@ pub async fn run(
             let lags: Vec<u64> = records.iter().zip(&lags).filter(|(r, _)| !r.offline).map(|(_, &l)| l).collect();
             for &l in &lags {
                 train_shared.metrics.policy_lag.observe(l as f64);
+                *lag_histogram.entry(l).or_insert(0u64) += 1;
             }
             lag_sum += lags.iter().sum::<u64>() as f64;
             lag_count += lags.len() as u64;
@@ -337,6 +343,8 @@ pub async fn run(
             summaries,
             interrupted,
             mean_policy_lag: lag_sum / lag_count.max(1) as f64,
+            policy_lags: lag_histogram,
+            train_seconds: started.elapsed().as_secs_f64(),
         })
     })
     .await

@@ -135,10 +135,20 @@ impl Learner for LearnerService {
         request: Request<pb::VersionRequest>,
     ) -> Result<Response<pb::VersionResponse>, Status> {
         check_schema("VersionRequest", request.get_ref().schema_version)?;
+        let version = self.shared.version();
+        let actors = self.shared.actors.lock().map_err(|_| Status::internal("actor table lock poisoned"))?;
+        let episodes: u64 = actors.values().map(|a| a.episodes).sum();
+        let successes: f64 = actors.values().map(|a| a.success_rate * a.episodes as f64).sum();
+        let lag: u64 = actors.values().map(|a| version.saturating_sub(a.policy_version)).sum();
         Ok(Response::new(pb::VersionResponse {
             schema_version: SCHEMA_VERSION,
-            version: self.shared.version(),
+            version,
             step: self.shared.step.load(Ordering::Relaxed),
+            actors: actors.len() as u32,
+            actor_episodes: episodes,
+            actor_env_steps: actors.values().map(|a| a.env_steps).sum(),
+            actor_success_rate: if episodes > 0 { successes / episodes as f64 } else { 0.0 },
+            mean_actor_lag: if actors.is_empty() { 0.0 } else { lag as f64 / actors.len() as f64 },
         }))
     }
 

@@ -124,3 +124,37 @@ async fn actor_replay_learner_round_trip() {
     cancel.cancel();
     replay.await.expect("join").expect("replay stops cleanly");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sharded_inserts_spread_and_sampling_survives_a_dead_shard() {
+    let mut addrs = Vec::new();
+    let mut tokens = Vec::new();
+    for _ in 0..2 {
+        let (l, addr) = listener().await;
+        let token = CancellationToken::new();
+        tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), l, None, token.clone()));
+        addrs.push(addr);
+        tokens.push(token);
+    }
+    let cancel = CancellationToken::new();
+    let writer =
+        vlngpt_replay::client::InsertWriter::start(&addrs, 64, Duration::from_secs(5), cancel.clone()).expect("writer");
+    for seq in 1..=200 {
+        writer.send(&vlngpt_tests::synthetic_record("router", seq, 1, 4)).await.expect("queue");
+    }
+    assert!(writer.drain(Duration::from_secs(30)).await, "all acknowledged");
+    let shards = ShardSet::new(&addrs, Duration::from_secs(2)).expect("client");
+    let sizes: Vec<u64> = shards.info().await.into_iter().map(|i| i.expect("info").size).collect();
+    assert_eq!(sizes.iter().sum::<u64>(), 200);
+    assert!(sizes.iter().all(|&s| s > 60), "routing by episode id spreads: {sizes:?}");
+    let (both, errors) = shards.sample(100, pb::Sampler::Uniform, 1, None, Duration::from_millis(200)).await;
+    assert!(errors.is_empty() && both.len() == 100);
+    // one shard goes away: the learner keeps sampling from the other
+    tokens[1].cancel();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (one, errors) = shards.sample(50, pb::Sampler::Uniform, 1, None, Duration::from_millis(200)).await;
+    assert_eq!(one.len(), 50, "the live shard fills the batch");
+    assert!(!errors.is_empty(), "the dead shard is reported");
+    cancel.cancel();
+    tokens[0].cancel();
+}

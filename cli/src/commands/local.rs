@@ -68,26 +68,42 @@ fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
         .unwrap_or_default()
 }
 
+/// Pre-training, resumable: reuses a finished stage, resumes an interrupted one. Returns
+/// `None` when stopped by `stop`.
 fn pretrain_stage(
     args: &LocalArgs,
     data: &vlngpt_common::dataset::NavData,
     texts: &std::collections::HashMap<String, Vec<f32>>,
     identity: &str,
-) -> anyhow::Result<(PathBuf, Vec<(String, Summary)>)> {
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<Option<(PathBuf, Vec<(String, Summary)>)>> {
     let dir = args.run_dir.join("pretrain");
     let baseline_path = dir.join("baseline.json");
-    if let (Some(ckpt), true) = (vlngpt_learner::pretrain::latest_checkpoint(&dir), baseline_path.exists()) {
+    let existing = vlngpt_learner::pretrain::latest_checkpoint(&dir);
+    if let (Some(ckpt), true) = (&existing, baseline_path.exists()) {
         println!("stage 1/3: reusing the pre-training checkpoint {}", ckpt.display());
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&baseline_path)?)?;
-        return Ok((ckpt, summaries_of(&v)));
+        return Ok(Some((ckpt.clone(), summaries_of(&v))));
     }
-    let mut config = PretrainConfig::for_preset(args.preset);
-    config.iterations = args.pretrain_iterations;
-    config.warmup = (args.pretrain_iterations / 20).clamp(1, 1000);
-    config.eval_every = (args.pretrain_iterations / 4).max(1);
-    let mut trainer = Pretrainer::new(data, texts.clone(), identity, config, args.device.device()?)?;
-    println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
-    trainer.run(&dir, true)?;
+    let device = args.device.device()?;
+    let mut trainer = match &existing {
+        Some(ckpt) => {
+            println!("stage 1/3: resuming pre-training from {}", ckpt.display());
+            Pretrainer::resume(ckpt, data, texts.clone(), identity, device)?
+        }
+        None => {
+            let mut config = PretrainConfig::for_preset(args.preset);
+            config.iterations = args.pretrain_iterations;
+            config.warmup = (args.pretrain_iterations / 20).clamp(1, 1000);
+            config.eval_every = (args.pretrain_iterations / 4).max(1);
+            println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
+            Pretrainer::new(data, texts.clone(), identity, config, device)?
+        }
+    };
+    trainer.run_until(&dir, true, stop)?;
+    if trainer.step() < trainer.config.iterations {
+        return Ok(None);
+    }
     let mut baseline = serde_json::Map::new();
     let mut rows = Vec::new();
     for split in ["val_seen", "val_unseen"] {
@@ -101,7 +117,7 @@ fn pretrain_stage(
     write_json(&baseline_path, &serde_json::Value::Object(baseline))?;
     let ckpt = vlngpt_learner::pretrain::latest_checkpoint(&dir)
         .with_context(|| format!("pre-training left no checkpoint in {}", dir.display()))?;
-    Ok((ckpt, rows))
+    Ok(Some((ckpt, rows)))
 }
 
 async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel: tokio_util::sync::CancellationToken) {
@@ -117,18 +133,19 @@ async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel
         let inserts: u64 = infos.iter().map(|i| i.inserts).sum();
         let mut req = tonic_request(pb::VersionRequest { schema_version: vlngpt_proto::SCHEMA_VERSION });
         req.set_timeout(Duration::from_secs(2));
-        let (version, step) = match client.latest_version(req).await {
-            Ok(r) => (r.get_ref().version, r.get_ref().step),
-            Err(_) => (0, 0),
-        };
-        let elapsed = started.elapsed().as_secs_f64();
+        let v = client.latest_version(req).await.map(tonic::Response::into_inner).unwrap_or_default();
+        let elapsed = started.elapsed().as_secs_f64().max(1e-9);
         tracing::info!(
-            learner_step = step,
-            learner_steps_per_s = format!("{:.2}", step as f64 / elapsed.max(1e-9)),
-            version,
+            learner_step = v.step,
+            learner_steps_per_s = format!("{:.2}", v.step as f64 / elapsed),
+            version = v.version,
+            actors = v.actors,
+            episodes = v.actor_episodes,
+            env_steps_per_s = format!("{:.0}", v.actor_env_steps as f64 / elapsed),
+            actor_sr = format!("{:.1}", 100.0 * v.actor_success_rate),
+            actor_lag = format!("{:.1}", v.mean_actor_lag),
             replay_size = size,
-            inserted = inserts,
-            inserts_per_s = format!("{:.1}", inserts as f64 / elapsed.max(1e-9)),
+            inserts_per_s = format!("{:.1}", inserts as f64 / elapsed),
             "local mode"
         );
     }
@@ -145,8 +162,27 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     let encoder = args.encoder.build()?;
     let texts = embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating {}", args.run_dir.display()))?;
-    let (init, baseline) = pretrain_stage(args, &data, &texts, &encoder.identity())?;
+    write_json(
+        &args.run_dir.join("config.json"),
+        &serde_json::json!({
+            "data": data.name, "encoder": encoder.identity(), "preset": args.preset,
+            "pretrain_iterations": args.pretrain_iterations, "online": args.online.config(),
+            "shards": args.shards, "actors": args.actors, "slots": args.slots,
+        }),
+    )?;
     let (rt, cancel) = runtime_with_shutdown()?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let (stop, cancel) = (stop.clone(), cancel.clone());
+        rt.spawn(async move {
+            cancel.cancelled().await;
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        });
+    }
+    let Some((init, baseline)) = pretrain_stage(args, &data, &texts, &encoder.identity(), &stop)? else {
+        println!("interrupted during pre-training; its checkpoint is saved: run the same command to resume");
+        return Ok(ExitCode::SUCCESS);
+    };
     let features = data.features.clone().context("the data source has no view features (use --features)")?;
     let train = data.episodes("train")?;
     let run_dir = args.run_dir.clone();
@@ -233,7 +269,10 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     let mut rows: Vec<(String, Summary)> =
         baseline.iter().map(|(s, m)| (format!("{s} pre-trained"), m.clone())).collect();
     rows.extend(learner.summaries.iter().map(|(s, m)| (format!("{s} fine-tuned"), m.clone())));
-    print!("{}", format_table(&rows));
+    let table = format_table(&rows);
+    print!("{table}");
+    let table_path = args.run_dir.join("metrics_table.txt");
+    std::fs::write(&table_path, &table).with_context(|| format!("writing {}", table_path.display()))?;
     println!(
         "{} fine-tuning steps (weights version {}), {} actor episodes / {} environment steps, mean policy lag {:.2}, {:.0} s{}",
         learner.steps,
@@ -266,6 +305,9 @@ fn write_summary(
             "online_steps": learner.steps,
             "weight_version": learner.version,
             "mean_policy_lag": learner.mean_policy_lag,
+            "policy_lag_histogram": learner.policy_lags,
+            "learner_steps_per_second": learner.steps as f64 / learner.train_seconds.max(1e-9),
+            "env_steps_per_second": steps as f64 / learner.train_seconds.max(1e-9),
             "actor_episodes": episodes,
             "actor_env_steps": steps,
             "interrupted": learner.interrupted,
