@@ -68,6 +68,9 @@ fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
         .unwrap_or_default()
 }
 
+/// The pre-training checkpoint and its evaluation per split.
+type PretrainOutcome = (PathBuf, Vec<(String, Summary)>);
+
 /// Pre-training, resumable: reuses a finished stage, resumes an interrupted one. Returns
 /// `None` when stopped by `stop`.
 fn pretrain_stage(
@@ -76,7 +79,7 @@ fn pretrain_stage(
     texts: &std::collections::HashMap<String, Vec<f32>>,
     identity: &str,
     stop: &std::sync::atomic::AtomicBool,
-) -> anyhow::Result<Option<(PathBuf, Vec<(String, Summary)>)>> {
+) -> anyhow::Result<Option<PretrainOutcome>> {
     let dir = args.run_dir.join("pretrain");
     let baseline_path = dir.join("baseline.json");
     let existing = vlngpt_learner::pretrain::latest_checkpoint(&dir);
