@@ -12,7 +12,6 @@ use serde_json::{json, Value};
 use tch::nn::VarStore;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use vlngpt_common::policy::config::{PolicyConfig, Preset};
 use vlngpt_common::policy::model::VlnGpt;
@@ -103,8 +102,9 @@ async fn replay_bench(n: u64, sync: SyncPolicy, sample_batch: u32, sample_calls:
     let config = ShardConfig { dir: Some(dir.path().join("grpc")), sync, capacity: n + 1, ..ShardConfig::default() };
     let server = tokio::spawn(vlngpt_replay::server::run(config, listener, None, cancel.clone()));
     let mut client = loop {
-        if let Ok(c) = ReplayClient::connect(addr.clone()).await {
-            break c.max_decoding_message_size(MAX_MESSAGE_BYTES);
+        let endpoint = vlngpt_proto::transport::endpoint(&addr, Duration::from_secs(5)).map_err(anyhow::Error::msg)?;
+        if let Ok(ch) = endpoint.connect().await {
+            break ReplayClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
     };
@@ -153,15 +153,15 @@ async fn replay_bench(n: u64, sync: SyncPolicy, sample_batch: u32, sample_calls:
     }))
 }
 
-async fn broadcast_bench(preset: Preset, subscribers: usize) -> anyhow::Result<(f64, usize)> {
+async fn broadcast_bench(preset: Preset, subscribers: usize, half: bool) -> anyhow::Result<(f64, usize)> {
     let config = PolicyConfig::preset(preset, 384, 768);
     let vs = VarStore::new(tch::Device::Cpu);
     let _model = VlnGpt::new(&vs.root(), &config);
-    let snap = snapshot(&vs, 2, 0, false, 1)?;
+    let snap = snapshot(&vs, 2, 0, half, 1)?;
     let bytes = snap.data.len();
     let cancel = CancellationToken::new();
     let shared = LearnerShared::new(LearnerMetrics::new(), cancel.clone());
-    let first = snapshot(&vs, 1, 0, false, 1)?;
+    let first = snapshot(&vs, 1, 0, half, 1)?;
     shared.publish(first);
     let listener = TcpListener::bind("127.0.0.1:0").await?;
     let addr = format!("http://{}", listener.local_addr()?);
@@ -169,11 +169,11 @@ async fn broadcast_bench(preset: Preset, subscribers: usize) -> anyhow::Result<(
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
         .max_decoding_message_size(MAX_MESSAGE_BYTES);
     let c = cancel.clone();
-    let server = tokio::spawn(
-        tonic::transport::Server::builder()
-            .add_service(service)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move { c.cancelled().await }),
-    );
+    let server =
+        tokio::spawn(vlngpt_proto::transport::server().add_service(service).serve_with_incoming_shutdown(
+            vlngpt_proto::transport::incoming(listener),
+            async move { c.cancelled().await },
+        ));
     let mut receivers = Vec::new();
     for i in 0..subscribers {
         let (tx, rx) = watch::channel(None);
@@ -221,10 +221,12 @@ pub fn run(trajectories: u64) -> anyhow::Result<Value> {
             replay.push(r);
         }
         let mut broadcast = serde_json::Map::new();
-        for (name, preset) in [("small", Preset::Small), ("paper", Preset::Paper)] {
+        for (name, preset, half) in
+            [("small", Preset::Small, false), ("paper", Preset::Paper, false), ("paper_f16", Preset::Paper, true)]
+        {
             let mut rows = serde_json::Map::new();
             for n in [1usize, 4, 8] {
-                let (secs, bytes) = broadcast_bench(preset, n).await?;
+                let (secs, bytes) = broadcast_bench(preset, n, half).await?;
                 println!("weight broadcast ({name}, {:.1} MB compressed) to {n} subscriber(s): {secs:.3} s", bytes as f64 / 1e6);
                 rows.insert(n.to_string(), json!({ "seconds": secs, "compressed_bytes": bytes }));
             }

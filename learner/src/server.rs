@@ -20,7 +20,6 @@ use crossbeam_channel::{bounded, RecvTimeoutError, TrySendError};
 use serde_json::json;
 use tch::Device;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::metrics::Summary;
@@ -194,12 +193,10 @@ pub async fn run(
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let c = serve_cancel.clone();
     let server = tokio::spawn(
-        tonic::transport::Server::builder()
-            .http2_keepalive_interval(Some(Duration::from_secs(10)))
-            .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-            .add_service(health)
-            .add_service(service)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move { c.cancelled().await }),
+        vlngpt_proto::transport::server().add_service(health).add_service(service).serve_with_incoming_shutdown(
+            vlngpt_proto::transport::incoming(listener),
+            async move { c.cancelled().await },
+        ),
     );
 
     // seed replay with demonstrations (idempotent: fixed actor id and sequences)

@@ -9,7 +9,6 @@ use std::time::Duration;
 use bytes::{Bytes, BytesMut};
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Endpoint;
 use vlngpt_proto::pb::learner_client::LearnerClient;
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 
@@ -28,13 +27,8 @@ pub struct ReceivedWeights {
 
 /// A lazily connected learner client.
 pub fn learner_client(endpoint: &str, connect_timeout: Duration) -> Result<LearnerClient<tonic::transport::Channel>> {
-    let channel = Endpoint::from_shared(endpoint.to_string())
-        .map_err(|e| Error::Config(format!("learner endpoint '{endpoint}': {e}")))?
-        .connect_timeout(connect_timeout)
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(20))
-        .keep_alive_while_idle(true)
+    let channel = vlngpt_proto::transport::endpoint(endpoint, connect_timeout)
+        .map_err(|e| Error::Config(format!("learner {e}")))?
         .connect_lazy();
     Ok(LearnerClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)

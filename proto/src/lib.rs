@@ -10,6 +10,7 @@ pub mod codec;
 pub mod convert;
 pub mod error;
 pub mod telemetry;
+pub mod transport;
 
 pub use error::{Result, WireError};
 

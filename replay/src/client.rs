@@ -19,7 +19,7 @@ use bytes::Bytes;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
@@ -59,12 +59,8 @@ pub fn split_batch(total: usize, sizes: &[u64]) -> Vec<usize> {
 
 /// A lazily connected channel to `endpoint` (`http://host:port`).
 pub fn channel(endpoint: &str, connect_timeout: Duration) -> Result<Channel> {
-    Ok(Endpoint::from_shared(endpoint.to_string())
-        .map_err(|e| Error::Config(format!("replay endpoint '{endpoint}': {e}")))?
-        .connect_timeout(connect_timeout)
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(20))
+    Ok(vlngpt_proto::transport::endpoint(endpoint, connect_timeout)
+        .map_err(|e| Error::Config(format!("replay {e}")))?
         .connect_lazy())
 }
 

@@ -7,7 +7,6 @@ use std::time::Duration;
 
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use vlngpt_proto::pb::replay_server::ReplayServer;
 use vlngpt_proto::MAX_MESSAGE_BYTES;
@@ -79,12 +78,13 @@ pub async fn run(
     let addr = listener.local_addr().ok();
     tracing::info!(shard = %name, addr = ?addr, "replay serving");
     let shutdown = cancel.clone();
-    let served = tonic::transport::Server::builder()
-        .http2_keepalive_interval(Some(Duration::from_secs(10)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+    let served = vlngpt_proto::transport::server()
         .add_service(health)
         .add_service(service)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move { shutdown.cancelled().await })
+        .serve_with_incoming_shutdown(
+            vlngpt_proto::transport::incoming(listener),
+            async move { shutdown.cancelled().await },
+        )
         .await;
     let shard2 = shard.clone();
     let _ = tokio::task::spawn_blocking(move || {

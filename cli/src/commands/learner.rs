@@ -35,6 +35,12 @@ pub struct OnlineArgs {
     /// Target entropy as a fraction of ln(number of choices).
     #[arg(long, default_value_t = OnlineConfig::default().target_entropy_fraction)]
     pub target_entropy_fraction: f64,
+    /// Initial entropy temperature λ.
+    #[arg(long, default_value_t = OnlineConfig::default().init_temperature)]
+    pub init_temperature: f64,
+    /// Adam learning rate of log λ.
+    #[arg(long, default_value_t = OnlineConfig::default().temperature_lr)]
+    pub temperature_lr: f64,
     /// Expert trajectories seeded into replay.
     #[arg(long, default_value_t = OnlineConfig::default().seed_trajectories)]
     pub seed_trajectories: usize,
@@ -63,6 +69,8 @@ impl OnlineArgs {
             publish_every: self.publish_every,
             max_policy_lag: Some(self.max_policy_lag),
             target_entropy_fraction: self.target_entropy_fraction,
+            init_temperature: self.init_temperature,
+            temperature_lr: self.temperature_lr,
             seed_trajectories: self.seed_trajectories,
             half_weights: self.half_weights,
             checkpoint_every: self.checkpoint_every,
