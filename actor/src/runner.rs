@@ -132,15 +132,7 @@ pub async fn run(
     let actor_id = incarnation_id(&config.name);
     let metrics = ActorMetrics::new(&actor_id);
     let local = cancel.child_token();
-    if let Some(listener) = metrics_listener {
-        let registry = metrics.registry.clone();
-        let c = local.clone();
-        tokio::spawn(async move {
-            if let Err(e) = vlngpt_proto::telemetry::serve_metrics(listener, registry, c).await {
-                tracing::error!(error = %e, "metrics endpoint failed");
-            }
-        });
-    }
+    vlngpt_proto::telemetry::spawn_metrics(metrics_listener, metrics.registry.clone(), local.clone());
     let (weights_tx, weights_rx) = watch::channel::<Option<Arc<ReceivedWeights>>>(None);
     let subscriber = tokio::spawn(run_subscriber(config.learner.clone(), actor_id.clone(), weights_tx, local.clone()));
     let writer = Arc::new(InsertWriter::start(&config.replay, config.queue, config.rpc_timeout, local.clone())?);

@@ -137,8 +137,8 @@ pub fn matmul_peak_flops(n: i64, repeats: usize) -> f64 {
 /// Runs the training-throughput comparison for every preset; prints and returns JSON.
 pub fn run(python: &Path, threads: i32, rounds: usize) -> anyhow::Result<Value> {
     tch::set_num_threads(threads);
-    let peak = matmul_peak_flops(1024, 10);
-    println!("matmul peak (1024^2 f32, {threads} threads): {:.1} GFLOP/s", peak / 1e9);
+    let peak = [1024, 2048].iter().map(|&n| matmul_peak_flops(n, 6)).fold(0.0, f64::max);
+    println!("matmul peak (best of 1024^2 and 2048^2 f32, {threads} threads): {:.1} GFLOP/s", peak / 1e9);
     let mut results = serde_json::Map::new();
     for (name, preset, batch, measured) in
         [("tiny", Preset::Tiny, 64, 10), ("small", Preset::Small, 64, 6), ("paper", Preset::Paper, 16, 3)]

@@ -42,6 +42,10 @@ fn every_subcommand_has_help() {
         vec!["export", "--help"],
         vec!["features", "build", "--help"],
         vec!["text", "embed", "--help"],
+        vec!["replay", "serve", "--help"],
+        vec!["learner", "--help"],
+        vec!["actor", "--help"],
+        vec!["local", "--help"],
     ] {
         let text = ok(&args);
         assert!(text.contains("Usage"), "{args:?}: {text}");

@@ -149,13 +149,7 @@ impl TrajectoryRecord {
 
     /// Returns-to-go recomputed from the stored rewards (hindsight relabelling).
     pub fn returns_to_go(&self) -> Vec<f32> {
-        let mut out = vec![0f32; self.steps.len()];
-        let mut acc = 0f32;
-        for (i, s) in self.steps.iter().enumerate().rev() {
-            acc += s.reward;
-            out[i] = acc;
-        }
-        out
+        crate::policy::observation::returns_to_go(self.steps.iter().map(|s| s.reward))
     }
 
     /// Resolves the steps against the scene's graph, checking each stored candidate set

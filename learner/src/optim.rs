@@ -58,17 +58,13 @@ impl AdamW {
     /// before clipping.
     pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
-            let squares: Vec<Tensor> = self
-                .params
-                .iter()
-                .map(Tensor::grad)
-                .filter(Tensor::defined)
-                .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double))
-                .collect();
-            if squares.is_empty() {
+            // per-tensor 2-norms (no temporaries), then the norm of the norms, as torch does
+            let norms: Vec<Tensor> =
+                self.params.iter().map(Tensor::grad).filter(Tensor::defined).map(|g| g.norm()).collect();
+            if norms.is_empty() {
                 return 0.0;
             }
-            let norm = Tensor::stack(&squares, 0).sum(Kind::Double).double_value(&[]).sqrt();
+            let norm = Tensor::stack(&norms, 0).to_kind(Kind::Double).norm().double_value(&[]);
             if norm > max_norm && norm > 0.0 {
                 let scale = max_norm / norm;
                 for p in &self.params {
@@ -100,13 +96,19 @@ impl AdamW {
                 }
                 // in place, as torch.optim.AdamW: m ← β1·m + (1-β1)·g, v ← β2·v + (1-β2)·g²,
                 // p ← p - lr · (m / c1) / (sqrt(v / c2) + ε)
+                // (no temporaries but the square root: the scale factors are folded into
+                // in-place multiplications, which matters at 85 M parameters)
                 let _ = self.m[i].lerp_(&g, 1.0 - b1);
-                let _ = self.v[i].g_mul_scalar_(b2);
-                let _ = self.v[i].addcmul_(&(&g * (1.0 - b2)), &g);
-                let mut denom = self.v[i].sqrt();
-                let _ = denom.g_div_scalar_(c2.sqrt());
-                let _ = denom.g_add_scalar_(self.eps);
-                let _ = self.params[i].addcdiv_(&(&self.m[i] * (-lr / c1)), &denom);
+                let _ = self.v[i].g_mul_scalar_(b2 / (1.0 - b2));
+                let _ = self.v[i].addcmul_(&g, &g);
+                let _ = self.v[i].g_mul_scalar_(1.0 - b2);
+                if lr > 0.0 {
+                    let mut denom = self.v[i].sqrt();
+                    let _ = denom.g_div_scalar_(c2.sqrt());
+                    let _ = denom.g_add_scalar_(self.eps);
+                    let _ = denom.g_mul_scalar_(-c1 / lr);
+                    let _ = self.params[i].addcdiv_(&self.m[i], &denom);
+                }
             }
         });
     }

@@ -177,15 +177,7 @@ pub async fn run(
     let serve_cancel = cancel.child_token();
     let shared = LearnerShared::new(metrics.clone(), serve_cancel.clone());
     publish(&mut trainer, &shared)?;
-    if let Some(listener) = metrics_listener {
-        let registry = metrics.registry.clone();
-        let c = serve_cancel.clone();
-        tokio::spawn(async move {
-            if let Err(e) = vlngpt_proto::telemetry::serve_metrics(listener, registry, c).await {
-                tracing::error!(error = %e, "metrics endpoint failed");
-            }
-        });
-    }
+    vlngpt_proto::telemetry::spawn_metrics(metrics_listener, metrics.registry.clone(), serve_cancel.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<LearnerServer<LearnerService>>().await;
     let service = LearnerServer::new(LearnerService::new(shared.clone()))

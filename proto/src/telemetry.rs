@@ -35,3 +35,14 @@ pub async fn serve_metrics(
         .route("/healthz", get(|| async { (StatusCode::OK, "ok").into_response() }));
     axum::serve(listener, app).with_graceful_shutdown(async move { cancel.cancelled().await }).await
 }
+
+/// Serves `/metrics` and `/healthz` on `listener` in a task (if given), logging failures.
+pub fn spawn_metrics(listener: Option<TcpListener>, registry: Registry, cancel: CancellationToken) {
+    if let Some(listener) = listener {
+        tokio::spawn(async move {
+            if let Err(e) = serve_metrics(listener, registry, cancel).await {
+                tracing::error!(error = %e, "metrics endpoint failed");
+            }
+        });
+    }
+}

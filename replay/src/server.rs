@@ -61,15 +61,7 @@ pub async fn run(
             }
         });
     }
-    if let Some(listener) = metrics_listener {
-        let registry = shard.metrics.registry.clone();
-        let cancel = cancel.clone();
-        tokio::spawn(async move {
-            if let Err(e) = vlngpt_proto::telemetry::serve_metrics(listener, registry, cancel).await {
-                tracing::error!(error = %e, "metrics endpoint failed");
-            }
-        });
-    }
+    vlngpt_proto::telemetry::spawn_metrics(metrics_listener, shard.metrics.registry.clone(), cancel.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<ReplayServer<ReplayService>>().await;
     let service = ReplayServer::new(ReplayService::new(shard.clone()))

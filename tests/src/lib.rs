@@ -137,3 +137,15 @@ pub fn synthetic_record(
         offline: false,
     }
 }
+
+/// The project's venv Python (created by scripts/setup.sh); required when CI=true, else
+/// `None` (the caller skips) when it is missing.
+pub fn venv_python() -> Option<PathBuf> {
+    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
+    if python.exists() {
+        return Some(python);
+    }
+    assert!(std::env::var("CI").map_or(true, |v| v != "true"), "the venv Python is required when CI=true");
+    eprintln!("skipping: no .venv (run scripts/setup.sh)");
+    None
+}

@@ -11,17 +11,7 @@ use vlngpt_common::text::hash::HashEncoder;
 use vlngpt_common::text::TextEncoder;
 use vlngpt_learner::export::{describe, export_checkpoint, ExportDtype};
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
-use vlngpt_tests::{embed_all, small_embedded};
-
-fn venv_python() -> Option<PathBuf> {
-    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
-    if python.exists() {
-        return Some(python);
-    }
-    assert!(std::env::var("CI").map_or(true, |v| v != "true"), "the venv Python is required when CI=true");
-    eprintln!("skipping: no .venv (run scripts/setup.sh)");
-    None
-}
+use vlngpt_tests::{embed_all, small_embedded, venv_python};
 
 fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {
     let named: Vec<(&str, &Tensor)> = vec![

@@ -1,11 +1,11 @@
 //! Feature files (our safetensors layout, HAMT's HDF5 layout, read by Python too), angle
 //! features, and the libtorch smoke test.
 
-use std::path::PathBuf;
 use std::process::Command;
 
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::geometry::{angle_feature, view_angle_features};
+use vlngpt_tests::venv_python;
 
 fn sample_store(dim: usize) -> FeatureStore {
     let mut store = FeatureStore::new(dim);
@@ -17,17 +17,6 @@ fn sample_store(dim: usize) -> FeatureStore {
     }
     store.set_metadata("source", "test");
     store
-}
-
-/// The project's venv Python (created by scripts/setup.sh); required when CI=true.
-fn venv_python() -> Option<PathBuf> {
-    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
-    if python.exists() {
-        return Some(python);
-    }
-    assert!(std::env::var("CI").map_or(true, |v| v != "true"), "the venv Python is required when CI=true");
-    eprintln!("skipping: no .venv (run scripts/setup.sh)");
-    None
 }
 
 #[test]

@@ -14,6 +14,28 @@ use vlngpt_proto::pb;
 use super::encoder::{DeviceChoice, EncoderArgs};
 use super::{bind, embed_data, runtime_with_shutdown, DataArgs};
 
+/// How the learner samples replay.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SamplerChoice {
+    /// Every trajectory equally likely.
+    Uniform,
+    /// Proportional to length (ODT).
+    Length,
+    /// Proportional to exp(return / temperature) (the shard's `priority_temperature`).
+    Return,
+}
+
+impl SamplerChoice {
+    /// The wire value.
+    pub fn wire(self) -> pb::Sampler {
+        match self {
+            Self::Uniform => pb::Sampler::Uniform,
+            Self::Length => pb::Sampler::LengthWeighted,
+            Self::Return => pb::Sampler::PrioritizedReturn,
+        }
+    }
+}
+
 /// Online fine-tuning settings shared by `learner` and `local`.
 #[derive(Debug, Clone, Args)]
 pub struct OnlineArgs {
@@ -30,11 +52,14 @@ pub struct OnlineArgs {
     #[arg(long, default_value_t = OnlineConfig::default().publish_every)]
     pub publish_every: u64,
     /// Largest policy lag trained on (versions).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 2)]
     pub max_policy_lag: u64,
     /// Target entropy as a fraction of ln(number of choices).
     #[arg(long, default_value_t = OnlineConfig::default().target_entropy_fraction)]
     pub target_entropy_fraction: f64,
+    /// How to sample replay.
+    #[arg(long, value_enum, default_value = "length")]
+    pub sampler: SamplerChoice,
     /// Initial entropy temperature λ.
     #[arg(long, default_value_t = OnlineConfig::default().init_temperature)]
     pub init_temperature: f64,
@@ -128,7 +153,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<ExitCode> {
         replay: args.replay.clone(),
         run_dir: args.run_dir.clone(),
         init,
-        sampler: pb::Sampler::LengthWeighted,
+        sampler: args.online.sampler.wire(),
         sample_wait: Duration::from_secs(1),
         rpc_timeout: Duration::from_secs(10),
         progress: true,

@@ -217,7 +217,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             replay: replay_addrs.clone(),
             run_dir: run_dir.join("online"),
             init: Some(init),
-            sampler: pb::Sampler::LengthWeighted,
+            sampler: args.online.sampler.wire(),
             sample_wait: Duration::from_secs(1),
             rpc_timeout: Duration::from_secs(10),
             progress: true,

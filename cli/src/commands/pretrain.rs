@@ -8,13 +8,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use anyhow::Context;
 use clap::Args;
 use vlngpt_common::metrics::{format_table, Summary};
 use vlngpt_common::policy::config::Preset;
 use vlngpt_common::predictions::write_predictions;
-use vlngpt_common::r2r::Episode;
-use vlngpt_common::text::cache::embed_episodes;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 
 use super::encoder::{DeviceChoice, EncoderArgs};
@@ -76,19 +73,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     let device = args.device.device()?;
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
-    let episodes: Vec<Episode> = data
-        .split_names()
-        .iter()
-        .filter(|s| s.as_str() != "test")
-        .map(|s| data.episodes(s))
-        .collect::<Result<Vec<_>, _>>()?
-        .into_iter()
-        .flatten()
-        .map(|e| e.episode.clone())
-        .collect();
-    let refs: Vec<&Episode> = episodes.iter().collect();
-    tracing::info!(count = refs.len(), encoder = %encoder.identity(), "embedding instructions");
-    let texts = embed_episodes(encoder.as_ref(), &refs, Some(&args.cache_dir)).context("embedding instructions")?;
+    let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
     let mut run = match &args.resume {
         Some(dir) => Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?,
         None => {

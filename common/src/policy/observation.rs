@@ -51,6 +51,17 @@ pub fn action_of_index(index: i64) -> Action {
     }
 }
 
+/// Returns-to-go of a reward sequence: at each step the sum of its and all later rewards.
+pub fn returns_to_go(rewards: impl DoubleEndedIterator<Item = f32> + ExactSizeIterator) -> Vec<f32> {
+    let mut out = vec![0f32; rewards.len()];
+    let mut acc = 0f32;
+    for (i, r) in rewards.enumerate().rev() {
+        acc += r;
+        out[i] = acc;
+    }
+    out
+}
+
 /// A whole episode's steps.
 #[derive(Debug, Clone)]
 pub struct Trajectory {
@@ -75,13 +86,7 @@ pub struct Behaviour {
 impl Trajectory {
     /// Return-to-go at every step (sum of this and later rewards).
     pub fn returns_to_go(&self) -> Vec<f32> {
-        let mut out = vec![0f32; self.steps.len()];
-        let mut acc = 0f32;
-        for (i, s) in self.steps.iter().enumerate().rev() {
-            acc += s.reward;
-            out[i] = acc;
-        }
-        out
+        returns_to_go(self.steps.iter().map(|s| s.reward))
     }
 
     /// Sum of rewards.
