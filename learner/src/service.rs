@@ -25,8 +25,8 @@ pub struct LearnerShared {
     pub latest: watch::Sender<Option<Arc<WeightSnapshot>>>,
     /// The learner's step.
     pub step: AtomicU64,
-    /// Last report of each actor.
-    pub actors: Mutex<HashMap<String, pb::ActorStats>>,
+    /// Last report of each actor, with its policy lag when it arrived.
+    pub actors: Mutex<HashMap<String, (pb::ActorStats, u64)>>,
     /// Metrics.
     pub metrics: LearnerMetrics,
     /// Process shutdown.
@@ -137,16 +137,16 @@ impl Learner for LearnerService {
         check_schema("VersionRequest", request.get_ref().schema_version)?;
         let version = self.shared.version();
         let actors = self.shared.actors.lock().map_err(|_| Status::internal("actor table lock poisoned"))?;
-        let episodes: u64 = actors.values().map(|a| a.episodes).sum();
-        let successes: f64 = actors.values().map(|a| a.success_rate * a.episodes as f64).sum();
-        let lag: u64 = actors.values().map(|a| version.saturating_sub(a.policy_version)).sum();
+        let episodes: u64 = actors.values().map(|(a, _)| a.episodes).sum();
+        let successes: f64 = actors.values().map(|(a, _)| a.success_rate * a.episodes as f64).sum();
+        let lag: u64 = actors.values().map(|(_, lag)| lag).sum();
         Ok(Response::new(pb::VersionResponse {
             schema_version: SCHEMA_VERSION,
             version,
             step: self.shared.step.load(Ordering::Relaxed),
             actors: actors.len() as u32,
             actor_episodes: episodes,
-            actor_env_steps: actors.values().map(|a| a.env_steps).sum(),
+            actor_env_steps: actors.values().map(|(a, _)| a.env_steps).sum(),
             actor_success_rate: if episodes > 0 { successes / episodes as f64 } else { 0.0 },
             mean_actor_lag: if actors.is_empty() { 0.0 } else { lag as f64 / actors.len() as f64 },
         }))
@@ -168,9 +168,10 @@ impl Learner for LearnerService {
             }
         }
         let latest = self.shared.version();
-        self.shared.metrics.actor_lag.observe(latest.saturating_sub(stats.policy_version) as f64);
+        let lag = latest.saturating_sub(stats.policy_version);
+        self.shared.metrics.actor_lag.observe(lag as f64);
         let mut actors = self.shared.actors.lock().map_err(|_| Status::internal("actor table lock poisoned"))?;
-        actors.insert(stats.actor_id.clone(), stats);
+        actors.insert(stats.actor_id.clone(), (stats, lag));
         self.shared.metrics.actors.set(actors.len() as i64);
         Ok(Response::new(pb::StatsAck { schema_version: SCHEMA_VERSION, latest_version: latest }))
     }

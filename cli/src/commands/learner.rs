@@ -57,6 +57,9 @@ pub struct OnlineArgs {
     /// Target entropy as a fraction of ln(number of choices).
     #[arg(long, default_value_t = OnlineConfig::default().target_entropy_fraction)]
     pub target_entropy_fraction: f64,
+    /// Exploration target return as a multiple of the evaluation target (ODT: 2).
+    #[arg(long, default_value_t = OnlineConfig::default().exploration_multiplier)]
+    pub exploration_multiplier: f32,
     /// How to sample replay.
     #[arg(long, value_enum, default_value = "length")]
     pub sampler: SamplerChoice,
@@ -95,6 +98,7 @@ impl OnlineArgs {
             max_policy_lag: Some(self.max_policy_lag),
             target_entropy_fraction: self.target_entropy_fraction,
             init_temperature: self.init_temperature,
+            exploration_multiplier: self.exploration_multiplier,
             temperature_lr: self.temperature_lr,
             seed_trajectories: self.seed_trajectories,
             half_weights: self.half_weights,
