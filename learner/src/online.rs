@@ -274,8 +274,9 @@ impl OnlineTrainer {
         self.version
     }
 
-    /// One step on sampled trajectories.
-    pub fn train_step(&mut self, records: &[TrajectoryRecord]) -> Result<StepReport> {
+    /// One step on sampled trajectories; `None` (no step taken) when none of them can be
+    /// used (unknown scans or instructions, or candidates that differ from the scene's).
+    pub fn train_step(&mut self, records: &[TrajectoryRecord]) -> Result<Option<StepReport>> {
         let k = self.state.policy.context_steps as usize;
         let mut resolved: Vec<Resolved<'_>> = Vec::new();
         let mut skipped = 0;
@@ -300,7 +301,7 @@ impl OnlineTrainer {
             }
         }
         if resolved.is_empty() {
-            return Err(Error::Config(format!("none of the {} sampled trajectories is usable", records.len())));
+            return Ok(None);
         }
         let windows: Vec<Window<'_>> = resolved
             .iter()
@@ -349,7 +350,7 @@ impl OnlineTrainer {
         let update = (self.temp_m / (1.0 - 0.9f64.powf(t))) / ((self.temp_v / (1.0 - 0.999f64.powf(t))).sqrt() + 1e-8);
         self.log_temperature -= self.config.temperature_lr * update;
         self.step += 1;
-        Ok(StepReport {
+        Ok(Some(StepReport {
             step: self.step,
             loss: loss.double_value(&[]),
             nll: nll.double_value(&[]),
@@ -358,7 +359,7 @@ impl OnlineTrainer {
             temperature: self.temperature(),
             lr,
             skipped,
-        })
+        }))
     }
 
     /// Greedy evaluation on a validation split (the first `eval_episodes`).

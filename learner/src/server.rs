@@ -34,6 +34,9 @@ use crate::metrics::LearnerMetrics;
 use crate::online::{seed_records, OnlineConfig, OnlineTrainer};
 use crate::service::{LearnerService, LearnerShared};
 
+/// Consecutive unusable sampled batches after which the learner gives up.
+pub const MAX_UNUSABLE_BATCHES: u32 = 100;
+
 /// Settings of a learner process.
 #[derive(Debug, Clone)]
 pub struct LearnerConfig {
@@ -251,6 +254,7 @@ pub async fn run(
         let bar = progress_bar(total, "fine-tuning", " {msg}", progress);
         bar.set_position(trainer.step());
         let mut lag_sum = 0f64;
+        let mut unusable = 0u32;
         let mut lag_histogram = std::collections::BTreeMap::new();
         let mut lag_count = 0u64;
         let started = Instant::now();
@@ -278,7 +282,21 @@ pub async fn run(
             }
             lag_sum += lags.iter().sum::<u64>() as f64;
             lag_count += lags.len() as u64;
-            let report = trainer.train_step(&records)?;
+            let Some(report) = trainer.train_step(&records)? else {
+                unusable += 1;
+                tracing::warn!(
+                    trajectories = records.len(),
+                    consecutive = unusable,
+                    "no sampled trajectory matches this learner's data (scans, instructions or candidates); batch skipped"
+                );
+                if unusable >= MAX_UNUSABLE_BATCHES {
+                    return Err(Error::Config(format!(
+                        "{unusable} sampled batches in a row held no trajectory of this learner's data: replay is fed by actors on other data or features"
+                    )));
+                }
+                continue;
+            };
+            unusable = 0;
             let m = &train_shared.metrics;
             m.steps.inc();
             m.loss.set(report.loss);

@@ -158,3 +158,55 @@ async fn sharded_inserts_spread_and_sampling_survives_a_dead_shard() {
     cancel.cancel();
     tokens[0].cancel();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = pretrained(dir.path());
+    let cancel = CancellationToken::new();
+    let (l, replay_addr) = listener().await;
+    tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), l, None, cancel.clone()));
+    let writer = vlngpt_replay::client::InsertWriter::start(
+        std::slice::from_ref(&replay_addr),
+        16,
+        Duration::from_secs(5),
+        cancel.clone(),
+    )
+    .expect("writer");
+    for seq in 1..=10 {
+        // scan "scanA" is not part of the learner's data
+        writer.send(&vlngpt_tests::synthetic_record("stranger", seq, 1, 3)).await.expect("queue");
+    }
+    assert!(writer.drain(Duration::from_secs(10)).await);
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let config = LearnerConfig {
+        online: OnlineConfig {
+            iterations: 5,
+            batch_size: 4,
+            seed_trajectories: 0,
+            eval_every: 0,
+            ..OnlineConfig::default()
+        },
+        replay: vec![replay_addr],
+        run_dir: dir.path().join("learner"),
+        init: Some(ckpt),
+        sampler: pb::Sampler::Uniform,
+        sample_wait: Duration::from_millis(200),
+        rpc_timeout: Duration::from_secs(5),
+        progress: false,
+        device: Device::Cpu,
+    };
+    let (l, _) = listener().await;
+    let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };
+    let result = tokio::time::timeout(
+        Duration::from_secs(120),
+        vlngpt_learner::server::run(config, inputs, l, None, cancel.clone()),
+    )
+    .await
+    .expect("gives up in time");
+    let e = result.expect_err("no usable data");
+    assert!(e.to_string().contains("other data"), "{e}");
+    cancel.cancel();
+}
