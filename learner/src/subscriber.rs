@@ -49,6 +49,13 @@ impl Assembly {
         if c.schema_version != SCHEMA_VERSION {
             return Err(format!("WeightChunk: schema version {}", c.schema_version));
         }
+        if c.total_bytes > crate::weights::MAX_SNAPSHOT_BYTES as u64 {
+            return Err(format!(
+                "WeightChunk: a {}-byte version exceeds the {}-byte limit",
+                c.total_bytes,
+                crate::weights::MAX_SNAPSHOT_BYTES
+            ));
+        }
         if c.index == 0 {
             *self = Assembly { version: c.version, next: 0, buffer: BytesMut::with_capacity(c.total_bytes as usize) };
         }
@@ -166,5 +173,7 @@ mod tests {
         let mut a = Assembly::default();
         a.push(chunk(3, 0, 2, b"abc", 6, crc)).expect("first");
         assert!(a.push(chunk(3, 1, 2, b"xyz", 6, crc)).is_err(), "checksum");
+        let mut a = Assembly::default();
+        assert!(a.push(chunk(5, 0, 1, b"a", u64::MAX, crc)).is_err(), "absurd size refused before allocating");
     }
 }
