@@ -90,6 +90,16 @@ pub fn incarnation_id(name: &str) -> String {
     format!("{name}@{ms:x}")
 }
 
+/// What the policy thread has done, read by the stats reporter.
+#[derive(Debug, Default)]
+struct Progress {
+    episodes: AtomicU64,
+    env_steps: AtomicU64,
+    successes: AtomicU64,
+    /// Weight version in use.
+    version: AtomicU64,
+}
+
 struct Policy {
     version: u64,
     config: PolicyConfig,
@@ -152,7 +162,7 @@ pub async fn run(
         })
     };
 
-    let counters = Arc::new((AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)));
+    let counters = Arc::new(Progress::default());
     let reporter = {
         let client = learner_client(&config.learner, config.rpc_timeout)?;
         let (id, every, timeout, c) = (actor_id.clone(), config.stats_every, config.rpc_timeout, local.clone());
@@ -167,10 +177,10 @@ pub async fn run(
                     _ = c.cancelled() => return,
                 }
                 let (episodes, steps, successes, version) = (
-                    counters.0.load(Ordering::Relaxed),
-                    counters.1.load(Ordering::Relaxed),
-                    counters.2.load(Ordering::Relaxed),
-                    counters.3.load(Ordering::Relaxed),
+                    counters.episodes.load(Ordering::Relaxed),
+                    counters.env_steps.load(Ordering::Relaxed),
+                    counters.successes.load(Ordering::Relaxed),
+                    counters.version.load(Ordering::Relaxed),
                 );
                 let buffered = writer.stats().pending.load(Ordering::Relaxed);
                 metrics.buffered.set(buffered as i64);
@@ -217,7 +227,7 @@ pub async fn run(
                 match load_policy(&w, policy.take()) {
                     Ok(p) => {
                         thread_metrics.policy_version.set(p.version as i64);
-                        thread_counters.3.store(p.version, Ordering::Relaxed);
+                        thread_counters.version.store(p.version, Ordering::Relaxed);
                         out.versions_used.push(p.version);
                         policy = Some(p);
                     }
@@ -274,9 +284,9 @@ pub async fn run(
             out.episodes += n;
             out.env_steps += steps;
             out.successes += successes;
-            thread_counters.0.fetch_add(n, Ordering::Relaxed);
-            thread_counters.1.fetch_add(steps, Ordering::Relaxed);
-            thread_counters.2.fetch_add(successes, Ordering::Relaxed);
+            thread_counters.episodes.fetch_add(n, Ordering::Relaxed);
+            thread_counters.env_steps.fetch_add(steps, Ordering::Relaxed);
+            thread_counters.successes.fetch_add(successes, Ordering::Relaxed);
             thread_metrics.episodes.inc_by(n);
             thread_metrics.env_steps.inc_by(steps);
             thread_metrics.successes.inc_by(successes);

@@ -268,10 +268,25 @@ impl OnlineTrainer {
         self.log_temperature.exp()
     }
 
-    /// Records that `version` was published by the caller; returns it.
-    pub fn publish_version(&mut self, version: u64) -> u64 {
-        self.version = self.version.max(version);
-        self.version
+    /// The next weight version of the current parameters, carrying in its metadata what
+    /// an actor needs to build and condition the policy (its configuration and the
+    /// exploration and evaluation target returns).
+    pub fn next_snapshot(&mut self) -> Result<crate::weights::WeightSnapshot> {
+        let metadata = HashMap::from([
+            ("policy".to_string(), serde_json::to_string(self.model.config()).unwrap_or_default()),
+            ("exploration_return".to_string(), self.exploration_return().to_string()),
+            ("eval_return".to_string(), self.eval_return().to_string()),
+        ]);
+        let snap = crate::weights::snapshot_with(
+            &self.vs,
+            self.version + 1,
+            self.step,
+            self.config.half_weights,
+            3,
+            Some(metadata),
+        )?;
+        self.version += 1;
+        Ok(snap)
     }
 
     /// One step on sampled trajectories; `None` (no step taken) when none of them can be

@@ -106,28 +106,8 @@ fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
     writeln!(f, "{value}").map_err(|e| Error::Io { path: path.to_path_buf(), source: e })
 }
 
-fn snapshot_metadata(trainer: &OnlineTrainer) -> HashMap<String, String> {
-    HashMap::from([
-        ("policy".to_string(), serde_json::to_string(trainer.model().config()).unwrap_or_default()),
-        ("exploration_return".to_string(), trainer.exploration_return().to_string()),
-        ("eval_return".to_string(), trainer.eval_return().to_string()),
-    ])
-}
-
 fn publish(trainer: &mut OnlineTrainer, shared: &LearnerShared) -> Result<()> {
-    let meta = snapshot_metadata(trainer);
-    let next = trainer.version() + 1;
-    let snap = crate::weights::snapshot_with(
-        trainer.var_store(),
-        next,
-        trainer.step(),
-        trainer.config().half_weights,
-        3,
-        Some(meta),
-    )?;
-    // keep the trainer's version in step with what was published
-    let _ = trainer.publish_version(next);
-    shared.publish(snap);
+    shared.publish(trainer.next_snapshot()?);
     Ok(())
 }
 

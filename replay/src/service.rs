@@ -50,9 +50,9 @@ impl Shard {
     }
 
     fn refresh_gauges(&self, store: &Store) {
-        let s = store.stats();
-        self.metrics.size.set(s.size as i64);
-        self.metrics.bytes.set(s.bytes as i64);
+        // cheap accessors only: this runs after every insert batch
+        self.metrics.size.set(store.counters().size as i64);
+        self.metrics.bytes.set(store.bytes() as i64);
     }
 }
 

@@ -231,6 +231,11 @@ impl Store {
         &self.config
     }
 
+    /// Compressed bytes held in memory.
+    pub fn bytes(&self) -> u64 {
+        self.stats.bytes
+    }
+
     /// The rate limiter's counters.
     pub fn counters(&self) -> Counters {
         Counters { size: self.items.len() as u64, inserts: self.stats.inserts, samples: self.stats.samples }
@@ -337,16 +342,21 @@ impl Store {
         Ok(dead.len() as u64)
     }
 
+    /// Whether `item` may be returned for `spec`: demonstrations always, policy data when
+    /// within the lag bound.
+    fn is_eligible(item: &Item, spec: &SampleSpec) -> bool {
+        let floor = spec.max_policy_lag.map_or(0, |lag| spec.current_version.saturating_sub(lag));
+        item.offline || item.policy_version >= floor
+    }
+
     /// Indices of the items a request may return.
     fn eligible(&self, spec: &SampleSpec) -> Vec<usize> {
-        let floor = spec.max_policy_lag.map_or(0, |lag| spec.current_version.saturating_sub(lag));
-        (0..self.items.len()).filter(|&i| self.items[i].offline || self.items[i].policy_version >= floor).collect()
+        (0..self.items.len()).filter(|&i| Self::is_eligible(&self.items[i], spec)).collect()
     }
 
     /// Whether any item is eligible for `spec`.
     pub fn has_eligible(&self, spec: &SampleSpec) -> bool {
-        let floor = spec.max_policy_lag.map_or(0, |lag| spec.current_version.saturating_sub(lag));
-        self.items.iter().any(|i| i.offline || i.policy_version >= floor)
+        self.items.iter().any(|i| Self::is_eligible(i, spec))
     }
 
     /// Samples `spec.batch_size` eligible items (with replacement); returns their payloads,

@@ -134,7 +134,7 @@ async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel
         let infos: Vec<_> = shards.info().await.into_iter().flatten().collect();
         let size: u64 = infos.iter().map(|i| i.size).sum();
         let inserts: u64 = infos.iter().map(|i| i.inserts).sum();
-        let mut req = tonic_request(pb::VersionRequest { schema_version: vlngpt_proto::SCHEMA_VERSION });
+        let mut req = tonic::Request::new(pb::VersionRequest { schema_version: vlngpt_proto::SCHEMA_VERSION });
         req.set_timeout(Duration::from_secs(2));
         let v = client.latest_version(req).await.map(tonic::Response::into_inner).unwrap_or_default();
         let elapsed = started.elapsed().as_secs_f64().max(1e-9);
@@ -152,10 +152,6 @@ async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel
             "local mode"
         );
     }
-}
-
-fn tonic_request<T>(m: T) -> tonic::Request<T> {
-    tonic::Request::new(m)
 }
 
 /// Runs local mode.
