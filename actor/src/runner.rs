@@ -24,6 +24,7 @@ use vlngpt_common::sim::SimConfig;
 use vlngpt_common::trajectory::{RecordKey, TrajectoryRecord};
 use vlngpt_learner::subscriber::{learner_client, run_subscriber, ReceivedWeights};
 use vlngpt_learner::weights::{load_unpacked, metadata, unpack};
+use vlngpt_proto::security::SecuritySettings;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::client::InsertWriter;
 
@@ -54,6 +55,8 @@ pub struct ActorConfig {
     pub max_episodes: Option<u64>,
     /// Simulator settings.
     pub sim: SimConfig,
+    /// TLS and token for the learner and replay clients.
+    pub security: SecuritySettings,
 }
 
 /// What the actor acts on.
@@ -139,13 +142,21 @@ pub async fn run(
     if inputs.episodes.is_empty() || config.slots == 0 {
         return Err(Error::Config("an actor needs episodes and at least one slot".into()));
     }
+    let security = config.security.client().map_err(|e| Error::Config(e.to_string()))?;
     let actor_id = incarnation_id(&config.name);
     let metrics = ActorMetrics::new(&actor_id);
     let local = cancel.child_token();
     vlngpt_proto::telemetry::spawn_metrics(metrics_listener, metrics.registry.clone(), local.clone());
     let (weights_tx, weights_rx) = watch::channel::<Option<Arc<ReceivedWeights>>>(None);
-    let subscriber = tokio::spawn(run_subscriber(config.learner.clone(), actor_id.clone(), weights_tx, local.clone()));
-    let writer = Arc::new(InsertWriter::start(&config.replay, config.queue, config.rpc_timeout, local.clone())?);
+    let subscriber = tokio::spawn(run_subscriber(
+        config.learner.clone(),
+        actor_id.clone(),
+        weights_tx,
+        security.clone(),
+        local.clone(),
+    ));
+    let writer =
+        Arc::new(InsertWriter::start(&config.replay, config.queue, config.rpc_timeout, &security, local.clone())?);
     let (traj_tx, mut traj_rx) = mpsc::channel::<TrajectoryRecord>(config.slots * 2);
     let forwarder = {
         let writer = writer.clone();
@@ -164,7 +175,7 @@ pub async fn run(
 
     let counters = Arc::new(Progress::default());
     let reporter = {
-        let client = learner_client(&config.learner, config.rpc_timeout)?;
+        let client = learner_client(&config.learner, config.rpc_timeout, &security)?;
         let (id, every, timeout, c) = (actor_id.clone(), config.stats_every, config.rpc_timeout, local.clone());
         let counters = counters.clone();
         let metrics = metrics.clone();

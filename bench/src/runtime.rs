@@ -100,9 +100,10 @@ async fn replay_bench(n: u64, sync: SyncPolicy, sample_batch: u32, sample_calls:
     let listener = TcpListener::bind("127.0.0.1:0").await?;
     let addr = format!("http://{}", listener.local_addr()?);
     let config = ShardConfig { dir: Some(dir.path().join("grpc")), sync, capacity: n + 1, ..ShardConfig::default() };
-    let server = tokio::spawn(vlngpt_replay::server::run(config, listener, None, cancel.clone()));
+    let server = tokio::spawn(vlngpt_replay::server::run(config, Default::default(), listener, None, cancel.clone()));
     let mut client = loop {
-        let endpoint = vlngpt_proto::transport::endpoint(&addr, Duration::from_secs(5)).map_err(anyhow::Error::msg)?;
+        let endpoint = vlngpt_proto::transport::endpoint(&addr, Duration::from_secs(5), &Default::default())
+            .map_err(anyhow::Error::msg)?;
         if let Ok(ch) = endpoint.connect().await {
             break ReplayClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
         }
@@ -169,15 +170,22 @@ async fn broadcast_bench(preset: Preset, subscribers: usize, half: bool) -> anyh
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
         .max_decoding_message_size(MAX_MESSAGE_BYTES);
     let c = cancel.clone();
-    let server =
-        tokio::spawn(vlngpt_proto::transport::server().add_service(service).serve_with_incoming_shutdown(
-            vlngpt_proto::transport::incoming(listener),
-            async move { c.cancelled().await },
-        ));
+    let insecure = vlngpt_proto::security::SecuritySettings::default()
+        .server(&prometheus::Registry::new())
+        .map_err(anyhow::Error::msg)?;
+    let server = tokio::spawn(
+        vlngpt_proto::transport::server(&insecure)
+            .map_err(anyhow::Error::msg)?
+            .add_service(service)
+            .serve_with_incoming_shutdown(
+                vlngpt_proto::transport::incoming(listener),
+                async move { c.cancelled().await },
+            ),
+    );
     let mut receivers = Vec::new();
     for i in 0..subscribers {
         let (tx, rx) = watch::channel(None);
-        tokio::spawn(run_subscriber(addr.clone(), format!("bench-{i}"), tx, cancel.clone()));
+        tokio::spawn(run_subscriber(addr.clone(), format!("bench-{i}"), tx, Default::default(), cancel.clone()));
         receivers.push(rx);
     }
     for rx in &mut receivers {

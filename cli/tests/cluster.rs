@@ -50,6 +50,7 @@ fn learner_config(run_dir: &Path, replay: &str, init: Option<std::path::PathBuf>
         rpc_timeout: Duration::from_secs(5),
         progress: false,
         device: Device::Cpu,
+        security: Default::default(),
     }
 }
 
@@ -82,6 +83,7 @@ async fn learner_restart_and_actor_sigkill() {
     let replay_cancel = cancel.child_token();
     let replay = tokio::spawn(vlngpt_replay::server::run(
         ShardConfig { dir: Some(replay_dir.clone()), ..ShardConfig::default() },
+        Default::default(),
         l,
         None,
         replay_cancel.clone(),
@@ -109,7 +111,8 @@ async fn learner_restart_and_actor_sigkill() {
         .spawn()
         .expect("start the actor");
 
-    let shards = ShardSet::new(std::slice::from_ref(&replay_addr), Duration::from_secs(5)).expect("client");
+    let shards =
+        ShardSet::new(std::slice::from_ref(&replay_addr), Duration::from_secs(5), &Default::default()).expect("client");
     let inserts = || {
         let shards = shards.clone();
         async move { shards.info().await.remove(0).map(|i| (i.inserts, i.newest_policy_version)).unwrap_or((0, 0)) }

@@ -21,11 +21,13 @@ use serde_json::json;
 use tch::Device;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
+use tonic::service::interceptor::InterceptedService;
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::progress::progress_bar;
 use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb::learner_server::LearnerServer;
+use vlngpt_proto::security::SecuritySettings;
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES};
 use vlngpt_replay::client::{InsertWriter, ShardSet};
 
@@ -58,6 +60,8 @@ pub struct LearnerConfig {
     pub progress: bool,
     /// Device.
     pub device: Device,
+    /// TLS and token, for the weight service and for the replay clients.
+    pub security: SecuritySettings,
 }
 
 /// What the learner needs of the data.
@@ -157,6 +161,8 @@ pub async fn run(
     .map_err(|e| Error::Transport(format!("trainer setup: {e}")))??;
 
     let metrics = LearnerMetrics::new();
+    let server_security = config.security.server(&metrics.registry).map_err(|e| Error::Config(e.to_string()))?;
+    let client_security = config.security.client().map_err(|e| Error::Config(e.to_string()))?;
     let serve_cancel = cancel.child_token();
     let shared = LearnerShared::new(metrics.clone(), serve_cancel.clone());
     publish(&mut trainer, &shared)?;
@@ -168,16 +174,21 @@ pub async fn run(
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let c = serve_cancel.clone();
     let server = tokio::spawn(
-        vlngpt_proto::transport::server().add_service(health).add_service(service).serve_with_incoming_shutdown(
-            vlngpt_proto::transport::incoming(listener),
-            async move { c.cancelled().await },
-        ),
+        vlngpt_proto::transport::server(&server_security)
+            .map_err(Error::Config)?
+            .add_service(InterceptedService::new(health, server_security.auth.clone()))
+            .add_service(InterceptedService::new(service, server_security.auth.clone()))
+            .serve_with_incoming_shutdown(
+                vlngpt_proto::transport::incoming(listener),
+                async move { c.cancelled().await },
+            ),
     );
 
     // seed replay with demonstrations (idempotent: fixed actor id and sequences)
     if trainer.step() == 0 && config.online.seed_trajectories > 0 {
         let records = seed_records(&data, config.online.seed_trajectories, Default::default(), trainer.eval_return())?;
-        let writer = InsertWriter::start(&config.replay, 256, config.rpc_timeout, cancel.child_token())?;
+        let writer =
+            InsertWriter::start(&config.replay, 256, config.rpc_timeout, &client_security, cancel.child_token())?;
         for r in &records {
             writer.send(r).await?;
         }
@@ -186,7 +197,7 @@ pub async fn run(
         writer.close().await;
     }
 
-    let shards = ShardSet::new(&config.replay, config.rpc_timeout)?;
+    let shards = ShardSet::new(&config.replay, config.rpc_timeout, &client_security)?;
     let (batch_tx, batch_rx) = bounded::<Vec<(TrajectoryRecord, u64)>>(2);
     let stop = Arc::new(AtomicBool::new(false));
     let prefetch = {

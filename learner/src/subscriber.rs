@@ -10,6 +10,7 @@ use bytes::{Bytes, BytesMut};
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 use vlngpt_proto::pb::learner_client::LearnerClient;
+use vlngpt_proto::security::{AuthChannel, ClientSecurity};
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 
 use crate::error::{Error, Result};
@@ -26,10 +27,13 @@ pub struct ReceivedWeights {
 }
 
 /// A lazily connected learner client.
-pub fn learner_client(endpoint: &str, connect_timeout: Duration) -> Result<LearnerClient<tonic::transport::Channel>> {
-    let channel = vlngpt_proto::transport::endpoint(endpoint, connect_timeout)
-        .map_err(|e| Error::Config(format!("learner {e}")))?
-        .connect_lazy();
+pub fn learner_client(
+    endpoint: &str,
+    connect_timeout: Duration,
+    security: &ClientSecurity,
+) -> Result<LearnerClient<AuthChannel>> {
+    let channel = vlngpt_proto::transport::channel(endpoint, connect_timeout, security)
+        .map_err(|e| Error::Config(format!("learner {e}")))?;
     Ok(LearnerClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
@@ -86,9 +90,10 @@ pub async fn run_subscriber(
     endpoint: String,
     actor_id: String,
     out: watch::Sender<Option<Arc<ReceivedWeights>>>,
+    security: ClientSecurity,
     cancel: CancellationToken,
 ) -> Result<()> {
-    let client = learner_client(&endpoint, Duration::from_secs(5))?;
+    let client = learner_client(&endpoint, Duration::from_secs(5), &security)?;
     let mut backoff = Duration::from_millis(100);
     loop {
         let have = out.borrow().as_ref().map_or(0, |w| w.version);

@@ -1,7 +1,8 @@
 //! Transport settings shared by every server and client: TCP_NODELAY on every connection
 //! (small request/response messages must not wait for delayed ACKs), HTTP/2 keepalives
 //! that detect dead peers on long-lived streams, and flow-control windows large enough
-//! for the weight stream's 1 MiB chunks.
+//! for the weight stream's 1 MiB chunks, a cap on concurrent streams per connection, and
+//! the TLS and token settings of [`crate::security`].
 
 use std::time::Duration;
 
@@ -9,6 +10,8 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::transport::{Endpoint, Server};
+
+use crate::security::{AuthChannel, ClientSecurity, ServerSecurity};
 
 /// HTTP/2 stream window.
 pub const STREAM_WINDOW: u32 = 8 << 20;
@@ -18,14 +21,21 @@ pub const CONNECTION_WINDOW: u32 = 32 << 20;
 pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 /// A peer that does not answer a keepalive ping within this is dead.
 pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+/// Most concurrent HTTP/2 streams (calls) one connection may have open.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
 
-/// A server builder with the shared settings.
-pub fn server() -> Server {
-    Server::builder()
+/// A server builder with the shared settings and, when configured, TLS.
+pub fn server(security: &ServerSecurity) -> Result<Server, String> {
+    let builder = Server::builder()
         .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
         .initial_stream_window_size(Some(STREAM_WINDOW))
         .initial_connection_window_size(Some(CONNECTION_WINDOW))
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
+    match &security.tls {
+        Some(tls) => builder.tls_config(tls.clone()).map_err(|e| format!("TLS settings: {e}")),
+        None => Ok(builder),
+    }
 }
 
 /// The connections of `listener`, with TCP_NODELAY set.
@@ -37,10 +47,22 @@ pub fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<Tcp
     })
 }
 
-/// A client endpoint for `uri` (`http://host:port`) with the shared settings.
-pub fn endpoint(uri: &str, connect_timeout: Duration) -> Result<Endpoint, String> {
-    Ok(Endpoint::from_shared(uri.to_string())
-        .map_err(|e| format!("endpoint '{uri}': {e}"))?
+/// `uri` with the scheme that `tls` calls for: `host:port`, `http://host:port` and
+/// `https://host:port` are all accepted.
+pub fn normalize_uri(uri: &str, tls: bool) -> String {
+    let rest = uri.strip_prefix("https://").or_else(|| uri.strip_prefix("http://")).unwrap_or(uri);
+    format!("{}://{rest}", if tls { "https" } else { "http" })
+}
+
+/// A client endpoint for `uri` with the shared settings and, when configured, TLS.
+pub fn endpoint(uri: &str, connect_timeout: Duration, security: &ClientSecurity) -> Result<Endpoint, String> {
+    let normalized = normalize_uri(uri, security.tls.is_some());
+    let endpoint = Endpoint::from_shared(normalized).map_err(|e| format!("endpoint '{uri}': {e}"))?;
+    let endpoint = match &security.tls {
+        Some(tls) => endpoint.tls_config(tls.clone()).map_err(|e| format!("endpoint '{uri}': TLS settings: {e}"))?,
+        None => endpoint,
+    };
+    Ok(endpoint
         .connect_timeout(connect_timeout)
         .tcp_nodelay(true)
         .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
@@ -48,4 +70,22 @@ pub fn endpoint(uri: &str, connect_timeout: Duration) -> Result<Endpoint, String
         .keep_alive_while_idle(true)
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW))
+}
+
+/// A lazily connected channel to `uri` whose calls carry the client's token.
+pub fn channel(uri: &str, connect_timeout: Duration, security: &ClientSecurity) -> Result<AuthChannel, String> {
+    let channel = endpoint(uri, connect_timeout, security)?.connect_lazy();
+    Ok(AuthChannel::new(channel, security.token.clone()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::normalize_uri;
+
+    #[test]
+    fn schemes_follow_tls() {
+        assert_eq!(normalize_uri("replay-0:50051", false), "http://replay-0:50051");
+        assert_eq!(normalize_uri("http://a:1", true), "https://a:1");
+        assert_eq!(normalize_uri("https://a:1", false), "http://a:1");
+    }
 }

@@ -19,9 +19,9 @@ use bytes::Bytes;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Channel;
 use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb::replay_client::ReplayClient;
+use vlngpt_proto::security::{AuthChannel, ClientSecurity};
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 
 use crate::error::{Error, Result};
@@ -57,14 +57,14 @@ pub fn split_batch(total: usize, sizes: &[u64]) -> Vec<usize> {
     out
 }
 
-/// A lazily connected channel to `endpoint` (`http://host:port`).
-pub fn channel(endpoint: &str, connect_timeout: Duration) -> Result<Channel> {
-    Ok(vlngpt_proto::transport::endpoint(endpoint, connect_timeout)
-        .map_err(|e| Error::Config(format!("replay {e}")))?
-        .connect_lazy())
+/// A lazily connected channel to `endpoint` (`host:port`, with or without a scheme).
+pub fn channel(endpoint: &str, connect_timeout: Duration, security: &ClientSecurity) -> Result<AuthChannel> {
+    vlngpt_proto::transport::channel(endpoint, connect_timeout, security)
+        .map_err(|e| Error::Config(format!("replay {e}")))
 }
 
-fn client(channel: Channel) -> ReplayClient<Channel> {
+/// A replay client on `channel` with the shared message limits.
+pub fn client(channel: AuthChannel) -> ReplayClient<AuthChannel> {
     ReplayClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
@@ -83,17 +83,17 @@ pub struct Sampled {
 #[derive(Debug, Clone)]
 pub struct ShardSet {
     endpoints: Vec<String>,
-    clients: Vec<ReplayClient<Channel>>,
+    clients: Vec<ReplayClient<AuthChannel>>,
     rpc_timeout: Duration,
 }
 
 impl ShardSet {
     /// Connects lazily to every endpoint; every call gets `rpc_timeout`.
-    pub fn new(endpoints: &[String], rpc_timeout: Duration) -> Result<Self> {
+    pub fn new(endpoints: &[String], rpc_timeout: Duration, security: &ClientSecurity) -> Result<Self> {
         if endpoints.is_empty() {
             return Err(Error::Config("no replay endpoints".into()));
         }
-        let clients = endpoints.iter().map(|e| channel(e, rpc_timeout).map(client)).collect::<Result<_>>()?;
+        let clients = endpoints.iter().map(|e| channel(e, rpc_timeout, security).map(client)).collect::<Result<_>>()?;
         Ok(Self { endpoints: endpoints.to_vec(), clients, rpc_timeout })
     }
 
@@ -232,7 +232,13 @@ pub const MAX_IN_FLIGHT: usize = 256;
 
 impl InsertWriter {
     /// Starts one writer task per endpoint; each queue holds at most `queue` trajectories.
-    pub fn start(endpoints: &[String], queue: usize, rpc_timeout: Duration, cancel: CancellationToken) -> Result<Self> {
+    pub fn start(
+        endpoints: &[String],
+        queue: usize,
+        rpc_timeout: Duration,
+        security: &ClientSecurity,
+        cancel: CancellationToken,
+    ) -> Result<Self> {
         if endpoints.is_empty() {
             return Err(Error::Config("no replay endpoints".into()));
         }
@@ -240,7 +246,7 @@ impl InsertWriter {
         let mut queues = Vec::new();
         let mut tasks = Vec::new();
         for endpoint in endpoints {
-            let ch = channel(endpoint, rpc_timeout)?;
+            let ch = channel(endpoint, rpc_timeout, security)?;
             let (tx, rx) = mpsc::channel(queue.max(1));
             queues.push(tx);
             tasks.push(tokio::spawn(shard_writer(endpoint.clone(), client(ch), rx, stats.clone(), cancel.clone())));
@@ -290,7 +296,7 @@ impl InsertWriter {
 
 async fn shard_writer(
     endpoint: String,
-    client: ReplayClient<Channel>,
+    client: ReplayClient<AuthChannel>,
     mut queue: mpsc::Receiver<pb::InsertRequest>,
     stats: Arc<WriterStats>,
     cancel: CancellationToken,

@@ -28,6 +28,16 @@ pub struct ShardConfig {
     pub priority_temperature: f64,
     /// Seed of the sampling generator.
     pub seed: u64,
+    /// Most inserts per second from one actor id (`None`: unlimited).
+    #[serde(default)]
+    pub max_inserts_per_actor: Option<f64>,
+    /// Most insert streams open at once.
+    #[serde(default = "default_max_insert_streams")]
+    pub max_insert_streams: usize,
+}
+
+fn default_max_insert_streams() -> usize {
+    1024
 }
 
 impl Default for ShardConfig {
@@ -42,6 +52,8 @@ impl Default for ShardConfig {
             rate: RateLimiterConfig::default(),
             priority_temperature: 1.0,
             seed: 0,
+            max_inserts_per_actor: None,
+            max_insert_streams: default_max_insert_streams(),
         }
     }
 }
@@ -54,6 +66,14 @@ impl ShardConfig {
         }
         if self.segment_bytes < 1024 {
             return Err("segment_bytes must be at least 1024".into());
+        }
+        if let Some(r) = self.max_inserts_per_actor {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(format!("max_inserts_per_actor must be positive, got {r}"));
+            }
+        }
+        if self.max_insert_streams == 0 {
+            return Err("max_insert_streams must be positive".into());
         }
         self.rate.validate()
     }

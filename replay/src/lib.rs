@@ -10,6 +10,7 @@
 //! sizes.
 
 pub mod client;
+pub mod client_limits;
 pub mod config;
 pub mod error;
 pub mod metrics;

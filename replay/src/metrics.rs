@@ -23,6 +23,12 @@ pub struct ReplayMetrics {
     pub sample_waits: IntCounter,
     /// Rejected messages.
     pub rejected: IntCounter,
+    /// Insert batches slowed down by the per-actor rate limit.
+    pub throttled: IntCounter,
+    /// Insert streams refused because too many were open.
+    pub refused_streams: IntCounter,
+    /// Insert streams open now.
+    pub insert_streams: IntGauge,
     /// Policy lag of sampled items.
     pub sampled_lag: Histogram,
 }
@@ -60,6 +66,9 @@ impl ReplayMetrics {
             insert_waits: counter("insert_waits_total", "inserts that waited on the rate limiter"),
             sample_waits: counter("sample_waits_total", "samples that waited on the rate limiter or lag bound"),
             rejected: counter("rejected_messages_total", "messages rejected as invalid"),
+            throttled: counter("throttled_insert_batches_total", "insert batches slowed by the per-actor rate limit"),
+            refused_streams: counter("refused_insert_streams_total", "insert streams refused: too many open"),
+            insert_streams: gauge("insert_streams", "insert streams open"),
             sampled_lag,
             registry,
         }

@@ -2,15 +2,19 @@
 //! `grpc.health.v1` on the given listener, `/metrics` on another, run the periodic sync of
 //! the `IntervalMs` policy, and shut down when the token is cancelled (syncing the log).
 
+use std::sync::atomic::AtomicUsize;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
+use tonic::service::interceptor::InterceptedService;
 use vlngpt_proto::pb::replay_server::ReplayServer;
+use vlngpt_proto::security::SecuritySettings;
 use vlngpt_proto::MAX_MESSAGE_BYTES;
 
+use crate::client_limits::InsertRates;
 use crate::config::ShardConfig;
 use crate::error::{Error, Result};
 use crate::metrics::ReplayMetrics;
@@ -18,9 +22,10 @@ use crate::service::{ReplayService, Shard};
 use crate::store::Store;
 use crate::wal::SyncPolicy;
 
-/// Serves a shard until `cancel` fires.
+/// Serves a shard until `cancel` fires; every call must pass `security`'s token check.
 pub async fn run(
     config: ShardConfig,
+    security: SecuritySettings,
     listener: TcpListener,
     metrics_listener: Option<TcpListener>,
     cancel: CancellationToken,
@@ -38,7 +43,16 @@ pub async fn run(
         "replay shard opened"
     );
     let metrics = ReplayMetrics::new(&name);
-    let shard = Arc::new(Shard { store: Mutex::new(store), changed: Notify::new(), metrics, cancel: cancel.clone() });
+    let security = security.server(&metrics.registry).map_err(|e| Error::Config(e.to_string()))?;
+    let insert_rates = Mutex::new(InsertRates::new(store.config().max_inserts_per_actor));
+    let shard = Arc::new(Shard {
+        store: Mutex::new(store),
+        changed: Notify::new(),
+        metrics,
+        cancel: cancel.clone(),
+        insert_rates,
+        insert_streams: AtomicUsize::new(0),
+    });
     if let SyncPolicy::IntervalMs(ms) = sync {
         let shard = shard.clone();
         let cancel = cancel.clone();
@@ -70,9 +84,10 @@ pub async fn run(
     let addr = listener.local_addr().ok();
     tracing::info!(shard = %name, addr = ?addr, "replay serving");
     let shutdown = cancel.clone();
-    let served = vlngpt_proto::transport::server()
-        .add_service(health)
-        .add_service(service)
+    let served = vlngpt_proto::transport::server(&security)
+        .map_err(Error::Config)?
+        .add_service(InterceptedService::new(health, security.auth.clone()))
+        .add_service(InterceptedService::new(service, security.auth.clone()))
         .serve_with_incoming_shutdown(
             vlngpt_proto::transport::incoming(listener),
             async move { shutdown.cancelled().await },

@@ -5,6 +5,7 @@
 //! with `InvalidArgument` after everything before them was stored and acknowledged.
 
 use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -18,6 +19,7 @@ use tonic::{Request, Response, Status, Streaming};
 use vlngpt_proto::pb::replay_server::Replay;
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
+use crate::client_limits::InsertRates;
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
 use crate::store::{InsertOutcome, Item, SampleSpec, Store};
@@ -42,6 +44,10 @@ pub struct Shard {
     pub metrics: ReplayMetrics,
     /// Process shutdown.
     pub cancel: CancellationToken,
+    /// Per-actor insert rates.
+    pub insert_rates: Mutex<InsertRates>,
+    /// Insert streams open now.
+    pub insert_streams: AtomicUsize,
 }
 
 impl Shard {
@@ -90,7 +96,32 @@ async fn wait_until(shard: &Shard, deadline: Instant, mut ready: impl FnMut(&Sto
     }
 }
 
+/// Waits out the per-actor rate limit for `items` (bounded by shutdown).
+async fn throttle(shard: &Shard, items: &[(Item, Bytes)]) -> Result<(), Status> {
+    let wait = {
+        let mut rates = shard.insert_rates.lock().map_err(|_| Status::internal("replay rate table poisoned"))?;
+        let now = Instant::now();
+        let mut per_actor: Vec<(&str, u64)> = Vec::new();
+        for (item, _) in items {
+            match per_actor.iter_mut().find(|(a, _)| *a == item.actor_id) {
+                Some((_, n)) => *n += 1,
+                None => per_actor.push((&item.actor_id, 1)),
+            }
+        }
+        per_actor.into_iter().map(|(a, n)| rates.acquire(a, n, now)).max().unwrap_or_default()
+    };
+    if !wait.is_zero() {
+        shard.metrics.throttled.inc();
+        tokio::select! {
+            _ = tokio::time::sleep(wait) => {}
+            _ = shard.cancel.cancelled() => return Err(Status::unavailable("replay shard is shutting down")),
+        }
+    }
+    Ok(())
+}
+
 async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<Vec<pb::InsertAck>, Status> {
+    throttle(shard, &items).await?;
     let n = items.len() as u64;
     let deadline = Instant::now() + INSERT_WAIT;
     let mut waited = false;
@@ -254,9 +285,22 @@ impl Replay for ReplayService {
     type InsertStream = AckStream;
 
     async fn insert(&self, request: Request<Streaming<pb::InsertRequest>>) -> Result<Response<AckStream>, Status> {
+        let limit = self.shard.lock()?.config().max_insert_streams;
+        let open = self.shard.insert_streams.fetch_add(1, Ordering::AcqRel);
+        if open >= limit {
+            self.shard.insert_streams.fetch_sub(1, Ordering::AcqRel);
+            self.shard.metrics.refused_streams.inc();
+            return Err(Status::resource_exhausted(format!("this shard already has {limit} insert streams open")));
+        }
+        self.shard.metrics.insert_streams.set(open as i64 + 1);
         let inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(2 * MAX_INSERT_BATCH);
-        tokio::spawn(insert_stream(self.shard.clone(), inbound, tx));
+        let shard = self.shard.clone();
+        tokio::spawn(async move {
+            insert_stream(shard.clone(), inbound, tx).await;
+            let now = shard.insert_streams.fetch_sub(1, Ordering::AcqRel) - 1;
+            shard.metrics.insert_streams.set(now as i64);
+        });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 

@@ -149,3 +149,31 @@ pub fn venv_python() -> Option<PathBuf> {
     eprintln!("skipping: no .venv (run scripts/setup.sh)");
     None
 }
+
+/// PEM files of a throwaway certificate authority and a server certificate it signed.
+#[derive(Debug, Clone)]
+pub struct TestCerts {
+    /// The CA certificate clients trust.
+    pub ca: PathBuf,
+    /// The server certificate.
+    pub cert: PathBuf,
+    /// The server key.
+    pub key: PathBuf,
+}
+
+/// Writes a fresh CA and a server certificate for `names` into `dir`.
+pub fn write_test_certs(dir: &Path, names: &[&str]) -> TestCerts {
+    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
+    std::fs::create_dir_all(dir).expect("cert dir");
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).expect("ca params");
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().expect("ca key")).expect("ca");
+    let key = KeyPair::generate().expect("key");
+    let params = CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>()).expect("params");
+    let cert = params.signed_by(&key, &ca).expect("sign");
+    let out = TestCerts { ca: dir.join("ca.crt"), cert: dir.join("tls.crt"), key: dir.join("tls.key") };
+    std::fs::write(&out.ca, ca.pem()).expect("write ca");
+    std::fs::write(&out.cert, cert.pem()).expect("write cert");
+    std::fs::write(&out.key, key.serialize_pem()).expect("write key");
+    out
+}

@@ -19,7 +19,7 @@ async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient
     let metrics = TcpListener::bind("127.0.0.1:0").await.expect("bind metrics");
     let addr = format!("http://{}", listener.local_addr().expect("addr"));
     let metrics_addr = metrics.local_addr().expect("addr").to_string();
-    tokio::spawn(vlngpt_replay::server::run(config, listener, Some(metrics), cancel.clone()));
+    tokio::spawn(vlngpt_replay::server::run(config, Default::default(), listener, Some(metrics), cancel.clone()));
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
         if let Ok(c) = ReplayClient::connect(addr.clone()).await {

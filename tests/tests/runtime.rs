@@ -52,7 +52,8 @@ async fn actor_replay_learner_round_trip() {
 
     let (replay_listener, replay_addr) = listener().await;
     let shard = ShardConfig { dir: Some(dir.path().join("replay")), ..ShardConfig::default() };
-    let replay = tokio::spawn(vlngpt_replay::server::run(shard, replay_listener, None, cancel.clone()));
+    let replay =
+        tokio::spawn(vlngpt_replay::server::run(shard, Default::default(), replay_listener, None, cancel.clone()));
 
     let (learner_listener, learner_addr) = listener().await;
     let online = OnlineConfig {
@@ -76,6 +77,7 @@ async fn actor_replay_learner_round_trip() {
         rpc_timeout: Duration::from_secs(5),
         progress: false,
         device: Device::Cpu,
+        security: Default::default(),
     };
     let inputs =
         LearnerInputs { data: small_embedded(3, 1, 16), texts: texts.clone(), encoder_identity: encoder.identity() };
@@ -94,6 +96,7 @@ async fn actor_replay_learner_round_trip() {
         seed: 1,
         max_episodes: None,
         sim: Default::default(),
+        security: Default::default(),
     };
     let actor_inputs = ActorInputs {
         episodes: data.episodes("train").expect("train"),
@@ -117,7 +120,7 @@ async fn actor_replay_learner_round_trip() {
     assert!(outcome.checkpoint.join("online.json").exists());
     assert!(dir.path().join("learner/metrics.jsonl").exists());
 
-    let shards = ShardSet::new(&[replay_addr], Duration::from_secs(5)).expect("client");
+    let shards = ShardSet::new(&[replay_addr], Duration::from_secs(5), &Default::default()).expect("client");
     let info = shards.info().await.remove(0).expect("info");
     assert!(info.inserts >= 20 + actor.acknowledged, "{info:?}");
     assert!(info.compression_ratio > 1.0, "{info:?}");
@@ -132,18 +135,24 @@ async fn sharded_inserts_spread_and_sampling_survives_a_dead_shard() {
     for _ in 0..2 {
         let (l, addr) = listener().await;
         let token = CancellationToken::new();
-        tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), l, None, token.clone()));
+        tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), Default::default(), l, None, token.clone()));
         addrs.push(addr);
         tokens.push(token);
     }
     let cancel = CancellationToken::new();
-    let writer =
-        vlngpt_replay::client::InsertWriter::start(&addrs, 64, Duration::from_secs(5), cancel.clone()).expect("writer");
+    let writer = vlngpt_replay::client::InsertWriter::start(
+        &addrs,
+        64,
+        Duration::from_secs(5),
+        &Default::default(),
+        cancel.clone(),
+    )
+    .expect("writer");
     for seq in 1..=200 {
         writer.send(&vlngpt_tests::synthetic_record("router", seq, 1, 4)).await.expect("queue");
     }
     assert!(writer.drain(Duration::from_secs(30)).await, "all acknowledged");
-    let shards = ShardSet::new(&addrs, Duration::from_secs(2)).expect("client");
+    let shards = ShardSet::new(&addrs, Duration::from_secs(2), &Default::default()).expect("client");
     let sizes: Vec<u64> = shards.info().await.into_iter().map(|i| i.expect("info").size).collect();
     assert_eq!(sizes.iter().sum::<u64>(), 200);
     assert!(sizes.iter().all(|&s| s > 60), "routing by episode id spreads: {sizes:?}");
@@ -165,11 +174,12 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
     let ckpt = pretrained(dir.path());
     let cancel = CancellationToken::new();
     let (l, replay_addr) = listener().await;
-    tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), l, None, cancel.clone()));
+    tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), Default::default(), l, None, cancel.clone()));
     let writer = vlngpt_replay::client::InsertWriter::start(
         std::slice::from_ref(&replay_addr),
         16,
         Duration::from_secs(5),
+        &Default::default(),
         cancel.clone(),
     )
     .expect("writer");
@@ -197,6 +207,7 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
         rpc_timeout: Duration::from_secs(5),
         progress: false,
         device: Device::Cpu,
+        security: Default::default(),
     };
     let (l, _) = listener().await;
     let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };

@@ -9,6 +9,7 @@ use clap::Args;
 use vlngpt_actor::runner::{ActorConfig, ActorInputs};
 
 use super::encoder::EncoderArgs;
+use super::security::SecurityArgs;
 use super::{bind, embed_data, runtime_with_shutdown, DataArgs};
 
 /// Arguments of `vlngpt actor`.
@@ -53,6 +54,9 @@ pub struct ActorArgs {
     /// Where instruction embeddings are cached.
     #[arg(long, default_value = "runs/cache")]
     pub cache_dir: std::path::PathBuf,
+    /// TLS and token.
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 /// Runs the actor.
@@ -73,6 +77,7 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         max_episodes: args.max_episodes,
         sim: Default::default(),
+        security: args.security.settings()?,
     };
     let inputs = ActorInputs { episodes: data.episodes(&args.split)?, texts, features };
     let (rt, cancel) = runtime_with_shutdown()?;

@@ -12,6 +12,7 @@ use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
 use vlngpt_proto::pb;
 
 use super::encoder::{DeviceChoice, EncoderArgs};
+use super::security::SecurityArgs;
 use super::{bind, embed_data, runtime_with_shutdown, DataArgs};
 
 /// How the learner samples replay.
@@ -143,6 +144,9 @@ pub struct LearnerArgs {
     /// Device.
     #[arg(long, value_enum, default_value = "auto")]
     pub device: DeviceChoice,
+    /// TLS and token.
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 /// Runs the learner.
@@ -162,6 +166,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<ExitCode> {
         rpc_timeout: Duration::from_secs(10),
         progress: true,
         device,
+        security: args.security.settings()?,
     };
     let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };
     let (rt, cancel) = runtime_with_shutdown()?;

@@ -21,7 +21,9 @@ use vlngpt_replay::config::ShardConfig;
 
 use super::encoder::{DeviceChoice, EncoderArgs};
 use super::learner::OnlineArgs;
+use super::security::random_token;
 use super::{bind, embed_data, runtime_with_shutdown, write_json, DataArgs};
+use vlngpt_proto::security::{ClientSecurity, SecuritySettings};
 
 /// Arguments of `vlngpt local`.
 #[derive(Debug, Args)]
@@ -123,8 +125,16 @@ fn pretrain_stage(
     Ok(Some((ckpt, rows)))
 }
 
-async fn live_summary(shards: ShardSet, learner: String, every: Duration, cancel: tokio_util::sync::CancellationToken) {
-    let Ok(mut client) = vlngpt_learner::subscriber::learner_client(&learner, Duration::from_secs(5)) else { return };
+async fn live_summary(
+    shards: ShardSet,
+    learner: String,
+    security: ClientSecurity,
+    every: Duration,
+    cancel: tokio_util::sync::CancellationToken,
+) {
+    let Ok(mut client) = vlngpt_learner::subscriber::learner_client(&learner, Duration::from_secs(5), &security) else {
+        return;
+    };
     let started = Instant::now();
     loop {
         tokio::select! {
@@ -188,6 +198,9 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     let online = args.online.config();
     let device = args.device.device()?;
     let identity = encoder.identity();
+    // local mode listens on 127.0.0.1 only, and its processes share a token of their own
+    let security = SecuritySettings { token: Some(random_token()), ..SecuritySettings::default() };
+    let client_security = security.client()?;
     let outcome = rt.block_on(async {
         println!(
             "stage 2/3: online fine-tuning with {} replay shard(s) and {} actor(s) on 127.0.0.1",
@@ -204,7 +217,13 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
                 capacity: 20_000,
                 ..ShardConfig::default()
             };
-            replays.push(tokio::spawn(vlngpt_replay::server::run(config, listener, None, cancel.clone())));
+            replays.push(tokio::spawn(vlngpt_replay::server::run(
+                config,
+                security.clone(),
+                listener,
+                None,
+                cancel.clone(),
+            )));
         }
         let learner_listener = bind("127.0.0.1:0").await?;
         let learner_addr = format!("http://{}", learner_listener.local_addr()?);
@@ -218,6 +237,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             rpc_timeout: Duration::from_secs(10),
             progress: true,
             device,
+            security: security.clone(),
         };
         let inputs = LearnerInputs { data, texts: texts.clone(), encoder_identity: identity };
         let learner = tokio::spawn(vlngpt_learner::server::run(config, inputs, learner_listener, None, cancel.clone()));
@@ -235,12 +255,19 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
                 seed: i as u64,
                 max_episodes: None,
                 sim: Default::default(),
+                security: security.clone(),
             };
             let inputs = ActorInputs { episodes: train.clone(), texts: texts.clone(), features: features.clone() };
             actors.push(tokio::spawn(vlngpt_actor::runner::run(config, inputs, None, actor_cancel.clone())));
         }
-        let shards = ShardSet::new(&replay_addrs, Duration::from_secs(5))?;
-        let summary = tokio::spawn(live_summary(shards, learner_addr, Duration::from_secs(15), actor_cancel.clone()));
+        let shards = ShardSet::new(&replay_addrs, Duration::from_secs(5), &client_security)?;
+        let summary = tokio::spawn(live_summary(
+            shards,
+            learner_addr,
+            client_security.clone(),
+            Duration::from_secs(15),
+            actor_cancel.clone(),
+        ));
         let outcome = learner.await.context("learner task")?.context("learner");
         actor_cancel.cancel();
         let mut actor_outcomes = Vec::new();

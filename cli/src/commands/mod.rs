@@ -14,6 +14,7 @@ mod learner;
 mod local;
 mod pretrain;
 mod replay;
+mod security;
 mod text;
 
 use std::path::{Path, PathBuf};

@@ -9,6 +9,7 @@ use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::rate_limiter::RateLimiterConfig;
 use vlngpt_replay::wal::SyncPolicy;
 
+use super::security::SecurityArgs;
 use super::{bind, runtime_with_shutdown};
 
 /// Replay subcommands.
@@ -54,6 +55,12 @@ pub struct ServeArgs {
     /// Allowed deviation from the ratio, in samples.
     #[arg(long, default_value_t = 64.0)]
     pub error_buffer: f64,
+    /// Most inserts per second accepted from one actor (its stream is slowed down beyond).
+    #[arg(long, default_value_t = 2000.0)]
+    pub max_inserts_per_actor: f64,
+    /// TLS and token.
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 /// Runs a replay subcommand.
@@ -76,8 +83,10 @@ fn serve(args: &ServeArgs) -> anyhow::Result<ExitCode> {
             samples_per_insert: args.samples_per_insert,
             error_buffer: args.error_buffer,
         },
+        max_inserts_per_actor: Some(args.max_inserts_per_actor),
         ..ShardConfig::default()
     };
+    let security = args.security.settings()?;
     config.validate().map_err(anyhow::Error::msg).context("replay settings")?;
     let (rt, cancel) = runtime_with_shutdown()?;
     rt.block_on(async {
@@ -87,7 +96,7 @@ fn serve(args: &ServeArgs) -> anyhow::Result<ExitCode> {
             None => None,
         };
         println!("replay shard {} listening on {}", args.name, listener.local_addr()?);
-        vlngpt_replay::server::run(config, listener, metrics, cancel).await.context("replay shard")
+        vlngpt_replay::server::run(config, security, listener, metrics, cancel).await.context("replay shard")
     })?;
     Ok(ExitCode::SUCCESS)
 }
