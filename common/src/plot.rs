@@ -127,3 +127,69 @@ pub fn draw_charts(path: &Path, charts: &[LineChart]) -> Result<()> {
         _ => render(BitMapBackend::new(path, size).into_drawing_area(), charts).map_err(fail),
     }
 }
+
+/// One histogram: bins with lower edges `edges[i]`, upper edges `edges[i + 1]`.
+#[derive(Debug, Clone, Default)]
+pub struct BarChart {
+    /// Title above the chart.
+    pub title: String,
+    /// X axis label.
+    pub x_label: String,
+    /// Bin edges (one more than the counts).
+    pub edges: Vec<f64>,
+    /// Count per bin.
+    pub counts: Vec<u64>,
+}
+
+fn draw_bars<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &BarChart) -> std::result::Result<(), String> {
+    let n = chart.counts.len().min(chart.edges.len().saturating_sub(1));
+    let (x0, x1) = if n == 0 { (0.0, 1.0) } else { (chart.edges[0], chart.edges[n]) };
+    let x1 = if x1 - x0 < 1e-12 { x0 + 1.0 } else { x1 };
+    let top = chart.counts.iter().copied().max().unwrap_or(0).max(1) as f64 * 1.08;
+    let mut ctx = ChartBuilder::on(area)
+        .caption(&chart.title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x0..x1, 0.0..top)
+        .map_err(|e| e.to_string())?;
+    ctx.configure_mesh()
+        .x_desc(chart.x_label.as_str())
+        .y_desc("trajectories")
+        .y_label_formatter(&|v| format!("{v:.0}"))
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    let color = COLORS[0];
+    ctx.draw_series((0..n).map(|i| {
+        Rectangle::new([(chart.edges[i], 0.0), (chart.edges[i + 1], chart.counts[i] as f64)], color.mix(0.8).filled())
+    }))
+    .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+/// Draws histograms in a grid of two columns into `path` (`.svg` or `.png`).
+pub fn draw_bar_charts(path: &Path, charts: &[BarChart]) -> Result<()> {
+    let fail = |m: String| Error::invalid(path, format!("cannot draw chart: {m}"));
+    register_font().map_err(fail)?;
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    }
+    let rows = charts.len().div_ceil(2).max(1);
+    let size = (1000, 360 * rows as u32);
+    fn go<DB: DrawingBackend>(
+        root: DrawingArea<DB, Shift>,
+        rows: usize,
+        charts: &[BarChart],
+    ) -> std::result::Result<(), String> {
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        for (area, chart) in root.split_evenly((rows, 2)).iter().zip(charts) {
+            draw_bars(area, chart)?;
+        }
+        root.present().map_err(|e| e.to_string())
+    }
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("svg") => go(SVGBackend::new(path, size).into_drawing_area(), rows, charts).map_err(fail),
+        _ => go(BitMapBackend::new(path, size).into_drawing_area(), rows, charts).map_err(fail),
+    }
+}

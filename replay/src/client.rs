@@ -442,3 +442,45 @@ mod tests {
         }
     }
 }
+
+/// One shard, for inspection: its `Info`, and every stored trajectory matching `filter`
+/// (streamed in pages; the whole scan must finish within `timeout`).
+#[derive(Debug, Clone)]
+pub struct ShardInspector {
+    endpoint: String,
+    client: ReplayClient<AuthChannel>,
+    timeout: Duration,
+}
+
+impl ShardInspector {
+    /// Connects lazily to `endpoint`.
+    pub fn new(endpoint: &str, timeout: Duration, security: &ClientSecurity) -> Result<Self> {
+        Ok(Self { endpoint: endpoint.to_string(), client: client(channel(endpoint, timeout, security)?), timeout })
+    }
+
+    fn peer(&self, status: tonic::Status) -> Error {
+        Error::Peer { endpoint: self.endpoint.clone(), status: Box::new(status) }
+    }
+
+    /// The shard's counters.
+    pub async fn info(&self) -> Result<pb::InfoResponse> {
+        let mut req = tonic::Request::new(pb::InfoRequest { schema_version: SCHEMA_VERSION });
+        req.set_timeout(self.timeout);
+        Ok(self.client.clone().info(req).await.map_err(|s| self.peer(s))?.into_inner())
+    }
+
+    /// Stored trajectories matching `filter`, oldest first.
+    pub async fn scan(&self, filter: &crate::inspect::Filter) -> Result<Vec<crate::inspect::Entry>> {
+        let mut req = tonic::Request::new(filter.to_request());
+        req.set_timeout(self.timeout);
+        let mut stream = self.client.clone().scan(req).await.map_err(|s| self.peer(s))?.into_inner();
+        let mut out = Vec::new();
+        while let Some(page) = stream.message().await.map_err(|s| self.peer(s))? {
+            vlngpt_proto::check_schema("ScanResponse", page.schema_version)?;
+            for item in page.items {
+                out.push(crate::inspect::Entry::decode(&item.trajectory, item.segment, None)?);
+            }
+        }
+        Ok(out)
+    }
+}

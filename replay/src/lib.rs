@@ -13,6 +13,7 @@ pub mod client;
 pub mod client_limits;
 pub mod config;
 pub mod error;
+pub mod inspect;
 pub mod metrics;
 pub mod rate_limiter;
 pub mod sampler;

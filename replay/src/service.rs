@@ -20,6 +20,7 @@ use vlngpt_proto::pb::replay_server::Replay;
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
 use crate::client_limits::InsertRates;
+use crate::inspect::Filter;
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
 use crate::store::{InsertOutcome, Item, SampleSpec, Store};
@@ -279,10 +280,57 @@ fn sampler_kind(sampler: i32, temperature: f64) -> Result<SamplerKind, Status> {
 }
 
 type AckStream = Pin<Box<dyn Stream<Item = Result<pb::InsertAck, Status>> + Send + 'static>>;
+type ScanStream = Pin<Box<dyn Stream<Item = Result<pb::ScanResponse, Status>> + Send + 'static>>;
+
+/// Trajectories per scan page.
+pub const SCAN_PAGE: usize = 64;
+
+/// Decodes and filters a snapshot of the stored items, page by page (off the runtime).
+fn scan_items(
+    items: Vec<(Bytes, u64)>,
+    filter: Filter,
+    tx: mpsc::Sender<Result<pb::ScanResponse, Status>>,
+    cancel: CancellationToken,
+) {
+    let limit = filter.limit.unwrap_or(usize::MAX);
+    let mut sent = 0usize;
+    let mut page = Vec::with_capacity(SCAN_PAGE);
+    for (payload, segment) in items {
+        if sent >= limit || cancel.is_cancelled() {
+            break;
+        }
+        // stored items were validated on insert; one that no longer decodes is skipped
+        let Ok((record, _)) = vlngpt_proto::codec::decode_trajectory(&payload) else { continue };
+        if !filter.matches(&record) {
+            continue;
+        }
+        sent += 1;
+        page.push(pb::ScannedItem { trajectory: payload, segment });
+        if page.len() == SCAN_PAGE {
+            let items = std::mem::take(&mut page);
+            if tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items })).is_err() {
+                return;
+            }
+        }
+    }
+    if !page.is_empty() {
+        let _ = tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items: page }));
+    }
+}
 
 #[tonic::async_trait]
 impl Replay for ReplayService {
     type InsertStream = AckStream;
+    type ScanStream = ScanStream;
+
+    async fn scan(&self, request: Request<pb::ScanRequest>) -> Result<Response<ScanStream>, Status> {
+        let filter = Filter::try_from(request.get_ref()).map_err(Status::from)?;
+        let items: Vec<(Bytes, u64)> = self.shard.lock()?.items().map(|i| (i.payload.clone(), i.segment)).collect();
+        let (tx, rx) = mpsc::channel(4);
+        let cancel = self.shard.cancel.clone();
+        tokio::task::spawn_blocking(move || scan_items(items, filter, tx, cancel));
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
 
     async fn insert(&self, request: Request<Streaming<pb::InsertRequest>>) -> Result<Response<AckStream>, Status> {
         let limit = self.shard.lock()?.config().max_insert_streams;

@@ -14,6 +14,7 @@ mod learner;
 mod local;
 mod pretrain;
 mod replay;
+mod replay_inspect;
 mod security;
 mod text;
 
@@ -59,7 +60,8 @@ pub enum Command {
     Pretrain(pretrain::PretrainArgs),
     /// Greedy evaluation of a checkpoint on a split: metrics, predictions, table.
     Eval(eval::EvalArgs),
-    /// Replay service: serve a shard.
+    /// Replay service: serve a shard; inspect one live or offline (info, ls, show, stats,
+    /// dump, verify).
     #[command(subcommand)]
     Replay(replay::ReplayCommand),
     /// The learner process: online fine-tuning from replay, weight broadcast.

@@ -1,4 +1,4 @@
-//! `vlngpt replay serve`: one replay shard.
+//! `vlngpt replay`: serve one replay shard, or look inside one ([`super::replay_inspect`]).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -9,6 +9,7 @@ use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::rate_limiter::RateLimiterConfig;
 use vlngpt_replay::wal::SyncPolicy;
 
+use super::replay_inspect;
 use super::security::SecurityArgs;
 use super::{bind, runtime_with_shutdown};
 
@@ -17,6 +18,18 @@ use super::{bind, runtime_with_shutdown};
 pub enum ReplayCommand {
     /// Serve a replay shard (gRPC, health, /metrics).
     Serve(ServeArgs),
+    /// Counts, bytes, compression ratio, counters and policy versions of a shard.
+    Info(replay_inspect::InfoArgs),
+    /// List stored trajectories (filters: version range, outcome, return range, instr_id).
+    Ls(replay_inspect::LsArgs),
+    /// One trajectory step by step: candidates, actions, rewards, returns-to-go, log-probs.
+    Show(replay_inspect::ShowArgs),
+    /// Histograms of return, length, policy lag and success, as text and PNG/SVG.
+    Stats(replay_inspect::StatsArgs),
+    /// Export trajectories as JSON lines.
+    Dump(replay_inspect::DumpArgs),
+    /// Check every segment's integrity without modifying anything; exit 1 on damage.
+    Verify(replay_inspect::VerifyArgs),
 }
 
 /// Arguments of `vlngpt replay serve`.
@@ -67,6 +80,12 @@ pub struct ServeArgs {
 pub fn run(command: ReplayCommand) -> anyhow::Result<ExitCode> {
     match command {
         ReplayCommand::Serve(args) => serve(&args),
+        ReplayCommand::Info(args) => replay_inspect::info(&args),
+        ReplayCommand::Ls(args) => replay_inspect::ls(&args),
+        ReplayCommand::Show(args) => replay_inspect::show(&args),
+        ReplayCommand::Stats(args) => replay_inspect::stats(&args),
+        ReplayCommand::Dump(args) => replay_inspect::dump(&args),
+        ReplayCommand::Verify(args) => replay_inspect::verify(&args),
     }
 }
 

@@ -1,0 +1,425 @@
+//! `vlngpt replay info|ls|show|stats|dump|verify`: looking inside replay, either a live
+//! shard over gRPC (`--endpoint`, several allowed) or a shard's segment directory offline
+//! (`--dir`, no server needed; nothing is ever modified).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use clap::{Args, ValueEnum};
+use vlngpt_common::dataset::{DataSource, NavData};
+use vlngpt_common::plot::{draw_bar_charts, BarChart};
+use vlngpt_replay::client::ShardInspector;
+use vlngpt_replay::inspect::{self, Entry, Filter, Totals};
+
+use super::security::SecurityArgs;
+
+/// Where the trajectories are read from.
+#[derive(Debug, Clone, Args)]
+pub struct SourceArgs {
+    /// Live shards (`host:port`), comma separated.
+    #[arg(long, value_delimiter = ',', required_unless_present = "dir", conflicts_with = "dir")]
+    pub endpoint: Vec<String>,
+    /// A shard's segment directory, read offline without a server.
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// Deadline of each call to a live shard, in seconds.
+    #[arg(long, default_value_t = 60)]
+    pub timeout: u64,
+    /// TLS and token of the live shards.
+    #[command(flatten)]
+    pub security: SecurityArgs,
+}
+
+/// Success filter.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum OutcomeFilter {
+    /// Only successful episodes.
+    Success,
+    /// Only failed episodes.
+    Failure,
+}
+
+/// Where a trajectory came from.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum OriginFilter {
+    /// Expert demonstrations seeded by the learner.
+    Demo,
+    /// Actor rollouts.
+    Policy,
+}
+
+/// Which trajectories.
+#[derive(Debug, Clone, Default, Args)]
+pub struct FilterArgs {
+    /// Lowest policy version.
+    #[arg(long)]
+    pub min_version: Option<u64>,
+    /// Highest policy version.
+    #[arg(long)]
+    pub max_version: Option<u64>,
+    /// Only successes or only failures.
+    #[arg(long, value_enum)]
+    pub outcome: Option<OutcomeFilter>,
+    /// Lowest total return.
+    #[arg(long, allow_negative_numbers = true)]
+    pub min_return: Option<f32>,
+    /// Highest total return.
+    #[arg(long, allow_negative_numbers = true)]
+    pub max_return: Option<f32>,
+    /// One instruction id.
+    #[arg(long)]
+    pub instr_id: Option<String>,
+    /// Only demonstrations or only actor rollouts.
+    #[arg(long, value_enum)]
+    pub origin: Option<OriginFilter>,
+    /// Most trajectories (per shard when live).
+    #[arg(long)]
+    pub limit: Option<usize>,
+}
+
+impl FilterArgs {
+    fn filter(&self) -> Filter {
+        Filter {
+            min_policy_version: self.min_version,
+            max_policy_version: self.max_version,
+            success: self.outcome.map(|o| matches!(o, OutcomeFilter::Success)),
+            min_return: self.min_return,
+            max_return: self.max_return,
+            instr_id: self.instr_id.clone(),
+            offline: self.origin.map(|o| matches!(o, OriginFilter::Demo)),
+            limit: self.limit,
+        }
+    }
+}
+
+/// Arguments of `replay info`.
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// The shard(s).
+    #[command(flatten)]
+    pub source: SourceArgs,
+}
+
+/// Arguments of `replay ls`.
+#[derive(Debug, Args)]
+pub struct LsArgs {
+    /// The shard(s).
+    #[command(flatten)]
+    pub source: SourceArgs,
+    /// Which trajectories.
+    #[command(flatten)]
+    pub filter: FilterArgs,
+}
+
+/// Arguments of `replay show`.
+#[derive(Debug, Args)]
+pub struct ShowArgs {
+    /// The trajectory: `<actor_id>:<sequence>` as `ls` prints it, or an episode id.
+    pub id: String,
+    /// The shard(s).
+    #[command(flatten)]
+    pub source: SourceArgs,
+    /// Data directory for instruction texts (R2R layout); without it the embedded
+    /// environment is used.
+    #[arg(long, env = "VLNGPT_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Seed of the embedded environment.
+    #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().seed)]
+    pub env_seed: u64,
+}
+
+/// Arguments of `replay stats`.
+#[derive(Debug, Args)]
+pub struct StatsArgs {
+    /// The shard(s).
+    #[command(flatten)]
+    pub source: SourceArgs,
+    /// Which trajectories.
+    #[command(flatten)]
+    pub filter: FilterArgs,
+    /// Where the histograms are drawn (`.png`; an `.svg` is written beside it).
+    #[arg(long, default_value = "replay_stats.png")]
+    pub out: PathBuf,
+}
+
+/// Arguments of `replay dump`.
+#[derive(Debug, Args)]
+pub struct DumpArgs {
+    /// The shard(s).
+    #[command(flatten)]
+    pub source: SourceArgs,
+    /// Which trajectories.
+    #[command(flatten)]
+    pub filter: FilterArgs,
+    /// JSONL file to write (standard output when omitted).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Arguments of `replay verify`.
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// The shard's segment directory (read only: safe on a running shard's directory).
+    #[arg(long)]
+    pub dir: PathBuf,
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the runtime")
+}
+
+fn inspectors(source: &SourceArgs) -> anyhow::Result<Vec<ShardInspector>> {
+    let security = source.security.settings()?.client()?;
+    source
+        .endpoint
+        .iter()
+        .map(|e| ShardInspector::new(e, Duration::from_secs(source.timeout), &security).map_err(anyhow::Error::from))
+        .collect()
+}
+
+/// The trajectories of the source that pass `filter`, oldest first (per shard).
+fn entries(source: &SourceArgs, filter: &Filter) -> anyhow::Result<Vec<Entry>> {
+    if let Some(dir) = &source.dir {
+        let log = inspect::read_log(dir).with_context(|| format!("reading {}", dir.display()))?;
+        for s in log.segments.iter().filter(|s| !s.is_clean()) {
+            eprintln!("warning: {} is damaged (run `vlngpt replay verify --dir {}`)", s.path.display(), dir.display());
+        }
+        let mut out: Vec<Entry> = log.entries.into_iter().filter(|e| filter.matches(&e.record)).collect();
+        if let Some(l) = filter.limit {
+            out.truncate(l);
+        }
+        return Ok(out);
+    }
+    let rt = runtime()?;
+    rt.block_on(async {
+        let mut out = Vec::new();
+        for shard in inspectors(source)? {
+            out.extend(shard.scan(filter).await?);
+        }
+        Ok(out)
+    })
+}
+
+fn print_totals(t: &Totals) {
+    let (lo, hi) = t.versions.unwrap_or((0, 0));
+    println!("  trajectories        {} ({} demonstrations, {} successes)", t.count, t.offline, t.successes);
+    println!("  steps               {}", t.steps);
+    println!("  compressed bytes    {} (ratio {:.2})", t.compressed_bytes, t.compression_ratio());
+    println!("  policy versions     {lo} .. {hi}");
+}
+
+/// Runs `replay info`.
+pub fn info(args: &InfoArgs) -> anyhow::Result<ExitCode> {
+    if let Some(dir) = &args.source.dir {
+        let log = inspect::read_log(dir).with_context(|| format!("reading {}", dir.display()))?;
+        let totals = Totals::of(&log.entries);
+        println!("replay log {} (offline)", dir.display());
+        println!("  segments            {}", log.segments.len());
+        println!("  bytes on disk       {}", log.bytes_on_disk);
+        println!("  bytes in memory     {} once loaded (compressed trajectories)", totals.compressed_bytes);
+        println!("  duplicate records   {}", log.duplicates);
+        print_totals(&totals);
+        let damaged: Vec<_> = log.segments.iter().filter(|s| !s.is_clean()).collect();
+        println!("  damaged segments    {}", damaged.len());
+        println!("  (insert and sample counters live in the server: ask it with --endpoint)");
+        return Ok(ExitCode::SUCCESS);
+    }
+    let rt = runtime()?;
+    rt.block_on(async {
+        for shard in inspectors(&args.source)? {
+            let i = shard.info().await?;
+            println!("replay shard {} (live)", i.shard);
+            println!("  trajectories        {} of {}", i.size, i.capacity);
+            println!("  bytes in memory     {} of {}", i.bytes_in_memory, i.capacity_bytes);
+            println!("  bytes on disk       {} in {} segment(s)", i.bytes_on_disk, i.segments);
+            println!("  compression ratio   {:.2}", i.compression_ratio);
+            println!(
+                "  inserts             {} ({} duplicates dropped, {} waited)",
+                i.inserts, i.duplicates, i.insert_waits
+            );
+            println!("  samples             {} ({} waited)", i.samples, i.sample_waits);
+            println!("  evictions           {}", i.evictions);
+            println!("  policy versions     {} .. {}", i.oldest_policy_version, i.newest_policy_version);
+        }
+        Ok::<_, anyhow::Error>(())
+    })?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Runs `replay ls`.
+pub fn ls(args: &LsArgs) -> anyhow::Result<ExitCode> {
+    let found = entries(&args.source, &args.filter.filter())?;
+    println!(
+        "{:<36} {:>20} {:>7} {:<12} {:<14} {:>5} {:>8} {:>7} {:>6} {:>7}",
+        "id", "episode", "version", "instr_id", "scan", "steps", "return", "success", "demo", "bytes"
+    );
+    for e in &found {
+        let r = &e.record;
+        println!(
+            "{:<36} {:>20} {:>7} {:<12} {:<14} {:>5} {:>8.2} {:>7} {:>6} {:>7}",
+            e.key(),
+            r.episode_id,
+            r.policy_version,
+            r.instr_id,
+            r.scan,
+            r.steps.len(),
+            r.outcome.total_return,
+            if r.outcome.success { "yes" } else { "no" },
+            if r.offline { "yes" } else { "no" },
+            e.compressed_bytes
+        );
+    }
+    println!("{} trajectories", found.len());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn instruction_text(args: &ShowArgs, instr_id: &str) -> Option<String> {
+    let data = NavData::load(&DataSource::from_args(args.data_dir.as_deref(), args.env_seed)).ok()?;
+    data.split_names().iter().filter_map(|s| data.paths(s).ok()).flatten().find_map(|p| {
+        let (path_id, k) = instr_id.rsplit_once('_')?;
+        let k: usize = k.parse().ok()?;
+        (p.path_id.to_string() == path_id).then(|| p.instructions.get(k).cloned()).flatten()
+    })
+}
+
+/// Runs `replay show`.
+pub fn show(args: &ShowArgs) -> anyhow::Result<ExitCode> {
+    let found = entries(&args.source, &Filter::default())?;
+    let Some(e) = found.iter().find(|e| e.is(&args.id)) else {
+        bail!(
+            "no trajectory '{}' in replay (ids are `<actor_id>:<sequence>` or episode ids; see `replay ls`)",
+            args.id
+        );
+    };
+    let r = &e.record;
+    let rtg = inspect::returns_to_go(r);
+    println!("trajectory {} (episode {})", e.key(), r.episode_id);
+    println!("  instruction {} in scan {}", r.instr_id, r.scan);
+    match instruction_text(args, &r.instr_id) {
+        Some(text) => println!("  \"{text}\""),
+        None => println!("  (instruction text not in this data source: pass --data-dir)"),
+    }
+    println!(
+        "  policy version {}{}, conditioned on return {:.2}",
+        r.policy_version,
+        if r.offline { " (demonstration)" } else { "" },
+        r.target_return
+    );
+    println!(
+        "  outcome: {}, navigation error {:.2} m, path length {:.2} m, return {:.2}",
+        if r.outcome.success { "success" } else { "failure" },
+        r.outcome.nav_error,
+        r.outcome.path_length,
+        r.outcome.total_return
+    );
+    println!("  {} bytes compressed, {} raw, segment {}", e.compressed_bytes, e.raw_bytes, e.segment);
+    println!();
+    println!(
+        "{:>4}  {:<34} {:>8} {:<40} {:>8} {:>7} {:>8} {:>8}",
+        "t", "viewpoint", "heading", "action", "reward", "rtg", "logp", "entropy"
+    );
+    for (t, (s, g)) in r.steps.iter().zip(&rtg).enumerate() {
+        let action = match s.action {
+            0 => "STOP".to_string(),
+            a => s.candidates.get(a as usize - 1).map_or_else(|| format!("#{a} (?)"), |c| format!("-> {c}")),
+        };
+        println!(
+            "{t:>4}  {:<34} {:>8.2} {:<40} {:>8.3} {:>7.3} {:>8.3} {:>8.3}",
+            s.viewpoint, s.heading, action, s.reward, g, s.log_prob, s.entropy
+        );
+        println!("        candidates: STOP, {}", s.candidates.join(", "));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Runs `replay stats`.
+pub fn stats(args: &StatsArgs) -> anyhow::Result<ExitCode> {
+    let found = entries(&args.source, &args.filter.filter())?;
+    let totals = Totals::of(&found);
+    println!("{} trajectories", found.len());
+    print_totals(&totals);
+    let hists = inspect::histograms(&found);
+    for h in &hists {
+        print!("{}", h.render_text(40));
+    }
+    println!("by policy version");
+    for (v, n) in inspect::by_version(&found) {
+        println!("  {v:>6}  {n}");
+    }
+    let charts: Vec<BarChart> = hists
+        .iter()
+        .map(|h| BarChart {
+            title: h.name.clone(),
+            x_label: h.name.clone(),
+            edges: h.edges.clone(),
+            counts: h.counts.clone(),
+        })
+        .collect();
+    draw_bar_charts(&args.out, &charts)?;
+    let svg = args.out.with_extension("svg");
+    draw_bar_charts(&svg, &charts)?;
+    println!("histograms drawn in {} and {}", args.out.display(), svg.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Runs `replay dump`.
+pub fn dump(args: &DumpArgs) -> anyhow::Result<ExitCode> {
+    let found = entries(&args.source, &args.filter.filter())?;
+    let newest = found.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
+    let mut out: Box<dyn Write> = match &args.out {
+        Some(p) => Box::new(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
+    };
+    for e in &found {
+        writeln!(out, "{}", inspect::to_json(e, newest)).context("writing the dump")?;
+    }
+    out.flush().context("writing the dump")?;
+    if let Some(p) = &args.out {
+        eprintln!("{} trajectories written to {}", found.len(), p.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Runs `replay verify`.
+pub fn verify(args: &VerifyArgs) -> anyhow::Result<ExitCode> {
+    let log = inspect::read_log(&args.dir).with_context(|| format!("reading {}", args.dir.display()))?;
+    let mut bad = 0;
+    for s in &log.segments {
+        let status = if s.is_clean() { "ok" } else { "DAMAGED" };
+        println!(
+            "{:<8} {} ({} bytes, {} valid; {} items, {} watermark records)",
+            status,
+            s.path.display(),
+            s.file_bytes,
+            s.valid_bytes,
+            s.items,
+            s.watermarks
+        );
+        if let Some(d) = &s.frame_damage {
+            bad += 1;
+            println!(
+                "         at byte {}: {} ({} bytes after it cannot be read)",
+                d.offset,
+                d.reason,
+                s.file_bytes - s.valid_bytes
+            );
+        }
+        for d in &s.record_damage {
+            bad += 1;
+            println!("         record at byte {}: {}", d.offset, d.reason);
+        }
+    }
+    println!(
+        "{} segment(s), {} trajectories, {} duplicate records, {} problem(s)",
+        log.segments.len(),
+        log.entries.len(),
+        log.duplicates,
+        bad
+    );
+    Ok(if bad == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}

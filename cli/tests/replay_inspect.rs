@@ -1,0 +1,179 @@
+//! `vlngpt replay info/ls/show/stats/dump/verify` against a real shard process over gRPC
+//! (with a token) and against its segment directory offline: filters select what they
+//! say, `show` walks the trajectory, `dump` round-trips every field, `stats` draws PNG
+//! and SVG, and `verify` finds a flipped byte and a torn tail at their offsets without
+//! modifying any file.
+
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use vlngpt_proto::security::SecuritySettings;
+use vlngpt_replay::client::{InsertWriter, ShardInspector};
+use vlngpt_tests::synthetic_record;
+
+const TOKEN: &str = "inspect-token-0123";
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}
+
+fn vlngpt(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vlngpt")).args(args).env("VLNGPT_AUTH_TOKEN", TOKEN).output().expect("run vlngpt")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = vlngpt(args);
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "vlngpt {args:?} failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    stdout
+}
+
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn file_digests(dir: &std::path::Path) -> Vec<(String, u32, u64)> {
+    let mut out: Vec<_> = std::fs::read_dir(dir)
+        .expect("read dir")
+        .map(|e| {
+            let p = e.expect("entry").path();
+            let bytes = std::fs::read(&p).expect("read");
+            (p.display().to_string(), crc32fast::hash(&bytes), bytes.len() as u64)
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+#[test]
+fn inspection_live_and_offline() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("segments");
+    let port = free_port();
+    let endpoint = format!("127.0.0.1:{port}");
+    let server = Server(
+        Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+            .args(["replay", "serve", "--listen", &endpoint, "--sync", "always", "--dir"])
+            .arg(&dir)
+            .env("VLNGPT_AUTH_TOKEN", TOKEN)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start replay"),
+    );
+    // twelve trajectories: versions 1..=3, even sequences succeed, lengths 2..=7
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let security = SecuritySettings { token: Some(TOKEN.into()), ..Default::default() }.client().expect("security");
+    rt.block_on(async {
+        let inspector = ShardInspector::new(&endpoint, Duration::from_secs(5), &security).expect("inspector");
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while inspector.info().await.is_err() {
+            assert!(Instant::now() < deadline, "replay did not start");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let cancel = tokio_util::sync::CancellationToken::new();
+        let writer =
+            InsertWriter::start(std::slice::from_ref(&endpoint), 64, Duration::from_secs(5), &security, cancel.clone())
+                .expect("writer");
+        for seq in 1..=12u64 {
+            writer
+                .send(&synthetic_record("actor-x", seq, 1 + (seq - 1) / 4, 2 + (seq as usize % 6)))
+                .await
+                .expect("send");
+        }
+        assert!(writer.drain(Duration::from_secs(20)).await, "inserts acknowledged");
+        cancel.cancel();
+        writer.close().await;
+    });
+
+    // live
+    let info = ok(&["replay", "info", "--endpoint", &endpoint]);
+    assert!(info.contains("trajectories        12 of"), "{info}");
+    assert!(info.contains("policy versions     1 .. 3"), "{info}");
+    let ls = ok(&["replay", "ls", "--endpoint", &endpoint, "--min-version", "2", "--outcome", "success"]);
+    assert!(ls.contains("\n4 trajectories"), "versions 2-3 hold sequences 5..=12, four of them even:\n{ls}");
+    assert!(ls.contains("actor-x:6 ") && !ls.contains("actor-x:7 ") && !ls.contains("actor-x:4 "), "{ls}");
+    let one = ok(&["replay", "ls", "--endpoint", &endpoint, "--instr-id", "9_0"]);
+    assert!(one.contains("1 trajectories") && one.contains("actor-x:9 "), "{one}");
+    let show = ok(&["replay", "show", "actor-x:3", "--endpoint", &endpoint]);
+    assert!(show.contains("trajectory actor-x:3"), "{show}");
+    assert!(show.contains("candidates: STOP, viewpointa, viewpointb, viewpointc"), "{show}");
+    // 5 steps of reward 0.5: the first step's return-to-go is 2.5
+    assert!(show.lines().any(|l| l.trim_start().starts_with("0  viewpoint0000") && l.contains(" 2.500 ")), "{show}");
+    let missing = vlngpt(&["replay", "show", "actor-x:99", "--endpoint", &endpoint]);
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("no trajectory 'actor-x:99'"));
+    let anonymous = Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+        .args(["replay", "info", "--endpoint", &endpoint])
+        .env_remove("VLNGPT_AUTH_TOKEN")
+        .output()
+        .expect("run");
+    assert!(!anonymous.status.success());
+    assert!(String::from_utf8_lossy(&anonymous.stderr).contains("bearer token"), "{anonymous:?}");
+    let live_dump = ok(&["replay", "dump", "--endpoint", &endpoint, "--max-return", "2.0"]);
+    drop(server);
+
+    // offline, on the same directory
+    let info = ok(&["replay", "info", "--dir", dir.to_str().expect("utf8")]);
+    assert!(info.contains("trajectories        12 (0 demonstrations, 6 successes)"), "{info}");
+    assert!(info.contains("damaged segments    0"), "{info}");
+    let dump = ok(&["replay", "dump", "--dir", dir.to_str().expect("utf8"), "--max-return", "2.0"]);
+    let parse = |text: &str| -> Vec<serde_json::Value> {
+        text.lines().map(|l| serde_json::from_str(l).expect("json line")).collect()
+    };
+    let rows = parse(&dump);
+    let without_offsets = |rows: &[serde_json::Value]| -> Vec<serde_json::Value> {
+        rows.iter()
+            .map(|r| {
+                let mut r = r.clone();
+                r.as_object_mut().expect("object").remove("offset");
+                r
+            })
+            .collect()
+    };
+    assert_eq!(without_offsets(&rows), without_offsets(&parse(&live_dump)), "live and offline dumps agree");
+    assert!(rows.iter().all(|r| r["offset"].as_u64().is_some()), "offline rows carry their log offsets");
+    assert!(!rows.is_empty());
+    for r in &rows {
+        assert!(r["outcome"]["total_return"].as_f64().expect("return") <= 2.0);
+        let steps = r["steps"].as_array().expect("steps");
+        assert_eq!(steps[0]["return_to_go"].as_f64().expect("rtg"), 0.5 * steps.len() as f64);
+        // the newest version among the dumped trajectories is 3
+        assert_eq!(r["policy_lag"].as_u64(), Some(3 - r["policy_version"].as_u64().expect("version")));
+    }
+    let png = tmp.path().join("stats.png");
+    let stats = ok(&["replay", "stats", "--dir", dir.to_str().expect("utf8"), "--out", png.to_str().expect("utf8")]);
+    assert!(stats.contains("12 trajectories") && stats.contains("policy lag"), "{stats}");
+    assert!(std::fs::metadata(&png).expect("png").len() > 1000);
+    assert!(std::fs::read_to_string(png.with_extension("svg")).expect("svg").contains("<svg"));
+
+    // verify: clean, then a flipped byte in the first item and a torn tail
+    let clean = vlngpt(&["replay", "verify", "--dir", dir.to_str().expect("utf8")]);
+    assert!(clean.status.success(), "{}", String::from_utf8_lossy(&clean.stdout));
+    let damaged = tmp.path().join("damaged");
+    std::fs::create_dir_all(&damaged).expect("mkdir");
+    let mut segments: Vec<_> = std::fs::read_dir(&dir).expect("ls").map(|e| e.expect("e").path()).collect();
+    segments.sort();
+    for p in &segments {
+        std::fs::copy(p, damaged.join(p.file_name().expect("name"))).expect("copy");
+    }
+    let first = damaged.join(segments[0].file_name().expect("name"));
+    let mut bytes = std::fs::read(&first).expect("read");
+    let log = vlngpt_replay::inspect::read_log(&dir).expect("read log");
+    let item_offset = log.entries[0].offset.expect("offset");
+    bytes[item_offset as usize + 20] ^= 0xff;
+    bytes.extend_from_slice(b"VLNR\x01\xff\xff");
+    std::fs::write(&first, &bytes).expect("write");
+    let before = file_digests(&damaged);
+    let out = vlngpt(&["replay", "verify", "--dir", damaged.to_str().expect("utf8")]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{text}");
+    assert!(text.contains("DAMAGED"), "{text}");
+    assert!(text.contains(&format!("at byte {item_offset}: checksum mismatch")), "{text}");
+    assert_eq!(file_digests(&damaged), before, "verify modified nothing");
+}

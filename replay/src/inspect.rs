@@ -1,0 +1,433 @@
+//! Looking inside replay without changing it: filters over stored trajectories (shared by
+//! the live `Scan` RPC and the offline reader), a read-only reader of a shard's segment
+//! directory that applies the same idempotency rules as recovery, an integrity check of
+//! every segment that reports damage with its offset, and summaries for `vlngpt replay`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use prost::Message;
+use vlngpt_common::trajectory::TrajectoryRecord;
+use vlngpt_proto::pb;
+
+use crate::error::{Error, Result};
+use crate::wal::{decode_watermarks, list_segments, scan_segment, segment_path, RecordKind, Watermarks};
+
+/// Which trajectories to show; unset fields match everything.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Filter {
+    /// Lowest policy version.
+    pub min_policy_version: Option<u64>,
+    /// Highest policy version.
+    pub max_policy_version: Option<u64>,
+    /// Only successes (`true`) or only failures (`false`).
+    pub success: Option<bool>,
+    /// Lowest total return.
+    pub min_return: Option<f32>,
+    /// Highest total return.
+    pub max_return: Option<f32>,
+    /// One instruction.
+    pub instr_id: Option<String>,
+    /// Only demonstrations (`true`) or only policy data (`false`).
+    pub offline: Option<bool>,
+    /// Most trajectories returned (`None`: all).
+    pub limit: Option<usize>,
+}
+
+impl Filter {
+    /// Whether `r` passes every filter (the limit is the caller's).
+    pub fn matches(&self, r: &TrajectoryRecord) -> bool {
+        let ret = r.outcome.total_return;
+        self.min_policy_version.is_none_or(|v| r.policy_version >= v)
+            && self.max_policy_version.is_none_or(|v| r.policy_version <= v)
+            && self.success.is_none_or(|s| r.outcome.success == s)
+            && self.min_return.is_none_or(|m| ret >= m)
+            && self.max_return.is_none_or(|m| ret <= m)
+            && self.instr_id.as_ref().is_none_or(|i| &r.instr_id == i)
+            && self.offline.is_none_or(|o| r.offline == o)
+    }
+
+    /// The wire request for this filter.
+    pub fn to_request(&self) -> pb::ScanRequest {
+        pb::ScanRequest {
+            schema_version: vlngpt_proto::SCHEMA_VERSION,
+            min_policy_version: self.min_policy_version,
+            max_policy_version: self.max_policy_version,
+            success: self.success,
+            min_return: self.min_return,
+            max_return: self.max_return,
+            instr_id: self.instr_id.clone().unwrap_or_default(),
+            offline: self.offline,
+            limit: self.limit.map_or(0, |l| l.min(u32::MAX as usize) as u32),
+        }
+    }
+}
+
+impl TryFrom<&pb::ScanRequest> for Filter {
+    type Error = vlngpt_proto::WireError;
+
+    fn try_from(r: &pb::ScanRequest) -> std::result::Result<Self, Self::Error> {
+        vlngpt_proto::check_schema("ScanRequest", r.schema_version)?;
+        for (name, v) in [("min_return", r.min_return), ("max_return", r.max_return)] {
+            if v.is_some_and(|v| !v.is_finite()) {
+                return Err(vlngpt_proto::WireError::field("ScanRequest", name, "must be finite"));
+            }
+        }
+        Ok(Self {
+            min_policy_version: r.min_policy_version,
+            max_policy_version: r.max_policy_version,
+            success: r.success,
+            min_return: r.min_return,
+            max_return: r.max_return,
+            instr_id: (!r.instr_id.is_empty()).then(|| r.instr_id.clone()),
+            offline: r.offline,
+            limit: (r.limit > 0).then_some(r.limit as usize),
+        })
+    }
+}
+
+/// One stored trajectory as inspected.
+#[derive(Debug, Clone)]
+pub struct Entry {
+    /// The decoded trajectory.
+    pub record: TrajectoryRecord,
+    /// Its compressed size.
+    pub compressed_bytes: u64,
+    /// Its uncompressed size.
+    pub raw_bytes: u64,
+    /// Segment holding it (0: in memory only).
+    pub segment: u64,
+    /// Byte offset of its frame in the segment (offline reads only).
+    pub offset: Option<u64>,
+}
+
+impl Entry {
+    /// Decodes a stored (compressed) trajectory.
+    pub fn decode(payload: &[u8], segment: u64, offset: Option<u64>) -> Result<Self> {
+        let (record, raw) = vlngpt_proto::codec::decode_trajectory(payload)?;
+        Ok(Self { record, compressed_bytes: payload.len() as u64, raw_bytes: raw as u64, segment, offset })
+    }
+
+    /// The id `show` accepts: `<actor_id>:<sequence>`.
+    pub fn key(&self) -> String {
+        format!("{}:{}", self.record.actor_id, self.record.sequence)
+    }
+
+    /// Whether `id` names this entry (its key, or its episode id).
+    pub fn is(&self, id: &str) -> bool {
+        id == self.key() || id.parse::<u64>().is_ok_and(|e| e == self.record.episode_id)
+    }
+}
+
+/// Damage found in one segment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Damage {
+    /// Byte offset of the bad frame or record.
+    pub offset: u64,
+    /// What is wrong.
+    pub reason: String,
+}
+
+/// The integrity report of one segment file.
+#[derive(Debug, Clone)]
+pub struct SegmentReport {
+    /// The file.
+    pub path: PathBuf,
+    /// Its number.
+    pub number: u64,
+    /// Its size.
+    pub file_bytes: u64,
+    /// Bytes up to the end of the last good frame.
+    pub valid_bytes: u64,
+    /// Item frames whose trajectory decodes.
+    pub items: u64,
+    /// Watermark frames.
+    pub watermarks: u64,
+    /// The first bad frame (the rest of the file is unreadable), if any.
+    pub frame_damage: Option<Damage>,
+    /// Frames with a good checksum whose content does not decode.
+    pub record_damage: Vec<Damage>,
+}
+
+impl SegmentReport {
+    /// Whether nothing is wrong.
+    pub fn is_clean(&self) -> bool {
+        self.frame_damage.is_none() && self.record_damage.is_empty()
+    }
+}
+
+/// What the log of a shard directory holds, read without modifying it.
+#[derive(Debug, Clone, Default)]
+pub struct LogContents {
+    /// Trajectories, oldest first, duplicates dropped as at recovery.
+    pub entries: Vec<Entry>,
+    /// One report per segment.
+    pub segments: Vec<SegmentReport>,
+    /// Retried inserts found twice in the log (dropped).
+    pub duplicates: u64,
+    /// Bytes of every segment file.
+    pub bytes_on_disk: u64,
+}
+
+fn item_of(payload: &[u8], number: u64, offset: u64) -> std::result::Result<Entry, String> {
+    let req = pb::InsertRequest::decode(payload).map_err(|e| format!("insert record: {e}"))?;
+    let entry = Entry::decode(&req.trajectory, number, Some(offset)).map_err(|e| e.to_string())?;
+    if entry.record.actor_id != req.actor_id || entry.record.sequence != req.sequence {
+        return Err(format!(
+            "insert ({}, {}) holds trajectory ({}, {})",
+            req.actor_id, req.sequence, entry.record.actor_id, entry.record.sequence
+        ));
+    }
+    Ok(entry)
+}
+
+/// Reads every segment of `dir` (read-only): the trajectories it would recover and an
+/// integrity report per segment. A live shard may already have evicted the oldest of
+/// these from memory (its capacity is not recorded in the log).
+pub fn read_log(dir: &Path) -> Result<LogContents> {
+    if !dir.is_dir() {
+        return Err(Error::Config(format!("'{}' is not a replay segment directory", dir.display())));
+    }
+    let mut out = LogContents::default();
+    let mut marks = Watermarks::new();
+    for number in list_segments(dir)? {
+        let path = segment_path(dir, number);
+        let scan = scan_segment(&path)?;
+        out.bytes_on_disk += scan.file_bytes;
+        let mut report = SegmentReport {
+            path: path.clone(),
+            number,
+            file_bytes: scan.file_bytes,
+            valid_bytes: scan.valid_bytes,
+            items: 0,
+            watermarks: 0,
+            frame_damage: scan.damage.map(|(offset, reason)| Damage { offset, reason }),
+            record_damage: Vec::new(),
+        };
+        for record in scan.records {
+            match record.kind {
+                RecordKind::Watermarks => match decode_watermarks(&record.payload) {
+                    Ok(m) => {
+                        report.watermarks += 1;
+                        for (actor, seq) in m {
+                            let e = marks.entry(actor).or_insert(seq);
+                            *e = (*e).max(seq);
+                        }
+                    }
+                    Err(reason) => report
+                        .record_damage
+                        .push(Damage { offset: record.offset, reason: format!("watermarks: {reason}") }),
+                },
+                RecordKind::Item => match item_of(&record.payload, number, record.offset) {
+                    Ok(entry) => {
+                        report.items += 1;
+                        let seen = marks.get(&entry.record.actor_id).copied();
+                        if seen.is_some_and(|s| entry.record.sequence <= s) {
+                            out.duplicates += 1;
+                            continue;
+                        }
+                        marks.insert(entry.record.actor_id.clone(), entry.record.sequence);
+                        out.entries.push(entry);
+                    }
+                    Err(reason) => report.record_damage.push(Damage { offset: record.offset, reason }),
+                },
+            }
+        }
+        out.segments.push(report);
+    }
+    Ok(out)
+}
+
+/// Counts and sizes of a set of trajectories (the offline `info`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Totals {
+    /// Trajectories.
+    pub count: u64,
+    /// Demonstrations among them.
+    pub offline: u64,
+    /// Successes among them.
+    pub successes: u64,
+    /// Compressed bytes.
+    pub compressed_bytes: u64,
+    /// Uncompressed bytes.
+    pub raw_bytes: u64,
+    /// Oldest and newest policy version.
+    pub versions: Option<(u64, u64)>,
+    /// Steps in all.
+    pub steps: u64,
+}
+
+impl Totals {
+    /// Totals of `entries`.
+    pub fn of(entries: &[Entry]) -> Self {
+        let mut t = Totals::default();
+        for e in entries {
+            t.count += 1;
+            t.offline += u64::from(e.record.offline);
+            t.successes += u64::from(e.record.outcome.success);
+            t.compressed_bytes += e.compressed_bytes;
+            t.raw_bytes += e.raw_bytes;
+            t.steps += e.record.steps.len() as u64;
+            let v = e.record.policy_version;
+            t.versions = Some(t.versions.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+        }
+        t
+    }
+
+    /// Uncompressed over compressed bytes.
+    pub fn compression_ratio(&self) -> f64 {
+        if self.compressed_bytes == 0 {
+            0.0
+        } else {
+            self.raw_bytes as f64 / self.compressed_bytes as f64
+        }
+    }
+}
+
+/// Hindsight returns-to-go of a trajectory: the sum of rewards from each step to the end.
+pub fn returns_to_go(r: &TrajectoryRecord) -> Vec<f32> {
+    let mut out = vec![0.0f32; r.steps.len()];
+    let mut acc = 0.0f32;
+    for (i, s) in r.steps.iter().enumerate().rev() {
+        acc += s.reward;
+        out[i] = acc;
+    }
+    out
+}
+
+/// A trajectory as one JSON object (the `dump` format): every field of the record, with
+/// returns-to-go and the policy lag against `newest_version`.
+pub fn to_json(e: &Entry, newest_version: u64) -> serde_json::Value {
+    let r = &e.record;
+    let rtg = returns_to_go(r);
+    serde_json::json!({
+        "key": e.key(),
+        "episode_id": r.episode_id,
+        "actor_id": r.actor_id,
+        "sequence": r.sequence,
+        "policy_version": r.policy_version,
+        "policy_lag": newest_version.saturating_sub(r.policy_version),
+        "instr_id": r.instr_id,
+        "scan": r.scan,
+        "offline": r.offline,
+        "target_return": r.target_return,
+        "outcome": {
+            "success": r.outcome.success,
+            "nav_error": r.outcome.nav_error,
+            "path_length": r.outcome.path_length,
+            "total_return": r.outcome.total_return,
+        },
+        "compressed_bytes": e.compressed_bytes,
+        "raw_bytes": e.raw_bytes,
+        "segment": e.segment,
+        "offset": e.offset,
+        "steps": r.steps.iter().zip(rtg).map(|(s, g)| serde_json::json!({
+            "viewpoint": s.viewpoint,
+            "heading": s.heading,
+            "elevation": s.elevation,
+            "candidates": s.candidates,
+            "action": s.action,
+            "reward": s.reward,
+            "return_to_go": g,
+            "log_prob": s.log_prob,
+            "entropy": s.entropy,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// A histogram with equal-width bins over `[lo, hi]` (integer data gets one bin per value
+/// when there are few).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Histogram {
+    /// What is counted.
+    pub name: String,
+    /// Lower edge of each bin, and the upper edge of the last.
+    pub edges: Vec<f64>,
+    /// Count per bin.
+    pub counts: Vec<u64>,
+}
+
+impl Histogram {
+    /// Bins `values` into at most `bins` bins.
+    pub fn new(name: &str, values: &[f64], bins: usize, integer: bool) -> Self {
+        let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+        let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        if finite.is_empty() {
+            return Self { name: name.into(), edges: vec![0.0, 1.0], counts: vec![0] };
+        }
+        let (lo, hi, n) = if integer && hi - lo < bins as f64 {
+            (lo - 0.5, hi + 0.5, (hi - lo) as usize + 1)
+        } else if hi > lo {
+            (lo, hi, bins.max(1))
+        } else {
+            (lo - 0.5, hi + 0.5, 1)
+        };
+        let width = (hi - lo) / n as f64;
+        let mut counts = vec![0u64; n];
+        for v in finite {
+            let i = (((v - lo) / width) as usize).min(n - 1);
+            counts[i] += 1;
+        }
+        let edges = (0..=n).map(|i| lo + width * i as f64).collect();
+        Self { name: name.into(), edges, counts }
+    }
+
+    /// Text bars, one line per bin.
+    pub fn render_text(&self, width: usize) -> String {
+        let max = self.counts.iter().copied().max().unwrap_or(0).max(1);
+        let mut out = format!("{}\n", self.name);
+        for (i, c) in self.counts.iter().enumerate() {
+            let bar = "#".repeat(((*c as f64 / max as f64) * width as f64).round() as usize);
+            out.push_str(&format!("  [{:>8.2}, {:>8.2})  {:>7}  {bar}\n", self.edges[i], self.edges[i + 1], c));
+        }
+        out
+    }
+}
+
+/// The `stats` histograms: return, length, policy lag (against the newest version) and
+/// success.
+pub fn histograms(entries: &[Entry]) -> Vec<Histogram> {
+    let newest = entries.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
+    let col = |f: &dyn Fn(&Entry) -> f64| entries.iter().map(f).collect::<Vec<_>>();
+    vec![
+        Histogram::new("total return", &col(&|e| f64::from(e.record.outcome.total_return)), 12, false),
+        Histogram::new("length (steps)", &col(&|e| e.record.steps.len() as f64), 12, true),
+        Histogram::new(
+            "policy lag (versions behind the newest)",
+            &col(&|e| newest.saturating_sub(e.record.policy_version) as f64),
+            12,
+            true,
+        ),
+        Histogram::new(
+            "success (0 = failure, 1 = success)",
+            &col(&|e| f64::from(u8::from(e.record.outcome.success))),
+            2,
+            true,
+        ),
+    ]
+}
+
+/// Counts of entries by policy version.
+pub fn by_version(entries: &[Entry]) -> BTreeMap<u64, u64> {
+    let mut out = BTreeMap::new();
+    for e in entries {
+        *out.entry(e.record.policy_version).or_insert(0) += 1;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_bins_integers_one_per_value_and_counts_everything() {
+        let h = Histogram::new("len", &[1.0, 2.0, 2.0, 5.0], 12, true);
+        assert_eq!(h.counts, vec![1, 2, 0, 0, 1]);
+        assert_eq!(h.counts.iter().sum::<u64>(), 4);
+        let r = Histogram::new("ret", &[-1.0, 0.0, 3.0, f64::NAN], 4, false);
+        assert_eq!(r.counts.iter().sum::<u64>(), 3, "non-finite values are left out");
+        assert_eq!(*r.counts.last().expect("bins"), 1, "the maximum lands in the last bin");
+        assert!(Histogram::new("none", &[], 4, false).render_text(10).contains("none"));
+    }
+}
