@@ -95,6 +95,63 @@ fn gen_embedded_then_check_baseline_and_score() {
     assert!(!bad.status.success());
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(stderr.contains("missing") && stderr.contains("instruction ids"), "{stderr}");
+
+    // floor-plan pictures: the shortest-path agent succeeds (✓, its path on the expert's);
+    // the random agent drawn against it fails somewhere else
+    let viz = dir.path().join("viz");
+    let viz_s = viz.to_str().expect("utf-8");
+    let printed =
+        ok(&["viz", "--data-dir", data_s, "--preds", preds.to_str().expect("utf-8"), "--count", "2", "--out", viz_s]);
+    let drawn: Vec<&str> = printed.lines().collect();
+    assert_eq!(drawn.len(), 4, "two episodes, PNG and SVG each: {printed}");
+    for path in &drawn {
+        assert!(std::fs::metadata(path).expect("picture").len() > 2000, "{path}");
+    }
+    let svg = std::fs::read_to_string(drawn.iter().find(|p| p.ends_with(".svg")).expect("svg")).expect("read svg");
+    assert!(svg.contains("✓") && !svg.contains("✗") && svg.contains("expert"), "shortest-path agent succeeds");
+    ok(&[
+        "baseline",
+        "--agent",
+        "random",
+        "--split",
+        "val_unseen",
+        "--data-dir",
+        data_s,
+        "--out",
+        out_s,
+        "--seed",
+        "1",
+    ]);
+    let random = out.join("val_unseen_random_preds.json");
+    let random_metrics = json(&out.join("val_unseen_random_preds.metrics.json"));
+    let failed = random_metrics["episodes"]
+        .as_array()
+        .expect("episodes")
+        .iter()
+        .find(|e| e["success"].as_f64() == Some(0.0))
+        .and_then(|e| e["instr_id"].as_str())
+        .expect("a random agent fails somewhere")
+        .to_string();
+    let printed = ok(&[
+        "viz",
+        "--data-dir",
+        data_s,
+        "--preds",
+        random.to_str().expect("utf-8"),
+        "--compare",
+        preds.to_str().expect("utf-8"),
+        "--instr-id",
+        &failed,
+        "--out",
+        viz_s,
+    ]);
+    let svg_path = printed.lines().find(|p| p.ends_with(".svg")).expect("svg");
+    let svg = std::fs::read_to_string(svg_path).expect("read svg");
+    assert!(svg.contains("✗") && svg.contains("compared run") && svg.contains(&failed), "{svg_path}");
+    let unknown =
+        vlngpt(&["viz", "--data-dir", data_s, "--preds", random.to_str().expect("utf-8"), "--instr-id", "nope_0"]);
+    assert!(!unknown.status.success());
+    assert!(String::from_utf8_lossy(&unknown.stderr).contains("no path for instr_id 'nope_0'"));
 }
 
 #[test]

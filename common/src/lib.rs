@@ -17,6 +17,7 @@ pub mod error;
 pub mod f32_safetensors;
 pub mod features;
 pub mod fingerprint;
+pub mod floorplan;
 pub mod geometry;
 pub mod graph;
 pub mod metrics;

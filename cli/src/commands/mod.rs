@@ -17,6 +17,7 @@ mod replay;
 mod replay_inspect;
 mod security;
 mod text;
+mod viz;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -74,6 +75,9 @@ pub enum Command {
     /// Export a checkpoint's policy as a portable bundle (safetensors, config, tensor
     /// descriptions, a PyTorch forward pass).
     Export(export::ExportArgs),
+    /// Draw episodes on the floor plan of their scan (PNG and SVG), from predictions or
+    /// from replay, beside the expert's path or another run's.
+    Viz(viz::VizArgs),
     /// Observation feature files for R2R from object, caption or geometry annotations.
     #[command(subcommand)]
     Features(features::FeaturesCommand),
@@ -91,6 +95,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Features(command) => features::run(command),
+        Command::Viz(args) => viz::run(&args),
         Command::Export(args) => export::run(&args),
         Command::Replay(command) => replay::run(command),
         Command::Learner(args) => learner::run(&args),
