@@ -17,6 +17,7 @@ run: setup
 # Sets up and runs every test (R2R data from ../shared/data/r2r; required when CI=true).
 test: setup
 	$(CARGO) fmt --all -- --check
+	bash scripts/k8s-check.sh
 	$(CARGO) test --workspace
 
 # Benchmarks (release build): figures printed and written to bench-results/.

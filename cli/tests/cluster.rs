@@ -51,6 +51,7 @@ fn learner_config(run_dir: &Path, replay: &str, init: Option<std::path::PathBuf>
         progress: false,
         device: Device::Cpu,
         security: Default::default(),
+        linger: false,
     }
 }
 

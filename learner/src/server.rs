@@ -62,6 +62,9 @@ pub struct LearnerConfig {
     pub device: Device,
     /// TLS and token, for the weight service and for the replay clients.
     pub security: SecuritySettings,
+    /// After the last step, keep serving the final weights until cancelled (a cluster's
+    /// learner stays up, so actors keep their policy and a restart does not loop).
+    pub linger: bool,
 }
 
 /// What the learner needs of the data.
@@ -349,6 +352,10 @@ pub async fn run(
     .map_err(|e| Error::Transport(format!("training thread: {e}")));
     stop.store(true, Ordering::Relaxed);
     let _ = prefetch.await;
+    if config.linger && matches!(&outcome, Ok(Ok(o)) if !o.interrupted) {
+        tracing::info!("training finished; serving the final weights until stopped");
+        cancel.cancelled().await;
+    }
     serve_cancel.cancel();
     let _ = server.await;
     let outcome = outcome??;

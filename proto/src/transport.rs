@@ -47,6 +47,39 @@ pub fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<Tcp
     })
 }
 
+/// Environment variable that maps addresses to others for every address a process
+/// listens on or dials: `from=to,from=to` with `host:port` on both sides. It lets the
+/// processes of a cluster's manifests run on one machine as written (service names and
+/// container ports mapped to loopback ports); a real cluster leaves it unset.
+pub const ADDRESS_MAP_ENV: &str = "VLNGPT_ADDRESS_MAP";
+
+fn address_map() -> &'static std::collections::HashMap<String, String> {
+    static MAP: std::sync::OnceLock<std::collections::HashMap<String, String>> = std::sync::OnceLock::new();
+    MAP.get_or_init(|| std::env::var(ADDRESS_MAP_ENV).map(|v| parse_address_map(&v)).unwrap_or_default())
+}
+
+/// Parses `from=to,from=to` (entries without `=` are ignored).
+pub fn parse_address_map(text: &str) -> std::collections::HashMap<String, String> {
+    text.split(',')
+        .filter_map(|pair| pair.split_once('='))
+        .map(|(from, to)| (from.trim().to_string(), to.trim().to_string()))
+        .filter(|(from, to)| !from.is_empty() && !to.is_empty())
+        .collect()
+}
+
+/// `addr` (`host:port`, optionally with a scheme) after [`ADDRESS_MAP_ENV`].
+pub fn mapped_address(addr: &str) -> String {
+    let (scheme, rest) = match addr.split_once("://") {
+        Some((s, r)) => (Some(s), r),
+        None => (None, addr),
+    };
+    let mapped = address_map().get(rest).map_or(rest, String::as_str);
+    match scheme {
+        Some(s) => format!("{s}://{mapped}"),
+        None => mapped.to_string(),
+    }
+}
+
 /// `uri` with the scheme that `tls` calls for: `host:port`, `http://host:port` and
 /// `https://host:port` are all accepted.
 pub fn normalize_uri(uri: &str, tls: bool) -> String {
@@ -56,7 +89,7 @@ pub fn normalize_uri(uri: &str, tls: bool) -> String {
 
 /// A client endpoint for `uri` with the shared settings and, when configured, TLS.
 pub fn endpoint(uri: &str, connect_timeout: Duration, security: &ClientSecurity) -> Result<Endpoint, String> {
-    let normalized = normalize_uri(uri, security.tls.is_some());
+    let normalized = normalize_uri(&mapped_address(uri), security.tls.is_some());
     let endpoint = Endpoint::from_shared(normalized).map_err(|e| format!("endpoint '{uri}': {e}"))?;
     let endpoint = match &security.tls {
         Some(tls) => endpoint.tls_config(tls.clone()).map_err(|e| format!("endpoint '{uri}': TLS settings: {e}"))?,
@@ -80,12 +113,20 @@ pub fn channel(uri: &str, connect_timeout: Duration, security: &ClientSecurity) 
 
 #[cfg(test)]
 mod tests {
-    use super::normalize_uri;
+    use super::{normalize_uri, parse_address_map};
 
     #[test]
     fn schemes_follow_tls() {
         assert_eq!(normalize_uri("replay-0:50051", false), "http://replay-0:50051");
         assert_eq!(normalize_uri("http://a:1", true), "https://a:1");
         assert_eq!(normalize_uri("https://a:1", false), "http://a:1");
+    }
+
+    #[test]
+    fn address_maps_parse_pairs() {
+        let m = parse_address_map("replay-0.replay:50051=127.0.0.1:4001, 0.0.0.0:9090=127.0.0.1:4002,junk,=x");
+        assert_eq!(m.len(), 2);
+        assert_eq!(m["replay-0.replay:50051"], "127.0.0.1:4001");
+        assert_eq!(m["0.0.0.0:9090"], "127.0.0.1:4002");
     }
 }

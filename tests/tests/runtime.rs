@@ -78,6 +78,7 @@ async fn actor_replay_learner_round_trip() {
         progress: false,
         device: Device::Cpu,
         security: Default::default(),
+        linger: false,
     };
     let inputs =
         LearnerInputs { data: small_embedded(3, 1, 16), texts: texts.clone(), encoder_identity: encoder.identity() };
@@ -208,6 +209,7 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
         progress: false,
         device: Device::Cpu,
         security: Default::default(),
+        linger: false,
     };
     let (l, _) = listener().await;
     let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };

@@ -144,6 +144,9 @@ pub struct LearnerArgs {
     /// Device.
     #[arg(long, value_enum, default_value = "auto")]
     pub device: DeviceChoice,
+    /// After the last step, keep serving the final weights until stopped (for clusters).
+    #[arg(long)]
+    pub linger: bool,
     /// TLS and token.
     #[command(flatten)]
     pub security: SecurityArgs,
@@ -167,6 +170,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<ExitCode> {
         progress: true,
         device,
         security: args.security.settings()?,
+        linger: args.linger,
     };
     let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };
     let (rt, cancel) = runtime_with_shutdown()?;

@@ -238,6 +238,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             progress: true,
             device,
             security: security.clone(),
+            linger: false,
         };
         let inputs = LearnerInputs { data, texts: texts.clone(), encoder_identity: identity };
         let learner = tokio::spawn(vlngpt_learner::server::run(config, inputs, learner_listener, None, cancel.clone()));

@@ -205,5 +205,12 @@ pub fn runtime_with_shutdown() -> anyhow::Result<(tokio::runtime::Runtime, tokio
 
 /// Binds a listener, naming the address on failure.
 pub async fn bind(addr: &str) -> anyhow::Result<tokio::net::TcpListener> {
-    tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))
+    let mapped = vlngpt_proto::transport::mapped_address(addr);
+    tokio::net::TcpListener::bind(&mapped).await.with_context(|| {
+        if mapped == addr {
+            format!("binding {addr}")
+        } else {
+            format!("binding {addr} (mapped to {mapped})")
+        }
+    })
 }

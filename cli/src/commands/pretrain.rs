@@ -65,16 +65,29 @@ pub struct PretrainArgs {
     /// Initialise the transformer blocks from an HF GPT-2 `model.safetensors`.
     #[arg(long)]
     pub init_gpt2: Option<PathBuf>,
+    /// Do nothing when the run directory holds a finished pre-training, resume it when it
+    /// holds an interrupted one (for a cluster's init container, which may run again).
+    #[arg(long, conflicts_with = "resume")]
+    pub if_missing: bool,
 }
 
 /// Runs the command.
 pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
+    if args.if_missing && args.run_dir.join("summary.json").exists() {
+        println!("pre-training already finished in {}: nothing to do", args.run_dir.display());
+        return Ok(ExitCode::SUCCESS);
+    }
+    let resume = match &args.resume {
+        Some(dir) => Some(dir.clone()),
+        None if args.if_missing => vlngpt_learner::pretrain::latest_checkpoint(&args.run_dir),
+        None => None,
+    };
     let device = args.device.device()?;
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
-    let mut run = match &args.resume {
+    let mut run = match &resume {
         Some(dir) => Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?,
         None => {
             let mut config = PretrainConfig::for_preset(args.preset);

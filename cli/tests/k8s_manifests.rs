@@ -1,0 +1,490 @@
+//! The Kubernetes manifests describe a system that works: the `smoke` overlay is rendered
+//! with `kubectl kustomize`, and every pod it declares (replay StatefulSet replicas, the
+//! learner with its init container, the actor Deployment's replicas) is started as local
+//! processes with exactly its container's command, arguments and environment (ConfigMap
+//! `envFrom`, `fieldRef` pod names, `$(VAR)` expansion as Kubernetes does it). The only
+//! additions are the Secret's token value and `VLNGPT_ADDRESS_MAP`, which maps service
+//! names and container ports to loopback ports. The cluster must train: actors insert,
+//! the learner steps and publishes, and actors pick up new versions.
+//!
+//! Skipped (with a message) where kubectl is not installed.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const TOKEN: &str = "manifest-test-token-7f3a";
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn render(overlay: &str) -> Option<Vec<Value>> {
+    let out =
+        match Command::new("kubectl").arg("kustomize").arg(repo_root().join("k8s/overlays").join(overlay)).output() {
+            Ok(o) => o,
+            Err(e) => {
+                eprintln!("skipping: kubectl is not available ({e})");
+                return None;
+            }
+        };
+    assert!(out.status.success(), "kubectl kustomize failed: {}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).expect("utf-8 manifests");
+    let docs = serde_yaml_ng::Deserializer::from_str(&text)
+        .map(|d| <Value as serde::Deserialize>::deserialize(d).expect("yaml document"))
+        .filter(|v| !v.is_null())
+        .collect();
+    Some(docs)
+}
+
+/// Kubernetes' `$(VAR)` expansion: defined variables are replaced, `$$` escapes, anything
+/// else is left as written.
+fn expand(text: &str, env: &BTreeMap<String, String>) -> String {
+    let mut out = String::new();
+    let mut rest = text;
+    while let Some(i) = rest.find('$') {
+        out.push_str(&rest[..i]);
+        let tail = &rest[i..];
+        if let Some(t) = tail.strip_prefix("$$") {
+            out.push('$');
+            rest = t;
+        } else if let Some(end) = tail.strip_prefix("$(").and_then(|t| t.find(')')) {
+            let name = &tail[2..2 + end];
+            match env.get(name) {
+                Some(v) => out.push_str(v),
+                None => out.push_str(&tail[..3 + end]),
+            }
+            rest = &tail[3 + end..];
+        } else {
+            out.push('$');
+            rest = &tail[1..];
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+fn strings(v: &Value) -> Vec<String> {
+    v.as_array().map(|a| a.iter().map(|s| s.as_str().expect("string").to_string()).collect()).unwrap_or_default()
+}
+
+/// One container as the manifests declare it.
+#[derive(Debug, Clone)]
+struct Container {
+    name: String,
+    command: Vec<String>,
+    args: Vec<String>,
+    env: Vec<Value>,
+    env_from: Vec<Value>,
+    working_dir: Option<String>,
+    ports: Vec<(String, u16)>,
+}
+
+impl Container {
+    fn parse(v: &Value) -> Self {
+        Self {
+            name: v["name"].as_str().expect("container name").to_string(),
+            command: strings(&v["command"]),
+            args: strings(&v["args"]),
+            env: v["env"].as_array().cloned().unwrap_or_default(),
+            env_from: v["envFrom"].as_array().cloned().unwrap_or_default(),
+            working_dir: v["workingDir"].as_str().map(str::to_string),
+            ports: v["ports"]
+                .as_array()
+                .map(|ps| {
+                    ps.iter()
+                        .map(|p| {
+                            (
+                                p["name"].as_str().unwrap_or("").to_string(),
+                                p["containerPort"].as_u64().expect("port") as u16,
+                            )
+                        })
+                        .collect()
+                })
+                .unwrap_or_default(),
+        }
+    }
+
+    /// The environment Kubernetes would give it in pod `pod`.
+    fn environment(
+        &self,
+        pod: &str,
+        config_maps: &HashMap<String, BTreeMap<String, String>>,
+    ) -> BTreeMap<String, String> {
+        let mut env = BTreeMap::new();
+        for source in &self.env_from {
+            let name = source["configMapRef"]["name"].as_str().expect("only configMapRef envFrom is used");
+            env.extend(
+                config_maps.get(name).unwrap_or_else(|| panic!("ConfigMap {name} not in the manifests")).clone(),
+            );
+        }
+        for var in &self.env {
+            let name = var["name"].as_str().expect("env name").to_string();
+            let value = if let Some(v) = var["value"].as_str() {
+                expand(v, &env)
+            } else if let Some(field) = var["valueFrom"]["fieldRef"]["fieldPath"].as_str() {
+                assert_eq!(field, "metadata.name", "only the pod name is taken from the downward API");
+                pod.to_string()
+            } else if var["valueFrom"]["secretKeyRef"].is_object() {
+                let r = &var["valueFrom"]["secretKeyRef"];
+                assert_eq!((r["name"].as_str(), r["key"].as_str()), (Some("vlngpt-auth"), Some("token")));
+                TOKEN.to_string()
+            } else if let Some(r) = var["valueFrom"]["configMapKeyRef"].as_object() {
+                let cm = r["name"].as_str().expect("name");
+                config_maps[cm][r["key"].as_str().expect("key")].clone()
+            } else {
+                panic!("unsupported env source for {name}: {var}");
+            };
+            env.insert(name, value);
+        }
+        env
+    }
+}
+
+/// A pod to run.
+#[derive(Debug, Clone)]
+struct Pod {
+    name: String,
+    component: String,
+    init: Vec<Container>,
+    containers: Vec<Container>,
+}
+
+fn pods(docs: &[Value]) -> Vec<Pod> {
+    let mut out = Vec::new();
+    for d in docs {
+        let kind = d["kind"].as_str().unwrap_or("");
+        if kind != "StatefulSet" && kind != "Deployment" {
+            continue;
+        }
+        let name = d["metadata"]["name"].as_str().expect("name");
+        let replicas = d["spec"]["replicas"].as_u64().unwrap_or(1);
+        let spec = &d["spec"]["template"]["spec"];
+        let component = d["spec"]["template"]["metadata"]["labels"]["app.kubernetes.io/component"]
+            .as_str()
+            .expect("component label")
+            .to_string();
+        let parse = |v: &Value| v.as_array().map(|a| a.iter().map(Container::parse).collect()).unwrap_or_default();
+        for i in 0..replicas {
+            let pod = if kind == "StatefulSet" { format!("{name}-{i}") } else { format!("{name}-7d9f-{i}") };
+            out.push(Pod {
+                name: pod,
+                component: component.clone(),
+                init: parse(&spec["initContainers"]),
+                containers: parse(&spec["containers"]),
+            });
+        }
+    }
+    out
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}
+
+/// Loopback ports for every pod's container ports, and the dial names of the Services.
+struct Network {
+    /// (pod, container port) → loopback port.
+    ports: HashMap<(String, u16), u16>,
+    /// `name:port` the manifests dial → `127.0.0.1:port`.
+    services: Vec<(String, String)>,
+}
+
+impl Network {
+    fn new(docs: &[Value], pods: &[Pod]) -> Self {
+        let mut ports = HashMap::new();
+        for p in pods {
+            for c in &p.containers {
+                for &(_, port) in &c.ports {
+                    ports.insert((p.name.clone(), port), free_port());
+                }
+            }
+        }
+        let mut services = Vec::new();
+        for d in docs.iter().filter(|d| d["kind"] == "Service") {
+            let svc = d["metadata"]["name"].as_str().expect("service name");
+            let component = d["spec"]["selector"]["app.kubernetes.io/component"].as_str().expect("selector");
+            let headless = d["spec"]["clusterIP"].as_str() == Some("None");
+            let members: Vec<&Pod> = pods.iter().filter(|p| p.component == component).collect();
+            assert!(!members.is_empty(), "service {svc} selects no pod");
+            for sp in d["spec"]["ports"].as_array().expect("ports") {
+                let port = sp["port"].as_u64().expect("port") as u16;
+                let target = sp["targetPort"].as_str().expect("named targetPort");
+                for (i, pod) in members.iter().enumerate() {
+                    let container_port = pod
+                        .containers
+                        .iter()
+                        .flat_map(|c| c.ports.iter())
+                        .find(|(n, _)| n == target)
+                        .unwrap_or_else(|| panic!("{svc}: no container port named {target}"))
+                        .1;
+                    let local = ports[&(pod.name.clone(), container_port)];
+                    if headless {
+                        services.push((format!("{}.{svc}:{port}", pod.name), format!("127.0.0.1:{local}")));
+                    } else if i == 0 {
+                        services.push((format!("{svc}:{port}"), format!("127.0.0.1:{local}")));
+                    }
+                }
+            }
+        }
+        Self { ports, services }
+    }
+
+    /// The address map of `pod`: its own listen addresses, then every service name.
+    fn map_for(&self, pod: &Pod) -> String {
+        let mut entries: Vec<String> = Vec::new();
+        for c in &pod.containers {
+            for &(_, port) in &c.ports {
+                entries.push(format!("0.0.0.0:{port}=127.0.0.1:{}", self.ports[&(pod.name.clone(), port)]));
+            }
+        }
+        entries.extend(self.services.iter().map(|(a, b)| format!("{a}={b}")));
+        entries.join(",")
+    }
+
+    fn metrics(&self, pod: &Pod) -> String {
+        let port = pod.containers[0].ports.iter().find(|(n, _)| n == "metrics").expect("metrics port").1;
+        format!("127.0.0.1:{}", self.ports[&(pod.name.clone(), port)])
+    }
+}
+
+fn command_for(
+    c: &Container,
+    pod: &Pod,
+    cwd: &Path,
+    address_map: &str,
+    cms: &HashMap<String, BTreeMap<String, String>>,
+) -> Command {
+    assert_eq!(c.working_dir.as_deref(), Some("/var/lib/vlngpt"), "{}: paths are relative to the working dir", c.name);
+    let env = c.environment(&pod.name, cms);
+    let argv: Vec<String> = c.command.iter().chain(&c.args).map(|a| expand(a, &env)).collect();
+    for a in &argv {
+        assert!(!a.contains("$("), "{}: unexpanded variable in {a}", c.name);
+    }
+    assert_eq!(argv[0], "vlngpt", "the image's binary");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vlngpt"));
+    cmd.args(&argv[1..])
+        .current_dir(cwd)
+        .env_clear()
+        .env("PATH", std::env::var("PATH").unwrap_or_default())
+        .env("HOME", cwd)
+        .envs(&env)
+        .env(vlngpt_proto::transport::ADDRESS_MAP_ENV, address_map);
+    cmd
+}
+
+fn http_get(addr: &str, path: &str) -> Option<String> {
+    let mut s = std::net::TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").ok()?;
+    let mut body = String::new();
+    s.read_to_string(&mut body).ok()?;
+    Some(body)
+}
+
+/// Sum of a metric over its label sets.
+fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .filter(|l| l.starts_with(name) && matches!(l.as_bytes().get(name.len()), Some(b' ' | b'{')))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+/// Running containers: name, log file, process.
+struct Running(Vec<(String, PathBuf, Child)>);
+
+impl Running {
+    fn terminate(&mut self) -> Vec<(String, Option<std::process::ExitStatus>)> {
+        for (_, _, c) in &self.0 {
+            let _ = Command::new("kill").arg("-TERM").arg(c.id().to_string()).status();
+        }
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let mut out = Vec::new();
+        for (name, _, c) in &mut self.0 {
+            let status = loop {
+                match c.try_wait() {
+                    Ok(Some(s)) => break Some(s),
+                    _ if Instant::now() > deadline => {
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break None;
+                    }
+                    _ => std::thread::sleep(Duration::from_millis(100)),
+                }
+            };
+            out.push((name.clone(), status));
+        }
+        self.0.clear();
+        out
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        for (_, _, c) in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn tail(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(30)..].join("\n")
+}
+
+#[test]
+fn the_smoke_overlay_trains_when_run_as_written() {
+    let Some(docs) = render("smoke") else { return };
+    let config_maps: HashMap<String, BTreeMap<String, String>> = docs
+        .iter()
+        .filter(|d| d["kind"] == "ConfigMap")
+        .map(|d| {
+            let data = d["data"].as_object().expect("data");
+            let map = data.iter().map(|(k, v)| (k.clone(), v.as_str().expect("string value").to_string())).collect();
+            (d["metadata"]["name"].as_str().expect("name").to_string(), map)
+        })
+        .collect();
+    let pods = pods(&docs);
+    let count = |c: &str| pods.iter().filter(|p| p.component == c).count();
+    assert_eq!((count("replay"), count("learner"), count("actor")), (2, 1, 2), "{pods:?}");
+    let net = Network::new(&docs, &pods);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let logs = tmp.path().join("logs");
+    std::fs::create_dir_all(&logs).expect("logs");
+
+    // init containers run to completion first, as in the pod
+    for pod in &pods {
+        let cwd = tmp.path().join(&pod.name);
+        std::fs::create_dir_all(&cwd).expect("pod dir");
+        for c in &pod.init {
+            let log = logs.join(format!("{}-{}.log", pod.name, c.name));
+            let out = command_for(c, pod, &cwd, &net.map_for(pod), &config_maps).output().expect("run init container");
+            std::fs::write(&log, [&out.stdout[..], &out.stderr[..]].concat()).expect("log");
+            assert!(out.status.success(), "init container {} of {} failed:\n{}", c.name, pod.name, tail(&log));
+        }
+    }
+    let mut running = Running(Vec::new());
+    for pod in &pods {
+        let cwd = tmp.path().join(&pod.name);
+        for c in &pod.containers {
+            let path = logs.join(format!("{}-{}.log", pod.name, c.name));
+            let log = std::fs::File::create(&path).expect("log");
+            let child = command_for(c, pod, &cwd, &net.map_for(pod), &config_maps)
+                .stdout(log.try_clone().expect("log"))
+                .stderr(log)
+                .spawn()
+                .expect("start container");
+            running.0.push((pod.name.clone(), path, child));
+        }
+    }
+
+    let learner = pods.iter().find(|p| p.component == "learner").expect("learner");
+    let shards: Vec<&Pod> = pods.iter().filter(|p| p.component == "replay").collect();
+    let actors: Vec<&Pod> = pods.iter().filter(|p| p.component == "actor").collect();
+    let seeded: f64 = config_maps["vlngpt-config"]["VLNGPT_SEED_TRAJECTORIES"].parse().expect("seed count");
+    let deadline = Instant::now() + Duration::from_secs(400);
+    let mut last;
+    let trained = loop {
+        for (name, log, child) in &mut running.0 {
+            if let Ok(Some(status)) = child.try_wait() {
+                panic!("{name} exited ({status}):\n{}", tail(log));
+            }
+        }
+        let l = http_get(&net.metrics(learner), "/metrics").unwrap_or_default();
+        let steps = metric(&l, "vlngpt_learner_steps_total");
+        let version = metric(&l, "vlngpt_learner_weight_version");
+        let inserts: f64 = shards
+            .iter()
+            .map(|s| metric(&http_get(&net.metrics(s), "/metrics").unwrap_or_default(), "vlngpt_replay_inserts_total"))
+            .sum();
+        let actor_versions: Vec<f64> = actors
+            .iter()
+            .map(|a| metric(&http_get(&net.metrics(a), "/metrics").unwrap_or_default(), "vlngpt_actor_policy_version"))
+            .collect();
+        last = format!(
+            "learner steps {steps}, version {version}; replay inserts {inserts}; actor versions {actor_versions:?}"
+        );
+        if steps >= 12.0 && version >= 3.0 && inserts > seeded && actor_versions.iter().all(|&v| v >= 2.0) {
+            break true;
+        }
+        if Instant::now() > deadline {
+            break false;
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    let health = http_get(&net.metrics(learner), "/healthz").unwrap_or_default();
+    let statuses = running.terminate();
+    let all_logs: String = std::fs::read_dir(&logs)
+        .expect("logs")
+        .map(|e| {
+            let p = e.expect("entry").path();
+            format!("==> {}\n{}\n", p.display(), tail(&p))
+        })
+        .collect();
+    assert!(trained, "the cluster did not train: {last}\n{all_logs}");
+    eprintln!("the cluster trained: {last}");
+    assert!(health.starts_with("HTTP/1.1 200"), "{health}");
+    for (name, status) in statuses {
+        assert!(status.is_some_and(|s| s.success()), "{name} did not stop cleanly on SIGTERM: {status:?}\n{all_logs}");
+    }
+}
+
+#[test]
+fn every_overlay_renders_with_the_parts_a_cluster_needs() {
+    for overlay in ["cpu-small", "gpu", "smoke"] {
+        let Some(docs) = render(overlay) else { return };
+        let kinds: Vec<&str> = docs.iter().filter_map(|d| d["kind"].as_str()).collect();
+        for k in ["Namespace", "ConfigMap", "Service", "StatefulSet", "Deployment", "NetworkPolicy"] {
+            assert!(kinds.contains(&k), "{overlay}: no {k}");
+        }
+        let pods = pods(&docs);
+        for pod in &pods {
+            for c in pod.containers.iter().chain(&pod.init) {
+                let cfg: HashMap<String, BTreeMap<String, String>> = docs
+                    .iter()
+                    .filter(|d| d["kind"] == "ConfigMap")
+                    .map(|d| {
+                        let data = d["data"].as_object().expect("data");
+                        (
+                            d["metadata"]["name"].as_str().expect("name").to_string(),
+                            data.iter().map(|(k, v)| (k.clone(), v.as_str().expect("str").to_string())).collect(),
+                        )
+                    })
+                    .collect();
+                let env = c.environment(&pod.name, &cfg);
+                for a in c.args.iter().map(|a| expand(a, &env)) {
+                    assert!(!a.contains("$("), "{overlay}/{}: '{a}' names a variable that is not defined", c.name);
+                }
+            }
+        }
+        // one replay endpoint per replica
+        let replicas = docs
+            .iter()
+            .find(|d| d["kind"] == "StatefulSet" && d["metadata"]["name"] == "replay")
+            .and_then(|d| d["spec"]["replicas"].as_u64())
+            .expect("replay replicas");
+        let endpoints = docs
+            .iter()
+            .find(|d| d["kind"] == "ConfigMap")
+            .and_then(|d| d["data"]["VLNGPT_REPLAY_ENDPOINTS"].as_str())
+            .expect("endpoints")
+            .split(',')
+            .count() as u64;
+        assert_eq!(endpoints, replicas, "{overlay}: VLNGPT_REPLAY_ENDPOINTS must list every replay replica");
+        if overlay == "gpu" {
+            let learner = docs
+                .iter()
+                .find(|d| d["metadata"]["name"] == "learner" && d["kind"] == "StatefulSet")
+                .expect("learner");
+            let c = &learner["spec"]["template"]["spec"]["containers"][0];
+            assert_eq!(c["resources"]["limits"]["nvidia.com/gpu"].as_u64(), Some(1));
+            assert!(c["env"].as_array().expect("env").iter().any(|e| e["name"] == "VLNGPT_TLS_CERT"));
+        }
+    }
+}

@@ -1,0 +1,120 @@
+# Replay shards: pod replay-<i> serves shard replay-<i>, its segment log on its own PVC.
+apiVersion: v1
+kind: Service
+metadata:
+  name: replay
+  labels:
+    app.kubernetes.io/name: vlngpt
+    app.kubernetes.io/component: replay
+spec:
+  clusterIP: None
+  selector:
+    app.kubernetes.io/name: vlngpt
+    app.kubernetes.io/component: replay
+  ports:
+    - name: grpc
+      port: 50051
+      targetPort: grpc
+    - name: metrics
+      port: 9090
+      targetPort: metrics
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: replay
+  labels:
+    app.kubernetes.io/name: vlngpt
+    app.kubernetes.io/component: replay
+spec:
+  serviceName: replay
+  replicas: 2
+  podManagementPolicy: Parallel
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: vlngpt
+      app.kubernetes.io/component: replay
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: vlngpt
+        app.kubernetes.io/component: replay
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9090"
+        prometheus.io/path: /metrics
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+      terminationGracePeriodSeconds: 30
+      containers:
+        - name: replay
+          image: vlngpt
+          workingDir: /var/lib/vlngpt
+          command: ["vlngpt"]
+          args:
+            - --log-level=$(VLNGPT_LOG)
+            - replay
+            - serve
+            - --name=$(POD_NAME)
+            - --listen=0.0.0.0:50051
+            - --metrics-listen=0.0.0.0:9090
+            - --dir=segments
+            - --capacity=$(VLNGPT_REPLAY_CAPACITY)
+            - --sync=$(VLNGPT_REPLAY_SYNC)
+          envFrom:
+            - configMapRef:
+                name: vlngpt-config
+          env:
+            - name: POD_NAME
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.name
+            - name: VLNGPT_AUTH_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: vlngpt-auth
+                  key: token
+          ports:
+            - name: grpc
+              containerPort: 50051
+            - name: metrics
+              containerPort: 9090
+          readinessProbe:
+            httpGet:
+              path: /healthz
+              port: metrics
+            periodSeconds: 5
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: metrics
+            initialDelaySeconds: 10
+            periodSeconds: 10
+            failureThreshold: 6
+          resources:
+            requests:
+              cpu: "1"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 4Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: segments
+              mountPath: /var/lib/vlngpt/segments
+  volumeClaimTemplates:
+    - metadata:
+        name: segments
+      spec:
+        accessModes: ["ReadWriteOnce"]
+        resources:
+          requests:
+            storage: 20Gi
