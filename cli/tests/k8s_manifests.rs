@@ -338,18 +338,22 @@ fn tail(path: &Path) -> String {
     lines[lines.len().saturating_sub(30)..].join("\n")
 }
 
-#[test]
-fn the_smoke_overlay_trains_when_run_as_written() {
-    let Some(docs) = render("smoke") else { return };
-    let config_maps: HashMap<String, BTreeMap<String, String>> = docs
-        .iter()
+/// The data of every ConfigMap, by name.
+fn config_maps(docs: &[Value]) -> HashMap<String, BTreeMap<String, String>> {
+    docs.iter()
         .filter(|d| d["kind"] == "ConfigMap")
         .map(|d| {
             let data = d["data"].as_object().expect("data");
             let map = data.iter().map(|(k, v)| (k.clone(), v.as_str().expect("string value").to_string())).collect();
             (d["metadata"]["name"].as_str().expect("name").to_string(), map)
         })
-        .collect();
+        .collect()
+}
+
+#[test]
+fn the_smoke_overlay_trains_when_run_as_written() {
+    let Some(docs) = render("smoke") else { return };
+    let config_maps = config_maps(&docs);
     let pods = pods(&docs);
     let count = |c: &str| pods.iter().filter(|p| p.component == c).count();
     assert_eq!((count("replay"), count("learner"), count("actor")), (2, 1, 2), "{pods:?}");
@@ -443,20 +447,9 @@ fn every_overlay_renders_with_the_parts_a_cluster_needs() {
         for k in ["Namespace", "ConfigMap", "Service", "StatefulSet", "Deployment", "NetworkPolicy"] {
             assert!(kinds.contains(&k), "{overlay}: no {k}");
         }
-        let pods = pods(&docs);
-        for pod in &pods {
+        let cfg = config_maps(&docs);
+        for pod in &pods(&docs) {
             for c in pod.containers.iter().chain(&pod.init) {
-                let cfg: HashMap<String, BTreeMap<String, String>> = docs
-                    .iter()
-                    .filter(|d| d["kind"] == "ConfigMap")
-                    .map(|d| {
-                        let data = d["data"].as_object().expect("data");
-                        (
-                            d["metadata"]["name"].as_str().expect("name").to_string(),
-                            data.iter().map(|(k, v)| (k.clone(), v.as_str().expect("str").to_string())).collect(),
-                        )
-                    })
-                    .collect();
                 let env = c.environment(&pod.name, &cfg);
                 for a in c.args.iter().map(|a| expand(a, &env)) {
                     assert!(!a.contains("$("), "{overlay}/{}: '{a}' names a variable that is not defined", c.name);

@@ -23,8 +23,9 @@ pub struct SecurityArgs {
     /// Name expected in peers' certificates when it differs from the endpoint's host.
     #[arg(long, env = "VLNGPT_TLS_DOMAIN")]
     pub tls_domain: Option<String>,
-    /// File holding the shared bearer token (surrounding whitespace is ignored).
-    #[arg(long, env = "VLNGPT_AUTH_TOKEN_FILE", conflicts_with = "auth_token")]
+    /// File holding the shared bearer token (surrounding whitespace is ignored); it wins
+    /// over --auth-token.
+    #[arg(long, env = "VLNGPT_AUTH_TOKEN_FILE")]
     pub auth_token_file: Option<PathBuf>,
     /// The shared bearer token (prefer the environment variable: arguments show in `ps`).
     #[arg(long, env = "VLNGPT_AUTH_TOKEN", hide_env_values = true)]
