@@ -5,7 +5,9 @@
 //! `envFrom`, `fieldRef` pod names, `$(VAR)` expansion as Kubernetes does it). The only
 //! additions are the Secret's token value and `VLNGPT_ADDRESS_MAP`, which maps service
 //! names and container ports to loopback ports. The cluster must train: actors insert,
-//! the learner steps and publishes, and actors pick up new versions.
+//! the learner steps and publishes, and actors pick up new versions. The same runs again
+//! with the TLS component added and its Secret materialised at its mount path: everything
+//! then speaks TLS (a plain-text client is refused) and the cluster still trains.
 //!
 //! Skipped (with a message) where kubectl is not installed.
 
@@ -24,14 +26,18 @@ fn repo_root() -> PathBuf {
 }
 
 fn render(overlay: &str) -> Option<Vec<Value>> {
-    let out =
-        match Command::new("kubectl").arg("kustomize").arg(repo_root().join("k8s/overlays").join(overlay)).output() {
-            Ok(o) => o,
-            Err(e) => {
-                eprintln!("skipping: kubectl is not available ({e})");
-                return None;
-            }
-        };
+    render_dir(&repo_root().join("k8s/overlays").join(overlay))
+}
+
+/// `kubectl kustomize DIR` as JSON documents; `None` (skip) without kubectl.
+fn render_dir(dir: &Path) -> Option<Vec<Value>> {
+    let out = match Command::new("kubectl").arg("kustomize").arg(dir).output() {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("skipping: kubectl is not available ({e})");
+            return None;
+        }
+    };
     assert!(out.status.success(), "kubectl kustomize failed: {}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8(out.stdout).expect("utf-8 manifests");
     let docs = serde_yaml_ng::Deserializer::from_str(&text)
@@ -152,6 +158,8 @@ struct Pod {
     component: String,
     init: Vec<Container>,
     containers: Vec<Container>,
+    /// Secret volumes: secret name and mount path.
+    secret_mounts: Vec<(String, String)>,
 }
 
 fn pods(docs: &[Value]) -> Vec<Pod> {
@@ -169,6 +177,26 @@ fn pods(docs: &[Value]) -> Vec<Pod> {
             .expect("component label")
             .to_string();
         let parse = |v: &Value| v.as_array().map(|a| a.iter().map(Container::parse).collect()).unwrap_or_default();
+        let secrets: HashMap<&str, &str> = spec["volumes"]
+            .as_array()
+            .map(|vs| {
+                vs.iter().filter_map(|v| Some((v["name"].as_str()?, v["secret"]["secretName"].as_str()?))).collect()
+            })
+            .unwrap_or_default();
+        let mut secret_mounts = Vec::new();
+        for c in spec["containers"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .chain(spec["initContainers"].as_array().into_iter().flatten())
+        {
+            for m in c["volumeMounts"].as_array().into_iter().flatten() {
+                if let Some(secret) = m["name"].as_str().and_then(|n| secrets.get(n)) {
+                    let path = m["mountPath"].as_str().expect("mountPath").to_string();
+                    secret_mounts.push((secret.to_string(), path));
+                }
+            }
+        }
         for i in 0..replicas {
             let pod = if kind == "StatefulSet" { format!("{name}-{i}") } else { format!("{name}-7d9f-{i}") };
             out.push(Pod {
@@ -176,6 +204,7 @@ fn pods(docs: &[Value]) -> Vec<Pod> {
                 component: component.clone(),
                 init: parse(&spec["initContainers"]),
                 containers: parse(&spec["containers"]),
+                secret_mounts: secret_mounts.clone(),
             });
         }
     }
@@ -353,6 +382,38 @@ fn config_maps(docs: &[Value]) -> HashMap<String, BTreeMap<String, String>> {
 #[test]
 fn the_smoke_overlay_trains_when_run_as_written() {
     let Some(docs) = render("smoke") else { return };
+    run_and_check(&docs, &HashMap::new());
+}
+
+#[test]
+fn the_smoke_overlay_with_the_tls_component_trains_over_tls() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = repo_root().canonicalize().expect("repo root");
+    // kustomize takes only relative paths: climb from the temporary directory to /
+    let up = "../".repeat(tmp.path().canonicalize().expect("tmp").components().count() - 1);
+    let root = PathBuf::from(format!("{up}{}", root.display().to_string().trim_start_matches('/')));
+    std::fs::write(
+        tmp.path().join("kustomization.yaml"),
+        format!(
+            "apiVersion: kustomize.config.k8s.io/v1beta1\nkind: Kustomization\nresources:\n  - {}\ncomponents:\n  - {}\n",
+            root.join("k8s/overlays/smoke").display(),
+            root.join("k8s/components/tls").display()
+        ),
+    )
+    .expect("kustomization");
+    let Some(docs) = render_dir(tmp.path()) else { return };
+    // the Secret vlngpt-tls: one certificate, named as k8s/README.md says, for every server
+    let certs = vlngpt_tests::write_test_certs(&tmp.path().join("secret"), &["vlngpt"]);
+    let files = vec![("tls.crt", certs.cert), ("tls.key", certs.key), ("ca.crt", certs.ca)];
+    run_and_check(&docs, &HashMap::from([("vlngpt-tls".to_string(), files)]));
+}
+
+/// Secret contents by name: file name in the volume and where the test keeps it.
+type Secrets = HashMap<String, Vec<(&'static str, PathBuf)>>;
+
+/// Runs every pod of `docs` as written and checks that the cluster trains.
+fn run_and_check(docs: &[Value], secrets: &Secrets) {
+    let docs = docs.to_vec();
     let config_maps = config_maps(&docs);
     let pods = pods(&docs);
     let count = |c: &str| pods.iter().filter(|p| p.component == c).count();
@@ -362,10 +423,19 @@ fn the_smoke_overlay_trains_when_run_as_written() {
     let logs = tmp.path().join("logs");
     std::fs::create_dir_all(&logs).expect("logs");
 
-    // init containers run to completion first, as in the pod
+    // secret volumes at their mount paths, then init containers run to completion first,
+    // as in the pod
     for pod in &pods {
         let cwd = tmp.path().join(&pod.name);
         std::fs::create_dir_all(&cwd).expect("pod dir");
+        for (secret, mount) in &pod.secret_mounts {
+            let relative = mount.strip_prefix("/var/lib/vlngpt/").expect("secrets mounted under the working directory");
+            let files = secrets.get(secret).unwrap_or_else(|| panic!("the test has no Secret {secret}"));
+            std::fs::create_dir_all(cwd.join(relative)).expect("mount dir");
+            for (name, source) in files {
+                std::fs::copy(source, cwd.join(relative).join(name)).expect("secret file");
+            }
+        }
         for c in &pod.init {
             let log = logs.join(format!("{}-{}.log", pod.name, c.name));
             let out = command_for(c, pod, &cwd, &net.map_for(pod), &config_maps).output().expect("run init container");
@@ -423,6 +493,21 @@ fn the_smoke_overlay_trains_when_run_as_written() {
         std::thread::sleep(Duration::from_millis(500));
     };
     let health = http_get(&net.metrics(learner), "/healthz").unwrap_or_default();
+    // with the Secret vlngpt-tls mounted, the shards speak TLS only
+    let tls_checks = secrets.get("vlngpt-tls").map(|files| {
+        let ca = &files.iter().find(|(n, _)| *n == "ca.crt").expect("ca.crt").1;
+        let shard = net.ports[&(shards[0].name.clone(), 50051)];
+        let info = |with_ca: bool| {
+            let mut cmd = Command::new(env!("CARGO_BIN_EXE_vlngpt"));
+            cmd.args(["replay", "info", "--timeout", "5", "--endpoint", &format!("127.0.0.1:{shard}")])
+                .env("VLNGPT_AUTH_TOKEN", TOKEN);
+            if with_ca {
+                cmd.arg("--tls-ca").arg(ca).args(["--tls-domain", "vlngpt"]);
+            }
+            cmd.output().expect("vlngpt replay info")
+        };
+        (info(true), info(false))
+    });
     let statuses = running.terminate();
     let all_logs: String = std::fs::read_dir(&logs)
         .expect("logs")
@@ -434,6 +519,10 @@ fn the_smoke_overlay_trains_when_run_as_written() {
     assert!(trained, "the cluster did not train: {last}\n{all_logs}");
     eprintln!("the cluster trained: {last}");
     assert!(health.starts_with("HTTP/1.1 200"), "{health}");
+    if let Some((with_ca, plain)) = tls_checks {
+        assert!(with_ca.status.success(), "TLS client refused: {}", String::from_utf8_lossy(&with_ca.stderr));
+        assert!(!plain.status.success(), "a plain-text client was served by a TLS shard");
+    }
     for (name, status) in statuses {
         assert!(status.is_some_and(|s| s.success()), "{name} did not stop cleanly on SIGTERM: {status:?}\n{all_logs}");
     }

@@ -142,7 +142,7 @@ impl SecuritySettings {
             }
             None => None,
         };
-        Ok(ClientSecurity { tls, token: BearerToken(token) })
+        Ok(ClientSecurity { tls, token: BearerToken(token), fixed_domain: self.tls_domain.is_some() })
     }
 }
 
@@ -199,6 +199,9 @@ pub struct ClientSecurity {
     pub tls: Option<ClientTlsConfig>,
     /// Adds the token to every call.
     pub token: BearerToken,
+    /// Whether the expected certificate name is set explicitly (otherwise it is the host
+    /// name of the endpoint as written, before any address mapping).
+    pub fixed_domain: bool,
 }
 
 /// Adds `authorization: Bearer <token>` to every call (nothing when there is no token).

@@ -80,6 +80,17 @@ pub fn mapped_address(addr: &str) -> String {
     }
 }
 
+/// The host of `host:port`, with or without a scheme (IPv6 brackets removed).
+pub fn host_of(uri: &str) -> String {
+    let rest = uri.split_once("://").map_or(uri, |(_, r)| r);
+    let authority = rest.split('/').next().unwrap_or(rest);
+    let host = match authority.rsplit_once(':') {
+        Some((h, port)) if port.chars().all(|c| c.is_ascii_digit()) => h,
+        _ => authority,
+    };
+    host.trim_start_matches('[').trim_end_matches(']').to_string()
+}
+
 /// `uri` with the scheme that `tls` calls for: `host:port`, `http://host:port` and
 /// `https://host:port` are all accepted.
 pub fn normalize_uri(uri: &str, tls: bool) -> String {
@@ -89,10 +100,18 @@ pub fn normalize_uri(uri: &str, tls: bool) -> String {
 
 /// A client endpoint for `uri` with the shared settings and, when configured, TLS.
 pub fn endpoint(uri: &str, connect_timeout: Duration, security: &ClientSecurity) -> Result<Endpoint, String> {
-    let normalized = normalize_uri(&mapped_address(uri), security.tls.is_some());
+    let mapped = mapped_address(uri);
+    let normalized = normalize_uri(&mapped, security.tls.is_some());
     let endpoint = Endpoint::from_shared(normalized).map_err(|e| format!("endpoint '{uri}': {e}"))?;
     let endpoint = match &security.tls {
-        Some(tls) => endpoint.tls_config(tls.clone()).map_err(|e| format!("endpoint '{uri}': TLS settings: {e}"))?,
+        Some(tls) => {
+            let mut tls = tls.clone();
+            if mapped != uri && !security.fixed_domain {
+                // the certificate names the host as written, not where the map sends it
+                tls = tls.domain_name(host_of(uri));
+            }
+            endpoint.tls_config(tls).map_err(|e| format!("endpoint '{uri}': TLS settings: {e}"))?
+        }
         None => endpoint,
     };
     Ok(endpoint
@@ -113,13 +132,20 @@ pub fn channel(uri: &str, connect_timeout: Duration, security: &ClientSecurity) 
 
 #[cfg(test)]
 mod tests {
-    use super::{normalize_uri, parse_address_map};
+    use super::{host_of, normalize_uri, parse_address_map};
 
     #[test]
     fn schemes_follow_tls() {
         assert_eq!(normalize_uri("replay-0:50051", false), "http://replay-0:50051");
         assert_eq!(normalize_uri("http://a:1", true), "https://a:1");
         assert_eq!(normalize_uri("https://a:1", false), "http://a:1");
+    }
+
+    #[test]
+    fn hosts_come_without_scheme_or_port() {
+        assert_eq!(host_of("https://replay-0.replay:50051"), "replay-0.replay");
+        assert_eq!(host_of("learner:50061"), "learner");
+        assert_eq!(host_of("[::1]:8080"), "::1");
     }
 
     #[test]

@@ -9,10 +9,12 @@ spec:
         - name: actor
           env:
             - name: VLNGPT_TLS_CA
-              value: /etc/vlngpt/tls/ca.crt
+              value: tls/ca.crt
+            - name: VLNGPT_TLS_DOMAIN
+              value: vlngpt
           volumeMounts:
             - name: tls
-              mountPath: /etc/vlngpt/tls
+              mountPath: /var/lib/vlngpt/tls
               readOnly: true
       volumes:
         - name: tls

@@ -9,14 +9,14 @@ spec:
         - name: replay
           env:
             - name: VLNGPT_TLS_CERT
-              value: /etc/vlngpt/tls/tls.crt
+              value: tls/tls.crt
             - name: VLNGPT_TLS_KEY
-              value: /etc/vlngpt/tls/tls.key
+              value: tls/tls.key
             - name: VLNGPT_TLS_CA
-              value: /etc/vlngpt/tls/ca.crt
+              value: tls/ca.crt
           volumeMounts:
             - name: tls
-              mountPath: /etc/vlngpt/tls
+              mountPath: /var/lib/vlngpt/tls
               readOnly: true
       volumes:
         - name: tls
