@@ -11,7 +11,7 @@ use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::store::Store;
-use vlngpt_tests::synthetic_record;
+use vlngpt_tests::synthetic_insert;
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
@@ -41,13 +41,7 @@ async fn connect(port: u16) -> ReplayClient<tonic::transport::Channel> {
 }
 
 fn request(seq: u64) -> pb::InsertRequest {
-    let r = synthetic_record("crash-test", seq, 1, 6);
-    pb::InsertRequest {
-        schema_version: SCHEMA_VERSION,
-        actor_id: r.actor_id.clone(),
-        sequence: seq,
-        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
-    }
+    synthetic_insert("crash-test", seq, 1, 6)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -29,6 +29,11 @@ impl InsertRates {
         Self { per_second: per_second.filter(|r| r.is_finite() && *r > 0.0), buckets: HashMap::new() }
     }
 
+    /// Whether any limit applies.
+    pub fn is_limited(&self) -> bool {
+        self.per_second.is_some()
+    }
+
     /// Takes `n` inserts for `actor` at `now`; returns how long to wait before storing them
     /// (zero when within the limit). The debt is recorded, so the wait is paid once.
     pub fn acquire(&mut self, actor: &str, n: u64, now: Instant) -> Duration {

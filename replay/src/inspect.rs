@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use prost::Message;
+use vlngpt_common::plot::BarChart;
 use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb;
 
@@ -167,6 +168,14 @@ pub struct LogContents {
     pub duplicates: u64,
     /// Bytes of every segment file.
     pub bytes_on_disk: u64,
+}
+
+impl LogContents {
+    /// The trajectories that pass `filter`, oldest first, at most its limit.
+    pub fn matching(self, filter: &Filter) -> Vec<Entry> {
+        let limit = filter.limit.unwrap_or(usize::MAX);
+        self.entries.into_iter().filter(|e| filter.matches(&e.record)).take(limit).collect()
+    }
 }
 
 fn item_of(payload: &[u8], number: u64, offset: u64) -> std::result::Result<Entry, String> {
@@ -335,70 +344,58 @@ pub fn to_json(e: &Entry, newest_version: u64) -> serde_json::Value {
     })
 }
 
-/// A histogram with equal-width bins over `[lo, hi]` (integer data gets one bin per value
-/// when there are few).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Histogram {
-    /// What is counted.
-    pub name: String,
-    /// Lower edge of each bin, and the upper edge of the last.
-    pub edges: Vec<f64>,
-    /// Count per bin.
-    pub counts: Vec<u64>,
+/// A histogram of `values` with equal-width bins over their range, at most `bins` of them
+/// (integer data gets one bin per value when there are few); non-finite values are left
+/// out.
+pub fn histogram(title: &str, values: &[f64], bins: usize, integer: bool) -> BarChart {
+    let chart = |edges, counts| BarChart { title: title.into(), x_label: title.into(), edges, counts };
+    let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    if finite.is_empty() {
+        return chart(vec![0.0, 1.0], vec![0]);
+    }
+    let (lo, hi, n) = if integer && hi - lo < bins as f64 {
+        (lo - 0.5, hi + 0.5, (hi - lo) as usize + 1)
+    } else if hi > lo {
+        (lo, hi, bins.max(1))
+    } else {
+        (lo - 0.5, hi + 0.5, 1)
+    };
+    let width = (hi - lo) / n as f64;
+    let mut counts = vec![0u64; n];
+    for v in finite {
+        let i = (((v - lo) / width) as usize).min(n - 1);
+        counts[i] += 1;
+    }
+    chart((0..=n).map(|i| lo + width * i as f64).collect(), counts)
 }
 
-impl Histogram {
-    /// Bins `values` into at most `bins` bins.
-    pub fn new(name: &str, values: &[f64], bins: usize, integer: bool) -> Self {
-        let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
-        let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-        if finite.is_empty() {
-            return Self { name: name.into(), edges: vec![0.0, 1.0], counts: vec![0] };
-        }
-        let (lo, hi, n) = if integer && hi - lo < bins as f64 {
-            (lo - 0.5, hi + 0.5, (hi - lo) as usize + 1)
-        } else if hi > lo {
-            (lo, hi, bins.max(1))
-        } else {
-            (lo - 0.5, hi + 0.5, 1)
-        };
-        let width = (hi - lo) / n as f64;
-        let mut counts = vec![0u64; n];
-        for v in finite {
-            let i = (((v - lo) / width) as usize).min(n - 1);
-            counts[i] += 1;
-        }
-        let edges = (0..=n).map(|i| lo + width * i as f64).collect();
-        Self { name: name.into(), edges, counts }
+/// A histogram as text bars, one line per bin.
+pub fn render_text(h: &BarChart, width: usize) -> String {
+    let max = h.counts.iter().copied().max().unwrap_or(0).max(1);
+    let mut out = format!("{}\n", h.title);
+    for (i, c) in h.counts.iter().enumerate() {
+        let bar = "#".repeat(((*c as f64 / max as f64) * width as f64).round() as usize);
+        out.push_str(&format!("  [{:>8.2}, {:>8.2})  {:>7}  {bar}\n", h.edges[i], h.edges[i + 1], c));
     }
-
-    /// Text bars, one line per bin.
-    pub fn render_text(&self, width: usize) -> String {
-        let max = self.counts.iter().copied().max().unwrap_or(0).max(1);
-        let mut out = format!("{}\n", self.name);
-        for (i, c) in self.counts.iter().enumerate() {
-            let bar = "#".repeat(((*c as f64 / max as f64) * width as f64).round() as usize);
-            out.push_str(&format!("  [{:>8.2}, {:>8.2})  {:>7}  {bar}\n", self.edges[i], self.edges[i + 1], c));
-        }
-        out
-    }
+    out
 }
 
 /// The `stats` histograms: return, length, policy lag (against the newest version) and
 /// success.
-pub fn histograms(entries: &[Entry]) -> Vec<Histogram> {
+pub fn histograms(entries: &[Entry]) -> Vec<BarChart> {
     let newest = entries.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
     let col = |f: &dyn Fn(&Entry) -> f64| entries.iter().map(f).collect::<Vec<_>>();
     vec![
-        Histogram::new("total return", &col(&|e| f64::from(e.record.outcome.total_return)), 12, false),
-        Histogram::new("length (steps)", &col(&|e| e.record.steps.len() as f64), 12, true),
-        Histogram::new(
+        histogram("total return", &col(&|e| f64::from(e.record.outcome.total_return)), 12, false),
+        histogram("length (steps)", &col(&|e| e.record.steps.len() as f64), 12, true),
+        histogram(
             "policy lag (versions behind the newest)",
             &col(&|e| newest.saturating_sub(e.record.policy_version) as f64),
             12,
             true,
         ),
-        Histogram::new(
+        histogram(
             "success (0 = failure, 1 = success)",
             &col(&|e| f64::from(u8::from(e.record.outcome.success))),
             2,
@@ -422,12 +419,12 @@ mod tests {
 
     #[test]
     fn histogram_bins_integers_one_per_value_and_counts_everything() {
-        let h = Histogram::new("len", &[1.0, 2.0, 2.0, 5.0], 12, true);
+        let h = histogram("len", &[1.0, 2.0, 2.0, 5.0], 12, true);
         assert_eq!(h.counts, vec![1, 2, 0, 0, 1]);
         assert_eq!(h.counts.iter().sum::<u64>(), 4);
-        let r = Histogram::new("ret", &[-1.0, 0.0, 3.0, f64::NAN], 4, false);
+        let r = histogram("ret", &[-1.0, 0.0, 3.0, f64::NAN], 4, false);
         assert_eq!(r.counts.iter().sum::<u64>(), 3, "non-finite values are left out");
         assert_eq!(*r.counts.last().expect("bins"), 1, "the maximum lands in the last bin");
-        assert!(Histogram::new("none", &[], 4, false).render_text(10).contains("none"));
+        assert!(render_text(&histogram("none", &[], 4, false), 10).contains("none"));
     }
 }

@@ -22,6 +22,19 @@ use crate::service::{ReplayService, Shard};
 use crate::store::Store;
 use crate::wal::SyncPolicy;
 
+/// Syncs the shard's log on a blocking thread; failures are logged (`when` names the sync).
+async fn sync_store(shard: &Arc<Shard>, when: &'static str) {
+    let shard = shard.clone();
+    let _ = tokio::task::spawn_blocking(move || {
+        if let Ok(mut store) = shard.store.lock() {
+            if let Err(e) = store.sync() {
+                tracing::error!(error = %e, when, "replay sync failed");
+            }
+        }
+    })
+    .await;
+}
+
 /// Serves a shard until `cancel` fires; every call must pass `security`'s token check.
 pub async fn run(
     config: ShardConfig,
@@ -63,15 +76,7 @@ pub async fn run(
                     _ = tick.tick() => {}
                     _ = cancel.cancelled() => break,
                 }
-                let shard = shard.clone();
-                let _ = tokio::task::spawn_blocking(move || {
-                    if let Ok(mut store) = shard.store.lock() {
-                        if let Err(e) = store.sync() {
-                            tracing::error!(error = %e, "periodic replay sync failed");
-                        }
-                    }
-                })
-                .await;
+                sync_store(&shard, "periodic").await;
             }
         });
     }
@@ -93,15 +98,7 @@ pub async fn run(
             async move { shutdown.cancelled().await },
         )
         .await;
-    let shard2 = shard.clone();
-    let _ = tokio::task::spawn_blocking(move || {
-        if let Ok(mut store) = shard2.store.lock() {
-            if let Err(e) = store.sync() {
-                tracing::error!(error = %e, "final replay sync failed");
-            }
-        }
-    })
-    .await;
+    sync_store(&shard, "final").await;
     served.map_err(|e| Error::Transport(format!("serving: {e}")))?;
     tracing::info!(shard = %name, "replay shard stopped");
     Ok(())

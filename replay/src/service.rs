@@ -101,6 +101,9 @@ async fn wait_until(shard: &Shard, deadline: Instant, mut ready: impl FnMut(&Sto
 async fn throttle(shard: &Shard, items: &[(Item, Bytes)]) -> Result<(), Status> {
     let wait = {
         let mut rates = shard.insert_rates.lock().map_err(|_| Status::internal("replay rate table poisoned"))?;
+        if !rates.is_limited() {
+            return Ok(());
+        }
         let now = Instant::now();
         let mut per_actor: Vec<(&str, u64)> = Vec::new();
         for (item, _) in items {

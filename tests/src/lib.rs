@@ -150,6 +150,18 @@ pub fn venv_python() -> Option<PathBuf> {
     None
 }
 
+/// The insert request of [`synthetic_record`] (`actor`, `sequence`, policy `version`,
+/// `steps` steps), as an actor would send it.
+pub fn synthetic_insert(actor: &str, sequence: u64, version: u64, steps: usize) -> vlngpt_proto::pb::InsertRequest {
+    let r = synthetic_record(actor, sequence, version, steps);
+    vlngpt_proto::pb::InsertRequest {
+        schema_version: vlngpt_proto::SCHEMA_VERSION,
+        actor_id: r.actor_id.clone(),
+        sequence,
+        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+    }
+}
+
 /// PEM files of a throwaway certificate authority and a server certificate it signed.
 #[derive(Debug, Clone)]
 pub struct TestCerts {

@@ -12,7 +12,7 @@ use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::rate_limiter::RateLimiterConfig;
-use vlngpt_tests::synthetic_record;
+use vlngpt_tests::{synthetic_insert, synthetic_record};
 
 async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient<tonic::transport::Channel>, String) {
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -31,13 +31,7 @@ async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient
 }
 
 fn insert(seq: u64) -> pb::InsertRequest {
-    let r = synthetic_record("client-a", seq, 3, 5);
-    pb::InsertRequest {
-        schema_version: SCHEMA_VERSION,
-        actor_id: r.actor_id.clone(),
-        sequence: seq,
-        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
-    }
+    synthetic_insert("client-a", seq, 3, 5)
 }
 
 async fn run_stream(

@@ -12,7 +12,7 @@ use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::security::{AuthChannel, SecuritySettings};
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::config::ShardConfig;
-use vlngpt_tests::{synthetic_record, write_test_certs, TestCerts};
+use vlngpt_tests::{synthetic_insert, write_test_certs, TestCerts};
 
 const TOKEN: &str = "correct-horse-battery-staple";
 
@@ -55,13 +55,7 @@ async fn info(client: &mut ReplayClient<AuthChannel>) -> Result<pb::InfoResponse
 }
 
 fn insert(actor: &str, seq: u64) -> pb::InsertRequest {
-    let r = synthetic_record(actor, seq, 3, 5);
-    pb::InsertRequest {
-        schema_version: SCHEMA_VERSION,
-        actor_id: r.actor_id.clone(),
-        sequence: seq,
-        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
-    }
+    synthetic_insert(actor, seq, 3, 5)
 }
 
 async fn insert_all(

@@ -3,14 +3,14 @@
 //! (`--dir`, no server needed; nothing is ever modified).
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use vlngpt_common::dataset::{DataSource, NavData};
-use vlngpt_common::plot::{draw_bar_charts, BarChart};
+use vlngpt_common::plot::draw_bar_charts;
 use vlngpt_replay::client::ShardInspector;
 use vlngpt_replay::inspect::{self, Entry, Filter, Totals};
 
@@ -171,36 +171,39 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the runtime")
 }
 
-fn inspectors(source: &SourceArgs) -> anyhow::Result<Vec<ShardInspector>> {
-    let security = source.security.settings()?.client()?;
-    source
-        .endpoint
-        .iter()
-        .map(|e| ShardInspector::new(e, Duration::from_secs(source.timeout), &security).map_err(anyhow::Error::from))
-        .collect()
+fn inspectors(endpoints: &[String], security: &SecurityArgs, timeout: Duration) -> anyhow::Result<Vec<ShardInspector>> {
+    let security = security.settings()?.client()?;
+    endpoints.iter().map(|e| ShardInspector::new(e, timeout, &security).map_err(anyhow::Error::from)).collect()
 }
 
-/// The trajectories of the source that pass `filter`, oldest first (per shard).
-fn entries(source: &SourceArgs, filter: &Filter) -> anyhow::Result<Vec<Entry>> {
-    if let Some(dir) = &source.dir {
+/// The trajectories that pass `filter`, oldest first (per shard): read from the segment
+/// directory `dir` when given, else scanned from the live shards at `endpoints`.
+pub fn load_entries(
+    dir: Option<&Path>,
+    endpoints: &[String],
+    security: &SecurityArgs,
+    timeout: Duration,
+    filter: &Filter,
+) -> anyhow::Result<Vec<Entry>> {
+    if let Some(dir) = dir {
         let log = inspect::read_log(dir).with_context(|| format!("reading {}", dir.display()))?;
         for s in log.segments.iter().filter(|s| !s.is_clean()) {
             eprintln!("warning: {} is damaged (run `vlngpt replay verify --dir {}`)", s.path.display(), dir.display());
         }
-        let mut out: Vec<Entry> = log.entries.into_iter().filter(|e| filter.matches(&e.record)).collect();
-        if let Some(l) = filter.limit {
-            out.truncate(l);
-        }
-        return Ok(out);
+        return Ok(log.matching(filter));
     }
     let rt = runtime()?;
     rt.block_on(async {
         let mut out = Vec::new();
-        for shard in inspectors(source)? {
+        for shard in inspectors(endpoints, security, timeout)? {
             out.extend(shard.scan(filter).await?);
         }
         Ok(out)
     })
+}
+
+fn entries(source: &SourceArgs, filter: &Filter) -> anyhow::Result<Vec<Entry>> {
+    load_entries(source.dir.as_deref(), &source.endpoint, &source.security, Duration::from_secs(source.timeout), filter)
 }
 
 fn print_totals(t: &Totals) {
@@ -229,7 +232,8 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<ExitCode> {
     }
     let rt = runtime()?;
     rt.block_on(async {
-        for shard in inspectors(&args.source)? {
+        let source = &args.source;
+        for shard in inspectors(&source.endpoint, &source.security, Duration::from_secs(source.timeout))? {
             let i = shard.info().await?;
             println!("replay shard {} (live)", i.shard);
             println!("  trajectories        {} of {}", i.size, i.capacity);
@@ -343,24 +347,15 @@ pub fn stats(args: &StatsArgs) -> anyhow::Result<ExitCode> {
     print_totals(&totals);
     let hists = inspect::histograms(&found);
     for h in &hists {
-        print!("{}", h.render_text(40));
+        print!("{}", inspect::render_text(h, 40));
     }
     println!("by policy version");
     for (v, n) in inspect::by_version(&found) {
         println!("  {v:>6}  {n}");
     }
-    let charts: Vec<BarChart> = hists
-        .iter()
-        .map(|h| BarChart {
-            title: h.name.clone(),
-            x_label: h.name.clone(),
-            edges: h.edges.clone(),
-            counts: h.counts.clone(),
-        })
-        .collect();
-    draw_bar_charts(&args.out, &charts)?;
+    draw_bar_charts(&args.out, &hists)?;
     let svg = args.out.with_extension("svg");
-    draw_bar_charts(&svg, &charts)?;
+    draw_bar_charts(&svg, &hists)?;
     println!("histograms drawn in {} and {}", args.out.display(), svg.display());
     Ok(ExitCode::SUCCESS)
 }

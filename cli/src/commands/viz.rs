@@ -16,7 +16,7 @@ use vlngpt_common::graph::NodeId;
 use vlngpt_common::metrics::SUCCESS_RADIUS;
 use vlngpt_common::predictions::read_predictions;
 use vlngpt_common::r2r::NavEpisode;
-use vlngpt_replay::inspect::{self, Filter};
+use vlngpt_replay::inspect::Filter;
 
 use super::security::SecurityArgs;
 
@@ -90,19 +90,13 @@ fn from_predictions(path: &std::path::Path) -> anyhow::Result<Vec<AgentPath>> {
 
 fn from_replay(args: &VizArgs) -> anyhow::Result<Vec<AgentPath>> {
     let filter = Filter { offline: (!args.include_demos).then_some(false), ..Filter::default() };
-    let entries = if let Some(dir) = &args.replay_dir {
-        let log = inspect::read_log(dir).with_context(|| format!("reading {}", dir.display()))?;
-        log.entries.into_iter().filter(|e| filter.matches(&e.record)).collect()
-    } else {
-        let endpoint = args.replay_endpoint.as_deref().context("no replay source")?;
-        let security = args.security.settings()?.client()?;
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-        rt.block_on(async {
-            vlngpt_replay::client::ShardInspector::new(endpoint, Duration::from_secs(60), &security)?
-                .scan(&filter)
-                .await
-        })?
-    };
+    let entries = super::replay_inspect::load_entries(
+        args.replay_dir.as_deref(),
+        args.replay_endpoint.as_slice(),
+        &args.security,
+        Duration::from_secs(60),
+        &filter,
+    )?;
     Ok(entries
         .into_iter()
         .map(|e| {
