@@ -20,6 +20,14 @@ say() { printf '[setup] %s\n' "$*"; }
 # No pip download cache: the wheels would sit on disk twice (about 4 GB more).
 pip_flags="--no-cache-dir"
 
+# --- disk ---------------------------------------------------------------------------------
+# A fresh setup plus the test build takes about 7 GB (venv 4.6 GB, target/ 1.8 GB); without
+# it the build ends in the linker with "No space left on device" or a bus error.
+free_kb="$(df -Pk . | awk 'NR == 2 { print $4 }')"
+if [ -n "$free_kb" ] && [ "$free_kb" -lt $((7 * 1024 * 1024)) ] && ! [ -d .venv/lib ]; then
+  say "warning: only $((free_kb / 1024)) MB free on $(df -P . | awk 'NR == 2 { print $6 }'); setup and the build need about 7 GB"
+fi
+
 # --- system libraries -------------------------------------------------------------------
 if ! [ -e /usr/include/hdf5/serial/hdf5.h ] && ! [ -e /usr/include/hdf5.h ]; then
   say "installing libhdf5-dev (HDF5 feature files)"
@@ -53,6 +61,7 @@ for line in requires("torch") or []:
     print(req)
 PY
   )
+  say "installing torch's dependencies but triton (pip will note triton's absence; it is left out on purpose)"
   .venv/bin/pip install $pip_flags --progress-bar on "${torch_deps[@]}"
 else
   say "torch $torch_version present"
