@@ -123,6 +123,20 @@ fn inspection_live_and_offline() {
     assert!(info.contains("trajectories        12 (0 demonstrations, 6 successes)"), "{info}");
     assert!(info.contains("damaged segments    0"), "{info}");
     let dump = ok(&["replay", "dump", "--dir", dir.to_str().expect("utf8"), "--max-return", "2.0"]);
+    // a reader that went away (`vlngpt replay ls | head`): a quiet exit with the shell's
+    // broken-pipe status, not a panic or an error report
+    for command in ["ls", "dump", "stats"] {
+        let (reader, writer) = std::io::pipe().expect("pipe");
+        drop(reader);
+        let out = Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+            .args(["replay", command, "--dir", dir.to_str().expect("utf8")])
+            .current_dir(tmp.path())
+            .stdout(writer)
+            .output()
+            .expect("run vlngpt");
+        assert_eq!(out.status.code(), Some(141), "{command}: {out:?}");
+        assert!(out.stderr.is_empty(), "{command}: {}", String::from_utf8_lossy(&out.stderr));
+    }
     let parse = |text: &str| -> Vec<serde_json::Value> {
         text.lines().map(|l| serde_json::from_str(l).expect("json line")).collect()
     };

@@ -129,7 +129,7 @@ pub fn synthetic_record(
             })
             .collect(),
         outcome: EpisodeOutcome {
-            success: sequence % 2 == 0,
+            success: sequence.is_multiple_of(2),
             nav_error: 2.0,
             path_length: 8.0,
             total_return: 0.5 * steps as f32,
