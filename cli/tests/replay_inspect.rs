@@ -105,6 +105,10 @@ fn inspection_live_and_offline() {
     assert!(show.contains("candidates: STOP, viewpointa, viewpointb, viewpointc"), "{show}");
     // 5 steps of reward 0.5: the first step's return-to-go is 2.5
     assert!(show.lines().any(|l| l.trim_start().starts_with("0  viewpoint0000") && l.contains(" 2.500 ")), "{show}");
+    let episode =
+        show.lines().next().and_then(|l| l.split("(episode ").nth(1)).expect("episode id").trim_end_matches(')');
+    let by_episode = ok(&["replay", "show", episode, "--endpoint", &endpoint]);
+    assert!(by_episode.starts_with("trajectory actor-x:3 "), "{by_episode}");
     let missing = vlngpt(&["replay", "show", "actor-x:99", "--endpoint", &endpoint]);
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("no trajectory 'actor-x:99'"));
@@ -121,6 +125,8 @@ fn inspection_live_and_offline() {
     // offline, on the same directory
     let info = ok(&["replay", "info", "--dir", dir.to_str().expect("utf8")]);
     assert!(info.contains("trajectories        12 (0 demonstrations, 6 successes)"), "{info}");
+    let offline_show = ok(&["replay", "show", "actor-x:3", "--dir", dir.to_str().expect("utf8")]);
+    assert_eq!(offline_show.lines().next(), show.lines().next(), "{offline_show}");
     assert!(info.contains("damaged segments    0"), "{info}");
     let dump = ok(&["replay", "dump", "--dir", dir.to_str().expect("utf8"), "--max-return", "2.0"]);
     // a reader that went away (`vlngpt replay ls | head`): a quiet exit with the shell's

@@ -33,6 +33,8 @@ pub struct Filter {
     pub offline: Option<bool>,
     /// Most trajectories returned (`None`: all).
     pub limit: Option<usize>,
+    /// One trajectory, by [`trajectory_key`] or episode id.
+    pub id: Option<String>,
 }
 
 impl Filter {
@@ -46,6 +48,7 @@ impl Filter {
             && self.max_return.is_none_or(|m| ret <= m)
             && self.instr_id.as_ref().is_none_or(|i| &r.instr_id == i)
             && self.offline.is_none_or(|o| r.offline == o)
+            && self.id.as_ref().is_none_or(|id| names(id, r))
     }
 
     /// The wire request for this filter.
@@ -60,6 +63,7 @@ impl Filter {
             instr_id: self.instr_id.clone().unwrap_or_default(),
             offline: self.offline,
             limit: self.limit.map_or(0, |l| l.min(u32::MAX as usize) as u32),
+            id: self.id.clone().unwrap_or_default(),
         }
     }
 }
@@ -83,6 +87,7 @@ impl TryFrom<&pb::ScanRequest> for Filter {
             instr_id: (!r.instr_id.is_empty()).then(|| r.instr_id.clone()),
             offline: r.offline,
             limit: (r.limit > 0).then_some(r.limit as usize),
+            id: (!r.id.is_empty()).then(|| r.id.clone()),
         })
     }
 }
@@ -111,13 +116,21 @@ impl Entry {
 
     /// The id `show` accepts: `<actor_id>:<sequence>`.
     pub fn key(&self) -> String {
-        format!("{}:{}", self.record.actor_id, self.record.sequence)
+        trajectory_key(&self.record)
     }
+}
 
-    /// Whether `id` names this entry (its key, or its episode id).
-    pub fn is(&self, id: &str) -> bool {
-        id == self.key() || id.parse::<u64>().is_ok_and(|e| e == self.record.episode_id)
-    }
+/// A trajectory's id in replay: `<actor_id>:<sequence>`, unique per actor run.
+pub fn trajectory_key(r: &TrajectoryRecord) -> String {
+    format!("{}:{}", r.actor_id, r.sequence)
+}
+
+/// Whether `id` names `r`: its key, or its episode id.
+fn names(id: &str, r: &TrajectoryRecord) -> bool {
+    id.parse::<u64>().is_ok_and(|e| e == r.episode_id)
+        || id
+            .rsplit_once(':')
+            .is_some_and(|(actor, seq)| actor == r.actor_id && seq.parse::<u64>().is_ok_and(|s| s == r.sequence))
 }
 
 /// Damage found in one segment.

@@ -91,6 +91,7 @@ impl FilterArgs {
             instr_id: self.instr_id.clone(),
             offline: self.origin.map(|o| matches!(o, OriginFilter::Demo)),
             limit: self.limit,
+            id: None,
         }
     }
 }
@@ -291,8 +292,9 @@ fn instruction_text(args: &ShowArgs, instr_id: &str) -> Option<String> {
 
 /// Runs `replay show`.
 pub fn show(args: &ShowArgs) -> anyhow::Result<ExitCode> {
-    let found = entries(&args.source, &Filter::default())?;
-    let Some(e) = found.iter().find(|e| e.is(&args.id)) else {
+    let by_id = Filter { id: Some(args.id.clone()), limit: Some(1), ..Filter::default() };
+    let found = entries(&args.source, &by_id)?;
+    let Some(e) = found.first() else {
         bail!(
             "no trajectory '{}' in replay (ids are `<actor_id>:<sequence>` or episode ids; see `replay ls`)",
             args.id
