@@ -44,7 +44,10 @@ if ! [ -x .venv/bin/python ]; then
   say "creating .venv"
   "$python" -m venv .venv
 fi
-if ! .venv/bin/python -c "import torch, sys; sys.exit(0 if torch.__version__.split('+')[0] == '$torch_version' else 1)" 2>/dev/null; then
+# Written once torch and all its dependencies are in: an interrupted install is resumed.
+torch_done=".venv/torch-$torch_version.complete"
+if ! [ -e "$torch_done" ] \
+  || ! .venv/bin/python -c "import torch, sys; sys.exit(0 if torch.__version__.split('+')[0] == '$torch_version' else 1)" 2>/dev/null; then
   say "installing torch==$torch_version with its CUDA libraries (about 4 GB, progress below)"
   # The wheel first, then its declared dependencies less triton: triton (1 GB) only serves
   # torch.compile in Python, which nothing here uses; libtorch needs the CUDA libraries.
@@ -63,6 +66,7 @@ PY
   )
   say "installing torch's dependencies but triton (pip will note triton's absence; it is left out on purpose)"
   .venv/bin/pip install $pip_flags --progress-bar on "${torch_deps[@]}"
+  touch "$torch_done"
 else
   say "torch $torch_version present"
 fi
