@@ -125,9 +125,9 @@ fn inspection_live_and_offline() {
     // offline, on the same directory
     let info = ok(&["replay", "info", "--dir", dir.to_str().expect("utf8")]);
     assert!(info.contains("trajectories        12 (0 demonstrations, 6 successes)"), "{info}");
+    assert!(info.contains("damaged segments    0"), "{info}");
     let offline_show = ok(&["replay", "show", "actor-x:3", "--dir", dir.to_str().expect("utf8")]);
     assert_eq!(offline_show.lines().next(), show.lines().next(), "{offline_show}");
-    assert!(info.contains("damaged segments    0"), "{info}");
     let dump = ok(&["replay", "dump", "--dir", dir.to_str().expect("utf8"), "--max-return", "2.0"]);
     // a reader that went away (`vlngpt replay ls | head`): a quiet exit with the shell's
     // broken-pipe status, not a panic or an error report
