@@ -40,15 +40,24 @@ pub struct Filter {
 impl Filter {
     /// Whether `r` passes every filter (the limit is the caller's).
     pub fn matches(&self, r: &TrajectoryRecord) -> bool {
-        let ret = r.outcome.total_return;
-        self.min_policy_version.is_none_or(|v| r.policy_version >= v)
-            && self.max_policy_version.is_none_or(|v| r.policy_version <= v)
-            && self.success.is_none_or(|s| r.outcome.success == s)
-            && self.min_return.is_none_or(|m| ret >= m)
-            && self.max_return.is_none_or(|m| ret <= m)
-            && self.instr_id.as_ref().is_none_or(|i| &r.instr_id == i)
-            && self.offline.is_none_or(|o| r.offline == o)
-            && self.id.as_ref().is_none_or(|id| names(id, r))
+        self.admits(&Fields::from(r)) && self.matches_instruction(r)
+    }
+
+    /// Whether a trajectory with these stored fields passes every filter but `instr_id`
+    /// (which needs the decoded trajectory; see [`Filter::matches_instruction`]).
+    pub fn admits(&self, f: &Fields<'_>) -> bool {
+        self.min_policy_version.is_none_or(|v| f.policy_version >= v)
+            && self.max_policy_version.is_none_or(|v| f.policy_version <= v)
+            && self.success.is_none_or(|s| f.success == s)
+            && self.min_return.is_none_or(|m| f.total_return >= m)
+            && self.max_return.is_none_or(|m| f.total_return <= m)
+            && self.offline.is_none_or(|o| f.offline == o)
+            && self.id.as_ref().is_none_or(|id| f.is_named(id))
+    }
+
+    /// Whether `r` passes the `instr_id` filter.
+    pub fn matches_instruction(&self, r: &TrajectoryRecord) -> bool {
+        self.instr_id.as_ref().is_none_or(|i| &r.instr_id == i)
     }
 
     /// The wire request for this filter.
@@ -125,12 +134,62 @@ pub fn trajectory_key(r: &TrajectoryRecord) -> String {
     format!("{}:{}", r.actor_id, r.sequence)
 }
 
-/// Whether `id` names `r`: its key, or its episode id.
-fn names(id: &str, r: &TrajectoryRecord) -> bool {
-    id.parse::<u64>().is_ok_and(|e| e == r.episode_id)
-        || id
-            .rsplit_once(':')
-            .is_some_and(|(actor, seq)| actor == r.actor_id && seq.parse::<u64>().is_ok_and(|s| s == r.sequence))
+/// What [`Filter::admits`] looks at: the fields a shard keeps of every stored trajectory
+/// beside its compressed payload, so a live scan decodes only what it may send.
+#[derive(Debug, Clone, Copy)]
+pub struct Fields<'a> {
+    /// Producer.
+    pub actor_id: &'a str,
+    /// Its sequence number.
+    pub sequence: u64,
+    /// Episode id.
+    pub episode_id: u64,
+    /// Version of the policy that produced it.
+    pub policy_version: u64,
+    /// Demonstration.
+    pub offline: bool,
+    /// Success.
+    pub success: bool,
+    /// Sum of rewards.
+    pub total_return: f32,
+}
+
+impl Fields<'_> {
+    /// Whether `id` names this trajectory: its key, or its episode id.
+    fn is_named(&self, id: &str) -> bool {
+        id.parse::<u64>().is_ok_and(|e| e == self.episode_id)
+            || id.rsplit_once(':').is_some_and(|(actor, seq)| {
+                actor == self.actor_id && seq.parse::<u64>().is_ok_and(|s| s == self.sequence)
+            })
+    }
+}
+
+impl<'a> From<&'a TrajectoryRecord> for Fields<'a> {
+    fn from(r: &'a TrajectoryRecord) -> Self {
+        Self {
+            actor_id: &r.actor_id,
+            sequence: r.sequence,
+            episode_id: r.episode_id,
+            policy_version: r.policy_version,
+            offline: r.offline,
+            success: r.outcome.success,
+            total_return: r.outcome.total_return,
+        }
+    }
+}
+
+impl<'a> From<&'a crate::store::Item> for Fields<'a> {
+    fn from(i: &'a crate::store::Item) -> Self {
+        Self {
+            actor_id: &i.actor_id,
+            sequence: i.sequence,
+            episode_id: i.episode_id,
+            policy_version: i.policy_version,
+            offline: i.offline,
+            success: i.success,
+            total_return: i.total_return,
+        }
+    }
 }
 
 /// Damage found in one segment.

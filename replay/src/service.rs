@@ -20,7 +20,7 @@ use vlngpt_proto::pb::replay_server::Replay;
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
 use crate::client_limits::InsertRates;
-use crate::inspect::Filter;
+use crate::inspect::{Fields, Filter};
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
 use crate::store::{InsertOutcome, Item, SampleSpec, Store};
@@ -288,7 +288,8 @@ type ScanStream = Pin<Box<dyn Stream<Item = Result<pb::ScanResponse, Status>> + 
 /// Trajectories per scan page.
 pub const SCAN_PAGE: usize = 64;
 
-/// Decodes and filters a snapshot of the stored items, page by page (off the runtime).
+/// Sends the stored items that passed [`Filter::admits`], page by page (off the runtime),
+/// decoding them only when the instruction filter needs the trajectory.
 fn scan_items(
     items: Vec<(Bytes, u64)>,
     filter: Filter,
@@ -302,10 +303,12 @@ fn scan_items(
         if sent >= limit || cancel.is_cancelled() {
             break;
         }
-        // stored items were validated on insert; one that no longer decodes is skipped
-        let Ok((record, _)) = vlngpt_proto::codec::decode_trajectory(&payload) else { continue };
-        if !filter.matches(&record) {
-            continue;
+        if filter.instr_id.is_some() {
+            // stored items were validated on insert; one that no longer decodes is skipped
+            let Ok((record, _)) = vlngpt_proto::codec::decode_trajectory(&payload) else { continue };
+            if !filter.matches_instruction(&record) {
+                continue;
+            }
         }
         sent += 1;
         page.push(pb::ScannedItem { trajectory: payload, segment });
@@ -328,7 +331,13 @@ impl Replay for ReplayService {
 
     async fn scan(&self, request: Request<pb::ScanRequest>) -> Result<Response<ScanStream>, Status> {
         let filter = Filter::try_from(request.get_ref()).map_err(Status::from)?;
-        let items: Vec<(Bytes, u64)> = self.shard.lock()?.items().map(|i| (i.payload.clone(), i.segment)).collect();
+        let items: Vec<(Bytes, u64)> = self
+            .shard
+            .lock()?
+            .items()
+            .filter(|i| filter.admits(&Fields::from(*i)))
+            .map(|i| (i.payload.clone(), i.segment))
+            .collect();
         let (tx, rx) = mpsc::channel(4);
         let cancel = self.shard.cancel.clone();
         tokio::task::spawn_blocking(move || scan_items(items, filter, tx, cancel));
