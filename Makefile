@@ -9,8 +9,8 @@ setup:
 build: setup
 	$(CARGO) build --workspace
 
-# The main job: local mode on the embedded default (for now the embedded-environment demo
-# with the baseline agents and a metrics table).
+# The main job: local mode on the embedded default (pre-training, online fine-tuning over
+# loopback gRPC, goal-blind evaluation with confidence intervals).
 run: setup
 	$(CARGO) run -p vlngpt -- local
 

@@ -49,7 +49,7 @@ fn record(seq: u64) -> TrajectoryRecord {
                 entropy: 1.1,
             })
             .collect(),
-        outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 10.0, total_return: 4.9 },
+        outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 10.0, total_return: 4.9, spl: 0.9 },
         offline: false,
     }
 }

@@ -339,6 +339,9 @@ fn local_mode_runs_every_stage_and_resumes() {
     assert!(summary["actor_episodes"].as_u64().expect("episodes") > 0);
     for f in [
         "pretrain/baseline.json",
+        "pretrain/val_unseen_preds.metrics.json",
+        "pretrain/language_blind/val_unseen_preds.metrics.json",
+        "online/val_unseen_preds.metrics.json",
         "online/metrics.jsonl",
         "online/eval.jsonl",
         "online/online_curves.png",
@@ -348,6 +351,50 @@ fn local_mode_runs_every_stage_and_resumes() {
     ] {
         assert!(run.join(f).exists(), "{f} missing");
     }
+    // the online curves start from the initial weights: an evaluation at step 0
+    let evals = std::fs::read_to_string(run.join("online/eval.jsonl")).expect("eval.jsonl");
+    let steps: Vec<u64> = evals
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json")["step"].as_u64().expect("step"))
+        .collect();
+    assert_eq!(steps.first(), Some(&0), "{evals}");
+    // every printed SR carries its interval
+    assert!(text.contains("SR [95% CI]"), "{text}");
+    // paired comparison of pre-trained and fine-tuned on the same episodes
+    let pre = run.join("pretrain");
+    let fine = run.join("online");
+    let cmp_json = dir.path().join("cmp.json");
+    let cmp = ok(&[
+        "compare",
+        pre.to_str().expect("utf-8"),
+        fine.to_str().expect("utf-8"),
+        "--split",
+        "val_unseen",
+        "--json",
+        cmp_json.to_str().expect("utf-8"),
+    ]);
+    assert!(cmp.contains("20 episodes paired") && cmp.contains("SR"), "{cmp}");
+    let cmp = json(&cmp_json);
+    let sr = &cmp["metrics"]["SR"];
+    let (lo, hi, d) = (
+        sr["ci"][0].as_f64().expect("number"),
+        sr["ci"][1].as_f64().expect("number"),
+        sr["difference"].as_f64().expect("number"),
+    );
+    assert!(lo <= d && d <= hi, "{sr}");
+    // different splits are refused, naming the difference
+    let bad = vlngpt(&[
+        "compare",
+        pre.join("val_seen_preds.metrics.json").to_str().expect("utf-8"),
+        fine.join("val_unseen_preds.metrics.json").to_str().expect("utf-8"),
+    ]);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("different splits"), "{err}");
+    // a report from the run directory
+    let report = dir.path().join("report.md");
+    let md = ok(&["report", run.to_str().expect("utf-8"), "--out", report.to_str().expect("utf-8")]);
+    assert!(md.contains("| val_unseen |") && md.contains("SR language-blind"), "{md}");
+    assert_eq!(std::fs::read_to_string(&report).expect("report"), md);
     // the same command again reuses pre-training and resumes the finished learner
     let text = ok(&args);
     assert!(text.contains("reusing the pre-training checkpoint"), "{text}");

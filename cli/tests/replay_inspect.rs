@@ -103,8 +103,22 @@ fn inspection_live_and_offline() {
     let show = ok(&["replay", "show", "actor-x:3", "--endpoint", &endpoint]);
     assert!(show.contains("trajectory actor-x:3"), "{show}");
     assert!(show.contains("candidates: STOP, viewpointa, viewpointb, viewpointc"), "{show}");
-    // 5 steps of reward 0.5: the first step's return-to-go is 2.5
-    assert!(show.lines().any(|l| l.trim_start().starts_with("0  viewpoint0000") && l.contains(" 2.500 ")), "{show}");
+    // a failure is conditioned on return 0 at every step, a success on its SPL (0.75)
+    let rtg_of = |text: &str| -> Vec<String> {
+        text.lines()
+            .filter(|l| {
+                let mut t = l.split_whitespace();
+                t.next().is_some_and(|s| s.parse::<u32>().is_ok())
+                    && t.next().is_some_and(|s| s.starts_with("viewpoint"))
+            })
+            .filter_map(|l| l.split_whitespace().rev().nth(2).map(str::to_string))
+            .collect()
+    };
+    let rtg = rtg_of(&show);
+    assert!(!rtg.is_empty() && rtg.iter().all(|r| r == "0.000"), "{show}");
+    let success = ok(&["replay", "show", "actor-x:4", "--endpoint", &endpoint]);
+    let rtg = rtg_of(&success);
+    assert!(!rtg.is_empty() && rtg.iter().all(|r| r == "0.750"), "{success}");
     let episode =
         show.lines().next().and_then(|l| l.split("(episode ").nth(1)).expect("episode id").trim_end_matches(')');
     let by_episode = ok(&["replay", "show", episode, "--endpoint", &endpoint]);
@@ -162,7 +176,11 @@ fn inspection_live_and_offline() {
     for r in &rows {
         assert!(r["outcome"]["total_return"].as_f64().expect("return") <= 2.0);
         let steps = r["steps"].as_array().expect("steps");
-        assert_eq!(steps[0]["return_to_go"].as_f64().expect("rtg"), 0.5 * steps.len() as f64);
+        // the conditioning return is the outcome's SPL (0 for a failure) at every step
+        let expected = if r["outcome"]["success"].as_bool().expect("success") { 0.75 } else { 0.0 };
+        for s in steps {
+            assert_eq!(s["return_to_go"].as_f64().expect("rtg"), expected);
+        }
         // the newest version among the dumped trajectories is 3
         assert_eq!(r["policy_lag"].as_u64(), Some(3 - r["policy_version"].as_u64().expect("version")));
     }

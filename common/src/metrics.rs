@@ -147,6 +147,8 @@ pub fn score_episode(
 }
 
 /// Aggregated metrics: TL, NE and steps are means in metres/moves; the rest are means x100.
+/// SR and OSR carry 95 % Wilson intervals, SPL and nDTW 95 % bootstrap intervals over the
+/// episodes (x100, see [`crate::stats`]).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     /// Number of episodes.
@@ -169,13 +171,29 @@ pub struct Summary {
     pub cls: f64,
     /// Mean number of moves.
     pub steps: f64,
+    /// 95 % interval of SR.
+    #[serde(default)]
+    pub sr_ci: [f64; 2],
+    /// 95 % interval of OSR.
+    #[serde(default)]
+    pub osr_ci: [f64; 2],
+    /// 95 % interval of SPL.
+    #[serde(default)]
+    pub spl_ci: [f64; 2],
+    /// 95 % interval of nDTW.
+    #[serde(default)]
+    pub ndtw_ci: [f64; 2],
 }
 
 impl Summary {
     /// Aggregates per-episode metrics.
     pub fn from_episodes<'a>(metrics: impl IntoIterator<Item = &'a EpisodeMetrics>) -> Self {
         let mut s = Summary::default();
+        let mut spl = Vec::new();
+        let mut ndtw = Vec::new();
         for m in metrics {
+            spl.push(m.spl);
+            ndtw.push(m.ndtw);
             s.episodes += 1;
             s.tl += m.trajectory_length;
             s.ne += m.nav_error;
@@ -192,6 +210,11 @@ impl Summary {
             s.tl /= n;
             s.ne /= n;
             s.steps /= n;
+            let pct = |[lo, hi]: [f64; 2]| [100.0 * lo, 100.0 * hi];
+            s.sr_ci = pct(crate::stats::wilson(s.sr, s.episodes, crate::stats::Z95));
+            s.osr_ci = pct(crate::stats::wilson(s.osr, s.episodes, crate::stats::Z95));
+            s.spl_ci = pct(crate::stats::bootstrap_mean_ci(&spl));
+            s.ndtw_ci = pct(crate::stats::bootstrap_mean_ci(&ndtw));
             for rate in [&mut s.sr, &mut s.osr, &mut s.spl, &mut s.ndtw, &mut s.sdtw, &mut s.cls] {
                 *rate *= 100.0 / n;
             }
@@ -202,7 +225,8 @@ impl Summary {
 
 /// Renders summaries as an aligned text table, one row per labelled summary.
 pub fn format_table(rows: &[(String, Summary)]) -> String {
-    let header = ["", "episodes", "TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS"];
+    let header = ["", "episodes", "TL", "NE", "SR [95% CI]", "OSR [95% CI]", "SPL [95% CI]", "nDTW", "SDTW", "CLS"];
+    let with_ci = |v: f64, [lo, hi]: [f64; 2]| format!("{v:.2} [{lo:.1}, {hi:.1}]");
     let mut cells: Vec<Vec<String>> = vec![header.iter().map(|s| s.to_string()).collect()];
     for (label, s) in rows {
         cells.push(vec![
@@ -210,9 +234,9 @@ pub fn format_table(rows: &[(String, Summary)]) -> String {
             s.episodes.to_string(),
             format!("{:.2}", s.tl),
             format!("{:.2}", s.ne),
-            format!("{:.2}", s.sr),
-            format!("{:.2}", s.osr),
-            format!("{:.2}", s.spl),
+            with_ci(s.sr, s.sr_ci),
+            with_ci(s.osr, s.osr_ci),
+            with_ci(s.spl, s.spl_ci),
             format!("{:.2}", s.ndtw),
             format!("{:.2}", s.sdtw),
             format!("{:.2}", s.cls),
@@ -243,4 +267,78 @@ pub fn format_table(rows: &[(String, Summary)]) -> String {
         }
     }
     out
+}
+
+/// A split's per-episode metrics as written beside its predictions
+/// (`<split>_preds.metrics.json`): what `vlngpt compare` pairs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsFile {
+    /// The split.
+    pub split: String,
+    /// Identity of the data source (name and hash of its task files); empty when unknown.
+    #[serde(default)]
+    pub data: String,
+    /// The aggregate.
+    pub summary: Summary,
+    /// Every episode.
+    pub episodes: Vec<EpisodeMetrics>,
+}
+
+/// A per-episode figure and its name.
+pub type NamedMetric = (&'static str, fn(&EpisodeMetrics) -> f64);
+
+/// The per-episode figures `vlngpt compare` pairs, with their names (rates x100).
+pub const COMPARED: [NamedMetric; 6] = [
+    ("SR", |m| 100.0 * m.success),
+    ("OSR", |m| 100.0 * m.oracle_success),
+    ("SPL", |m| 100.0 * m.spl),
+    ("nDTW", |m| 100.0 * m.ndtw),
+    ("NE", |m| m.nav_error),
+    ("TL", |m| m.trajectory_length),
+];
+
+/// Paired differences B − A per metric over the same episodes; refuses files of different
+/// splits, data or episode sets with a message naming the difference.
+pub fn paired_comparison(
+    a: &MetricsFile,
+    b: &MetricsFile,
+) -> std::result::Result<Vec<(&'static str, crate::stats::PairedDifference)>, String> {
+    if a.split != b.split {
+        return Err(format!("different splits: '{}' vs '{}'", a.split, b.split));
+    }
+    if !a.data.is_empty() && !b.data.is_empty() && a.data != b.data {
+        return Err(format!("different data: '{}' vs '{}'", a.data, b.data));
+    }
+    let ids = |f: &MetricsFile| -> std::collections::BTreeSet<String> {
+        f.episodes.iter().map(|m| m.instr_id.clone()).collect()
+    };
+    let (ia, ib) = (ids(a), ids(b));
+    if ia != ib {
+        let only_a: Vec<&String> = ia.difference(&ib).take(3).collect();
+        let only_b: Vec<&String> = ib.difference(&ia).take(3).collect();
+        return Err(format!(
+            "different episode sets: {} vs {} episodes; only in A: {} ({}), only in B: {} ({})",
+            ia.len(),
+            ib.len(),
+            ia.difference(&ib).count(),
+            only_a.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+            ib.difference(&ia).count(),
+            only_b.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+        ));
+    }
+    if ia.len() != a.episodes.len() || ib.len() != b.episodes.len() {
+        return Err("an episode appears twice in one of the files".into());
+    }
+    let by_id: std::collections::HashMap<&str, &EpisodeMetrics> =
+        b.episodes.iter().map(|m| (m.instr_id.as_str(), m)).collect();
+    let pairs: Vec<(&EpisodeMetrics, &EpisodeMetrics)> =
+        a.episodes.iter().map(|m| (m, by_id[m.instr_id.as_str()])).collect();
+    Ok(COMPARED
+        .iter()
+        .map(|(name, f)| {
+            let xa: Vec<f64> = pairs.iter().map(|(x, _)| f(x)).collect();
+            let xb: Vec<f64> = pairs.iter().map(|(_, y)| f(y)).collect();
+            (*name, crate::stats::paired_bootstrap(&xa, &xb))
+        })
+        .collect())
 }

@@ -19,9 +19,19 @@ pub struct LineChart {
     pub x_label: String,
     /// Y axis label.
     pub y_label: String,
-    /// Series: name and points.
+    /// Series: name and points. A series of few points also gets a marker at each, so a
+    /// single point shows.
     pub series: Vec<(String, Vec<(f64, f64)>)>,
+    /// Shaded intervals (e.g. 95 % CIs): the index of the series they belong to (drawn in
+    /// its colour) and `(x, low, high)` points.
+    pub bands: Vec<Band>,
 }
+
+/// A shaded interval: the index of its series and `(x, low, high)` points.
+pub type Band = (usize, Vec<(f64, f64, f64)>);
+
+/// Series with at most this many points get point markers.
+const MARKED_POINTS: usize = 60;
 
 const FONT_CANDIDATES: [&str; 3] = [
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
@@ -56,7 +66,14 @@ const COLORS: [RGBColor; 6] = [
 ];
 
 fn draw_one<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart) -> std::result::Result<(), String> {
-    let points = chart.series.iter().flat_map(|(_, p)| p.iter()).filter(|(x, y)| x.is_finite() && y.is_finite());
+    let band_points: Vec<(f64, f64)> =
+        chart.bands.iter().flat_map(|(_, b)| b.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)])).collect();
+    let points = chart
+        .series
+        .iter()
+        .flat_map(|(_, p)| p.iter())
+        .chain(band_points.iter())
+        .filter(|(x, y)| x.is_finite() && y.is_finite());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for &(x, y) in points {
         x0 = x0.min(x);
@@ -84,8 +101,35 @@ fn draw_one<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(|e| e.to_string())?;
+    for (i, band) in &chart.bands {
+        let color = COLORS[i % COLORS.len()];
+        let finite: Vec<(f64, f64, f64)> =
+            band.iter().copied().filter(|(x, lo, hi)| x.is_finite() && lo.is_finite() && hi.is_finite()).collect();
+        if finite.len() == 1 {
+            let (x, lo, hi) = finite[0];
+            ctx.draw_series(std::iter::once(PathElement::new(vec![(x, lo), (x, hi)], color.mix(0.5).stroke_width(6))))
+                .map_err(|e| e.to_string())?;
+        } else if finite.len() > 1 {
+            let outline: Vec<(f64, f64)> = finite
+                .iter()
+                .map(|&(x, lo, _)| (x, lo))
+                .chain(finite.iter().rev().map(|&(x, _, hi)| (x, hi)))
+                .collect();
+            ctx.draw_series(std::iter::once(Polygon::new(outline, color.mix(0.2).filled())))
+                .map_err(|e| e.to_string())?;
+        }
+    }
     for (i, (name, pts)) in chart.series.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
+        if pts.len() <= MARKED_POINTS {
+            ctx.draw_series(
+                pts.iter()
+                    .copied()
+                    .filter(|(x, y)| x.is_finite() && y.is_finite())
+                    .map(|p| Circle::new(p, 3, color.filled())),
+            )
+            .map_err(|e| e.to_string())?;
+        }
         ctx.draw_series(LineSeries::new(
             pts.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()),
             color.stroke_width(2),

@@ -3,10 +3,8 @@
 //! candidate viewpoint ids); view features are looked up in the feature store, never
 //! shipped. Every record carries the version of the policy that produced it.
 
-use crate::metrics::SUCCESS_RADIUS;
 use crate::policy::observation::{StepRecord, Trajectory};
 use crate::scene::Scene;
-use crate::sim::Action;
 
 /// One decision of an episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,7 +38,13 @@ pub struct EpisodeOutcome {
     pub path_length: f64,
     /// Sum of rewards.
     pub total_return: f32,
+    /// Success weighted by path length (0 for a failure; see [`crate::returns`]).
+    pub spl: f64,
 }
+
+/// Navigation error recorded for an episode whose end cannot reach its goal (or that has
+/// none): finite, so it crosses the wire, and far beyond any success radius.
+pub const UNREACHABLE_ERROR: f64 = 1e6;
 
 /// A finished episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -111,22 +115,6 @@ impl TrajectoryRecord {
                 }
             })
             .collect();
-        let mut nodes: Vec<_> = t.steps.iter().map(|s| s.viewpoint).collect();
-        if let Some(last) = t.steps.last() {
-            if let Action::Move(i) = crate::policy::observation::action_of_index(last.action) {
-                if let Some(c) = scene.candidates_at(last.viewpoint).get(i) {
-                    nodes.push(c.viewpoint);
-                }
-            }
-        }
-        nodes.dedup();
-        let goal = t.episode.goal();
-        let end = nodes.last().copied();
-        let nav_error = match (end, goal) {
-            (Some(e), Some(g)) => scene.paths.distance(e, g),
-            _ => f64::INFINITY,
-        };
-        let nav_error = if nav_error.is_finite() { nav_error } else { 1e6 };
         let episode = &t.episode.episode;
         Self {
             episode_id: episode_id(&key.actor_id, key.sequence),
@@ -136,20 +124,21 @@ impl TrajectoryRecord {
             instr_id: episode.instr_id.clone(),
             scan: episode.scan.clone(),
             target_return: key.target_return,
-            outcome: EpisodeOutcome {
-                success: nav_error < SUCCESS_RADIUS,
-                nav_error,
-                path_length: scene.paths.path_length(&nodes),
-                total_return: t.total_return(),
-            },
+            outcome: t.outcome(),
             steps,
             offline: key.offline,
         }
     }
 
-    /// Returns-to-go recomputed from the stored rewards (hindsight relabelling).
+    /// The return the policy is conditioned on, from the stored outcome (hindsight
+    /// relabelling with what the episode achieved; see [`crate::returns`]).
+    pub fn conditioning_return(&self) -> f32 {
+        crate::returns::episode_return(self.outcome.success, self.outcome.spl)
+    }
+
+    /// Returns-to-go of every step: the outcome return, held fixed.
     pub fn returns_to_go(&self) -> Vec<f32> {
-        crate::policy::observation::returns_to_go(self.steps.iter().map(|s| s.reward))
+        crate::returns::conditioning_returns(self.steps.len(), self.conditioning_return())
     }
 
     /// Resolves the steps against the scene's graph, checking each stored candidate set

@@ -18,7 +18,9 @@ use crate::optim::AdamW;
 use crate::pretrain::PretrainConfig;
 
 /// Version of the checkpoint layout.
-pub const CHECKPOINT_VERSION: u32 = 1;
+/// Version 2: returns-to-go are the episode's outcome held fixed (`vlngpt_common::returns`);
+/// version-1 checkpoints were conditioned on reward-decremented returns and are refused.
+pub const CHECKPOINT_VERSION: u32 = 2;
 
 /// What a run was trained on; all three must match to resume.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -46,7 +48,7 @@ pub struct CheckpointState {
     pub identity: RunIdentity,
     /// The batch-sampling generator.
     pub rng: Pcg64Mcg,
-    /// Return-to-go that evaluation rollouts condition on.
+    /// Return that evaluation rollouts condition on (held fixed; see `vlngpt_common::returns`).
     pub target_return: f32,
 }
 
@@ -84,7 +86,11 @@ pub fn read_state(dir: &Path) -> Result<CheckpointState> {
     if state.version != CHECKPOINT_VERSION {
         return Err(Error::Checkpoint {
             path: dir.to_path_buf(),
-            message: format!("layout version {} (expected {CHECKPOINT_VERSION})", state.version),
+            message: format!(
+                "layout version {} (expected {CHECKPOINT_VERSION}; version 1 conditioned on reward-decremented \
+                 returns that leak the goal at test time: retrain)",
+                state.version
+            ),
         });
     }
     Ok(state)

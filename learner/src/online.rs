@@ -15,7 +15,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
@@ -62,13 +62,18 @@ pub struct OnlineConfig {
     pub checkpoint_every: u64,
     /// Evaluate every this many steps (0: only at the end).
     pub eval_every: u64,
-    /// Episodes per evaluation split (all when `None`).
+    /// Episodes per split of the final evaluation (all when `None`).
     pub eval_episodes: Option<usize>,
+    /// Episodes per split of the periodic evaluations (the first ones of each split, the
+    /// same every time; the curves' points).
+    #[serde(default = "default_periodic_eval_episodes")]
+    pub periodic_eval_episodes: usize,
     /// Largest policy lag sampled (versions); `None` for no bound.
     pub max_policy_lag: Option<u64>,
     /// Publish f16 weights.
     pub half_weights: bool,
-    /// Exploration target return = this × the evaluation target return (ODT: 2).
+    /// Exploration target return = this × the evaluation target return (ODT: 2; 1 here,
+    /// where the outcome return cannot exceed 1).
     pub exploration_multiplier: f32,
     /// Expert trajectories seeded into replay before fine-tuning starts.
     pub seed_trajectories: usize,
@@ -92,9 +97,12 @@ impl Default for OnlineConfig {
             checkpoint_every: 100,
             eval_every: 100,
             eval_episodes: None,
+            periodic_eval_episodes: default_periodic_eval_episodes(),
             max_policy_lag: Some(2),
             half_weights: false,
-            exploration_multiplier: 2.0,
+            // outcome returns are at most 1 (vlngpt_common::returns): ODT's 2x would
+            // condition exploration on a return no trajectory has
+            exploration_multiplier: 1.0,
             seed_trajectories: 500,
             seed: 0,
         }
@@ -306,7 +314,7 @@ impl OnlineTrainer {
             }
             match r.step_records(scene) {
                 Ok(steps) => {
-                    let start = self.rng.random_range(0..steps.len());
+                    let start = self.state.train.windows.pick(steps.len(), k, &mut self.rng);
                     resolved.push((r, scene.clone(), steps, r.returns_to_go(), start));
                 }
                 Err(reason) => {
@@ -377,10 +385,15 @@ impl OnlineTrainer {
         }))
     }
 
-    /// Greedy evaluation on a validation split (the first `eval_episodes`).
-    pub fn evaluate(&self, split: &str) -> Result<Option<(Summary, vlngpt_common::policy::rollout::RolloutResult)>> {
+    /// Greedy evaluation on the first `limit` episodes of a validation split (all when
+    /// `None`).
+    pub fn evaluate(
+        &self,
+        split: &str,
+        limit: Option<usize>,
+    ) -> Result<Option<(Summary, vlngpt_common::policy::rollout::RolloutResult)>> {
         let Some(episodes) = self.val.get(split) else { return Ok(None) };
-        let n = self.config.eval_episodes.unwrap_or(episodes.len()).min(episodes.len());
+        let n = limit.unwrap_or(episodes.len()).min(episodes.len());
         let config = RolloutConfig {
             batch_size: 64,
             target_return: self.eval_return(),
@@ -391,6 +404,11 @@ impl OnlineTrainer {
         let result =
             tch::no_grad(|| rollout(&self.model, &episodes[..n], &self.texts, &self.features, &config, self.device))?;
         Ok(Some((Summary::from_episodes(&result.metrics), result)))
+    }
+
+    /// Identity of the data the policy was trained on.
+    pub fn data_identity(&self) -> &str {
+        &self.state.identity.data
     }
 
     /// The evaluation splits available.
@@ -418,6 +436,18 @@ impl OnlineTrainer {
     }
 }
 
+impl OnlineConfig {
+    /// Episodes per split of a periodic evaluation: never more than the final evaluation
+    /// uses, so every point of the curves is on a subset of the final episodes.
+    pub fn periodic_limit(&self) -> usize {
+        self.eval_episodes.map_or(self.periodic_eval_episodes, |e| e.min(self.periodic_eval_episodes))
+    }
+}
+
+fn default_periodic_eval_episodes() -> usize {
+    200
+}
+
 /// The `n` expert trajectories of the train split with the highest returns, as offline
 /// replay records (actor `offline-seed`, sequences 1..=n, so re-seeding is idempotent).
 pub fn seed_records(
@@ -429,7 +459,9 @@ pub fn seed_records(
     let episodes = data.episodes("train")?;
     let mut experts = episodes.iter().map(|e| expert_trajectory(e, sim)).collect::<vlngpt_common::Result<Vec<_>>>()?;
     experts.sort_by(|a, b| {
-        b.total_return().total_cmp(&a.total_return()).then(a.episode.episode.instr_id.cmp(&b.episode.episode.instr_id))
+        b.conditioning_return()
+            .total_cmp(&a.conditioning_return())
+            .then(a.episode.episode.instr_id.cmp(&b.episode.episode.instr_id))
     });
     Ok(experts
         .iter()

@@ -1,7 +1,9 @@
 //! Offline Sequence-Action-Prediction pre-training (the seed paper's first stage):
-//! expert trajectories from the shortest-path teacher on the train split, returns-to-go
-//! from the environment reward, windows of K steps, cross-entropy of the expert action at
-//! every state token, AdamW with warm-up, weight decay and gradient clipping.
+//! expert trajectories from the shortest-path teacher on the train split, each step
+//! conditioned on the episode's outcome return (`vlngpt_common::returns`), windows of K
+//! steps from the episode's start (so training sees the history evaluation sees),
+//! cross-entropy of the expert action at every state token, AdamW with warm-up, weight
+//! decay and gradient clipping.
 //!
 //! Reported during training: SAP accuracy (teacher-forced action accuracy, the paper's
 //! pre-training metric) on val_seen and val_unseen; at the end, greedy rollouts with the
@@ -68,7 +70,12 @@ pub struct PretrainConfig {
     /// language-pretraining ablation; widths and depth must match the preset).
     #[serde(default)]
     pub init_gpt2: Option<PathBuf>,
+    /// Where training windows start.
+    #[serde(default)]
+    pub windows: WindowStart,
 }
+
+pub use vlngpt_common::policy::observation::WindowStart;
 
 impl PretrainConfig {
     /// Defaults for a preset.
@@ -80,20 +87,31 @@ impl PretrainConfig {
         };
         Self {
             preset,
-            iterations,
+            iterations: 0,
             batch_size: 64,
             lr,
-            warmup: (iterations / 20).clamp(1, 1000),
+            warmup: 0,
             weight_decay: 0.01,
             grad_clip: 1.0,
-            eval_every: (iterations / 5).max(1),
+            eval_every: 0,
             checkpoint_every: 0,
             seed: 0,
             context_steps: 16,
             sim: SimConfig::default(),
             dropout: None,
             init_gpt2: None,
+            windows: WindowStart::default(),
         }
+        .with_iterations(iterations)
+    }
+
+    /// Sets the length of the run and what scales with it: a warm-up of a twentieth (at
+    /// most 1,000 steps) and SAP evaluations every fifth.
+    pub fn with_iterations(mut self, iterations: i64) -> Self {
+        self.iterations = iterations;
+        self.warmup = (iterations / 20).clamp(1, 1000);
+        self.eval_every = (iterations / 5).max(1);
+        self
     }
 }
 
@@ -148,8 +166,8 @@ pub struct Pretrainer {
     texts: HashMap<String, Vec<f32>>,
     features: Arc<FeatureStore>,
     device: Device,
-    /// Return-to-go that evaluation rollouts are conditioned on (the 90th percentile of
-    /// train expert returns).
+    /// Return that evaluation rollouts are conditioned on (the best outcome return of the
+    /// train demonstrations, see `vlngpt_common::returns`).
     pub target_return: f32,
 }
 
@@ -168,6 +186,9 @@ pub struct EvalRecord {
     pub sap_accuracy: BTreeMap<String, f64>,
     /// Greedy-rollout metrics per split (when rollouts were run).
     pub rollouts: BTreeMap<String, Summary>,
+    /// SAP accuracy by kind of expert action and step index, per split.
+    #[serde(default)]
+    pub breakdown: BTreeMap<String, SapBreakdown>,
 }
 
 impl Pretrainer {
@@ -218,9 +239,9 @@ impl Pretrainer {
                 val.insert(split.to_string(), (episodes, d));
             }
         }
-        let mut returns: Vec<f32> = train.iter().map(|d| d.trajectory.total_return()).collect();
-        returns.sort_by(f32::total_cmp);
-        let target_return = returns[(returns.len() * 9 / 10).min(returns.len() - 1)];
+        // the best outcome in the training data (1 for expert demonstrations)
+        let returns: Vec<f32> = train.iter().map(|d| d.returns.first().copied().unwrap_or(0.0)).collect();
+        let target_return = vlngpt_common::returns::target_from_data(&returns, 1.0);
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed),
             config,
@@ -305,7 +326,7 @@ impl Pretrainer {
         let mut picks = Vec::with_capacity(self.config.batch_size);
         for _ in 0..self.config.batch_size {
             let d = self.rng.random_range(0..self.train.len());
-            let start = self.rng.random_range(0..self.train[d].trajectory.steps.len());
+            let start = self.config.windows.pick(self.train[d].trajectory.steps.len(), k, &mut self.rng);
             picks.push((d, start));
         }
         let windows = picks.iter().map(|&(d, s)| self.window(&self.train[d], s, k)).collect::<Result<Vec<_>>>()?;
@@ -326,21 +347,44 @@ impl Pretrainer {
         Ok(loss.double_value(&[]))
     }
 
-    /// Teacher-forced action accuracy (percent) on a validation split.
+    /// Teacher-forced action accuracy (percent) on a validation split, or on the first
+    /// [`TRAIN_ACCURACY_EPISODES`] train episodes for `"train"`.
     pub fn sap_accuracy(&self, split: &str) -> Result<f64> {
-        let Some((_, demos)) = self.val.get(split) else { return Ok(f64::NAN) };
+        Ok(self.sap_breakdown(split)?.map_or(f64::NAN, |b| b.all))
+    }
+
+    /// Teacher-forced accuracy split by kind of expert action and by step index (`None`
+    /// for a split the run does not have).
+    pub fn sap_breakdown(&self, split: &str) -> Result<Option<SapBreakdown>> {
+        let demos: &[Demo] = if split == "train" {
+            &self.train[..self.train.len().min(TRAIN_ACCURACY_EPISODES)]
+        } else {
+            match self.val.get(split) {
+                Some((_, d)) => d,
+                None => return Ok(None),
+            }
+        };
         let k = self.config.context_steps as usize;
-        let mut correct = 0f64;
-        let mut total = 0f64;
+        let mut counts = SapCounts::default();
         for chunk in demos.chunks(128) {
             let windows = chunk.iter().map(|d| self.window(d, 0, k)).collect::<Result<Vec<_>>>()?;
             let batch = collate(&windows, &self.features, &self.policy, self.device)?;
             let logits = tch::no_grad(|| self.model.forward(&batch, false));
-            let hits = logits.argmax(-1, false).eq_tensor(&batch.actions).logical_and(&batch.step_mask);
-            correct += hits.sum(Kind::Float).double_value(&[]);
-            total += batch.step_mask.sum(Kind::Float).double_value(&[]);
+            let predicted = Vec::<i64>::try_from(logits.argmax(-1, false).flatten(0, -1))?;
+            let actions = Vec::<i64>::try_from(batch.actions.flatten(0, -1))?;
+            let real = Vec::<bool>::try_from(batch.step_mask.flatten(0, -1))?;
+            let t = batch.actions.size()[1] as usize;
+            for (row, w) in windows.iter().enumerate() {
+                let pad = t - w.steps.len();
+                for step in 0..w.steps.len() {
+                    let i = row * t + pad + step;
+                    if real[i] {
+                        counts.add(step, actions[i] == 0, predicted[i] == actions[i]);
+                    }
+                }
+            }
         }
-        Ok(100.0 * correct / total.max(1.0))
+        Ok(Some(counts.finish()))
     }
 
     /// Greedy rollouts on a validation split (optionally the first `limit` episodes, and
@@ -394,7 +438,7 @@ impl Pretrainer {
             .map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
         let bar = progress_bar(self.config.iterations as u64, "pretrain", " {msg}", progress);
         bar.set_position(self.optimizer.step as u64);
-        let mut smoothed = f64::NAN;
+        let mut ema = vlngpt_common::stats::Ema::new(0.95);
         let mut last = EvalRecord::default();
         while self.optimizer.step < self.config.iterations {
             if stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -402,7 +446,7 @@ impl Pretrainer {
                 break;
             }
             let loss = self.train_step()?;
-            smoothed = if smoothed.is_nan() { loss } else { 0.95 * smoothed + 0.05 * loss };
+            let smoothed = ema.update(loss);
             let step = self.optimizer.step;
             bar.set_position(step as u64);
             bar.set_message(format!("loss {smoothed:.3}"));
@@ -411,9 +455,12 @@ impl Pretrainer {
             let at_end = step == self.config.iterations;
             if (self.config.eval_every > 0 && step % self.config.eval_every == 0) || at_end {
                 let mut record = EvalRecord { step, ..EvalRecord::default() };
-                for split in self.val.keys() {
-                    record.sap_accuracy.insert(split.clone(), self.sap_accuracy(split)?);
+                for split in std::iter::once("train").chain(self.val.keys().map(String::as_str)) {
+                    let Some(b) = self.sap_breakdown(split)? else { continue };
+                    record.sap_accuracy.insert(split.to_string(), b.all);
+                    record.breakdown.insert(split.to_string(), b);
                 }
+                line["sap_breakdown"] = serde_json::to_value(&record.breakdown).unwrap_or_default();
                 line["sap_accuracy"] = serde_json::to_value(&record.sap_accuracy).unwrap_or_default();
                 let text = format!(
                     "step {step}: loss {smoothed:.3}, SAP accuracy {}",
@@ -442,6 +489,55 @@ impl Pretrainer {
             tracing::warn!(error = %e, "learning curves not drawn");
         }
         Ok(last)
+    }
+}
+
+/// Train episodes whose teacher-forced accuracy is reported beside the validation splits'.
+pub const TRAIN_ACCURACY_EPISODES: usize = 512;
+
+/// Teacher-forced accuracy (percent) of a split, by kind of expert action and step index.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SapBreakdown {
+    /// Every step.
+    pub all: f64,
+    /// Steps whose expert action is STOP.
+    pub stop: f64,
+    /// Steps whose expert action is a move.
+    pub moves: f64,
+    /// Accuracy at step 0, 1, ... of the episode.
+    pub by_step: Vec<f64>,
+    /// Steps counted at each index.
+    pub steps_at: Vec<u64>,
+}
+
+#[derive(Debug, Default)]
+struct SapCounts {
+    hits: [f64; 2],
+    total: [f64; 2],
+    by_step: Vec<(f64, u64)>,
+}
+
+impl SapCounts {
+    fn add(&mut self, step: usize, stop: bool, hit: bool) {
+        let k = usize::from(stop);
+        self.total[k] += 1.0;
+        self.hits[k] += f64::from(u8::from(hit));
+        if self.by_step.len() <= step {
+            self.by_step.resize(step + 1, (0.0, 0));
+        }
+        self.by_step[step].0 += f64::from(u8::from(hit));
+        self.by_step[step].1 += 1;
+    }
+
+    fn finish(self) -> SapBreakdown {
+        let pct = |h: f64, n: f64| if n > 0.0 { 100.0 * h / n } else { f64::NAN };
+        SapBreakdown {
+            all: pct(self.hits[0] + self.hits[1], self.total[0] + self.total[1]),
+            stop: pct(self.hits[1], self.total[1]),
+            moves: pct(self.hits[0], self.total[0]),
+            by_step: self.by_step.iter().map(|&(h, n)| pct(h, n as f64)).collect(),
+            steps_at: self.by_step.iter().map(|&(_, n)| n).collect(),
+        }
     }
 }
 

@@ -118,16 +118,61 @@ fn publish(trainer: &mut OnlineTrainer, shared: &LearnerShared) -> Result<()> {
     Ok(())
 }
 
-fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summary)>> {
+/// A periodic evaluation: the same first episodes of each split every time, a line of
+/// `eval.jsonl` each (the points of the online curves).
+fn evaluate_periodic(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summary)>> {
+    let n = trainer.config().periodic_limit();
     let mut out = Vec::new();
     for split in trainer.eval_splits() {
-        if let Some((summary, result)) = trainer.evaluate(&split)? {
-            append_jsonl(
-                &run_dir.join("eval.jsonl"),
-                &json!({ "step": trainer.step(), "version": trainer.version(), "split": split, "summary": summary }),
-            )?;
+        if let Some((summary, _)) = trainer.evaluate(&split, Some(n))? {
+            log_evaluation(trainer, run_dir, &split, &summary, true)?;
+            out.push((split, summary));
+        }
+    }
+    Ok(out)
+}
+
+fn log_evaluation(
+    trainer: &OnlineTrainer,
+    run_dir: &Path,
+    split: &str,
+    summary: &Summary,
+    periodic: bool,
+) -> Result<()> {
+    append_jsonl(
+        &run_dir.join("eval.jsonl"),
+        &json!({
+            "step": trainer.step(), "version": trainer.version(), "split": split, "summary": summary,
+            "episodes": summary.episodes, "periodic": periodic,
+        }),
+    )
+}
+
+/// The final evaluation (`eval_episodes` per split): predictions and per-episode metrics
+/// written beside the checkpoint's run directory, a line of `eval.jsonl` for the whole
+/// set and one for the periodic subset (its first episodes, so the curves end here).
+fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summary)>> {
+    let mut out = Vec::new();
+    let n = trainer.config().periodic_limit();
+    for split in trainer.eval_splits() {
+        if let Some((summary, result)) = trainer.evaluate(&split, trainer.config().eval_episodes)? {
+            let subset = Summary::from_episodes(result.metrics.iter().take(n));
+            if summary.episodes >= subset.episodes && subset.episodes > 0 {
+                log_evaluation(trainer, run_dir, &split, &subset, true)?;
+            }
+            log_evaluation(trainer, run_dir, &split, &summary, false)?;
             let preds = run_dir.join(format!("{split}_preds.json"));
             vlngpt_common::predictions::write_predictions(&preds, &result.predictions)?;
+            let file = vlngpt_common::metrics::MetricsFile {
+                split: split.clone(),
+                data: trainer.data_identity().to_string(),
+                summary: summary.clone(),
+                episodes: result.metrics.clone(),
+            };
+            let path = run_dir.join(format!("{split}_preds.metrics.json"));
+            let bytes = serde_json::to_vec_pretty(&file)
+                .map_err(|e| Error::Checkpoint { path: path.clone(), message: e.to_string() })?;
+            std::fs::write(&path, bytes).map_err(|e| Error::Io { path, source: e })?;
             out.push((split, summary));
         }
     }
@@ -254,6 +299,13 @@ pub async fn run(
         let started = Instant::now();
         let mut recent = Instant::now();
         let mut interrupted = false;
+        // the starting point of the online curves: the initial weights, evaluated as every
+        // periodic evaluation is (goal-blind greedy rollouts on the same episodes)
+        if trainer.step() == 0 && trainer.config().eval_every > 0 && total > 0 {
+            for (split, s) in evaluate_periodic(&trainer, &run_dir)? {
+                tracing::info!(step = 0, %split, sr = s.sr, spl = s.spl, "evaluation of the initial weights");
+            }
+        }
         while trainer.step() < total {
             if train_cancel.is_cancelled() {
                 interrupted = true;
@@ -327,7 +379,7 @@ pub async fn run(
                 trainer.save(&latest_checkpoint(&run_dir))?;
             }
             if trainer.config().eval_every > 0 && step % trainer.config().eval_every == 0 && step < total {
-                let summaries = evaluate(&trainer, &run_dir)?;
+                let summaries = evaluate_periodic(&trainer, &run_dir)?;
                 for (split, s) in &summaries {
                     tracing::info!(step, %split, sr = s.sr, spl = s.spl, "evaluation");
                 }

@@ -43,6 +43,7 @@ impl From<&TrajectoryRecord> for pb::Trajectory {
                 nav_error: r.outcome.nav_error,
                 path_length: r.outcome.path_length,
                 total_return: r.outcome.total_return,
+                spl: r.outcome.spl,
             }),
             offline: r.offline,
         }
@@ -64,6 +65,14 @@ fn finite(field: String, value: f64) -> Result<f64> {
         Ok(value)
     } else {
         Err(WireError::field("Trajectory", field, format!("{value} is not finite")))
+    }
+}
+
+fn unit(field: &str, value: f64) -> Result<f64> {
+    if (0.0..=1.0).contains(&value) {
+        Ok(value)
+    } else {
+        Err(WireError::field("Trajectory", field, format!("{value} is not in [0, 1]")))
     }
 }
 
@@ -125,6 +134,7 @@ impl TryFrom<pb::Trajectory> for TrajectoryRecord {
                 nav_error: finite("outcome.nav_error".into(), outcome.nav_error)?,
                 path_length: finite("outcome.path_length".into(), outcome.path_length)?,
                 total_return: finite("outcome.total_return".into(), f64::from(outcome.total_return))? as f32,
+                spl: unit("outcome.spl", outcome.spl)?,
             },
             offline: m.offline,
         })
@@ -170,6 +180,7 @@ mod tests {
                     nav_error: 1.5,
                     path_length: 9.0,
                     total_return: steps.iter().map(|s| s.reward).sum(),
+                    spl: if episode_id % 2 == 0 { 0.5 } else { 0.0 },
                 },
                 offline: sequence % 3 == 0,
                 steps,

@@ -365,15 +365,10 @@ impl Totals {
     }
 }
 
-/// Hindsight returns-to-go of a trajectory: the sum of rewards from each step to the end.
+/// Hindsight returns-to-go of a trajectory, as the learner conditions on them (the outcome
+/// return held fixed; see `vlngpt_common::returns`).
 pub fn returns_to_go(r: &TrajectoryRecord) -> Vec<f32> {
-    let mut out = vec![0.0f32; r.steps.len()];
-    let mut acc = 0.0f32;
-    for (i, s) in r.steps.iter().enumerate().rev() {
-        acc += s.reward;
-        out[i] = acc;
-    }
-    out
+    r.returns_to_go()
 }
 
 /// A trajectory as one JSON object (the `dump` format): every field of the record, with
@@ -397,6 +392,7 @@ pub fn to_json(e: &Entry, newest_version: u64) -> serde_json::Value {
             "nav_error": r.outcome.nav_error,
             "path_length": r.outcome.path_length,
             "total_return": r.outcome.total_return,
+            "spl": r.outcome.spl,
         },
         "compressed_bytes": e.compressed_bytes,
         "raw_bytes": e.raw_bytes,

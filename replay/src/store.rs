@@ -428,7 +428,7 @@ mod tests {
                     entropy: 0.6,
                 })
                 .collect(),
-            outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 5.0, total_return: 1.5 },
+            outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 5.0, total_return: 1.5, spl: 0.8 },
             offline: false,
         };
         pb::InsertRequest {

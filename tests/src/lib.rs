@@ -129,6 +129,7 @@ pub fn synthetic_record(
             })
             .collect(),
         outcome: EpisodeOutcome {
+            spl: if sequence.is_multiple_of(2) { 0.75 } else { 0.0 },
             success: sequence.is_multiple_of(2),
             nav_error: 2.0,
             path_length: 8.0,

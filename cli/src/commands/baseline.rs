@@ -101,7 +101,13 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     print!("{}", format_table(&[(format!("{name} / {}", args.split), summary.clone())]));
     println!("mean return ({:?} reward): {mean_return:.3}", sim.reward);
     let metrics_path = args.out.join(format!("{}_{name}_preds.metrics.json", args.split));
-    write_metrics(&metrics_path, &args.split, &summary, &rollouts.metrics)?;
+    write_metrics(
+        &metrics_path,
+        &args.split,
+        &vlngpt_learner::pretrain::data_identity(&data),
+        &summary,
+        &rollouts.metrics,
+    )?;
     println!("metrics written to {}", metrics_path.display());
     Ok(ExitCode::SUCCESS)
 }

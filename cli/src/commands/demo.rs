@@ -1,6 +1,7 @@
-//! `vlngpt demo`: the main job until training lands — generates the embedded environment,
-//! writes it in R2R's layout, checks it, and runs the baseline agents on val_seen and
-//! val_unseen with a metrics table.
+//! `vlngpt demo`: generates the embedded environment, writes it in R2R's layout, checks
+//! it, reports how guessable its goals are and how well its instructions identify them
+//! (the instruction ceiling), and runs the baseline agents on val_seen and val_unseen with
+//! a metrics table.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -41,6 +42,17 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
         anyhow::bail!("the generated environment failed its data check");
     }
     print_diversity(&diversity(&env)?);
+    let mut ceilings = serde_json::Map::new();
+    for split in ["val_seen", "val_unseen"] {
+        let c = env.instruction_ceiling(split)?;
+        println!(
+            "instruction ceiling {split}: the goal is identified by {:.1}% of instructions; a privileged agent that \
+             reads the structured description reaches SR {:.1} ({:.2} consistent goals per path)",
+            c.identified, c.privileged_sr, c.mean_consistent_goals
+        );
+        ceilings.insert(split.to_string(), serde_json::to_value(&c)?);
+    }
+    write_json(&args.out.join("instruction_ceiling.json"), &ceilings)?;
     let data = NavData::from_embedded(&env)?;
     let mut rows = Vec::new();
     let mut all = serde_json::Map::new();
@@ -54,6 +66,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
             write_metrics(
                 &args.out.join(format!("{split}_{name}_preds.metrics.json")),
                 split,
+                &vlngpt_learner::pretrain::data_identity(&data),
                 &summary,
                 &rollouts.metrics,
             )?;

@@ -89,6 +89,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     }
     let summary = Summary::from_episodes(&result.metrics);
     print!("{}", format_table(&[(format!("{} (step {})", args.split, state.step), summary.clone())]));
-    write_metrics(&out.join(format!("{}_preds.metrics.json", args.split)), &args.split, &summary, &result.metrics)?;
+    write_metrics(
+        &out.join(format!("{}_preds.metrics.json", args.split)),
+        &args.split,
+        &data_identity(&data),
+        &summary,
+        &result.metrics,
+    )?;
     Ok(ExitCode::SUCCESS)
 }

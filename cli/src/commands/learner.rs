@@ -58,7 +58,8 @@ pub struct OnlineArgs {
     /// Target entropy as a fraction of ln(number of choices).
     #[arg(long, default_value_t = OnlineConfig::default().target_entropy_fraction)]
     pub target_entropy_fraction: f64,
-    /// Exploration target return as a multiple of the evaluation target (ODT: 2).
+    /// Exploration target return as a multiple of the evaluation target (ODT: 2; outcome
+    /// returns are at most 1, so 1 by default).
     #[arg(long, default_value_t = OnlineConfig::default().exploration_multiplier)]
     pub exploration_multiplier: f32,
     /// How to sample replay.
@@ -79,12 +80,16 @@ pub struct OnlineArgs {
     /// Checkpoint every N steps.
     #[arg(long = "online-checkpoint-every", default_value_t = OnlineConfig::default().checkpoint_every)]
     pub checkpoint_every: u64,
-    /// Evaluate every N steps (0: only at the end).
-    #[arg(long = "online-eval-every", default_value_t = 0)]
+    /// Evaluate every N steps on the first `--periodic-eval-episodes` of each validation
+    /// split, and once before the first step (0: only the final evaluation).
+    #[arg(long = "online-eval-every", default_value_t = 50)]
     pub eval_every: u64,
-    /// Episodes per evaluation split (all when omitted).
+    /// Episodes per split of the final evaluation (all when omitted).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// Episodes per split of the periodic evaluations.
+    #[arg(long, default_value_t = OnlineConfig::default().periodic_eval_episodes)]
+    pub periodic_eval_episodes: usize,
 }
 
 impl OnlineArgs {
@@ -105,6 +110,7 @@ impl OnlineArgs {
             half_weights: self.half_weights,
             checkpoint_every: self.checkpoint_every,
             eval_every: self.eval_every,
+            periodic_eval_episodes: self.periodic_eval_episodes,
             eval_episodes: self.eval_episodes,
             ..OnlineConfig::default()
         }

@@ -61,6 +61,13 @@ pub struct LocalArgs {
     /// Learner device.
     #[arg(long, value_enum, default_value = "auto")]
     pub device: DeviceChoice,
+    /// Seed of the run: pre-training (initialisation, batches, dropout), the learner's
+    /// sampling and the actors' exploration (actor i uses seed + i).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Where pre-training windows start (`episode` or `uniform`).
+    #[arg(long, default_value = "episode")]
+    pub windows: vlngpt_learner::pretrain::WindowStart,
 }
 
 fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
@@ -69,6 +76,10 @@ fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
         .map(|m| m.iter().filter_map(|(k, v)| Some((k.clone(), serde_json::from_value(v.clone()).ok()?))).collect())
         .unwrap_or_default()
 }
+
+/// Where local mode writes the pre-trained policy's evaluation with instructions zeroed
+/// (under `pretrain/`).
+pub const LANGUAGE_BLIND: &str = "language_blind";
 
 /// The pre-training checkpoint and its evaluation per split.
 type PretrainOutcome = (PathBuf, Vec<(String, Summary)>);
@@ -97,10 +108,9 @@ fn pretrain_stage(
             Pretrainer::resume(ckpt, data, texts.clone(), identity, device)?
         }
         None => {
-            let mut config = PretrainConfig::for_preset(args.preset);
-            config.iterations = args.pretrain_iterations;
-            config.warmup = (args.pretrain_iterations / 20).clamp(1, 1000);
-            config.eval_every = (args.pretrain_iterations / 4).max(1);
+            let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
+            config.seed = args.seed;
+            config.windows = args.windows;
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
             Pretrainer::new(data, texts.clone(), identity, config, device)?
         }
@@ -115,9 +125,31 @@ fn pretrain_stage(
         let r = trainer.rollouts(split, args.online.eval_episodes, false)?;
         if !r.metrics.is_empty() {
             let s = Summary::from_episodes(&r.metrics);
+            vlngpt_common::predictions::write_predictions(&dir.join(format!("{split}_preds.json")), &r.predictions)?;
+            super::write_metrics(
+                &dir.join(format!("{split}_preds.metrics.json")),
+                split,
+                &trainer.identity().data,
+                &s,
+                &r.metrics,
+            )?;
             baseline.insert(split.to_string(), serde_json::to_value(&s)?);
             rows.push((split.to_string(), s));
         }
+    }
+    // the language-blind control: the same checkpoint with every instruction zeroed
+    let r = trainer.rollouts("val_unseen", args.online.eval_episodes, true)?;
+    if !r.metrics.is_empty() {
+        let s = Summary::from_episodes(&r.metrics);
+        super::write_metrics(
+            &dir.join(LANGUAGE_BLIND).join("val_unseen_preds.metrics.json"),
+            "val_unseen",
+            &trainer.identity().data,
+            &s,
+            &r.metrics,
+        )?;
+        baseline.insert("val_unseen language-blind".to_string(), serde_json::to_value(&s)?);
+        rows.push(("val_unseen language-blind".to_string(), s));
     }
     write_json(&baseline_path, &serde_json::Value::Object(baseline))?;
     let ckpt = vlngpt_learner::pretrain::latest_checkpoint(&dir)
@@ -176,7 +208,8 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
         &serde_json::json!({
             "data": data.name, "encoder": encoder.identity(), "preset": args.preset,
             "pretrain_iterations": args.pretrain_iterations, "online": args.online.config(),
-            "shards": args.shards, "actors": args.actors, "slots": args.slots,
+            "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
+            "windows": args.windows,
         }),
     )?;
     let (rt, cancel) = runtime_with_shutdown()?;
@@ -195,7 +228,8 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     let features = data.features.clone().context("the data source has no view features (use --features)")?;
     let train = data.episodes("train")?;
     let run_dir = args.run_dir.clone();
-    let online = args.online.config();
+    let mut online = args.online.config();
+    online.seed = args.seed;
     let device = args.device.device()?;
     let identity = encoder.identity();
     // local mode listens on 127.0.0.1 only, and its processes share a token of their own
@@ -253,7 +287,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
                 queue: 256,
                 rpc_timeout: Duration::from_secs(10),
                 stats_every: Duration::from_secs(5),
-                seed: i as u64,
+                seed: args.seed.wrapping_mul(1000).wrapping_add(i as u64),
                 max_episodes: None,
                 sim: Default::default(),
                 security: security.clone(),

@@ -2,6 +2,7 @@
 
 mod actor;
 mod baseline;
+mod compare;
 mod data;
 mod demo;
 mod doctor;
@@ -15,6 +16,7 @@ mod local;
 mod pretrain;
 mod replay;
 mod replay_inspect;
+mod report;
 mod security;
 mod text;
 mod viz;
@@ -42,8 +44,8 @@ pub struct Cli {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Generate the embedded environment and run the baseline agents on it (the main job
-    /// for now), printing a metrics table.
+    /// Generate the embedded environment and run the baseline agents on it, printing a
+    /// metrics table.
     Demo(demo::DemoArgs),
     /// Data tools: check a data directory, generate the embedded environment.
     #[command(subcommand)]
@@ -61,6 +63,12 @@ pub enum Command {
     Pretrain(pretrain::PretrainArgs),
     /// Greedy evaluation of a checkpoint on a split: metrics, predictions, table.
     Eval(eval::EvalArgs),
+    /// Paired comparison of two evaluations on the same episodes: B − A per metric with
+    /// a 95 % paired-bootstrap interval and a p-value.
+    Compare(compare::CompareArgs),
+    /// A Markdown report from local-mode run directories (one per seed): goal-blind
+    /// metrics with intervals, the language-blind control, fine-tuned − pre-trained.
+    Report(report::ReportArgs),
     /// Replay service: serve a shard; inspect one live or offline (info, ls, show, stats,
     /// dump, verify).
     #[command(subcommand)]
@@ -94,6 +102,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Text(command) => text::run(command),
         Command::Pretrain(args) => pretrain::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Compare(args) => compare::run(&args),
+        Command::Report(args) => report::run(&args),
         Command::Features(command) => features::run(command),
         Command::Viz(args) => viz::run(&args),
         Command::Export(args) => export::run(&args),
@@ -139,9 +149,20 @@ impl DataArgs {
 }
 
 /// Writes a metrics JSON file: split, summary and per-episode metrics.
-pub fn write_metrics(path: &Path, split: &str, summary: &Summary, episodes: &[EpisodeMetrics]) -> anyhow::Result<()> {
-    let value = serde_json::json!({ "split": split, "summary": summary, "episodes": episodes });
-    write_json(path, &value)
+pub fn write_metrics(
+    path: &Path,
+    split: &str,
+    data: &str,
+    summary: &Summary,
+    episodes: &[EpisodeMetrics],
+) -> anyhow::Result<()> {
+    let file = vlngpt_common::metrics::MetricsFile {
+        split: split.to_string(),
+        data: data.to_string(),
+        summary: summary.clone(),
+        episodes: episodes.to_vec(),
+    };
+    write_json(path, &file)
 }
 
 /// Writes pretty JSON, creating parent directories.

@@ -38,9 +38,13 @@ pub struct PretrainArgs {
     /// Peak learning rate (default: the preset's).
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Seed.
+    /// Seed of initialisation, batch sampling and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Where training windows start: `episode` (at the first step, the history a rollout
+    /// sees) or `uniform` (anywhere, Decision-Transformer style).
+    #[arg(long, default_value = "episode")]
+    pub windows: vlngpt_learner::pretrain::WindowStart,
     /// Steps between SAP evaluations (default: a fifth of the run).
     #[arg(long)]
     pub eval_every: Option<i64>,
@@ -92,10 +96,9 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         None => {
             let mut config = PretrainConfig::for_preset(args.preset);
             if let Some(n) = args.iterations {
-                config.iterations = n;
-                config.warmup = (n / 20).clamp(1, 1000);
-                config.eval_every = (n / 5).max(1);
+                config = config.with_iterations(n);
             }
+            config.windows = args.windows;
             if let Some(lr) = args.lr {
                 config.lr = lr;
             }
@@ -128,7 +131,13 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         }
         let s = Summary::from_episodes(&result.metrics);
         write_predictions(&args.run_dir.join(format!("{split}_preds.json")), &result.predictions)?;
-        write_metrics(&args.run_dir.join(format!("{split}_preds.metrics.json")), split, &s, &result.metrics)?;
+        write_metrics(
+            &args.run_dir.join(format!("{split}_preds.metrics.json")),
+            split,
+            &run.identity().data,
+            &s,
+            &result.metrics,
+        )?;
         summary.insert(
             split.to_string(),
             serde_json::json!({ "sap_accuracy": record.sap_accuracy.get(split), "rollouts": s }),

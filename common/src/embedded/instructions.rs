@@ -35,9 +35,18 @@ fn turn_phrase(delta: f64, rng: &mut impl Rng) -> String {
     }
 }
 
-/// An instruction for walking `path` (viewpoint indices of `house`) starting with heading
-/// `start_heading`.
-pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut impl Rng) -> String {
+/// What an instruction says about a route, as it is generated: the events along the path
+/// (initial turn, rooms left, crossed and entered, sharp turns, landmarks passed), the goal
+/// room and the landmark at the goal with its distance.
+struct Route {
+    events: Vec<Event>,
+    start_room: usize,
+    goal_room: usize,
+    landmark: Option<(f64, &'static str)>,
+}
+
+/// The route of `path`; landmarks passed on the way are drawn with `rng` (none without).
+fn route(house: &House, path: &[usize], start_heading: f64, mut rng: Option<&mut dyn rand::RngCore>) -> Route {
     let pos = |i: usize| house.viewpoints[path[i]].position;
     let headings: Vec<f64> = (0..path.len() - 1).map(|i| heading_between(pos(i), pos(i + 1))).collect();
     let mut events = Vec::new();
@@ -55,7 +64,7 @@ pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut imp
                 room = r;
             }
         }
-        if i + 1 < path.len() && rng.random_bool(0.25) {
+        if i + 1 < path.len() && rng.as_mut().is_some_and(|r| r.random_bool(0.25)) {
             let here = pos(i);
             if let Some(o) = house.objects.iter().find(|o| {
                 let d = [o.position[0] - here[0], o.position[1] - here[1]];
@@ -86,6 +95,43 @@ pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut imp
             ((d[0] * d[0] + d[1] * d[1]).sqrt(), o.name)
         })
         .min_by(|a, b| a.0.total_cmp(&b.0));
+    Route { events, start_room, goal_room, landmark }
+}
+
+/// The part of an instruction that does not depend on wording or on the landmarks passed:
+/// the sides of the turns, the kinds of the rooms left, crossed and entered, the goal's
+/// landmark and how near it is. Two routes with the same signature read alike to anyone
+/// who ignores phrasing (see [`super::instruction_ceiling`]).
+pub fn signature(house: &House, path: &[usize], start_heading: f64) -> String {
+    let r = route(house, path, start_heading, None);
+    let mut parts: Vec<String> = r
+        .events
+        .iter()
+        .map(|e| match *e {
+            Event::Turn(d) if d.to_degrees().abs() > 135.0 => "around".to_string(),
+            Event::Turn(d) => if d > 0.0 { "right" } else { "left" }.to_string(),
+            Event::Leave(room) => format!("leave {}", house.rooms[room].name()),
+            Event::Cross(room) => format!("cross {}", house.rooms[room].name()),
+            Event::Enter(room) => format!("enter {}", house.rooms[room].name()),
+            Event::Pass(name) => format!("pass {name}"),
+        })
+        .collect();
+    if r.goal_room == r.start_room {
+        parts.push(format!("within {}", house.rooms[r.start_room].name()));
+    }
+    parts.push(match r.landmark {
+        Some((d, name)) if d < 2.0 => format!("next to {name}"),
+        Some((_, name)) => format!("near {name} in {}", house.rooms[r.goal_room].name()),
+        None => format!("inside {}", house.rooms[r.goal_room].name()),
+    });
+    parts.join(" / ")
+}
+
+/// An instruction for walking `path` (viewpoint indices of `house`) starting with heading
+/// `start_heading`.
+pub fn describe(house: &House, path: &[usize], start_heading: f64, rng: &mut impl Rng) -> String {
+    let Route { events, start_room, goal_room, landmark } =
+        route(house, path, start_heading, Some(rng as &mut dyn rand::RngCore));
 
     let mut clauses: Vec<String> = Vec::new();
     for event in &events {

@@ -344,3 +344,64 @@ pub fn goal_diversity(world: &World, reference: &[R2rPath], evaluation: &[R2rPat
         guess_paths: scored,
     })
 }
+
+/// How well an embedded split's instructions identify their goals.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InstructionCeiling {
+    /// Paths examined.
+    pub paths: usize,
+    /// Percentage of paths whose every consistent goal lies within the success radius of
+    /// the true one (the instruction identifies the goal).
+    pub identified: f64,
+    /// Expected success rate (percent) of a privileged agent that reads the generator's
+    /// structured description ([`instructions::signature`]: turn sides, kinds of the rooms
+    /// left, crossed and entered, the goal's landmark and its distance) and walks to a goal
+    /// drawn uniformly among the valid goals from the start with the same description.
+    pub privileged_sr: f64,
+    /// Mean number of consistent goals per path.
+    pub mean_consistent_goals: f64,
+}
+
+impl EmbeddedEnv {
+    /// The instruction ceiling of `split`: how often the instruction, read perfectly,
+    /// identifies the goal.
+    pub fn instruction_ceiling(&self, split: &str) -> Result<InstructionCeiling> {
+        let source = Path::new("<embedded>");
+        let paths = self.splits.get(split).map(Vec::as_slice).unwrap_or_default();
+        let mut scenes: HashMap<&str, (usize, Scene)> = HashMap::new();
+        for (i, house) in self.houses.iter().enumerate() {
+            let scene = Scene::new(NavGraph::from_records(&house.scan, &house.connectivity(), source)?);
+            scenes.insert(house.scan.as_str(), (i, scene));
+        }
+        let (mut identified, mut expected, mut consistent) = (0.0, 0.0, 0.0);
+        for p in paths {
+            let Some((h, scene)) = scenes.get(p.scan.as_str()) else {
+                return Err(Error::invalid(source, format!("path {} names unknown scan {}", p.path_id, p.scan)));
+            };
+            let house = &self.houses[*h];
+            let node = |id: &str| scene.graph.node(id);
+            let (start, goal) = (node(&p.path[0])?, node(&p.path[p.path.len() - 1])?);
+            let indices = |nodes: &[NodeId]| nodes.iter().map(|&n| n as usize).collect::<Vec<_>>();
+            let route_of = |g: NodeId| scene.paths.path(start, g).map(|nodes| indices(&nodes));
+            let Some(truth) = route_of(goal) else { continue };
+            let want = instructions::signature(house, &truth, p.heading);
+            let goals: Vec<NodeId> = valid_goals(house, scene, start)
+                .into_iter()
+                .filter(|&g| route_of(g).is_some_and(|r| instructions::signature(house, &r, p.heading) == want))
+                .collect();
+            let near =
+                goals.iter().filter(|&&g| scene.paths.distance(g, goal) < crate::metrics::SUCCESS_RADIUS).count();
+            let n = goals.len().max(1);
+            identified += f64::from(u8::from(near == goals.len()));
+            expected += near as f64 / n as f64;
+            consistent += goals.len() as f64;
+        }
+        let count = paths.len().max(1) as f64;
+        Ok(InstructionCeiling {
+            paths: paths.len(),
+            identified: 100.0 * identified / count,
+            privileged_sr: 100.0 * expected / count,
+            mean_consistent_goals: consistent / count,
+        })
+    }
+}

@@ -71,7 +71,8 @@ impl PolicyConfig {
             text_dim,
             view_dim,
             angle_repeat: 4,
-            return_scale: 10.0,
+            // conditioning returns are outcomes in [0, 1] (crate::returns)
+            return_scale: 1.0,
         }
     }
 

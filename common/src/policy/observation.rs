@@ -7,6 +7,7 @@
 
 use std::sync::Arc;
 
+use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use super::config::PolicyConfig;
@@ -15,9 +16,12 @@ use crate::error::{Error, Result};
 use crate::features::FeatureStore;
 use crate::geometry::{view_angle_features, write_angle_feature, NUM_VIEWS};
 use crate::graph::NodeId;
+use crate::metrics::{score_episode, SplLength};
 use crate::r2r::NavEpisode;
+use crate::returns::{conditioning_returns, episode_return};
 use crate::scene::Scene;
 use crate::sim::{Action, EpisodeSim, SimConfig};
+use crate::trajectory::{EpisodeOutcome, UNREACHABLE_ERROR};
 
 /// One step of a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,17 +55,6 @@ pub fn action_of_index(index: i64) -> Action {
     }
 }
 
-/// Returns-to-go of a reward sequence: at each step the sum of its and all later rewards.
-pub fn returns_to_go(rewards: impl DoubleEndedIterator<Item = f32> + ExactSizeIterator) -> Vec<f32> {
-    let mut out = vec![0f32; rewards.len()];
-    let mut acc = 0f32;
-    for (i, r) in rewards.enumerate().rev() {
-        acc += r;
-        out[i] = acc;
-    }
-    out
-}
-
 /// A whole episode's steps.
 #[derive(Debug, Clone)]
 pub struct Trajectory {
@@ -84,9 +77,54 @@ pub struct Behaviour {
 }
 
 impl Trajectory {
-    /// Return-to-go at every step (sum of this and later rewards).
+    /// The nodes the agent stood on, start first, ending where the last action led (a last
+    /// move is taken to its candidate), without repeats of consecutive nodes.
+    pub fn visited_nodes(&self) -> Vec<NodeId> {
+        let scene = &self.episode.scene;
+        let mut nodes: Vec<NodeId> = self.steps.iter().map(|s| s.viewpoint).collect();
+        if let Some(last) = self.steps.last() {
+            if let Action::Move(i) = action_of_index(last.action) {
+                if let Some(c) = scene.candidates_at(last.viewpoint).get(i) {
+                    nodes.push(c.viewpoint);
+                }
+            }
+        }
+        nodes.dedup();
+        nodes
+    }
+
+    /// How the episode ended, measured on the graph against the episode's goal (a failure
+    /// at an infinite-like distance for an episode without one).
+    pub fn outcome(&self) -> EpisodeOutcome {
+        let scene = &self.episode.scene;
+        let nodes = self.visited_nodes();
+        let total_return = self.total_return();
+        let path_length = scene.paths.path_length(&nodes);
+        match (nodes.last(), self.episode.goal()) {
+            (Some(_), Some(_)) => {
+                let m = score_episode(
+                    &scene.paths,
+                    &self.episode.episode.instr_id,
+                    &nodes,
+                    &self.episode.path,
+                    SplLength::Shortest,
+                );
+                let nav_error = if m.nav_error.is_finite() { m.nav_error } else { UNREACHABLE_ERROR };
+                EpisodeOutcome { success: m.success > 0.5, nav_error, path_length, total_return, spl: m.spl }
+            }
+            _ => EpisodeOutcome { success: false, nav_error: UNREACHABLE_ERROR, path_length, total_return, spl: 0.0 },
+        }
+    }
+
+    /// The return every step is conditioned on (the outcome, see [`crate::returns`]).
+    pub fn conditioning_return(&self) -> f32 {
+        let o = self.outcome();
+        episode_return(o.success, o.spl)
+    }
+
+    /// Return-to-go at every step: the episode's outcome return, held fixed.
     pub fn returns_to_go(&self) -> Vec<f32> {
-        returns_to_go(self.steps.iter().map(|s| s.reward))
+        conditioning_returns(self.steps.len(), self.conditioning_return())
     }
 
     /// Sum of rewards.
@@ -117,6 +155,42 @@ pub fn expert_trajectory(episode: &Arc<NavEpisode>, sim: SimConfig) -> Result<Tr
         });
     }
     Ok(Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() })
+}
+
+/// Where a training window of K steps starts in a trajectory.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WindowStart {
+    /// At the episode's first step when the episode fits in K steps (it always does for
+    /// R2R's 15-step limit and the default K of 16), else uniformly among the starts that
+    /// keep a full window: training sees the same history as a rollout.
+    #[default]
+    Episode,
+    /// Uniformly at any step (Decision-Transformer style; windows may lack the history
+    /// a rollout has at that step).
+    Uniform,
+}
+
+impl std::str::FromStr for WindowStart {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "episode" => Ok(Self::Episode),
+            "uniform" => Ok(Self::Uniform),
+            other => Err(format!("unknown window start '{other}' (expected episode or uniform)")),
+        }
+    }
+}
+
+impl WindowStart {
+    /// The first step of a window of `k` steps in a trajectory of `len` steps (`len > 0`).
+    pub fn pick(self, len: usize, k: usize, rng: &mut impl rand::Rng) -> usize {
+        match self {
+            WindowStart::Episode if len <= k => 0,
+            WindowStart::Episode => rng.random_range(0..=len - k),
+            WindowStart::Uniform => rng.random_range(0..len.max(1)),
+        }
+    }
 }
 
 /// A window of consecutive steps of one trajectory, with its instruction embedding.

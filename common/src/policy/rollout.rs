@@ -1,7 +1,13 @@
 //! Policy rollouts over a set of episodes: a batched environment in `Once` order driven by
-//! [`IncrementalPolicy`], conditioned on a target return that decreases by the rewards
-//! received (Decision-Transformer convention). Greedy for evaluation, sampled for
-//! exploration. Produces official-format predictions, metrics and the trajectories.
+//! [`IncrementalPolicy`], conditioned on a target return held fixed for the whole episode
+//! (see [`crate::returns`]). Greedy for evaluation, sampled for exploration. Produces
+//! official-format predictions, metrics and the trajectories.
+//!
+//! Goal-blind by construction: the policy's inputs at each decision are the instruction
+//! embedding, the observations (view features at the viewpoints visited), the agent's own
+//! previous actions and timesteps, and the constant target. The simulator's rewards and
+//! metrics (computed from the goal) are recorded with the trajectory for training and
+//! scoring only; nothing computed from them feeds back into a decision.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -24,7 +30,7 @@ use crate::sim::{Action, SimConfig};
 pub struct RolloutConfig {
     /// Episodes stepped together.
     pub batch_size: usize,
-    /// Return-to-go the policy is conditioned on at the first step.
+    /// Return the policy is conditioned on, at every step of every episode.
     pub target_return: f32,
     /// Greedy (evaluation) or sampled (exploration) actions.
     pub greedy: bool,
@@ -65,7 +71,8 @@ pub fn rollout(
         episodes.iter().enumerate().map(|(i, e)| (e.episode.instr_id.as_str(), i)).collect();
     let zeros = vec![0f32; model.config().text_dim as usize];
     let mut policy = IncrementalPolicy::new(model, batch, device);
-    let mut rtg = vec![config.target_return; batch];
+    // The conditioning return: constant, the same for every slot and step.
+    let returns = vec![[config.target_return]; batch];
     let mut timestep = vec![0i64; batch];
     let mut prev = vec![0i64; batch];
     let mut steps: Vec<Vec<StepRecord>> = vec![Vec::new(); batch];
@@ -79,7 +86,6 @@ pub fn rollout(
             env.slots().iter().flatten().next().ok_or_else(|| Error::InvalidAction("no active slot".into()))?;
         let mut records = Vec::with_capacity(batch);
         let mut windows = Vec::with_capacity(batch);
-        let returns: Vec<[f32; 1]> = rtg.iter().map(|&r| [r]).collect();
         for sim in env.slots() {
             let s = sim.as_ref().unwrap_or(stand_in).state();
             records.push(StepRecord {
@@ -137,7 +143,6 @@ pub fn rollout(
                 if let Some(last) = steps[slot].last_mut() {
                     last.reward = o.reward;
                 }
-                rtg[slot] -= o.reward;
                 timestep[slot] += 1;
                 prev[slot] = chosen[slot];
             }
@@ -152,7 +157,6 @@ pub fn rollout(
                 steps: std::mem::take(&mut steps[slot]),
                 behaviour: std::mem::take(&mut behaviour[slot]),
             });
-            rtg[slot] = config.target_return;
             timestep[slot] = 0;
             resets.push(slot);
         }

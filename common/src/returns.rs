@@ -1,0 +1,81 @@
+//! The return a VLN-GPT policy is conditioned on: **the episode's outcome, held fixed for
+//! the whole episode**.
+//!
+//! A Decision Transformer is conditioned on a return-to-go `R_t`. The classic convention
+//! decrements it by the reward received after each step, but R2R rewards are computed from
+//! the distance to the goal, so a policy fed those decrements at test time is told whether
+//! its last move brought it closer to the goal: it can learn to stop on the reward signal
+//! instead of on the instruction, and it cannot run on a split without goals (R2R test).
+//!
+//! Here the conditioning value of every step of an episode is one number known only at the
+//! end: the episode's SPL (success weighted by path length, in `[0, 1]`: 0 for a failure,
+//! 1 for a success along the shortest path). Consequences:
+//! - at decision time the policy's inputs are the instruction, its observations, its own
+//!   past actions and a constant target: nothing that depends on the goal;
+//! - pre-training, exploration and evaluation feed the return the same way (constant);
+//! - hindsight relabelling stays meaningful: a stored trajectory is relabelled with the
+//!   outcome it actually achieved, so failed or wandering episodes teach what *not*
+//!   reaching the goal looks like and the policy conditioned on a high target imitates
+//!   the successful ones (return-conditioned behaviour cloning, as ODT's relabelling);
+//! - evaluation conditions on the best outcome seen in the training data (1 for expert
+//!   demonstrations), exploration on the same target unless configured otherwise: an SPL
+//!   cannot exceed 1, so ODT's "twice the evaluation target" has no meaning here.
+//!
+//! The per-step rewards of [`crate::reward`] are still recorded with every trajectory for
+//! statistics and training-side analysis; they never reach the policy's inputs.
+
+/// The conditioning return of an episode with this outcome (its SPL when successful).
+pub fn episode_return(success: bool, spl: f64) -> f32 {
+    if success && spl.is_finite() {
+        spl.clamp(0.0, 1.0) as f32
+    } else {
+        0.0
+    }
+}
+
+/// Returns-to-go of the `len` steps of an episode whose outcome return is `value`: the same
+/// value at every step (hindsight relabelling with the achieved outcome).
+pub fn conditioning_returns(len: usize, value: f32) -> Vec<f32> {
+    vec![value; len]
+}
+
+/// The evaluation target chosen from data: the `q`-quantile (0..=1) of the returns of the
+/// training trajectories (the maximum for `q = 1`); 1 when there are none.
+pub fn target_from_data(returns: &[f32], q: f64) -> f32 {
+    if returns.is_empty() {
+        return 1.0;
+    }
+    let mut sorted: Vec<f32> = returns.iter().copied().filter(|r| r.is_finite()).collect();
+    if sorted.is_empty() {
+        return 1.0;
+    }
+    sorted.sort_by(f32::total_cmp);
+    let i = ((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+    sorted[i]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn failure_is_zero_success_is_its_spl() {
+        assert_eq!(episode_return(false, 0.8), 0.0);
+        assert_eq!(episode_return(true, 0.8), 0.8);
+        assert_eq!(episode_return(true, 1.5), 1.0);
+        assert_eq!(episode_return(true, f64::NAN), 0.0);
+    }
+
+    #[test]
+    fn returns_are_held_fixed() {
+        assert_eq!(conditioning_returns(3, 0.5), vec![0.5, 0.5, 0.5]);
+        assert!(conditioning_returns(0, 1.0).is_empty());
+    }
+
+    #[test]
+    fn target_is_a_quantile_of_the_data() {
+        assert_eq!(target_from_data(&[0.0, 0.2, 1.0, 0.9], 1.0), 1.0);
+        assert_eq!(target_from_data(&[0.0, 0.2, 1.0, 0.9], 0.0), 0.0);
+        assert_eq!(target_from_data(&[], 0.9), 1.0);
+    }
+}

@@ -1,0 +1,84 @@
+//! The policy never sees the goal at decision time. A pre-trained checkpoint is rolled out
+//! greedily on val_unseen twice: on the split as it is, and on a copy whose every goal is
+//! moved to the viewpoint of its house farthest from the original goal (same starts,
+//! headings and instructions). Every trajectory must be identical, while the scores (which
+//! may use the goal) change. Sampled exploration with a fixed seed is checked the same way.
+
+use std::sync::Arc;
+
+use tch::Device;
+use vlngpt_common::metrics::Summary;
+use vlngpt_common::policy::config::Preset;
+use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
+use vlngpt_common::r2r::NavEpisode;
+use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_common::text::TextEncoder;
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_tests::{embed_all, small_embedded};
+
+/// The same episode with its goal moved as far as the house allows (the reference path
+/// becomes the shortest path from the start to the new goal).
+fn moved_goal(e: &Arc<NavEpisode>) -> Arc<NavEpisode> {
+    let scene = &e.scene;
+    let goal = e.goal().expect("validation episodes have goals");
+    let far = (0..scene.graph.len() as u32)
+        .filter(|&n| n != e.start() && scene.paths.distance(e.start(), n).is_finite())
+        .max_by(|&a, &b| scene.paths.distance(goal, a).total_cmp(&scene.paths.distance(goal, b)))
+        .expect("a house has more than one viewpoint");
+    let path = scene.paths.path(e.start(), far).expect("reachable");
+    let mut episode = e.episode.clone();
+    episode.path = path.iter().map(|&n| scene.graph.id(n).to_string()).collect();
+    Arc::new(NavEpisode::new(episode, scene.clone(), path))
+}
+
+#[test]
+fn trajectories_do_not_depend_on_the_goal() {
+    let data = small_embedded(6, 2, 32);
+    let encoder = HashEncoder::new(64);
+    let texts = embed_all(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny).with_iterations(150);
+    config.batch_size = 32;
+    config.eval_every = 0;
+    let mut run = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Device::Cpu).expect("run");
+    let dir = tempfile::tempdir().expect("tempdir");
+    run.run(dir.path(), false).expect("trains");
+
+    let episodes = data.episodes("val_unseen").expect("episodes");
+    let moved: Vec<Arc<NavEpisode>> = episodes.iter().map(moved_goal).collect();
+    let far: usize = episodes
+        .iter()
+        .zip(&moved)
+        .filter(|(a, b)| a.scene.paths.distance(a.goal().expect("goal"), b.goal().expect("goal")) > 3.0)
+        .count();
+    assert!(far * 10 >= episodes.len() * 9, "only {far} of {} goals moved beyond 3 m", episodes.len());
+    let features = data.features.clone().expect("features");
+    for greedy in [true, false] {
+        let roll = |eps: &[Arc<NavEpisode>]| {
+            let config = RolloutConfig {
+                batch_size: 16,
+                target_return: run.target_return,
+                greedy,
+                sim: run.config.sim,
+                zero_text: false,
+            };
+            // sampling draws from libtorch's global generator: the same seed for both
+            tch::manual_seed(11);
+            tch::no_grad(|| rollout(run.model(), eps, &texts, &features, &config, Device::Cpu)).expect("rollout")
+        };
+        let original = roll(&episodes);
+        let blind = roll(&moved);
+        assert_eq!(original.predictions.len(), episodes.len());
+        let differing =
+            original.predictions.iter().zip(&blind.predictions).filter(|(a, b)| a.trajectory != b.trajectory).count();
+        assert_eq!(
+            differing,
+            0,
+            "greedy={greedy}: {differing} of {} trajectories changed with the goal",
+            episodes.len()
+        );
+        // the scores do use the goal: moving it changes them
+        let (a, b) = (Summary::from_episodes(&original.metrics), Summary::from_episodes(&blind.metrics));
+        assert!((a.ne - b.ne).abs() > 1.0, "greedy={greedy}: NE {:.2} vs {:.2}", a.ne, b.ne);
+        eprintln!("greedy={greedy}: {} identical trajectories; NE {:.2} -> {:.2}", episodes.len(), a.ne, b.ne);
+    }
+}
