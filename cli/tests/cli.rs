@@ -345,12 +345,15 @@ fn local_mode_runs_every_stage_and_resumes() {
         "online/metrics.jsonl",
         "online/eval.jsonl",
         "online/online_curves.png",
-        "online/checkpoints/latest/online.json",
+        "online/checkpoints/latest",
         "replay-0",
         "replay-1",
     ] {
         assert!(run.join(f).exists(), "{f} missing");
     }
+    // the latest online checkpoint, named by the pointer file, holds its online.json
+    let latest = std::fs::read_to_string(run.join("online/checkpoints/latest")).expect("pointer");
+    assert!(run.join("online/checkpoints").join(latest.trim()).join("online.json").is_file(), "{latest}");
     // the online curves start from the initial weights: an evaluation at step 0
     let evals = std::fs::read_to_string(run.join("online/eval.jsonl")).expect("eval.jsonl");
     let steps: Vec<u64> = evals

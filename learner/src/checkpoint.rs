@@ -1,8 +1,17 @@
 //! Checkpoints: a directory with the model weights (`model.safetensors`, the variable
 //! names of the model), the optimizer moments (`optimizer.safetensors`) and `state.json`
 //! (step, sampling RNG, policy and training configuration, and the identity of the data,
-//! features and text encoder). Resuming with different data, features or encoder is
-//! refused with an error naming what differs.
+//! features and text encoder), plus any stage files (the learner's `online.json`).
+//! Resuming with different data, features or encoder is refused with an error naming
+//! what differs.
+//!
+//! In a run directory, checkpoints live in `checkpoints/step-NNNNNNN[.k]/` and the text
+//! file `checkpoints/latest` names the newest complete one. A save ([`save_in_run`]) is
+//! atomic: every file goes into a fresh `*.partial` directory and is fsynced, the directory
+//! is fsynced and renamed to a name not used before, and only then is `latest` replaced
+//! (written beside, fsynced, renamed over, directory fsynced). Nothing is removed before
+//! the new checkpoint is in place, so a crash at any point leaves `latest` naming a
+//! complete checkpoint: the new one or the one before.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -56,25 +65,240 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io { path: path.to_path_buf(), source }
 }
 
-/// Writes a checkpoint directory (replacing an existing one atomically by rename).
+/// Name of the pointer file (in `checkpoints/`) that names the newest complete checkpoint.
+pub const LATEST: &str = "latest";
+
+/// Test hook: with `VLNGPT_CHECKPOINT_FAULT=S:N` set, the S-th save of the process
+/// (1-based) aborts the process just before its N-th file-system step (0-based), as a
+/// crash there would. Used by the fault tests.
+pub const FAULT_VARIABLE: &str = "VLNGPT_CHECKPOINT_FAULT";
+
+static SAVES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Where a save stops (tests): by aborting the process, or by returning an error that
+/// leaves the disk as a crash at that point would (a save has no cleanup path).
+#[derive(Debug, Clone, Copy)]
+enum Fault {
+    Abort(u64),
+    #[cfg_attr(not(test), allow(dead_code))]
+    Fail(u64),
+}
+
+struct Faults {
+    fault: Option<Fault>,
+    step: u64,
+}
+
+impl Faults {
+    fn from_env() -> Self {
+        let save = SAVES.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        let fault = std::env::var(FAULT_VARIABLE).ok().and_then(|v| {
+            let (s, n) = v.split_once(':')?;
+            (s.parse::<u64>().ok()? == save).then_some(Fault::Abort(n.parse().ok()?))
+        });
+        Self { fault, step: 0 }
+    }
+
+    /// Marks a step boundary; stops there when it is the one named.
+    fn boundary(&mut self, what: &str) -> Result<()> {
+        let step = self.step;
+        self.step += 1;
+        match self.fault {
+            Some(Fault::Abort(n)) if n == step => {
+                eprintln!("checkpoint fault injected before step {step} ({what})");
+                std::process::abort();
+            }
+            Some(Fault::Fail(n)) if n == step => Err(Error::Checkpoint {
+                path: PathBuf::from(what),
+                message: format!("fault injected before step {step}"),
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
+fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
+}
+
+fn sync_dir(path: &Path) -> Result<()> {
+    // directories are opened read-only and fsynced so renames and new entries are durable
+    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).and_then(|()| f.sync_all()).map_err(io(path))
+}
+
+/// Writes every file of a checkpoint into `dir` (which must not exist), fsynced.
+fn write_files(
+    dir: &Path,
+    vs: &VarStore,
+    optimizer: &AdamW,
+    state: &CheckpointState,
+    extras: &[(&str, Vec<u8>)],
+    faults: &mut Faults,
+) -> Result<()> {
+    faults.boundary("create the partial directory")?;
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    faults.boundary("write model.safetensors")?;
+    let model = dir.join("model.safetensors");
+    vs.save(&model)?;
+    sync_file(&model)?;
+    faults.boundary("write optimizer.safetensors")?;
+    let moments = optimizer.state();
+    let named: Vec<(&str, &Tensor)> = moments.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    let opt = dir.join("optimizer.safetensors");
+    Tensor::write_safetensors(&named, &opt)?;
+    sync_file(&opt)?;
+    faults.boundary("write state.json")?;
+    let json = serde_json::to_vec_pretty(state)
+        .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: e.to_string() })?;
+    write_synced(&dir.join("state.json"), &json)?;
+    for (name, bytes) in extras {
+        faults.boundary(name)?;
+        write_synced(&dir.join(name), bytes)?;
+    }
+    faults.boundary("fsync the partial directory")?;
+    sync_dir(dir)
+}
+
+/// Writes a standalone checkpoint directory `dir`: into `dir.partial` first, then renamed
+/// into place (an existing `dir` is moved aside before and removed after).
 pub fn save(dir: &Path, vs: &VarStore, optimizer: &AdamW, state: &CheckpointState) -> Result<()> {
     let tmp = dir.with_extension("partial");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    vs.save(tmp.join("model.safetensors"))?;
-    let moments = optimizer.state();
-    let named: Vec<(&str, &Tensor)> = moments.iter().map(|(n, t)| (n.as_str(), t)).collect();
-    Tensor::write_safetensors(&named, tmp.join("optimizer.safetensors"))?;
-    let json = serde_json::to_vec_pretty(state)
-        .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: e.to_string() })?;
-    std::fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
+    write_files(&tmp, vs, optimizer, state, &[], &mut Faults { fault: None, step: 0 })?;
+    let old = dir.with_extension("replaced");
     if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(io(dir))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        std::fs::rename(dir, &old).map_err(io(dir))?;
     }
     std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        sync_dir(parent)?;
+    }
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
     Ok(())
+}
+
+/// Saves the checkpoint of `step` in `run_dir` atomically (see the module docs), with the
+/// stage files `extras` inside it, and points `checkpoints/latest` at it. With `keep`, only
+/// that many newest checkpoints are kept afterwards (older ones are removed last).
+/// Returns the new checkpoint's directory.
+pub fn save_in_run(
+    run_dir: &Path,
+    step: i64,
+    vs: &VarStore,
+    optimizer: &AdamW,
+    state: &CheckpointState,
+    extras: &[(&str, Vec<u8>)],
+    keep: Option<usize>,
+) -> Result<PathBuf> {
+    save_with_faults(run_dir, step, vs, optimizer, state, extras, keep, Faults::from_env())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn save_with_faults(
+    run_dir: &Path,
+    step: i64,
+    vs: &VarStore,
+    optimizer: &AdamW,
+    state: &CheckpointState,
+    extras: &[(&str, Vec<u8>)],
+    keep: Option<usize>,
+    mut faults: Faults,
+) -> Result<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&root).map_err(io(&root))?;
+    let base = step_dir(run_dir, step);
+    let name = |k: u32| -> PathBuf {
+        if k == 0 {
+            base.clone()
+        } else {
+            base.with_extension(k.to_string())
+        }
+    };
+    let mut k = 0;
+    while name(k).exists() {
+        k += 1;
+    }
+    let dir = name(k);
+    let tmp = dir.with_extension("partial");
+    if tmp.exists() {
+        // left by a crash: never named by `latest`
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    write_files(&tmp, vs, optimizer, state, extras, &mut faults)?;
+    faults.boundary("rename the partial directory into place")?;
+    std::fs::rename(&tmp, &dir).map_err(io(&dir))?;
+    faults.boundary("fsync checkpoints/")?;
+    sync_dir(&root)?;
+    let file_name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    faults.boundary("write checkpoints/latest.tmp")?;
+    let pointer_tmp = root.join(format!("{LATEST}.tmp"));
+    write_synced(&pointer_tmp, format!("{file_name}\n").as_bytes())?;
+    faults.boundary("rename checkpoints/latest.tmp over checkpoints/latest")?;
+    let pointer = root.join(LATEST);
+    if pointer.is_dir() {
+        // a checkpoint directory of the layout before the pointer file: move it aside
+        let legacy = root.join("latest.legacy");
+        std::fs::rename(&pointer, &legacy).map_err(io(&pointer))?;
+    }
+    std::fs::rename(&pointer_tmp, &pointer).map_err(io(&pointer))?;
+    faults.boundary("fsync checkpoints/ after the pointer")?;
+    sync_dir(&root)?;
+    if let Some(keep) = keep {
+        faults.boundary("remove older checkpoints")?;
+        prune(&root, &file_name, keep.max(1))?;
+    }
+    Ok(dir)
+}
+
+/// Removes all but the `keep` newest complete checkpoints (never the one `latest` names).
+fn prune(root: &Path, latest: &str, keep: usize) -> Result<()> {
+    let mut dirs: Vec<(i64, u32, PathBuf)> = std::fs::read_dir(root)
+        .map_err(io(root))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            let rest = name.strip_prefix("step-")?;
+            let (step, k) = match rest.split_once('.') {
+                Some((s, k)) => (s.parse().ok()?, k.parse().ok()?),
+                None => (rest.parse().ok()?, 0),
+            };
+            e.path().is_dir().then(|| (step, k, e.path()))
+        })
+        .collect();
+    dirs.sort();
+    let excess = dirs.len().saturating_sub(keep);
+    for (_, _, path) in dirs.into_iter().take(excess) {
+        if path.file_name().is_some_and(|n| n.to_string_lossy() == latest) {
+            continue;
+        }
+        std::fs::remove_dir_all(&path).map_err(io(&path))?;
+    }
+    Ok(())
+}
+
+/// The checkpoint `checkpoints/latest` names in a run directory, if any. A `latest` that
+/// is itself a checkpoint directory (the learner's layout before the pointer file) is
+/// returned as it is.
+pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
+    let pointer = run_dir.join("checkpoints").join(LATEST);
+    if pointer.is_dir() {
+        return Some(pointer);
+    }
+    let name = std::fs::read_to_string(&pointer).ok()?;
+    Some(run_dir.join("checkpoints").join(name.trim()))
 }
 
 /// Reads `state.json` of a checkpoint.
@@ -155,4 +379,103 @@ pub fn load_policy(
     load_model(dir, &mut vs)?;
     vs.freeze();
     Ok((state, vs, model))
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use tch::nn::VarStore;
+    use vlngpt_common::policy::config::{PolicyConfig, Preset};
+
+    use super::*;
+    use crate::pretrain::PretrainConfig;
+
+    fn state(step: i64) -> CheckpointState {
+        CheckpointState {
+            version: CHECKPOINT_VERSION,
+            step,
+            policy: PolicyConfig::preset(Preset::Tiny, 8, 8),
+            train: PretrainConfig::for_preset(Preset::Tiny),
+            identity: RunIdentity { data: "d".into(), features: "f".into(), encoder: "e".into() },
+            rng: Pcg64Mcg::seed_from_u64(1),
+            target_return: 1.0,
+        }
+    }
+
+    fn store() -> (VarStore, AdamW) {
+        let vs = VarStore::new(tch::Device::Cpu);
+        let _w = vs.root().var("w", &[3, 2], tch::nn::Init::Const(0.5));
+        let opt = AdamW::new(&vs, 0.0);
+        (vs, opt)
+    }
+
+    /// Whether `latest` names a complete checkpoint: its state, model, optimizer and stage
+    /// file all load; returns its step.
+    fn loadable_step(run: &Path) -> i64 {
+        let dir = latest_checkpoint(run).expect("latest names a checkpoint");
+        let s = read_state(&dir).expect("state.json loads");
+        let (mut vs, mut opt) = store();
+        load_model(&dir, &mut vs).expect("model loads");
+        load_optimizer(&dir, &mut opt).expect("optimizer loads");
+        let stage = std::fs::read(dir.join("stage.json")).expect("stage file inside the checkpoint");
+        assert_eq!(stage, format!("{{\"step\":{}}}", s.step).into_bytes(), "stage file of the same save");
+        s.step
+    }
+
+    fn save(run: &Path, step: i64, fault: Option<u64>) -> Result<PathBuf> {
+        let (vs, opt) = store();
+        let extras = [("stage.json", format!("{{\"step\":{step}}}").into_bytes())];
+        let faults = Faults { fault: fault.map(Fault::Fail), step: 0 };
+        save_with_faults(run, step, &vs, &opt, &state(step), &extras, Some(2), faults)
+    }
+
+    #[test]
+    fn a_save_stopped_at_any_step_leaves_the_previous_or_the_new_checkpoint() {
+        let mut boundaries = 0;
+        for at in 0.. {
+            let tmp = tempfile::tempdir().expect("tempdir");
+            let run = tmp.path();
+            save(run, 10, None).expect("first save");
+            save(run, 20, None).expect("second save");
+            match save(run, 30, Some(at)) {
+                Ok(_) => {
+                    // past the last boundary: the save completed
+                    assert_eq!(loadable_step(run), 30);
+                    break;
+                }
+                Err(e) => assert!(e.to_string().contains("fault injected"), "{e}"),
+            }
+            boundaries += 1;
+            let step = loadable_step(run);
+            assert!(step == 20 || step == 30, "stopped before step {at}: latest is step {step}");
+            // the run goes on: the next save succeeds over whatever the stop left behind
+            save(run, 40, None).expect("save after a stopped one");
+            assert_eq!(loadable_step(run), 40);
+            let kept = std::fs::read_dir(run.join("checkpoints"))
+                .expect("dir")
+                .filter(|e| {
+                    e.as_ref()
+                        .is_ok_and(|e| e.path().is_dir() && !e.file_name().to_string_lossy().ends_with(".partial"))
+                })
+                .count();
+            assert!(kept <= 3, "older checkpoints are pruned ({kept} left)");
+        }
+        assert!(boundaries >= 10, "every step of a save was tried ({boundaries})");
+    }
+
+    #[test]
+    fn a_legacy_latest_directory_is_still_found_and_replaced_by_a_pointer() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let run = tmp.path();
+        let (vs, opt) = store();
+        save_standalone(&run.join("checkpoints").join(LATEST), &vs, &opt);
+        assert_eq!(latest_checkpoint(run), Some(run.join("checkpoints").join(LATEST)));
+        save(run, 5, None).expect("save");
+        assert!(run.join("checkpoints").join(LATEST).is_file());
+        assert_eq!(loadable_step(run), 5);
+    }
+
+    fn save_standalone(dir: &Path, vs: &VarStore, opt: &AdamW) {
+        super::save(dir, vs, opt, &state(1)).expect("standalone save");
+    }
 }

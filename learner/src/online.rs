@@ -130,6 +130,12 @@ pub struct StepReport {
     pub skipped: usize,
 }
 
+/// The stage file of an online checkpoint.
+pub const ONLINE_STATE: &str = "online.json";
+
+/// Online checkpoints kept in a run directory (the newest ones).
+pub const KEPT_CHECKPOINTS: usize = 2;
+
 /// `online.json` of an online checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct OnlineState {
@@ -199,7 +205,7 @@ impl OnlineTrainer {
         let model = VlnGpt::new(&vs.root(), &state.policy);
         checkpoint::load_model(dir, &mut vs)?;
         let mut optimizer = AdamW::new(&vs, config.weight_decay);
-        let online_path = dir.join("online.json");
+        let online_path = dir.join(ONLINE_STATE);
         let (mut step, mut version, mut log_t, mut m, mut v) = (0, 0, config.init_temperature.ln(), 0.0, 0.0);
         if online_path.exists() {
             checkpoint::load_optimizer(dir, &mut optimizer)?;
@@ -416,11 +422,12 @@ impl OnlineTrainer {
         self.val.keys().cloned().collect()
     }
 
-    /// Writes an online checkpoint (loadable by `eval`, `export` and a resume).
-    pub fn save(&self, dir: &Path) -> Result<()> {
+    /// Writes an online checkpoint (loadable by `eval`, `export` and a resume) into
+    /// `run_dir` atomically, `online.json` inside it, keeping the newest
+    /// [`KEPT_CHECKPOINTS`]; returns its directory.
+    pub fn save(&self, run_dir: &Path) -> Result<std::path::PathBuf> {
         let mut state = self.state.clone();
         state.step = self.step as i64;
-        checkpoint::save(dir, &self.vs, &self.optimizer, &state)?;
         let online = OnlineState {
             step: self.step,
             version: self.version,
@@ -429,10 +436,17 @@ impl OnlineTrainer {
             temperature_v: self.temp_v,
             config: self.config.clone(),
         };
-        let path = dir.join("online.json");
         let bytes = serde_json::to_vec_pretty(&online)
-            .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: e.to_string() })?;
-        std::fs::write(&path, bytes).map_err(|e| Error::Io { path, source: e })
+            .map_err(|e| Error::Checkpoint { path: run_dir.to_path_buf(), message: e.to_string() })?;
+        checkpoint::save_in_run(
+            run_dir,
+            self.step as i64,
+            &self.vs,
+            &self.optimizer,
+            &state,
+            &[(ONLINE_STATE, bytes)],
+            Some(KEPT_CHECKPOINTS),
+        )
     }
 }
 

@@ -402,9 +402,22 @@ impl Pretrainer {
         Ok(rollout(&self.model, episodes, &self.texts, &self.features, &config, self.device)?)
     }
 
-    /// Writes a checkpoint.
-    pub fn save(&self, dir: &Path) -> Result<()> {
-        let state = CheckpointState {
+    /// Writes the checkpoint of the current step into `run_dir` atomically and points
+    /// `checkpoints/latest` at it; returns its directory.
+    pub fn save_in_run(&self, run_dir: &Path) -> Result<PathBuf> {
+        checkpoint::save_in_run(
+            run_dir,
+            self.optimizer.step,
+            &self.vs,
+            &self.optimizer,
+            &self.checkpoint_state(),
+            &[],
+            None,
+        )
+    }
+
+    fn checkpoint_state(&self) -> CheckpointState {
+        CheckpointState {
             version: CHECKPOINT_VERSION,
             step: self.optimizer.step,
             policy: self.policy.clone(),
@@ -412,8 +425,12 @@ impl Pretrainer {
             identity: self.identity.clone(),
             rng: self.rng.clone(),
             target_return: self.target_return,
-        };
-        checkpoint::save(dir, &self.vs, &self.optimizer, &state)
+        }
+    }
+
+    /// Writes a standalone checkpoint directory.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        checkpoint::save(dir, &self.vs, &self.optimizer, &self.checkpoint_state())
     }
 
     /// Trains to `config.iterations`, evaluating SAP accuracy every `eval_every` steps and
@@ -478,13 +495,11 @@ impl Pretrainer {
             }
             writeln!(metrics, "{line}").map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
             if self.config.checkpoint_every > 0 && step % self.config.checkpoint_every == 0 && !at_end {
-                self.save(&checkpoint::step_dir(run_dir, step))?;
+                self.save_in_run(run_dir)?;
             }
         }
         bar.finish_and_clear();
-        self.save(&checkpoint::step_dir(run_dir, self.optimizer.step))?;
-        std::fs::write(run_dir.join("checkpoints").join("latest"), format!("step-{:07}\n", self.optimizer.step))
-            .map_err(|source| Error::Io { path: run_dir.join("checkpoints/latest"), source })?;
+        self.save_in_run(run_dir)?;
         if let Err(e) = crate::curves::plot_learning_curves(run_dir) {
             tracing::warn!(error = %e, "learning curves not drawn");
         }
@@ -549,8 +564,4 @@ pub fn masked_cross_entropy(logits: &Tensor, actions: &Tensor, step_mask: &Tenso
     (nll * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
-/// The latest checkpoint of a run directory (`checkpoints/latest`).
-pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
-    let name = std::fs::read_to_string(run_dir.join("checkpoints").join("latest")).ok()?;
-    Some(run_dir.join("checkpoints").join(name.trim()))
-}
+pub use crate::checkpoint::latest_checkpoint;

@@ -99,10 +99,7 @@ pub struct LearnerOutcome {
     pub train_seconds: f64,
 }
 
-/// The checkpoint directory of a learner run.
-pub fn latest_checkpoint(run_dir: &Path) -> PathBuf {
-    run_dir.join("checkpoints").join("latest")
-}
+pub use crate::checkpoint::latest_checkpoint;
 
 fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
     let mut f = std::fs::OpenOptions::new()
@@ -188,16 +185,30 @@ pub async fn run(
     cancel: CancellationToken,
 ) -> Result<LearnerOutcome> {
     std::fs::create_dir_all(&config.run_dir).map_err(|e| Error::Io { path: config.run_dir.clone(), source: e })?;
-    let resume = latest_checkpoint(&config.run_dir);
-    let start_from = if resume.join("online.json").exists() {
-        tracing::info!(checkpoint = %resume.display(), "resuming online fine-tuning");
-        resume.clone()
-    } else {
-        config.init.clone().ok_or_else(|| {
+    let start_from = match latest_checkpoint(&config.run_dir) {
+        Some(resume) if resume.join(crate::online::ONLINE_STATE).is_file() => {
+            tracing::info!(checkpoint = %resume.display(), "resuming online fine-tuning");
+            resume
+        }
+        // a run directory that names a checkpoint it cannot resume from is never silently
+        // restarted from --init: that would send the step and the weight version backwards
+        Some(resume) => {
+            return Err(Error::Checkpoint {
+                path: resume.clone(),
+                message: format!(
+                    "{}/checkpoints/{} names this checkpoint, which {}; refusing to start over from --init \
+                     (move the run directory away to start afresh)",
+                    config.run_dir.display(),
+                    crate::checkpoint::LATEST,
+                    if resume.is_dir() { "has no online.json" } else { "does not exist" }
+                ),
+            })
+        }
+        None => config.init.clone().ok_or_else(|| {
             Error::Config(
                 "no checkpoint to start from: pass --init (a pre-training checkpoint) or resume a run directory".into(),
             )
-        })?
+        })?,
     };
     let LearnerInputs { data, texts, encoder_identity } = inputs;
     let online = config.online.clone();
@@ -376,7 +387,7 @@ pub async fn run(
                 publish(&mut trainer, &train_shared)?;
             }
             if trainer.config().checkpoint_every > 0 && step % trainer.config().checkpoint_every == 0 {
-                trainer.save(&latest_checkpoint(&run_dir))?;
+                trainer.save(&run_dir)?;
             }
             if trainer.config().eval_every > 0 && step % trainer.config().eval_every == 0 && step < total {
                 let summaries = evaluate_periodic(&trainer, &run_dir)?;
@@ -386,8 +397,7 @@ pub async fn run(
             }
         }
         bar.finish_and_clear();
-        let checkpoint = latest_checkpoint(&run_dir);
-        trainer.save(&checkpoint)?;
+        let checkpoint = trainer.save(&run_dir)?;
         let summaries = if interrupted { Vec::new() } else { evaluate(&trainer, &run_dir)? };
         Ok(LearnerOutcome {
             steps: trainer.step(),

@@ -124,6 +124,10 @@ pub struct DataArgs {
     /// Seed of the embedded environment (used without --data-dir).
     #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().seed)]
     pub env_seed: u64,
+    /// Train houses of the embedded environment (used without --data-dir; val_seen uses
+    /// the same houses).
+    #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().train_houses)]
+    pub env_train_houses: usize,
     /// View features `[36, D]` per viewpoint: HAMT HDF5 (`.h5`/`.hdf5`) or our safetensors
     /// (default: the data directory's `features/views.safetensors`, or the embedded ones).
     #[arg(long)]
@@ -133,7 +137,14 @@ pub struct DataArgs {
 impl DataArgs {
     /// Loads the data source.
     pub fn load(&self) -> anyhow::Result<NavData> {
-        let source = DataSource::from_args(self.data_dir.as_deref(), self.env_seed);
+        let source = match &self.data_dir {
+            Some(dir) => DataSource::Dir(dir.clone()),
+            None => DataSource::Embedded(vlngpt_common::embedded::EmbeddedConfig {
+                seed: self.env_seed,
+                train_houses: self.env_train_houses,
+                ..vlngpt_common::embedded::EmbeddedConfig::default()
+            }),
+        };
         let mut data = NavData::load(&source).with_context(|| match &self.data_dir {
             Some(dir) => format!("loading data directory {}", dir.display()),
             None => "generating the embedded environment".to_string(),
