@@ -6,6 +6,10 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 if ! command -v kubectl >/dev/null 2>&1; then
+  if [ "${CI:-}" = "true" ]; then
+    echo "[k8s-check] kubectl not found, and CI=true: the manifests must be checked (scripts/setup.sh installs kubernetes-client)" >&2
+    exit 1
+  fi
   echo "[k8s-check] kubectl not found: manifests not rendered or validated (install kubectl to check them)"
   exit 0
 fi

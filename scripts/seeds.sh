@@ -7,12 +7,23 @@
 # paired fine-tuned − pre-trained difference).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-n="${1:-3}"
-runs="${2:-runs/seeds}"
-shift $(( $# > 2 ? 2 : $# ))
+n=3
+runs=runs/seeds
+positional=0
+while [ $# -gt 0 ] && [ "$1" != "--" ]; do
+  case $positional in
+    0) n="$1" ;;
+    1) runs="$1" ;;
+    *) echo "usage: scripts/seeds.sh [N] [RUNS_DIR] [-- vlngpt local arguments]" >&2; exit 2 ;;
+  esac
+  positional=$((positional + 1))
+  shift
+done
 if [ "${1:-}" = "--" ]; then shift; fi
-cargo build --release -p vlngpt
-bin=target/release/vlngpt
+case "$n" in ''|*[!0-9]*) echo "N must be a number, not '$n'" >&2; exit 2 ;; esac
+# the profile `make run` uses (dependencies fully optimised)
+cargo build -p vlngpt
+bin=target/debug/vlngpt
 dirs=()
 for ((s = 0; s < n; s++)); do
   dir="$runs/seed-$s"

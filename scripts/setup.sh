@@ -39,6 +39,17 @@ else
   say "libhdf5-dev present"
 fi
 
+# kubectl renders the Kubernetes manifests (scripts/k8s-check.sh and the manifest tests)
+if ! command -v kubectl >/dev/null 2>&1; then
+  say "installing kubernetes-client (kubectl, to render and test the k8s manifests)"
+  sudo_cmd=""
+  if [ "$(id -u)" -ne 0 ]; then sudo_cmd="sudo"; fi
+  $sudo_cmd apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq kubernetes-client >/dev/null
+else
+  say "kubectl present"
+fi
+
 # --- python venv with torch --------------------------------------------------------------
 if ! [ -x .venv/bin/python ]; then
   say "creating .venv"

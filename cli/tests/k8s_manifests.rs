@@ -9,7 +9,7 @@
 //! with the TLS component added and its Secret materialised at its mount path: everything
 //! then speaks TLS (a plain-text client is refused) and the cluster still trains.
 //!
-//! Skipped (with a message) where kubectl is not installed.
+//! Skipped (with a message) where kubectl is not installed; a failure under `CI=true`.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{Read, Write};
@@ -34,6 +34,10 @@ fn render_dir(dir: &Path) -> Option<Vec<Value>> {
     let out = match Command::new("kubectl").arg("kustomize").arg(dir).output() {
         Ok(o) => o,
         Err(e) => {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "kubectl is not available ({e}) and CI=true: the manifests must be tested (scripts/setup.sh installs it)"
+            );
             eprintln!("skipping: kubectl is not available ({e})");
             return None;
         }

@@ -249,9 +249,11 @@ fn save_with_faults(
     faults.boundary("rename checkpoints/latest.tmp over checkpoints/latest")?;
     let pointer = root.join(LATEST);
     if pointer.is_dir() {
-        // a checkpoint directory of the layout before the pointer file: move it aside
+        // a checkpoint directory of the layout before the pointer file: move it aside (a
+        // crash before the next rename leaves `latest.tmp`, which readers fall back to)
         let legacy = root.join("latest.legacy");
         std::fs::rename(&pointer, &legacy).map_err(io(&pointer))?;
+        faults.boundary("rename the legacy latest directory aside")?;
     }
     std::fs::rename(&pointer_tmp, &pointer).map_err(io(&pointer))?;
     faults.boundary("fsync checkpoints/ after the pointer")?;
@@ -265,6 +267,44 @@ fn save_with_faults(
 
 /// Removes all but the `keep` newest complete checkpoints (never the one `latest` names).
 fn prune(root: &Path, latest: &str, keep: usize) -> Result<()> {
+    let dirs = step_dirs(root)?;
+    let excess = dirs.len().saturating_sub(keep);
+    for (_, _, path) in dirs.into_iter().take(excess) {
+        if path.file_name().is_some_and(|n| n.to_string_lossy() == latest) {
+            continue;
+        }
+        std::fs::remove_dir_all(&path).map_err(io(&path))?;
+    }
+    Ok(())
+}
+
+/// The checkpoint `checkpoints/latest` names in a run directory, if any. Where a crash
+/// left no pointer: the fsynced `latest.tmp` it was about to become, else the newest
+/// `step-*` directory (every one is complete: it is renamed from `*.partial` only after
+/// all its files are fsynced), else a checkpoint directory of the layout before the
+/// pointer file (`latest` or `latest.legacy` as a directory).
+pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let pointer = root.join(LATEST);
+    if pointer.is_dir() {
+        return Some(pointer);
+    }
+    for file in [pointer, root.join(format!("{LATEST}.tmp"))] {
+        if let Ok(name) = std::fs::read_to_string(&file) {
+            if !name.trim().is_empty() {
+                return Some(root.join(name.trim()));
+            }
+        }
+    }
+    if let Some(newest) = step_dirs(&root).ok().and_then(|d| d.into_iter().last()) {
+        return Some(newest.2);
+    }
+    let legacy = root.join("latest.legacy");
+    legacy.is_dir().then_some(legacy)
+}
+
+/// Complete checkpoint directories of `root` (`step-N` and `step-N.k`), oldest first.
+fn step_dirs(root: &Path) -> Result<Vec<(i64, u32, PathBuf)>> {
     let mut dirs: Vec<(i64, u32, PathBuf)> = std::fs::read_dir(root)
         .map_err(io(root))?
         .filter_map(|e| e.ok())
@@ -279,26 +319,7 @@ fn prune(root: &Path, latest: &str, keep: usize) -> Result<()> {
         })
         .collect();
     dirs.sort();
-    let excess = dirs.len().saturating_sub(keep);
-    for (_, _, path) in dirs.into_iter().take(excess) {
-        if path.file_name().is_some_and(|n| n.to_string_lossy() == latest) {
-            continue;
-        }
-        std::fs::remove_dir_all(&path).map_err(io(&path))?;
-    }
-    Ok(())
-}
-
-/// The checkpoint `checkpoints/latest` names in a run directory, if any. A `latest` that
-/// is itself a checkpoint directory (the learner's layout before the pointer file) is
-/// returned as it is.
-pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
-    let pointer = run_dir.join("checkpoints").join(LATEST);
-    if pointer.is_dir() {
-        return Some(pointer);
-    }
-    let name = std::fs::read_to_string(&pointer).ok()?;
-    Some(run_dir.join("checkpoints").join(name.trim()))
+    Ok(dirs)
 }
 
 /// Reads `state.json` of a checkpoint.
@@ -473,6 +494,31 @@ mod tests {
         save(run, 5, None).expect("save");
         assert!(run.join("checkpoints").join(LATEST).is_file());
         assert_eq!(loadable_step(run), 5);
+    }
+
+    #[test]
+    fn a_stopped_first_save_or_a_stopped_save_over_a_legacy_layout_never_leaves_a_broken_latest() {
+        for legacy in [false, true] {
+            for at in 0..20 {
+                let tmp = tempfile::tempdir().expect("tempdir");
+                let run = tmp.path();
+                if legacy {
+                    let (vs, opt) = store();
+                    save_standalone(&run.join("checkpoints").join(LATEST), &vs, &opt);
+                }
+                let done = save(run, 7, Some(at)).is_ok();
+                match latest_checkpoint(run) {
+                    Some(dir) => {
+                        let s = read_state(&dir).unwrap_or_else(|e| panic!("legacy={legacy} at={at}: {e}"));
+                        assert!(s.step == 1 || s.step == 7, "legacy={legacy} at={at}: step {}", s.step);
+                    }
+                    None => assert!(!legacy && !done, "legacy={legacy} at={at}: no checkpoint found"),
+                }
+                if done {
+                    break;
+                }
+            }
+        }
     }
 
     fn save_standalone(dir: &Path, vs: &VarStore, opt: &AdamW) {

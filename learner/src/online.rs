@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
-use tch::{Device, Kind};
+use tch::{Device, Kind, Tensor};
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::metrics::Summary;
@@ -79,6 +79,20 @@ pub struct OnlineConfig {
     pub seed_trajectories: usize,
     /// Seed of window sampling.
     pub seed: u64,
+    /// Weight of the ODT objective (−(log-likelihood + λ·entropy) of the actions taken,
+    /// conditioned on their hindsight returns); 0 turns it off.
+    #[serde(default = "one")]
+    pub odt_weight: f64,
+    /// Weight of the teacher-relabelled imitation term (beyond the paper, opt-in): the
+    /// cross-entropy of the shortest-path teacher's action at every state the actors
+    /// visited, conditioned on the evaluation target (EnvDrop/HAMT's "sample feedback
+    /// with teacher actions"). Uses the goal, which only the trainer sees.
+    #[serde(default)]
+    pub teacher_weight: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for OnlineConfig {
@@ -105,6 +119,8 @@ impl Default for OnlineConfig {
             exploration_multiplier: 1.0,
             seed_trajectories: 500,
             seed: 0,
+            odt_weight: 1.0,
+            teacher_weight: 0.0,
         }
     }
 }
@@ -118,6 +134,8 @@ pub struct StepReport {
     pub loss: f64,
     /// Negative log-likelihood of the actions.
     pub nll: f64,
+    /// Negative log-likelihood of the teacher's actions (when that term is on).
+    pub teacher_nll: Option<f64>,
     /// Mean policy entropy.
     pub entropy: f64,
     /// Its target.
@@ -174,6 +192,10 @@ pub struct OnlineTrainer {
     scenes: HashMap<String, Arc<Scene>>,
     texts: HashMap<String, Vec<f32>>,
     val: BTreeMap<String, Vec<Arc<NavEpisode>>>,
+    /// Identity of the data source given to the trainer.
+    data_identity: String,
+    /// Goal of every train instruction (for the teacher-relabelled term only).
+    goals: HashMap<String, vlngpt_common::graph::NodeId>,
     rng: Pcg64Mcg,
     device: Device,
 }
@@ -222,6 +244,11 @@ impl OnlineTrainer {
             }
         }
         let scenes = data.world.scenes().map(|s| (s.scan().to_string(), s.clone())).collect();
+        let goals = if config.teacher_weight > 0.0 {
+            data.episodes("train")?.iter().filter_map(|e| Some((e.episode.instr_id.clone(), e.goal()?))).collect()
+        } else {
+            HashMap::new()
+        };
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed ^ step),
             config,
@@ -238,6 +265,8 @@ impl OnlineTrainer {
             scenes,
             texts,
             val,
+            goals,
+            data_identity: data_identity(data),
             device,
         })
     }
@@ -350,6 +379,7 @@ impl OnlineTrainer {
         tch::manual_seed((self.config.seed as i64).wrapping_mul(7_919).wrapping_add(self.step as i64));
         let logits = self.model.forward(&batch, true);
         let nll = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
+        let teacher = if self.config.teacher_weight > 0.0 { self.teacher_loss(&windows, &resolved)? } else { None };
         let log_probs = logits.log_softmax(-1, Kind::Float);
         let step_entropy = -(log_probs.exp() * &log_probs).sum_dim_intlist(-1, false, Kind::Float);
         let mask = batch.step_mask.to_kind(Kind::Float);
@@ -359,7 +389,10 @@ impl OnlineTrainer {
         let target =
             ((choices.log() * &mask).sum(Kind::Float) / &count).double_value(&[]) * self.config.target_entropy_fraction;
         let lambda = self.temperature();
-        let loss = &nll - &entropy * lambda;
+        let mut loss = (&nll - &entropy * lambda) * self.config.odt_weight;
+        if let Some(t) = &teacher {
+            loss += t * self.config.teacher_weight;
+        }
         self.optimizer.zero_grad();
         loss.backward();
         self.optimizer.clip_grad_norm(self.config.grad_clip);
@@ -382,6 +415,7 @@ impl OnlineTrainer {
         Ok(Some(StepReport {
             step: self.step,
             loss: loss.double_value(&[]),
+            teacher_nll: teacher.map(|t| t.double_value(&[])),
             nll: nll.double_value(&[]),
             entropy: h,
             target_entropy: target,
@@ -389,6 +423,44 @@ impl OnlineTrainer {
             lr,
             skipped,
         }))
+    }
+
+    /// The teacher-relabelled imitation term: cross-entropy of the shortest-path action to
+    /// the goal at every visited state of `windows` (the actors' own actions stay in the
+    /// history), conditioned on the evaluation target; `None` when no step has a label.
+    fn teacher_loss(&self, windows: &[Window<'_>], resolved: &[Resolved<'_>]) -> Result<Option<Tensor>> {
+        let t = windows.iter().map(|w| w.steps.len()).max().unwrap_or(1).max(1);
+        let target = self.eval_return();
+        let fixed: Vec<Vec<f32>> = windows.iter().map(|w| vec![target; w.steps.len()]).collect();
+        let conditioned: Vec<Window<'_>> =
+            windows.iter().zip(&fixed).map(|(w, r)| Window { returns: r, ..*w }).collect();
+        let mut labels = vec![0i64; windows.len() * t];
+        let mut mask = vec![false; windows.len() * t];
+        for (i, (w, (r, ..))) in windows.iter().zip(resolved).enumerate() {
+            let Some(&goal) = self.goals.get(&r.instr_id) else { continue };
+            let pad = t - w.steps.len();
+            for (j, s) in w.steps.iter().enumerate() {
+                let label = if s.viewpoint == goal {
+                    Some(0)
+                } else {
+                    let hop = w.scene.paths.next_hop(s.viewpoint, goal);
+                    w.scene.candidates_at(s.viewpoint).iter().position(|c| c.viewpoint == hop).map(|c| c as i64 + 1)
+                };
+                if let Some(label) = label {
+                    labels[i * t + pad + j] = label;
+                    mask[i * t + pad + j] = true;
+                }
+            }
+        }
+        if !mask.iter().any(|&m| m) {
+            return Ok(None);
+        }
+        let batch = collate(&conditioned, &self.features, &self.state.policy, self.device)?;
+        let logits = self.model.forward(&batch, true);
+        let shape = [windows.len() as i64, t as i64];
+        let labels = Tensor::from_slice(&labels).view(shape).to_device(self.device);
+        let mask = Tensor::from_slice(&mask).view(shape).to_device(self.device);
+        Ok(Some(masked_cross_entropy(&logits, &labels, &mask)))
     }
 
     /// Greedy evaluation on the first `limit` episodes of a validation split (all when
@@ -412,9 +484,10 @@ impl OnlineTrainer {
         Ok(Some((Summary::from_episodes(&result.metrics), result)))
     }
 
-    /// Identity of the data the policy was trained on.
+    /// Identity of the data this trainer evaluates on (which may differ from the data
+    /// the checkpoint was pre-trained on).
     pub fn data_identity(&self) -> &str {
-        &self.state.identity.data
+        &self.data_identity
     }
 
     /// The evaluation splits available.

@@ -25,7 +25,7 @@ use vlngpt_common::fingerprint::Fnv1a;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::policy::config::{PolicyConfig, Preset};
 use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
-use vlngpt_common::policy::observation::{collate, expert_trajectory, Trajectory, Window};
+use vlngpt_common::policy::observation::{collate, expert_trajectory, noisy_expert_trajectory, Trajectory, Window};
 use vlngpt_common::policy::rollout::{rollout, RolloutConfig, RolloutResult};
 use vlngpt_common::progress::progress_bar;
 use vlngpt_common::r2r::NavEpisode;
@@ -73,6 +73,18 @@ pub struct PretrainConfig {
     /// Where training windows start.
     #[serde(default)]
     pub windows: WindowStart,
+    /// Share of training windows drawn from noisy-teacher rollouts of the train split
+    /// instead of expert trajectories (0: experts only). Each is conditioned on the outcome
+    /// it achieved, so the return token means something before online fine-tuning.
+    #[serde(default)]
+    pub perturbed_fraction: f64,
+    /// Probability of a random action at each step of a noisy-teacher rollout.
+    #[serde(default = "default_perturb_noise")]
+    pub perturb_noise: f64,
+}
+
+fn default_perturb_noise() -> f64 {
+    0.3
 }
 
 pub use vlngpt_common::policy::observation::WindowStart;
@@ -82,7 +94,7 @@ impl PretrainConfig {
     pub fn for_preset(preset: Preset) -> Self {
         let (iterations, lr) = match preset {
             Preset::Paper => (50_000, 5e-5),
-            Preset::Small => (1500, 5e-4),
+            Preset::Small => (1500, 1e-3),
             Preset::Tiny => (300, 2e-3),
         };
         Self {
@@ -101,6 +113,8 @@ impl PretrainConfig {
             dropout: None,
             init_gpt2: None,
             windows: WindowStart::default(),
+            perturbed_fraction: 0.0,
+            perturb_noise: default_perturb_noise(),
         }
         .with_iterations(iterations)
     }
@@ -162,6 +176,7 @@ pub struct Pretrainer {
     rng: Pcg64Mcg,
     identity: RunIdentity,
     train: Vec<Demo>,
+    perturbed: Vec<Demo>,
     val: BTreeMap<String, (Vec<Arc<NavEpisode>>, Vec<Demo>)>,
     texts: HashMap<String, Vec<f32>>,
     features: Arc<FeatureStore>,
@@ -227,10 +242,28 @@ impl Pretrainer {
             tracing::info!(path = %path.display(), tensors = copied, "transformer initialised from GPT-2");
         }
         let optimizer = AdamW::new(&vs, config.weight_decay);
-        let train = demos(&data.episodes("train")?, config.sim)?;
+        let train_episodes = data.episodes("train")?;
+        let train = demos(&train_episodes, config.sim)?;
         if train.is_empty() {
             return Err(Error::Config("the train split is empty".into()));
         }
+        if !(0.0..=1.0).contains(&config.perturbed_fraction) || !(0.0..=1.0).contains(&config.perturb_noise) {
+            return Err(Error::Config("perturbed_fraction and perturb_noise must be in [0, 1]".into()));
+        }
+        let perturbed = if config.perturbed_fraction > 0.0 {
+            // one noisy-teacher rollout per train episode, from a generator of its own
+            let mut rng = Pcg64Mcg::seed_from_u64(config.seed ^ 0x05EE_D0FD_07ED);
+            train_episodes
+                .iter()
+                .map(|e| {
+                    let trajectory = noisy_expert_trajectory(e, config.sim, config.perturb_noise, &mut rng)?;
+                    let returns = trajectory.returns_to_go();
+                    Ok(Demo { trajectory, returns })
+                })
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
         let mut val = BTreeMap::new();
         for split in ["val_seen", "val_unseen"] {
             if data.splits.contains_key(split) {
@@ -240,7 +273,8 @@ impl Pretrainer {
             }
         }
         // the best outcome in the training data (1 for expert demonstrations)
-        let returns: Vec<f32> = train.iter().map(|d| d.returns.first().copied().unwrap_or(0.0)).collect();
+        let returns: Vec<f32> =
+            train.iter().chain(&perturbed).map(|d| d.returns.first().copied().unwrap_or(0.0)).collect();
         let target_return = vlngpt_common::returns::target_from_data(&returns, 1.0);
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed),
@@ -251,6 +285,7 @@ impl Pretrainer {
             optimizer,
             identity,
             train,
+            perturbed,
             val,
             texts,
             features: Arc::new(features),
@@ -325,11 +360,16 @@ impl Pretrainer {
         let k = self.config.context_steps as usize;
         let mut picks = Vec::with_capacity(self.config.batch_size);
         for _ in 0..self.config.batch_size {
-            let d = self.rng.random_range(0..self.train.len());
-            let start = self.config.windows.pick(self.train[d].trajectory.steps.len(), k, &mut self.rng);
-            picks.push((d, start));
+            let noisy = !self.perturbed.is_empty() && self.rng.random_bool(self.config.perturbed_fraction);
+            let pool = if noisy { &self.perturbed } else { &self.train };
+            let d = self.rng.random_range(0..pool.len());
+            let start = self.config.windows.pick(pool[d].trajectory.steps.len(), k, &mut self.rng);
+            picks.push((noisy, d, start));
         }
-        let windows = picks.iter().map(|&(d, s)| self.window(&self.train[d], s, k)).collect::<Result<Vec<_>>>()?;
+        let windows = picks
+            .iter()
+            .map(|&(noisy, d, s)| self.window(if noisy { &self.perturbed[d] } else { &self.train[d] }, s, k))
+            .collect::<Result<Vec<_>>>()?;
         Ok(collate(&windows, &self.features, &self.policy, self.device)?)
     }
 

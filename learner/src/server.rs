@@ -185,9 +185,11 @@ pub async fn run(
     cancel: CancellationToken,
 ) -> Result<LearnerOutcome> {
     std::fs::create_dir_all(&config.run_dir).map_err(|e| Error::Io { path: config.run_dir.clone(), source: e })?;
+    let mut resumed = None;
     let start_from = match latest_checkpoint(&config.run_dir) {
         Some(resume) if resume.join(crate::online::ONLINE_STATE).is_file() => {
             tracing::info!(checkpoint = %resume.display(), "resuming online fine-tuning");
+            resumed = Some(resume.clone());
             resume
         }
         // a run directory that names a checkpoint it cannot resume from is never silently
@@ -301,6 +303,7 @@ pub async fn run(
     let train_shared = shared.clone();
     let outcome = tokio::task::spawn_blocking(move || -> Result<LearnerOutcome> {
         let total = trainer.config().iterations;
+        let mut last_saved: Option<(u64, PathBuf)> = resumed.map(|dir| (trainer.step(), dir));
         let bar = progress_bar(total, "fine-tuning", " {msg}", progress);
         bar.set_position(trainer.step());
         let mut lag_sum = 0f64;
@@ -367,7 +370,8 @@ pub async fn run(
             append_jsonl(
                 &run_dir.join("metrics.jsonl"),
                 &json!({
-                    "step": report.step, "loss": report.loss, "nll": report.nll, "entropy": report.entropy,
+                    "step": report.step, "loss": report.loss, "nll": report.nll, "teacher_nll": report.teacher_nll,
+                    "entropy": report.entropy,
                     "target_entropy": report.target_entropy, "temperature": report.temperature, "lr": report.lr,
                     "version": trainer.version(), "policy_lag_mean": mean_lag, "skipped": report.skipped,
                     "wall_seconds": started.elapsed().as_secs_f64(),
@@ -387,7 +391,7 @@ pub async fn run(
                 publish(&mut trainer, &train_shared)?;
             }
             if trainer.config().checkpoint_every > 0 && step % trainer.config().checkpoint_every == 0 {
-                trainer.save(&run_dir)?;
+                last_saved = Some((step, trainer.save(&run_dir)?));
             }
             if trainer.config().eval_every > 0 && step % trainer.config().eval_every == 0 && step < total {
                 let summaries = evaluate_periodic(&trainer, &run_dir)?;
@@ -397,7 +401,12 @@ pub async fn run(
             }
         }
         bar.finish_and_clear();
-        let checkpoint = trainer.save(&run_dir)?;
+        // a step already saved (a periodic save at the last step, or a finished run
+        // resumed) is not saved again: a second copy would push an older one out
+        let checkpoint = match last_saved {
+            Some((step, dir)) if step == trainer.step() => dir,
+            _ => trainer.save(&run_dir)?,
+        };
         let summaries = if interrupted { Vec::new() } else { evaluate(&trainer, &run_dir)? };
         Ok(LearnerOutcome {
             steps: trainer.step(),

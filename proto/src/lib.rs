@@ -21,8 +21,10 @@ pub mod pb {
     tonic::include_proto!("vlngpt.v1");
 }
 
-/// Version of the wire schema that every message carries.
-pub const SCHEMA_VERSION: u32 = 1;
+/// Version of the wire schema that every message carries. Version 2: `Outcome.spl`, the
+/// return every step is conditioned on; a version-1 trajectory would decode with SPL 0 and
+/// be relabelled as a failure, so version-1 peers and replay logs are refused.
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Largest gRPC message either side accepts (and the ceiling for weight chunks).
 pub const MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;

@@ -185,3 +185,20 @@ fn written_environment_reads_back_and_passes_the_data_check() {
         in_memory.episodes("val_unseen").expect("episodes").len()
     );
 }
+
+/// The instructions of the default environment identify their goals: a privileged agent
+/// that reads the generator's structured description (turn sides, rooms left, crossed and
+/// entered, the goal's landmark) and picks uniformly among the goals consistent with it
+/// succeeds at least 95 % of the time, so the task's ceiling is not the generator's.
+#[test]
+fn instructions_identify_their_goals() {
+    let env = vlngpt_common::embedded::EmbeddedEnv::generate(&vlngpt_common::embedded::EmbeddedConfig::default())
+        .expect("generates");
+    for split in ["val_seen", "val_unseen"] {
+        let c = env.instruction_ceiling(split).expect("ceiling");
+        eprintln!("{split}: {c:?}");
+        assert!(c.paths > 100, "{split}: {c:?}");
+        assert!(c.privileged_sr >= 95.0, "{split}: instructions leave goals ambiguous: {c:?}");
+        assert!(c.mean_consistent_goals >= 1.0, "{split}: the true goal is always consistent: {c:?}");
+    }
+}

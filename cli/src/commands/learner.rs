@@ -87,6 +87,13 @@ pub struct OnlineArgs {
     /// Episodes per split of the final evaluation (all when omitted).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// Weight of the ODT objective (0: off, e.g. for teacher-relabelled imitation alone).
+    #[arg(long, default_value_t = OnlineConfig::default().odt_weight)]
+    pub odt_weight: f64,
+    /// Weight of the teacher-relabelled imitation term on the actors' states (beyond the
+    /// paper; 0: off).
+    #[arg(long, default_value_t = OnlineConfig::default().teacher_weight)]
+    pub teacher_weight: f64,
     /// Episodes per split of the periodic evaluations.
     #[arg(long, default_value_t = OnlineConfig::default().periodic_eval_episodes)]
     pub periodic_eval_episodes: usize,
@@ -111,6 +118,8 @@ impl OnlineArgs {
             checkpoint_every: self.checkpoint_every,
             eval_every: self.eval_every,
             periodic_eval_episodes: self.periodic_eval_episodes,
+            odt_weight: self.odt_weight,
+            teacher_weight: self.teacher_weight,
             eval_episodes: self.eval_episodes,
             ..OnlineConfig::default()
         }

@@ -41,7 +41,7 @@ pub struct LocalArgs {
     #[arg(long, default_value = "small")]
     pub preset: Preset,
     /// Pre-training steps.
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = 800)]
     pub pretrain_iterations: i64,
     /// Replay shards.
     #[arg(long, default_value_t = 2)]
@@ -68,6 +68,9 @@ pub struct LocalArgs {
     /// Where pre-training windows start (`episode` or `uniform`).
     #[arg(long, default_value = "episode")]
     pub windows: vlngpt_learner::pretrain::WindowStart,
+    /// Share of pre-training windows from noisy-teacher rollouts (see `pretrain --help`).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_fraction)]
+    pub perturbed_fraction: f64,
 }
 
 fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
@@ -111,6 +114,7 @@ fn pretrain_stage(
             let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
             config.seed = args.seed;
             config.windows = args.windows;
+            config.perturbed_fraction = args.perturbed_fraction;
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
             Pretrainer::new(data, texts.clone(), identity, config, device)?
         }
@@ -207,9 +211,10 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
         &args.run_dir.join("config.json"),
         &serde_json::json!({
             "data": data.name, "encoder": encoder.identity(), "preset": args.preset,
+            "train_paths": data.splits.get("train").map(Vec::len),
             "pretrain_iterations": args.pretrain_iterations, "online": args.online.config(),
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
-            "windows": args.windows,
+            "windows": args.windows, "perturbed_fraction": args.perturbed_fraction,
         }),
     )?;
     let (rt, cancel) = runtime_with_shutdown()?;

@@ -45,6 +45,13 @@ pub struct PretrainArgs {
     /// sees) or `uniform` (anywhere, Decision-Transformer style).
     #[arg(long, default_value = "episode")]
     pub windows: vlngpt_learner::pretrain::WindowStart,
+    /// Share of training windows from noisy-teacher rollouts, each conditioned on the
+    /// outcome it achieved (0: expert trajectories only).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_fraction)]
+    pub perturbed_fraction: f64,
+    /// Probability of a random action at each step of a noisy-teacher rollout.
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturb_noise)]
+    pub perturb_noise: f64,
     /// Steps between SAP evaluations (default: a fifth of the run).
     #[arg(long)]
     pub eval_every: Option<i64>,
@@ -99,6 +106,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
                 config = config.with_iterations(n);
             }
             config.windows = args.windows;
+            config.perturbed_fraction = args.perturbed_fraction;
+            config.perturb_noise = args.perturb_noise;
             if let Some(lr) = args.lr {
                 config.lr = lr;
             }
@@ -114,7 +123,10 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     };
     write_json(
         &args.run_dir.join("config.json"),
-        &serde_json::json!({ "train": run.config, "policy": run.policy, "identity": run.identity(), "device": format!("{device:?}") }),
+        &serde_json::json!({
+            "train": run.config, "policy": run.policy, "identity": run.identity(), "device": format!("{device:?}"),
+            "train_paths": data.splits.get("train").map(Vec::len),
+        }),
     )?;
     println!(
         "pre-training {:?} preset ({} layers, {} wide) on {} for {} steps, device {device:?}",

@@ -20,7 +20,8 @@ use super::local::LANGUAGE_BLIND;
 /// Arguments of `vlngpt report`.
 #[derive(Debug, Args)]
 pub struct ReportArgs {
-    /// Local-mode run directories (e.g. `runs/seeds/seed-*`).
+    /// Local-mode run directories (e.g. `runs/seeds/seed-*`) or pre-training run
+    /// directories.
     #[arg(required = true)]
     pub runs: Vec<PathBuf>,
     /// Title of the section.
@@ -29,10 +30,15 @@ pub struct ReportArgs {
     /// Write the Markdown here (also printed).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// A reference run: adds each run's final policy (fine-tuned, else pre-trained) against
+    /// the reference's, paired on the same episodes.
+    #[arg(long)]
+    pub against: Option<PathBuf>,
 }
 
 struct Run {
     dir: PathBuf,
+    settings: String,
     seed: String,
     pre: Vec<(String, MetricsFile)>,
     fine: Vec<(String, MetricsFile)>,
@@ -45,19 +51,23 @@ const SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
 
 fn load_run(dir: &Path) -> anyhow::Result<Run> {
     let read_json = |p: PathBuf| -> Option<serde_json::Value> { serde_json::from_slice(&std::fs::read(p).ok()?).ok() };
-    let config = read_json(dir.join("config.json"))
-        .with_context(|| format!("{}: no config.json (not a local-mode run directory)", dir.display()))?;
+    if !dir.is_dir() {
+        anyhow::bail!("{}: no such run directory", dir.display());
+    }
+    let config = read_json(dir.join("config.json")).unwrap_or_default();
     let summary = read_json(dir.join("summary.json"));
+    // a local-mode run keeps its pre-training under pretrain/; a pre-training run is one
+    let pretrain = if dir.join("pretrain").is_dir() { dir.join("pretrain") } else { dir.to_path_buf() };
     let mut pre = Vec::new();
     let mut fine = Vec::new();
     for split in SPLITS {
-        pre.push((split.to_string(), metrics_file(&dir.join("pretrain"), split)?.1));
+        pre.push((split.to_string(), metrics_file(&pretrain, split)?.1));
         if let Ok((_, f)) = metrics_file(&dir.join("online"), split) {
             fine.push((split.to_string(), f));
         }
     }
-    let blind = metrics_file(&dir.join("pretrain").join(LANGUAGE_BLIND), "val_unseen").ok().map(|(_, f)| f);
-    let sap = std::fs::read_to_string(dir.join("pretrain").join("metrics.jsonl"))
+    let blind = metrics_file(&pretrain.join(LANGUAGE_BLIND), "val_unseen").ok().map(|(_, f)| f);
+    let sap = std::fs::read_to_string(pretrain.join("metrics.jsonl"))
         .ok()
         .and_then(|t| {
             t.lines()
@@ -66,13 +76,34 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
                 .find(|v| v.get("sap_breakdown").is_some())
         })
         .map(|v| v["sap_breakdown"].clone());
+    // the settings that tell runs apart, from config.json (local mode or pre-training)
+    let pick = |v: &serde_json::Value, keys: &[&str]| -> Vec<String> {
+        keys.iter().filter_map(|k| v.get(*k).filter(|x| !x.is_null()).map(|x| format!("{k} {x}"))).collect()
+    };
+    let mut settings =
+        pick(&config, &["preset", "train_paths", "pretrain_iterations", "windows", "perturbed_fraction", "encoder"]);
+    settings.extend(pick(&config["train"], &["iterations", "lr", "batch_size", "windows", "perturbed_fraction"]));
+    settings.extend(
+        pick(&config["online"], &["iterations", "lr", "odt_weight", "teacher_weight"])
+            .into_iter()
+            .map(|s| format!("online {s}")),
+    );
+    if let Some(n) =
+        read_json(pretrain.join("val_unseen_preds.metrics.json")).and_then(|v| v["summary"]["episodes"].as_u64())
+    {
+        settings.push(format!("{n} val_unseen episodes"));
+    }
     Ok(Run {
         dir: dir.to_path_buf(),
-        seed: config["seed"].as_u64().map_or_else(|| "?".into(), |s| s.to_string()),
+        settings: settings.join(", "),
+        seed: config["seed"]
+            .as_u64()
+            .or_else(|| config["train"]["seed"].as_u64())
+            .map_or_else(|| "?".into(), |s| s.to_string()),
         pre,
         fine,
         blind,
-        wall: summary.as_ref().and_then(|s| s["wall_seconds"].as_f64()),
+        wall: summary.as_ref().and_then(|s| s["wall_seconds"].as_f64().or_else(|| s["train_seconds"].as_f64())),
         sap,
     })
 }
@@ -91,6 +122,50 @@ fn mean_range(values: &[f64]) -> String {
     format!("{mean:.1} ({lo:.1}–{hi:.1})")
 }
 
+impl Run {
+    /// The final policy's evaluation of `split`: fine-tuned when there is one.
+    fn last(&self, split: &str) -> Option<&MetricsFile> {
+        fn find<'a>(v: &'a [(String, MetricsFile)], split: &str) -> Option<&'a MetricsFile> {
+            v.iter().find(|(s, _)| s == split).map(|(_, f)| f)
+        }
+        find(&self.fine, split).or_else(|| find(&self.pre, split))
+    }
+
+    fn name(&self) -> String {
+        self.dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default()
+    }
+}
+
+/// Each run's final policy against the reference's, paired per split.
+fn render_against(md: &mut String, reference: &Run, runs: &[Run]) -> anyhow::Result<()> {
+    writeln!(md, "\nAgainst `{}` (final policies, paired on the same episodes):\n", reference.dir.display())?;
+    writeln!(md, "| run | split | SR | reference SR | difference (95% CI) | p |")?;
+    writeln!(md, "|---|---|---|---|---|---|")?;
+    for r in runs {
+        for split in SPLITS {
+            let (Some(a), Some(b)) = (reference.last(split), r.last(split)) else { continue };
+            match vlngpt_common::metrics::paired_comparison(a, b) {
+                Ok(rows) => {
+                    let d = rows.iter().find(|(n, _)| *n == "SR").map(|(_, d)| *d).context("SR compared")?;
+                    writeln!(
+                        md,
+                        "| {} | {split} | {:.1} | {:.1} | {:+.1} [{:+.1}, {:+.1}] | {:.3} |",
+                        r.name(),
+                        d.mean_b,
+                        d.mean_a,
+                        d.difference,
+                        d.ci[0],
+                        d.ci[1],
+                        d.p_value
+                    )?;
+                }
+                Err(why) => writeln!(md, "| {} | {split} | – | – | not comparable: {why} | – |", r.name())?,
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The report of `runs` as Markdown.
 fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
     let mut md = String::new();
@@ -102,6 +177,10 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
          stopping there.\n",
         runs.iter().map(|r| r.dir.display().to_string()).collect::<Vec<_>>().join(" ")
     )?;
+    for r in runs {
+        writeln!(md, "- `{}`: {}", r.dir.display(), if r.settings.is_empty() { "–" } else { &r.settings })?;
+    }
+    writeln!(md)?;
     writeln!(
         md,
         "| run (seed) | split | SR pre-trained | OSR − SR | SPL | SR fine-tuned | SPL | fine − pre (95% CI) |"
@@ -123,7 +202,7 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
             writeln!(
                 md,
                 "| {} ({}) | {split} | {} | {:.1} | {:.1} | {} | {} | {diff} |",
-                r.dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default(),
+                r.name(),
                 r.seed,
                 ci(&pre.summary),
                 pre.summary.osr - pre.summary.sr,
@@ -135,6 +214,7 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
     }
     writeln!(md)?;
     writeln!(md, "Over {} run(s): mean (range).\n", runs.len())?;
+    writeln!(md, "Pooled: per episode, success averaged over the runs, then a paired bootstrap over episodes.\n")?;
     writeln!(md, "| split | SR pre-trained | OSR − SR | SPL pre-trained | SR fine-tuned | SR language-blind | pooled fine − pre (95% CI, p) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|")?;
     for split in SPLITS {
@@ -147,9 +227,9 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
         } else {
             Vec::new()
         };
-        // every (run, episode) pair, matched by instruction id within a run
-        let mut xa = Vec::new();
-        let mut xb = Vec::new();
+        // per episode, the success of each policy averaged over the runs that evaluated it
+        // (runs share episodes, so the episode is the unit the bootstrap resamples)
+        let mut per_episode: std::collections::BTreeMap<&str, (f64, f64, u32)> = std::collections::BTreeMap::new();
         for r in runs {
             let (Some((_, p)), Some((_, f))) =
                 (r.pre.iter().find(|(s, _)| s == split), r.fine.iter().find(|(s, _)| s == split))
@@ -160,11 +240,15 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
                 f.episodes.iter().map(|m| (m.instr_id.as_str(), m.success)).collect();
             for m in &p.episodes {
                 if let Some(&b) = by_id.get(m.instr_id.as_str()) {
-                    xa.push(100.0 * m.success);
-                    xb.push(100.0 * b);
+                    let e = per_episode.entry(m.instr_id.as_str()).or_insert((0.0, 0.0, 0));
+                    e.0 += 100.0 * m.success;
+                    e.1 += 100.0 * b;
+                    e.2 += 1;
                 }
             }
         }
+        let xa: Vec<f64> = per_episode.values().map(|&(a, _, n)| a / f64::from(n)).collect();
+        let xb: Vec<f64> = per_episode.values().map(|&(_, b, n)| b / f64::from(n)).collect();
         let pooled = if xa.is_empty() {
             "–".into()
         } else {
@@ -227,7 +311,10 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
 /// Runs the command.
 pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
     let runs = args.runs.iter().map(|d| load_run(d)).collect::<anyhow::Result<Vec<_>>>()?;
-    let md = render(&args.title, &runs)?;
+    let mut md = render(&args.title, &runs)?;
+    if let Some(reference) = &args.against {
+        render_against(&mut md, &load_run(reference)?, &runs)?;
+    }
     print!("{md}");
     if let Some(out) = &args.out {
         if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {

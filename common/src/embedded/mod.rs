@@ -64,13 +64,15 @@ impl Default for EmbeddedConfig {
     fn default() -> Self {
         Self {
             seed: 7,
-            train_houses: 24,
+            // 72 rather than 24: with 24 houses the policy overfits them (SAP accuracy 83 %
+            // on train vs 71 % on val_unseen after 400 steps; docs/results.md)
+            train_houses: 72,
             unseen_houses: 6,
             feature_dim: 128,
             noise: 0.1,
             train_starts_per_house: 12,
             goals_per_start: 4,
-            val_seen_paths_per_house: 8,
+            val_seen_paths_per_house: 3,
             val_unseen_paths_per_house: 40,
             instructions_per_path: 3,
         }
@@ -96,6 +98,31 @@ pub struct EmbeddedEnv {
     pub features: FeatureStore,
 }
 
+/// Stream index of unseen house 0: unseen houses draw from streams of their own, so
+/// val_unseen is the same whatever the number of train houses.
+const UNSEEN_STREAMS: usize = 1 << 16;
+
+/// First path id of val_unseen.
+const UNSEEN_PATH_IDS: u64 = 1_000_000;
+
+/// The random stream of house `i` (train houses first, then unseen ones).
+fn house_stream(config: &EmbeddedConfig, i: usize) -> usize {
+    if i < config.train_houses {
+        i
+    } else {
+        UNSEEN_STREAMS + (i - config.train_houses)
+    }
+}
+
+/// The scan id of house `i`.
+fn house_scan(config: &EmbeddedConfig, i: usize) -> String {
+    if i < config.train_houses {
+        format!("emb{:x}h{i:03}", config.seed)
+    } else {
+        format!("emb{:x}u{:03}", config.seed, i - config.train_houses)
+    }
+}
+
 fn stream(seed: u64, house: usize, purpose: u64) -> Pcg64Mcg {
     Pcg64Mcg::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((house as u64) << 8) ^ purpose)
 }
@@ -116,14 +143,14 @@ impl EmbeddedEnv {
         }
         let total = config.train_houses + config.unseen_houses;
         let houses: Vec<House> = (0..total)
-            .map(|i| House::generate(&format!("emb{:x}h{i:03}", config.seed), &mut stream(config.seed, i, 1)))
+            .map(|i| House::generate(&house_scan(config, i), &mut stream(config.seed, house_stream(config, i), 1)))
             .collect();
         let codebook = Codebook::new(config.feature_dim);
         let mut features = FeatureStore::new(config.feature_dim);
         features.set_metadata("source", "embedded");
         features.set_metadata("seed", &config.seed.to_string());
         for (i, house) in houses.iter().enumerate() {
-            let mut rng = stream(config.seed, i, 2);
+            let mut rng = stream(config.seed, house_stream(config, i), 2);
             for (v, viewpoint) in house.viewpoints.iter().enumerate() {
                 let f = vision::viewpoint_features(house, v, &codebook, config.noise, &mut rng);
                 features.insert(&house.scan, &viewpoint.id, &f)?;
@@ -132,9 +159,14 @@ impl EmbeddedEnv {
         let mut splits: BTreeMap<String, Vec<R2rPath>> = BTreeMap::new();
         let mut next_id = 1u64;
         for (i, house) in houses.iter().enumerate() {
+            if i == config.train_houses {
+                // unseen paths are numbered on their own, so their instruction ids do not
+                // depend on the number of train houses either
+                next_id = UNSEEN_PATH_IDS;
+            }
             let scene = Scene::new(NavGraph::from_records(&house.scan, &house.connectivity(), source)?);
-            let mut rng = stream(config.seed, i, 3);
-            let mut text_rng = stream(config.seed, i, 4);
+            let mut rng = stream(config.seed, house_stream(config, i), 3);
+            let mut text_rng = stream(config.seed, house_stream(config, i), 4);
             let mut make = |start: NodeId, goal: NodeId, rng: &mut Pcg64Mcg| -> R2rPath {
                 let nodes = scene.paths.path(start, goal).unwrap_or_default();
                 let heading = (rng.random_range(0.0..std::f64::consts::TAU) * 1000.0).round() / 1000.0;

@@ -157,6 +157,44 @@ pub fn expert_trajectory(episode: &Arc<NavEpisode>, sim: SimConfig) -> Result<Tr
     Ok(Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() })
 }
 
+/// Rolls a noisy teacher through an episode: at each step the shortest-path teacher's
+/// action with probability `1 - noise`, else an action drawn uniformly among STOP and the
+/// candidates. The trajectory records the actions taken (its outcome return is what they
+/// achieved: see [`crate::returns`]), so pre-training sees the failures and detours that
+/// online exploration will produce.
+pub fn noisy_expert_trajectory(
+    episode: &Arc<NavEpisode>,
+    sim: SimConfig,
+    noise: f64,
+    rng: &mut impl rand::Rng,
+) -> Result<Trajectory> {
+    let mut env = EpisodeSim::new(episode.clone(), sim);
+    let mut steps = Vec::new();
+    while !env.is_done() {
+        let state = env.state();
+        let expert = env.expert_action().ok_or_else(|| {
+            Error::InvalidAction(format!(
+                "{}: no expert action (no goal, or goal unreachable)",
+                episode.episode.instr_id
+            ))
+        })?;
+        let action = if rng.random_bool(noise.clamp(0.0, 1.0)) {
+            action_of_index(rng.random_range(0..=env.candidates().len()) as i64)
+        } else {
+            expert
+        };
+        let outcome = env.step(action)?;
+        steps.push(StepRecord {
+            viewpoint: state.viewpoint,
+            heading: state.heading,
+            elevation: state.elevation,
+            action: action_index(action),
+            reward: outcome.reward,
+        });
+    }
+    Ok(Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() })
+}
+
 /// Where a training window of K steps starts in a trajectory.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
