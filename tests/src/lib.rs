@@ -84,7 +84,15 @@ pub fn assert_close(actual: f64, expected: f64, tol: f64) {
 
 /// A small embedded environment (`train_houses` + `unseen_houses`, features `feature_dim` wide).
 pub fn small_embedded(train_houses: usize, unseen_houses: usize, feature_dim: usize) -> NavData {
-    let config = EmbeddedConfig { train_houses, unseen_houses, feature_dim, ..EmbeddedConfig::default() };
+    // 8 val_seen paths per house (the default environment, with 72 houses, uses 3): enough
+    // episodes in a few houses for the tests' comparisons
+    let config = EmbeddedConfig {
+        train_houses,
+        unseen_houses,
+        feature_dim,
+        val_seen_paths_per_house: 8,
+        ..EmbeddedConfig::default()
+    };
     NavData::from_embedded(&EmbeddedEnv::generate(&config).expect("generates")).expect("loads")
 }
 
