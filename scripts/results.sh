@@ -31,8 +31,10 @@ HEAD
   section "make run defaults, 3 seeds (vlngpt local --seed S)" runs/seeds/seed-0 runs/seeds/seed-1 runs/seeds/seed-2
   section "Fine-tuning objectives from the seed-0 checkpoint (teacher-relabelled imitation is beyond the paper)" \
     runs/variants/odt+teacher runs/variants/teacher-only --against runs/seeds/seed-0
-  section "Pre-training levers (vlngpt pretrain, one seed; val_unseen is the same 648 episodes in every run)" \
-    runs/exp3/base400 runs/exp3/h72-800 runs/exp3/h72-800-lr1e3 --against runs/exp3/base400
+  # these metrics files predate per-split identities (their identity covers train too, which
+  # differs), so they are not paired: their intervals are, on the same 648 episodes
+  section "Pre-training levers (vlngpt pretrain, one seed; val_unseen is the same 648 episodes in every run; base400: 24 houses, lr 5e-4; h72: 72 houses)" \
+    runs/exp3/base400 runs/exp3/h72-800 runs/exp3/h72-800-lr1e3
   section "Earlier pre-training levers on the previous val_unseen houses (684 episodes; 24 train houses)" \
     runs/exp/hash runs/exp/lr1e3 runs/exp/it800 --against runs/exp/base-s0/pretrain
 } > "$out"

@@ -275,7 +275,8 @@ pub fn format_table(rows: &[(String, Summary)]) -> String {
 pub struct MetricsFile {
     /// The split.
     pub split: String,
-    /// Identity of the data source (name and hash of its task files); empty when unknown.
+    /// Identity of the split's task data (the source's name and a hash of the split's
+    /// paths); empty when unknown.
     #[serde(default)]
     pub data: String,
     /// The aggregate.

@@ -192,8 +192,8 @@ pub struct OnlineTrainer {
     scenes: HashMap<String, Arc<Scene>>,
     texts: HashMap<String, Vec<f32>>,
     val: BTreeMap<String, Vec<Arc<NavEpisode>>>,
-    /// Identity of the data source given to the trainer.
-    data_identity: String,
+    /// Identity of each validation split's task data (`pretrain::split_identity`).
+    split_identities: BTreeMap<String, String>,
     /// Goal of every train instruction (for the teacher-relabelled term only).
     goals: HashMap<String, vlngpt_common::graph::NodeId>,
     rng: Pcg64Mcg,
@@ -266,7 +266,10 @@ impl OnlineTrainer {
             texts,
             val,
             goals,
-            data_identity: data_identity(data),
+            split_identities: ["val_seen", "val_unseen"]
+                .iter()
+                .map(|s| (s.to_string(), crate::pretrain::split_identity(data, s)))
+                .collect(),
             device,
         })
     }
@@ -484,10 +487,10 @@ impl OnlineTrainer {
         Ok(Some((Summary::from_episodes(&result.metrics), result)))
     }
 
-    /// Identity of the data this trainer evaluates on (which may differ from the data
-    /// the checkpoint was pre-trained on).
-    pub fn data_identity(&self) -> &str {
-        &self.data_identity
+    /// Identity of the task data of a split this trainer evaluates (which may differ from
+    /// the data the checkpoint was pre-trained on).
+    pub fn split_identity(&self, split: &str) -> &str {
+        self.split_identities.get(split).map_or("", String::as_str)
     }
 
     /// The evaluation splits available.

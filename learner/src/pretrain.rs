@@ -156,6 +156,15 @@ pub fn data_identity(data: &NavData) -> String {
     format!("{} tasks:{:016x}", data.name, h.finish())
 }
 
+/// Identity of one split's task data (the source's name and a hash of that split's
+/// paths): what an evaluation of the split was made on, so two evaluations pair only when
+/// their episodes are the same, whatever else differs between the data sources.
+pub fn split_identity(data: &NavData, split: &str) -> String {
+    let mut h = Fnv1a::new();
+    h.field(split.as_bytes()).field(&serde_json::to_vec(&data.splits.get(split)).unwrap_or_default());
+    format!("{} {split}:{:016x}", data.name, h.finish())
+}
+
 /// Identity of a feature store.
 pub fn feature_identity(features: &FeatureStore) -> String {
     let meta = features.metadata();

@@ -162,7 +162,7 @@ fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summ
             vlngpt_common::predictions::write_predictions(&preds, &result.predictions)?;
             let file = vlngpt_common::metrics::MetricsFile {
                 split: split.clone(),
-                data: trainer.data_identity().to_string(),
+                data: trainer.split_identity(&split).to_string(),
                 summary: summary.clone(),
                 episodes: result.metrics.clone(),
             };

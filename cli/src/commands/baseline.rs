@@ -104,7 +104,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     write_metrics(
         &metrics_path,
         &args.split,
-        &vlngpt_learner::pretrain::data_identity(&data),
+        &vlngpt_learner::pretrain::split_identity(&data, &args.split),
         &summary,
         &rollouts.metrics,
     )?;

@@ -66,7 +66,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
             write_metrics(
                 &args.out.join(format!("{split}_{name}_preds.metrics.json")),
                 split,
-                &vlngpt_learner::pretrain::data_identity(&data),
+                &vlngpt_learner::pretrain::split_identity(&data, split),
                 &summary,
                 &rollouts.metrics,
             )?;

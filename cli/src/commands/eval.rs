@@ -92,7 +92,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     write_metrics(
         &out.join(format!("{}_preds.metrics.json", args.split)),
         &args.split,
-        &data_identity(&data),
+        &vlngpt_learner::pretrain::split_identity(&data, &args.split),
         &summary,
         &result.metrics,
     )?;

@@ -61,7 +61,13 @@ pub fn run(args: &EvalPredsArgs) -> anyhow::Result<ExitCode> {
     let summary = Summary::from_episodes(&metrics);
     print!("{}", format_table(&[(args.split.clone(), summary.clone())]));
     let out = args.out.clone().unwrap_or_else(|| args.preds.with_extension("metrics.json"));
-    write_metrics(&out, &args.split, &vlngpt_learner::pretrain::data_identity(&data), &summary, &metrics)?;
+    write_metrics(
+        &out,
+        &args.split,
+        &vlngpt_learner::pretrain::split_identity(&data, &args.split),
+        &summary,
+        &metrics,
+    )?;
     println!("metrics written to {}", out.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -133,7 +133,7 @@ fn pretrain_stage(
             super::write_metrics(
                 &dir.join(format!("{split}_preds.metrics.json")),
                 split,
-                &trainer.identity().data,
+                &vlngpt_learner::pretrain::split_identity(data, split),
                 &s,
                 &r.metrics,
             )?;
@@ -148,7 +148,7 @@ fn pretrain_stage(
         super::write_metrics(
             &dir.join(LANGUAGE_BLIND).join("val_unseen_preds.metrics.json"),
             "val_unseen",
-            &trainer.identity().data,
+            &vlngpt_learner::pretrain::split_identity(data, "val_unseen"),
             &s,
             &r.metrics,
         )?;

@@ -146,7 +146,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         write_metrics(
             &args.run_dir.join(format!("{split}_preds.metrics.json")),
             split,
-            &run.identity().data,
+            &vlngpt_learner::pretrain::split_identity(&data, split),
             &s,
             &result.metrics,
         )?;
