@@ -403,3 +403,79 @@ fn local_mode_runs_every_stage_and_resumes() {
     assert!(text.contains("reusing the pre-training checkpoint"), "{text}");
     assert_eq!(json(&run.join("summary.json"))["online_steps"], 12);
 }
+
+/// R2R's test split has no goals: a checkpoint still rolls out on it goal-blind and writes
+/// official-format predictions for every test instruction.
+#[test]
+fn eval_writes_predictions_for_the_r2r_test_split() {
+    let Some(r2r) = r2r_dir() else { return };
+    let r2r_s = r2r.to_str().expect("utf-8 path");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = |p: &str| dir.path().join(p).to_str().expect("utf-8").to_string();
+    let features = path("geometry.safetensors");
+    ok(&["features", "build", "--data-dir", r2r_s, "--source", "geometry", "--encoder", "hash", "--out", &features]);
+    let run = path("run");
+    let cache = path("cache");
+    ok(&[
+        "pretrain",
+        "--data-dir",
+        r2r_s,
+        "--features",
+        &features,
+        "--preset",
+        "tiny",
+        "--iterations",
+        "10",
+        "--batch-size",
+        "8",
+        "--encoder",
+        "hash",
+        "--hash-dim",
+        "32",
+        "--eval-episodes",
+        "10",
+        "--device",
+        "cpu",
+        "--run-dir",
+        &run,
+        "--cache-dir",
+        &cache,
+    ]);
+    let out = path("test");
+    let text = ok(&[
+        "eval",
+        "--data-dir",
+        r2r_s,
+        "--features",
+        &features,
+        "--checkpoint",
+        &run,
+        "--split",
+        "test",
+        "--out",
+        &out,
+        "--cache-dir",
+        &cache,
+        "--device",
+        "cpu",
+    ]);
+    assert!(text.contains("has no ground truth"), "{text}");
+    let preds = json(&dir.path().join("test/test_preds.json"));
+    let tasks = json(&r2r.join("tasks/R2R_test.json"));
+    let expected: std::collections::BTreeSet<String> = tasks
+        .as_array()
+        .expect("list")
+        .iter()
+        .flat_map(|t| {
+            let id = t["path_id"].as_u64().expect("path_id");
+            (0..t["instructions"].as_array().expect("instructions").len()).map(move |k| format!("{id}_{k}"))
+        })
+        .collect();
+    let got: std::collections::BTreeSet<String> =
+        preds.as_array().expect("list").iter().map(|p| p["instr_id"].as_str().expect("instr_id").to_string()).collect();
+    assert_eq!(got, expected, "one prediction per test instruction");
+    for p in preds.as_array().expect("list").iter().take(50) {
+        let t = p["trajectory"].as_array().expect("trajectory");
+        assert!(!t.is_empty() && t.len() <= 16, "{p}");
+    }
+}
