@@ -82,3 +82,29 @@ fn trajectories_do_not_depend_on_the_goal() {
         eprintln!("greedy={greedy}: {} identical trajectories; NE {:.2} -> {:.2}", episodes.len(), a.ne, b.ne);
     }
 }
+
+/// Noisy-teacher rollouts (pre-training data covering the returns exploration produces):
+/// without noise they are the expert's trajectories, with noise they fail more often, and
+/// every step of every trajectory is conditioned on the outcome it achieved.
+#[test]
+fn noisy_teacher_rollouts_carry_their_own_outcomes() {
+    use rand::SeedableRng;
+    use vlngpt_common::policy::observation::{expert_trajectory, noisy_expert_trajectory};
+    use vlngpt_common::sim::SimConfig;
+    let data = small_embedded(4, 1, 16);
+    let episodes = data.episodes("train").expect("train");
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(3);
+    let mut failures = 0;
+    for e in episodes.iter().take(200) {
+        let clean = noisy_expert_trajectory(e, SimConfig::default(), 0.0, &mut rng).expect("rollout");
+        let expert = expert_trajectory(e, SimConfig::default()).expect("expert");
+        assert_eq!(clean.steps, expert.steps);
+        assert_eq!(clean.conditioning_return(), 1.0, "the expert's outcome is a shortest-path success");
+        let noisy = noisy_expert_trajectory(e, SimConfig::default(), 0.5, &mut rng).expect("rollout");
+        let r = noisy.conditioning_return();
+        assert!((0.0..=1.0).contains(&r));
+        assert!(noisy.returns_to_go().iter().all(|&x| x == r), "held fixed over the episode");
+        failures += usize::from(r == 0.0);
+    }
+    assert!(failures > 20, "half-random teachers fail sometimes ({failures} of 200)");
+}

@@ -135,16 +135,27 @@ impl Trajectory {
 
 /// Rolls the shortest-path teacher through an episode.
 pub fn expert_trajectory(episode: &Arc<NavEpisode>, sim: SimConfig) -> Result<Trajectory> {
+    teacher_rollout(episode, sim, |expert, _| expert)
+}
+
+/// Rolls the teacher through an episode, taking at each step the action `choose` makes of
+/// the teacher's action and the number of candidates.
+fn teacher_rollout(
+    episode: &Arc<NavEpisode>,
+    sim: SimConfig,
+    mut choose: impl FnMut(Action, usize) -> Action,
+) -> Result<Trajectory> {
     let mut env = EpisodeSim::new(episode.clone(), sim);
     let mut steps = Vec::new();
     while !env.is_done() {
         let state = env.state();
-        let action = env.expert_action().ok_or_else(|| {
+        let expert = env.expert_action().ok_or_else(|| {
             Error::InvalidAction(format!(
                 "{}: no expert action (no goal, or goal unreachable)",
                 episode.episode.instr_id
             ))
         })?;
+        let action = choose(expert, env.candidates().len());
         let outcome = env.step(action)?;
         steps.push(StepRecord {
             viewpoint: state.viewpoint,
@@ -168,31 +179,13 @@ pub fn noisy_expert_trajectory(
     noise: f64,
     rng: &mut impl rand::Rng,
 ) -> Result<Trajectory> {
-    let mut env = EpisodeSim::new(episode.clone(), sim);
-    let mut steps = Vec::new();
-    while !env.is_done() {
-        let state = env.state();
-        let expert = env.expert_action().ok_or_else(|| {
-            Error::InvalidAction(format!(
-                "{}: no expert action (no goal, or goal unreachable)",
-                episode.episode.instr_id
-            ))
-        })?;
-        let action = if rng.random_bool(noise.clamp(0.0, 1.0)) {
-            action_of_index(rng.random_range(0..=env.candidates().len()) as i64)
+    teacher_rollout(episode, sim, |expert, candidates| {
+        if rng.random_bool(noise.clamp(0.0, 1.0)) {
+            action_of_index(rng.random_range(0..=candidates) as i64)
         } else {
             expert
-        };
-        let outcome = env.step(action)?;
-        steps.push(StepRecord {
-            viewpoint: state.viewpoint,
-            heading: state.heading,
-            elevation: state.elevation,
-            action: action_index(action),
-            reward: outcome.reward,
-        });
-    }
-    Ok(Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() })
+        }
+    })
 }
 
 /// Where a training window of K steps starts in a trajectory.
