@@ -285,6 +285,24 @@ pub struct MetricsFile {
     pub episodes: Vec<EpisodeMetrics>,
 }
 
+impl MetricsFile {
+    /// The metrics file of `episodes` of `split` (task data `data`), with their summary.
+    pub fn new(split: &str, data: &str, episodes: &[EpisodeMetrics]) -> Self {
+        Self {
+            split: split.to_string(),
+            data: data.to_string(),
+            summary: Summary::from_episodes(episodes),
+            episodes: episodes.to_vec(),
+        }
+    }
+
+    /// Writes it as pretty JSON, creating parent directories.
+    pub fn write(&self, path: &std::path::Path) -> crate::Result<()> {
+        let bytes = serde_json::to_vec_pretty(self).map_err(|e| crate::Error::json(path, e))?;
+        crate::error::write_file(path, &bytes)
+    }
+}
+
 /// A per-episode figure and its name.
 pub type NamedMetric = (&'static str, fn(&EpisodeMetrics) -> f64);
 

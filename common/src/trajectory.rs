@@ -42,6 +42,13 @@ pub struct EpisodeOutcome {
     pub spl: f64,
 }
 
+impl EpisodeOutcome {
+    /// The return every step of the episode is conditioned on (see [`crate::returns`]).
+    pub fn conditioning_return(&self) -> f32 {
+        crate::returns::episode_return(self.success, self.spl)
+    }
+}
+
 /// Navigation error recorded for an episode whose end cannot reach its goal (or that has
 /// none): finite, so it crosses the wire, and far beyond any success radius.
 pub const UNREACHABLE_ERROR: f64 = 1e6;
@@ -133,7 +140,7 @@ impl TrajectoryRecord {
     /// The return the policy is conditioned on, from the stored outcome (hindsight
     /// relabelling with what the episode achieved; see [`crate::returns`]).
     pub fn conditioning_return(&self) -> f32 {
-        crate::returns::episode_return(self.outcome.success, self.outcome.spl)
+        self.outcome.conditioning_return()
     }
 
     /// Returns-to-go of every step: the outcome return, held fixed.

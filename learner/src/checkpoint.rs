@@ -117,12 +117,9 @@ impl Faults {
     }
 }
 
-fn sync_file(path: &Path) -> Result<()> {
-    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
-}
-
-fn sync_dir(path: &Path) -> Result<()> {
-    // directories are opened read-only and fsynced so renames and new entries are durable
+/// fsyncs a file, or a directory (opened read-only) so its new entries and renames are
+/// durable.
+fn sync(path: &Path) -> Result<()> {
     std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
@@ -146,13 +143,13 @@ fn write_files(
     faults.boundary("write model.safetensors")?;
     let model = dir.join("model.safetensors");
     vs.save(&model)?;
-    sync_file(&model)?;
+    sync(&model)?;
     faults.boundary("write optimizer.safetensors")?;
     let moments = optimizer.state();
     let named: Vec<(&str, &Tensor)> = moments.iter().map(|(n, t)| (n.as_str(), t)).collect();
     let opt = dir.join("optimizer.safetensors");
     Tensor::write_safetensors(&named, &opt)?;
-    sync_file(&opt)?;
+    sync(&opt)?;
     faults.boundary("write state.json")?;
     let json = serde_json::to_vec_pretty(state)
         .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: e.to_string() })?;
@@ -162,7 +159,7 @@ fn write_files(
         write_synced(&dir.join(name), bytes)?;
     }
     faults.boundary("fsync the partial directory")?;
-    sync_dir(dir)
+    sync(dir)
 }
 
 /// Writes a standalone checkpoint directory `dir`: into `dir.partial` first, then renamed
@@ -182,7 +179,7 @@ pub fn save(dir: &Path, vs: &VarStore, optimizer: &AdamW, state: &CheckpointStat
     }
     std::fs::rename(&tmp, dir).map_err(io(dir))?;
     if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
-        sync_dir(parent)?;
+        sync(parent)?;
     }
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(io(&old))?;
@@ -241,7 +238,7 @@ fn save_with_faults(
     faults.boundary("rename the partial directory into place")?;
     std::fs::rename(&tmp, &dir).map_err(io(&dir))?;
     faults.boundary("fsync checkpoints/")?;
-    sync_dir(&root)?;
+    sync(&root)?;
     let file_name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     faults.boundary("write checkpoints/latest.tmp")?;
     let pointer_tmp = root.join(format!("{LATEST}.tmp"));
@@ -257,7 +254,7 @@ fn save_with_faults(
     }
     std::fs::rename(&pointer_tmp, &pointer).map_err(io(&pointer))?;
     faults.boundary("fsync checkpoints/ after the pointer")?;
-    sync_dir(&root)?;
+    sync(&root)?;
     if let Some(keep) = keep {
         faults.boundary("remove older checkpoints")?;
         prune(&root, &file_name, keep.max(1))?;

@@ -547,17 +547,18 @@ pub fn seed_records(
     target_return: f32,
 ) -> Result<Vec<TrajectoryRecord>> {
     let episodes = data.episodes("train")?;
-    let mut experts = episodes.iter().map(|e| expert_trajectory(e, sim)).collect::<vlngpt_common::Result<Vec<_>>>()?;
-    experts.sort_by(|a, b| {
-        b.conditioning_return()
-            .total_cmp(&a.conditioning_return())
-            .then(a.episode.episode.instr_id.cmp(&b.episode.episode.instr_id))
-    });
+    // each trajectory scored once, then best outcome first, ties by instruction id
+    let mut experts = episodes
+        .iter()
+        .map(|e| expert_trajectory(e, sim).map(|t| (t.conditioning_return(), t)))
+        .collect::<vlngpt_common::Result<Vec<_>>>()?;
+    experts
+        .sort_by(|(ra, a), (rb, b)| rb.total_cmp(ra).then(a.episode.episode.instr_id.cmp(&b.episode.episode.instr_id)));
     Ok(experts
         .iter()
         .take(n)
         .enumerate()
-        .map(|(i, t)| {
+        .map(|(i, (_, t))| {
             TrajectoryRecord::from_trajectory(
                 t,
                 RecordKey {

@@ -160,16 +160,8 @@ fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summ
             log_evaluation(trainer, run_dir, &split, &summary, false)?;
             let preds = run_dir.join(format!("{split}_preds.json"));
             vlngpt_common::predictions::write_predictions(&preds, &result.predictions)?;
-            let file = vlngpt_common::metrics::MetricsFile {
-                split: split.clone(),
-                data: trainer.split_identity(&split).to_string(),
-                summary: summary.clone(),
-                episodes: result.metrics.clone(),
-            };
-            let path = run_dir.join(format!("{split}_preds.metrics.json"));
-            let bytes = serde_json::to_vec_pretty(&file)
-                .map_err(|e| Error::Checkpoint { path: path.clone(), message: e.to_string() })?;
-            std::fs::write(&path, bytes).map_err(|e| Error::Io { path, source: e })?;
+            vlngpt_common::metrics::MetricsFile::new(&split, trainer.split_identity(&split), &result.metrics)
+                .write(&run_dir.join(format!("{split}_preds.metrics.json")))?;
             out.push((split, summary));
         }
     }

@@ -365,17 +365,11 @@ impl Totals {
     }
 }
 
-/// Hindsight returns-to-go of a trajectory, as the learner conditions on them (the outcome
-/// return held fixed; see `vlngpt_common::returns`).
-pub fn returns_to_go(r: &TrajectoryRecord) -> Vec<f32> {
-    r.returns_to_go()
-}
-
 /// A trajectory as one JSON object (the `dump` format): every field of the record, with
 /// returns-to-go and the policy lag against `newest_version`.
 pub fn to_json(e: &Entry, newest_version: u64) -> serde_json::Value {
     let r = &e.record;
-    let rtg = returns_to_go(r);
+    let rtg = r.returns_to_go();
     serde_json::json!({
         "key": e.key(),
         "episode_id": r.episode_id,

@@ -62,15 +62,12 @@ pub struct LocalArgs {
     #[arg(long, value_enum, default_value = "auto")]
     pub device: DeviceChoice,
     /// Seed of the run: pre-training (initialisation, batches, dropout), the learner's
-    /// sampling and the actors' exploration (actor i uses seed + i).
+    /// sampling and the actors' exploration (actor i uses seed × 1000 + i).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Where pre-training windows start (`episode` or `uniform`).
-    #[arg(long, default_value = "episode")]
-    pub windows: vlngpt_learner::pretrain::WindowStart,
-    /// Share of pre-training windows from noisy-teacher rollouts (see `pretrain --help`).
-    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_fraction)]
-    pub perturbed_fraction: f64,
+    /// What the pre-training windows are drawn from.
+    #[command(flatten)]
+    pub windows: super::pretrain::WindowArgs,
 }
 
 fn summaries_of(value: &serde_json::Value) -> Vec<(String, Summary)> {
@@ -113,8 +110,7 @@ fn pretrain_stage(
         None => {
             let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
             config.seed = args.seed;
-            config.windows = args.windows;
-            config.perturbed_fraction = args.perturbed_fraction;
+            args.windows.apply(&mut config);
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
             Pretrainer::new(data, texts.clone(), identity, config, device)?
         }
@@ -214,7 +210,8 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "train_paths": data.splits.get("train").map(Vec::len),
             "pretrain_iterations": args.pretrain_iterations, "online": args.online.config(),
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
-            "windows": args.windows, "perturbed_fraction": args.perturbed_fraction,
+            "windows": args.windows.windows, "perturbed_fraction": args.windows.perturbed_fraction,
+            "perturb_noise": args.windows.perturb_noise,
         }),
     )?;
     let (rt, cancel) = runtime_with_shutdown()?;

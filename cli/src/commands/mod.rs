@@ -173,7 +173,7 @@ pub fn write_metrics(
         summary: summary.clone(),
         episodes: episodes.to_vec(),
     };
-    write_json(path, &file)
+    Ok(file.write(path)?)
 }
 
 /// Writes pretty JSON, creating parent directories.

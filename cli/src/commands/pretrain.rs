@@ -17,6 +17,31 @@ use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use super::encoder::{DeviceChoice, EncoderArgs};
 use super::{write_json, write_metrics, DataArgs};
 
+/// What pre-training windows are drawn from (shared by `pretrain` and `local`).
+#[derive(Debug, Clone, Args)]
+pub struct WindowArgs {
+    /// Where training windows start: `episode` (at the first step, the history a rollout
+    /// sees) or `uniform` (anywhere, Decision-Transformer style).
+    #[arg(long, default_value = "episode")]
+    pub windows: vlngpt_learner::pretrain::WindowStart,
+    /// Share of training windows from noisy-teacher rollouts, each conditioned on the
+    /// outcome it achieved (0: expert trajectories only).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_fraction)]
+    pub perturbed_fraction: f64,
+    /// Probability of a random action at each step of a noisy-teacher rollout.
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturb_noise)]
+    pub perturb_noise: f64,
+}
+
+impl WindowArgs {
+    /// Sets these choices in a pre-training configuration.
+    pub fn apply(&self, config: &mut PretrainConfig) {
+        config.windows = self.windows;
+        config.perturbed_fraction = self.perturbed_fraction;
+        config.perturb_noise = self.perturb_noise;
+    }
+}
+
 /// Arguments of `vlngpt pretrain`.
 #[derive(Debug, Args)]
 pub struct PretrainArgs {
@@ -41,17 +66,9 @@ pub struct PretrainArgs {
     /// Seed of initialisation, batch sampling and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Where training windows start: `episode` (at the first step, the history a rollout
-    /// sees) or `uniform` (anywhere, Decision-Transformer style).
-    #[arg(long, default_value = "episode")]
-    pub windows: vlngpt_learner::pretrain::WindowStart,
-    /// Share of training windows from noisy-teacher rollouts, each conditioned on the
-    /// outcome it achieved (0: expert trajectories only).
-    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_fraction)]
-    pub perturbed_fraction: f64,
-    /// Probability of a random action at each step of a noisy-teacher rollout.
-    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturb_noise)]
-    pub perturb_noise: f64,
+    /// What the training windows are drawn from.
+    #[command(flatten)]
+    pub windows: WindowArgs,
     /// Steps between SAP evaluations (default: a fifth of the run).
     #[arg(long)]
     pub eval_every: Option<i64>,
@@ -105,9 +122,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
             if let Some(n) = args.iterations {
                 config = config.with_iterations(n);
             }
-            config.windows = args.windows;
-            config.perturbed_fraction = args.perturbed_fraction;
-            config.perturb_noise = args.perturb_noise;
+            args.windows.apply(&mut config);
             if let Some(lr) = args.lr {
                 config.lr = lr;
             }

@@ -301,7 +301,7 @@ pub fn show(args: &ShowArgs) -> anyhow::Result<ExitCode> {
         );
     };
     let r = &e.record;
-    let rtg = inspect::returns_to_go(r);
+    let rtg = r.returns_to_go();
     println!("trajectory {} (episode {})", e.key(), r.episode_id);
     println!("  instruction {} in scan {}", r.instr_id, r.scan);
     match instruction_text(args, &r.instr_id) {

@@ -123,12 +123,19 @@ fn mean_range(values: &[f64]) -> String {
 }
 
 impl Run {
+    /// The pre-trained policy's evaluation of `split`.
+    fn pre(&self, split: &str) -> Option<&MetricsFile> {
+        self.pre.iter().find(|(s, _)| s == split).map(|(_, f)| f)
+    }
+
+    /// The fine-tuned policy's evaluation of `split`.
+    fn fine(&self, split: &str) -> Option<&MetricsFile> {
+        self.fine.iter().find(|(s, _)| s == split).map(|(_, f)| f)
+    }
+
     /// The final policy's evaluation of `split`: fine-tuned when there is one.
     fn last(&self, split: &str) -> Option<&MetricsFile> {
-        fn find<'a>(v: &'a [(String, MetricsFile)], split: &str) -> Option<&'a MetricsFile> {
-            v.iter().find(|(s, _)| s == split).map(|(_, f)| f)
-        }
-        find(&self.fine, split).or_else(|| find(&self.pre, split))
+        self.fine(split).or_else(|| self.pre(split))
     }
 
     fn name(&self) -> String {
@@ -188,7 +195,7 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
     writeln!(md, "|---|---|---|---|---|---|---|---|")?;
     for r in runs {
         for (split, pre) in &r.pre {
-            let fine = r.fine.iter().find(|(s, _)| s == split).map(|(_, f)| f);
+            let fine = r.fine(split);
             let diff = match fine {
                 Some(f) => match vlngpt_common::metrics::paired_comparison(pre, f) {
                     Ok(rows) => {
@@ -218,10 +225,8 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
     writeln!(md, "| split | SR pre-trained | OSR − SR | SPL pre-trained | SR fine-tuned | SR language-blind | pooled fine − pre (95% CI, p) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|")?;
     for split in SPLITS {
-        let pre: Vec<&MetricsFile> =
-            runs.iter().filter_map(|r| r.pre.iter().find(|(s, _)| s == split).map(|(_, f)| f)).collect();
-        let fine: Vec<&MetricsFile> =
-            runs.iter().filter_map(|r| r.fine.iter().find(|(s, _)| s == split).map(|(_, f)| f)).collect();
+        let pre: Vec<&MetricsFile> = runs.iter().filter_map(|r| r.pre(split)).collect();
+        let fine: Vec<&MetricsFile> = runs.iter().filter_map(|r| r.fine(split)).collect();
         let blind: Vec<f64> = if split == "val_unseen" {
             runs.iter().filter_map(|r| r.blind.as_ref().map(|b| b.summary.sr)).collect()
         } else {
@@ -231,9 +236,7 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
         // (runs share episodes, so the episode is the unit the bootstrap resamples)
         let mut per_episode: std::collections::BTreeMap<&str, (f64, f64, u32)> = std::collections::BTreeMap::new();
         for r in runs {
-            let (Some((_, p)), Some((_, f))) =
-                (r.pre.iter().find(|(s, _)| s == split), r.fine.iter().find(|(s, _)| s == split))
-            else {
+            let (Some(p), Some(f)) = (r.pre(split), r.fine(split)) else {
                 continue;
             };
             let by_id: std::collections::HashMap<&str, f64> =

@@ -18,7 +18,7 @@ use crate::geometry::{view_angle_features, write_angle_feature, NUM_VIEWS};
 use crate::graph::NodeId;
 use crate::metrics::{score_episode, SplLength};
 use crate::r2r::NavEpisode;
-use crate::returns::{conditioning_returns, episode_return};
+use crate::returns::conditioning_returns;
 use crate::scene::Scene;
 use crate::sim::{Action, EpisodeSim, SimConfig};
 use crate::trajectory::{EpisodeOutcome, UNREACHABLE_ERROR};
@@ -118,8 +118,7 @@ impl Trajectory {
 
     /// The return every step is conditioned on (the outcome, see [`crate::returns`]).
     pub fn conditioning_return(&self) -> f32 {
-        let o = self.outcome();
-        episode_return(o.success, o.spl)
+        self.outcome().conditioning_return()
     }
 
     /// Return-to-go at every step: the episode's outcome return, held fixed.
