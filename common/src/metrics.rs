@@ -296,10 +296,13 @@ impl MetricsFile {
         }
     }
 
-    /// Writes it as pretty JSON, creating parent directories.
+    /// Writes it as pretty JSON, creating parent directories: beside it first, then
+    /// renamed over, so a crash never leaves a truncated file where an evaluation was.
     pub fn write(&self, path: &std::path::Path) -> crate::Result<()> {
         let bytes = serde_json::to_vec_pretty(self).map_err(|e| crate::Error::json(path, e))?;
-        crate::error::write_file(path, &bytes)
+        let tmp = path.with_extension("json.partial");
+        crate::error::write_file(&tmp, &bytes)?;
+        std::fs::rename(&tmp, path).map_err(|e| crate::Error::io(path, e))
     }
 }
 
