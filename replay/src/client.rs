@@ -163,30 +163,18 @@ impl ShardSet {
             })
             .collect();
         let split = split_batch(batch_size, &sizes);
-        let calls =
-            split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
-                let mut c = self.clients[i].clone();
-                let endpoint = self.endpoints[i].clone();
-                let req = self.request(
-                    pb::SampleRequest {
-                        schema_version: SCHEMA_VERSION,
-                        batch_size: n as u32,
-                        sampler: sampler as i32,
-                        current_version,
-                        max_policy_lag,
-                        wait_ms: wait.as_millis().min(u128::from(u32::MAX)) as u32,
-                    },
-                    wait + self.rpc_timeout,
-                );
-                async move {
-                    (endpoint.clone(), c.sample(req).await.map_err(|s| Error::Peer { endpoint, status: Box::new(s) }))
-                }
-            });
+        let calls = split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
+            let c = self.clients[i].clone();
+            let endpoint = self.endpoints[i].clone();
+            async move {
+                let result = self.sample_shard(c, &endpoint, n, sampler, current_version, max_policy_lag, wait).await;
+                (endpoint, result)
+            }
+        });
         let mut out = Vec::with_capacity(batch_size);
         for (endpoint, result) in futures::future::join_all(calls).await {
             match result {
                 Ok(resp) => {
-                    let resp = resp.into_inner();
                     for (bytes, lag) in
                         resp.trajectories.iter().zip(resp.policy_lags.iter().chain(std::iter::repeat(&0)))
                     {
@@ -203,6 +191,56 @@ impl ShardSet {
             }
         }
         (out, errors)
+    }
+}
+
+impl ShardSet {
+    /// Samples `n` items from one shard. A shard answers with fewer items than asked when
+    /// more would pass the message limit; the rest is asked for again.
+    #[allow(clippy::too_many_arguments)]
+    async fn sample_shard(
+        &self,
+        mut client: ReplayClient<AuthChannel>,
+        endpoint: &str,
+        n: usize,
+        sampler: pb::Sampler,
+        current_version: u64,
+        max_policy_lag: Option<u64>,
+        wait: Duration,
+    ) -> Result<pb::SampleResponse> {
+        let mut all: Option<pb::SampleResponse> = None;
+        loop {
+            let have = all.as_ref().map_or(0, |r| r.trajectories.len());
+            let req = self.request(
+                pb::SampleRequest {
+                    schema_version: SCHEMA_VERSION,
+                    batch_size: (n - have) as u32,
+                    sampler: sampler as i32,
+                    current_version,
+                    max_policy_lag,
+                    wait_ms: wait.as_millis().min(u128::from(u32::MAX)) as u32,
+                },
+                wait + self.rpc_timeout,
+            );
+            let resp = client
+                .sample(req)
+                .await
+                .map_err(|s| Error::Peer { endpoint: endpoint.to_string(), status: Box::new(s) })?
+                .into_inner();
+            let got = resp.trajectories.len();
+            match all.as_mut() {
+                None => all = Some(resp),
+                Some(a) => {
+                    a.trajectories.extend(resp.trajectories);
+                    a.policy_lags.extend(resp.policy_lags);
+                    a.size = resp.size;
+                }
+            }
+            let total = all.as_ref().map_or(0, |r| r.trajectories.len());
+            if got == 0 || total >= n {
+                return Ok(all.unwrap_or_default());
+            }
+        }
     }
 }
 
@@ -374,6 +412,11 @@ async fn shard_writer(
                         }
                     }
                     Ok(None) => break Some("the shard closed the stream".to_string()),
+                    Err(status) if status.code() == tonic::Code::DeadlineExceeded && unacked.is_empty() => {
+                        // the shard closes streams that stay idle; open a new one when there is data
+                        tracing::debug!(%endpoint, %status, "idle insert stream closed by the shard");
+                        break None;
+                    }
                     Err(status) => {
                         if status.code() == tonic::Code::InvalidArgument || status.code() == tonic::Code::FailedPrecondition {
                             // the shard refuses the first unacknowledged insert: drop it, or it blocks the rest forever

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+use crate::faults::FaultInjector;
 use crate::rate_limiter::RateLimiterConfig;
 use crate::wal::SyncPolicy;
 
@@ -34,11 +35,35 @@ pub struct ShardConfig {
     /// Most insert streams open at once.
     #[serde(default = "default_max_insert_streams")]
     pub max_insert_streams: usize,
+    /// An insert stream that sends nothing for this long is closed (its slot freed); the
+    /// actor's writer reopens one when it has data again.
+    #[serde(default = "default_insert_idle_timeout_ms")]
+    pub insert_idle_timeout_ms: u64,
+    /// Most actors whose idempotency watermarks are kept; beyond it, the actors heard from
+    /// least recently are forgotten (actor ids carry a start time, so an id that restarted
+    /// never comes back). A forgotten actor's retried insert would be stored again.
+    #[serde(default = "default_max_watermarks")]
+    pub max_watermarks: usize,
+    /// Injected log faults (tests only; never configured from files).
+    #[serde(skip)]
+    pub faults: Option<FaultInjector>,
 }
 
 fn default_max_insert_streams() -> usize {
     1024
 }
+
+fn default_insert_idle_timeout_ms() -> u64 {
+    60_000
+}
+
+fn default_max_watermarks() -> usize {
+    4096
+}
+
+/// Bytes one watermark entry can take in the JSON record: an actor id of at most
+/// `MAX_ID_LEN` bytes, each escaped to at most six, the quotes, a colon, a u64 and a comma.
+const WATERMARK_ENTRY_BYTES: usize = 6 * vlngpt_proto::convert::MAX_ID_LEN + 24;
 
 impl Default for ShardConfig {
     fn default() -> Self {
@@ -54,6 +79,9 @@ impl Default for ShardConfig {
             seed: 0,
             max_inserts_per_actor: None,
             max_insert_streams: default_max_insert_streams(),
+            insert_idle_timeout_ms: default_insert_idle_timeout_ms(),
+            max_watermarks: default_max_watermarks(),
+            faults: None,
         }
     }
 }
@@ -74,6 +102,17 @@ impl ShardConfig {
         }
         if self.max_insert_streams == 0 {
             return Err("max_insert_streams must be positive".into());
+        }
+        if self.insert_idle_timeout_ms == 0 {
+            return Err("insert_idle_timeout_ms must be positive".into());
+        }
+        // the pruned map may grow by an eighth before it is cut back
+        let most = self.max_watermarks + self.max_watermarks / 8;
+        if self.max_watermarks == 0 || most * WATERMARK_ENTRY_BYTES > crate::wal::MAX_RECORD_BYTES as usize {
+            return Err(format!(
+                "max_watermarks must be in 1..={} (the watermarks record must fit the log's record limit)",
+                crate::wal::MAX_RECORD_BYTES as usize / WATERMARK_ENTRY_BYTES * 8 / 9
+            ));
         }
         self.rate.validate()
     }

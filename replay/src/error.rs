@@ -24,6 +24,25 @@ pub enum Error {
         /// What is wrong.
         reason: String,
     },
+    /// A segment that failed a write or sync: nothing more is appended to it.
+    #[error("{path}: segment poisoned ({reason}); the batch was not stored")]
+    Poisoned {
+        /// The segment file.
+        path: PathBuf,
+        /// The failure.
+        reason: String,
+    },
+    /// No segment can be written (e.g. the disk is full): inserts are refused until one can.
+    #[error("the replay log cannot be written: {0}")]
+    LogUnavailable(String),
+    /// A record that would exceed the log's record limit (never written).
+    #[error("{what}: {bytes} bytes, over the {limit}-byte record limit", limit = crate::wal::MAX_RECORD_BYTES)]
+    Oversized {
+        /// What the record holds.
+        what: String,
+        /// Its size.
+        bytes: usize,
+    },
     /// Invalid configuration.
     #[error("invalid replay configuration: {0}")]
     Config(String),

@@ -6,13 +6,11 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use prost::Message;
 use vlngpt_common::plot::BarChart;
 use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb;
 
-use crate::error::{Error, Result};
-use crate::wal::{decode_watermarks, list_segments, scan_segment, segment_path, RecordKind, Watermarks};
+use crate::error::Result;
 
 /// Which trajectories to show; unset fields match everything.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -192,42 +190,7 @@ impl<'a> From<&'a crate::store::Item> for Fields<'a> {
     }
 }
 
-/// Damage found in one segment.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Damage {
-    /// Byte offset of the bad frame or record.
-    pub offset: u64,
-    /// What is wrong.
-    pub reason: String,
-}
-
-/// The integrity report of one segment file.
-#[derive(Debug, Clone)]
-pub struct SegmentReport {
-    /// The file.
-    pub path: PathBuf,
-    /// Its number.
-    pub number: u64,
-    /// Its size.
-    pub file_bytes: u64,
-    /// Bytes up to the end of the last good frame.
-    pub valid_bytes: u64,
-    /// Item frames whose trajectory decodes.
-    pub items: u64,
-    /// Watermark frames.
-    pub watermarks: u64,
-    /// The first bad frame (the rest of the file is unreadable), if any.
-    pub frame_damage: Option<Damage>,
-    /// Frames with a good checksum whose content does not decode.
-    pub record_damage: Vec<Damage>,
-}
-
-impl SegmentReport {
-    /// Whether nothing is wrong.
-    pub fn is_clean(&self) -> bool {
-        self.frame_damage.is_none() && self.record_damage.is_empty()
-    }
-}
+pub use crate::recovery::SegmentReport;
 
 /// What the log of a shard directory holds, read without modifying it.
 #[derive(Debug, Clone, Default)]
@@ -238,6 +201,10 @@ pub struct LogContents {
     pub segments: Vec<SegmentReport>,
     /// Retried inserts found twice in the log (dropped).
     pub duplicates: u64,
+    /// Segments the log's headers expect that are gone.
+    pub missing: Vec<u64>,
+    /// Files named like segments that the log did not write.
+    pub strays: Vec<PathBuf>,
     /// Bytes of every segment file.
     pub bytes_on_disk: u64,
 }
@@ -248,75 +215,35 @@ impl LogContents {
         let limit = filter.limit.unwrap_or(usize::MAX);
         self.entries.into_iter().filter(|e| filter.matches(&e.record)).take(limit).collect()
     }
-}
 
-fn item_of(payload: &[u8], number: u64, offset: u64) -> std::result::Result<Entry, String> {
-    let req = pb::InsertRequest::decode(payload).map_err(|e| format!("insert record: {e}"))?;
-    let entry = Entry::decode(&req.trajectory, number, Some(offset)).map_err(|e| e.to_string())?;
-    if entry.record.actor_id != req.actor_id || entry.record.sequence != req.sequence {
-        return Err(format!(
-            "insert ({}, {}) holds trajectory ({}, {})",
-            req.actor_id, req.sequence, entry.record.actor_id, entry.record.sequence
-        ));
+    /// Problems found: damaged ranges and records, missing segments, stray files.
+    pub fn problems(&self) -> usize {
+        self.segments.iter().map(|s| s.frame_damage.len() + s.record_damage.len()).sum::<usize>()
+            + self.missing.len()
+            + self.strays.len()
     }
-    Ok(entry)
 }
 
-/// Reads every segment of `dir` (read-only): the trajectories it would recover and an
-/// integrity report per segment. A live shard may already have evicted the oldest of
-/// these from memory (its capacity is not recorded in the log).
+/// Reads every segment of `dir` (read-only) through the reader recovery uses
+/// ([`crate::recovery::read_log_dir`]): the trajectories a shard opened on it would
+/// recover, and an integrity report per segment. A live shard may already have evicted
+/// the oldest of these from memory (its capacity is not recorded in the log).
 pub fn read_log(dir: &Path) -> Result<LogContents> {
-    if !dir.is_dir() {
-        return Err(Error::Config(format!("'{}' is not a replay segment directory", dir.display())));
+    let log = crate::recovery::read_log_dir(dir)?;
+    let mut entries = Vec::with_capacity(log.items.len());
+    for logged in log.items {
+        // the reader validated every item by decoding it, so this decodes again
+        let entry = Entry::decode(&logged.item.payload, logged.item.segment, Some(logged.offset))?;
+        entries.push(entry);
     }
-    let mut out = LogContents::default();
-    let mut marks = Watermarks::new();
-    for number in list_segments(dir)? {
-        let path = segment_path(dir, number);
-        let scan = scan_segment(&path)?;
-        out.bytes_on_disk += scan.file_bytes;
-        let mut report = SegmentReport {
-            path: path.clone(),
-            number,
-            file_bytes: scan.file_bytes,
-            valid_bytes: scan.valid_bytes,
-            items: 0,
-            watermarks: 0,
-            frame_damage: scan.damage.map(|(offset, reason)| Damage { offset, reason }),
-            record_damage: Vec::new(),
-        };
-        for record in scan.records {
-            match record.kind {
-                RecordKind::Watermarks => match decode_watermarks(&record.payload) {
-                    Ok(m) => {
-                        report.watermarks += 1;
-                        for (actor, seq) in m {
-                            let e = marks.entry(actor).or_insert(seq);
-                            *e = (*e).max(seq);
-                        }
-                    }
-                    Err(reason) => report
-                        .record_damage
-                        .push(Damage { offset: record.offset, reason: format!("watermarks: {reason}") }),
-                },
-                RecordKind::Item => match item_of(&record.payload, number, record.offset) {
-                    Ok(entry) => {
-                        report.items += 1;
-                        let seen = marks.get(&entry.record.actor_id).copied();
-                        if seen.is_some_and(|s| entry.record.sequence <= s) {
-                            out.duplicates += 1;
-                            continue;
-                        }
-                        marks.insert(entry.record.actor_id.clone(), entry.record.sequence);
-                        out.entries.push(entry);
-                    }
-                    Err(reason) => report.record_damage.push(Damage { offset: record.offset, reason }),
-                },
-            }
-        }
-        out.segments.push(report);
-    }
-    Ok(out)
+    Ok(LogContents {
+        entries,
+        segments: log.segments,
+        duplicates: log.duplicates,
+        missing: log.missing,
+        strays: log.strays,
+        bytes_on_disk: log.bytes_on_disk,
+    })
 }
 
 /// Counts and sizes of a set of trajectories (the offline `info`).

@@ -2,7 +2,8 @@
 //!
 //! A shard ([`store::Store`]) keeps trajectories in memory in FIFO order under item and
 //! byte capacities, writes every accepted insert to an append-only log of zstd segment
-//! files before acknowledging it ([`wal`]), and recovers them after a crash. Inserts are
+//! files before acknowledging it ([`wal`]), and recovers them after a crash, salvaging what
+//! damaged segments still hold ([`recovery`]). Inserts are
 //! idempotent by (actor id, sequence number). Sampling is uniform, length-weighted (ODT) or
 //! return-prioritized ([`sampler`]), gated by a Reverb-style rate limiter ([`rate_limiter`])
 //! and a policy-lag bound. [`service`] serves a shard over gRPC; [`client`] routes inserts
@@ -13,9 +14,11 @@ pub mod client;
 pub mod client_limits;
 pub mod config;
 pub mod error;
+pub mod faults;
 pub mod inspect;
 pub mod metrics;
 pub mod rate_limiter;
+pub mod recovery;
 pub mod sampler;
 pub mod server;
 pub mod service;

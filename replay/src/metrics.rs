@@ -29,6 +29,14 @@ pub struct ReplayMetrics {
     pub refused_streams: IntCounter,
     /// Insert streams open now.
     pub insert_streams: IntGauge,
+    /// Insert streams closed for sending nothing past the idle deadline.
+    pub idle_streams: IntCounter,
+    /// Insert batches refused because the log could not be written (disk full, I/O error).
+    pub log_errors: IntCounter,
+    /// 1 while the log accepts writes, 0 while inserts are refused.
+    pub log_writable: IntGauge,
+    /// Damaged ranges, missing segments and stray files found when the shard opened.
+    pub recovery_problems: IntGauge,
     /// Policy lag of sampled items.
     pub sampled_lag: Histogram,
 }
@@ -69,6 +77,10 @@ impl ReplayMetrics {
             throttled: counter("throttled_insert_batches_total", "insert batches slowed by the per-actor rate limit"),
             refused_streams: counter("refused_insert_streams_total", "insert streams refused: too many open"),
             insert_streams: gauge("insert_streams", "insert streams open"),
+            idle_streams: counter("idle_insert_streams_closed_total", "insert streams closed for being idle"),
+            log_errors: counter("log_errors_total", "insert batches refused: the log could not be written"),
+            log_writable: gauge("log_writable", "1 while the log accepts writes"),
+            recovery_problems: gauge("recovery_problems", "damage found in the log at open"),
             sampled_lag,
             registry,
         }

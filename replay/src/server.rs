@@ -53,9 +53,14 @@ pub async fn run(
         items = recovery.items,
         segments = recovery.segments,
         damaged = recovery.damage.len(),
+        missing = recovery.missing.len(),
+        strays = recovery.strays.len(),
+        quarantined = recovery.quarantined.len(),
         "replay shard opened"
     );
     let metrics = ReplayMetrics::new(&name);
+    metrics.recovery_problems.set((recovery.damage.len() + recovery.missing.len() + recovery.strays.len()) as i64);
+    metrics.log_writable.set(i64::from(store.log_error().is_none()));
     let security = security.server(&metrics.registry).map_err(|e| Error::Config(e.to_string()))?;
     let insert_rates = Mutex::new(InsertRates::new(store.config().max_inserts_per_actor));
     let shard = Arc::new(Shard {

@@ -23,7 +23,7 @@ use crate::client_limits::InsertRates;
 use crate::inspect::{Fields, Filter};
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
-use crate::store::{InsertOutcome, Item, SampleSpec, Store};
+use crate::store::{InsertOutcome, Item, SampleSpec, Store, RESPONSE_BUDGET};
 
 /// Most inserts committed together.
 pub const MAX_INSERT_BATCH: usize = 128;
@@ -60,6 +60,7 @@ impl Shard {
         // cheap accessors only: this runs after every insert batch
         self.metrics.size.set(store.counters().size as i64);
         self.metrics.bytes.set(store.bytes() as i64);
+        self.metrics.log_writable.set(i64::from(store.log_error().is_none()));
     }
 }
 
@@ -149,8 +150,10 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<V
     let (outcomes, size) = tokio::task::spawn_blocking(move || {
         let mut store = worker.store.lock().map_err(|_| Status::internal("replay store lock poisoned"))?;
         let outcomes = store.insert_batch(items).map_err(|e| {
-            tracing::error!(error = %e, "replay log append failed");
-            Status::internal(format!("log append failed: {e}"))
+            worker.metrics.log_errors.inc();
+            worker.refresh_gauges(&store);
+            tracing::error!(error = %e, "replay log append failed; batch not stored");
+            Status::unavailable(format!("insert not stored, retry later: {e}"))
         })?;
         worker.refresh_gauges(&store);
         Ok::<_, Status>((outcomes, store.counters().size))
@@ -210,9 +213,25 @@ async fn insert_stream(
     mut inbound: Streaming<pb::InsertRequest>,
     tx: mpsc::Sender<Result<pb::InsertAck, Status>>,
 ) {
+    let idle = match shard.lock().map(|store| store.config().insert_idle_timeout_ms) {
+        Ok(ms) => Duration::from_millis(ms),
+        Err(status) => {
+            let _ = tx.send(Err(status)).await;
+            return;
+        }
+    };
     loop {
         let first = tokio::select! {
             m = inbound.message() => m,
+            _ = tokio::time::sleep(idle) => {
+                // frees the slot of a client that holds a stream open without sending
+                shard.metrics.idle_streams.inc();
+                let _ = tx.send(Err(Status::deadline_exceeded(format!(
+                    "insert stream idle for {} ms: closed (open a new one to insert again)",
+                    idle.as_millis()
+                )))).await;
+                return;
+            }
             _ = shard.cancel.cancelled() => return,
         };
         let mut batch = match first {
@@ -285,7 +304,7 @@ fn sampler_kind(sampler: i32, temperature: f64) -> Result<SamplerKind, Status> {
 type AckStream = Pin<Box<dyn Stream<Item = Result<pb::InsertAck, Status>> + Send + 'static>>;
 type ScanStream = Pin<Box<dyn Stream<Item = Result<pb::ScanResponse, Status>> + Send + 'static>>;
 
-/// Trajectories per scan page.
+/// Most trajectories per scan page (pages are also cut at [`RESPONSE_BUDGET`] bytes).
 pub const SCAN_PAGE: usize = 64;
 
 /// Sends the stored items that passed [`Filter::admits`], page by page (off the runtime),
@@ -299,6 +318,7 @@ fn scan_items(
     let limit = filter.limit.unwrap_or(usize::MAX);
     let mut sent = 0usize;
     let mut page = Vec::with_capacity(SCAN_PAGE);
+    let mut page_bytes = 0usize;
     for (payload, segment) in items {
         if sent >= limit || cancel.is_cancelled() {
             break;
@@ -310,14 +330,17 @@ fn scan_items(
                 continue;
             }
         }
-        sent += 1;
-        page.push(pb::ScannedItem { trajectory: payload, segment });
-        if page.len() == SCAN_PAGE {
+        let cost = payload.len() + 24;
+        if !page.is_empty() && (page.len() == SCAN_PAGE || page_bytes + cost > RESPONSE_BUDGET) {
             let items = std::mem::take(&mut page);
+            page_bytes = 0;
             if tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items })).is_err() {
                 return;
             }
         }
+        sent += 1;
+        page_bytes += cost;
+        page.push(pb::ScannedItem { trajectory: payload, segment });
     }
     if !page.is_empty() {
         let _ = tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items: page }));

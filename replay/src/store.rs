@@ -4,7 +4,7 @@
 //! survive a crash. Synchronous and lock-free of I/O concerns of its callers: the gRPC
 //! service wraps it in a mutex and does the waiting.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use bytes::Bytes;
 use prost::Message;
@@ -14,11 +14,12 @@ use vlngpt_proto::pb;
 
 use crate::config::ShardConfig;
 use crate::error::{Error, Result};
+use crate::faults::{self, FaultOp};
 use crate::rate_limiter::Counters;
+use crate::recovery::{read_log_dir, repair};
 use crate::sampler::{pick_weighted, weight, SamplerKind};
 use crate::wal::{
-    decode_watermarks, list_segments, scan_segment, segment_path, truncate_segment, RecordKind, SegmentWriter,
-    Watermarks,
+    encode_dropped, segment_path, Dropped, RecordKind, SegmentHeader, SegmentWriter, Watermarks, WriterOptions,
 };
 
 /// What the table knows of a stored trajectory without decompressing it.
@@ -48,10 +49,27 @@ pub struct Item {
     pub segment: u64,
 }
 
+/// Most trajectory bytes one sample or scan response carries, under the message limit.
+pub const RESPONSE_BUDGET: usize = vlngpt_proto::MAX_MESSAGE_BYTES - 32 * 1024;
+
+/// Largest compressed trajectory an insert may carry: a stored item must fit into one
+/// sample or scan response under the message limit, with room for the envelope.
+pub const MAX_ITEM_BYTES: usize = vlngpt_proto::MAX_MESSAGE_BYTES - 64 * 1024;
+
 impl Item {
     /// Validates a received insert and extracts its metadata (decoding the trajectory).
+    /// The payload is copied: a slice would pin the whole receive buffer (and whatever
+    /// padding a client sent with it) for as long as the item is stored.
     pub fn from_insert(req: &pb::InsertRequest) -> Result<Self> {
         vlngpt_proto::check_schema("InsertRequest", req.schema_version)?;
+        if req.trajectory.len() > MAX_ITEM_BYTES {
+            return Err(vlngpt_proto::WireError::field(
+                "InsertRequest",
+                "trajectory",
+                format!("{} compressed bytes, at most {MAX_ITEM_BYTES}", req.trajectory.len()),
+            )
+            .into());
+        }
         let (record, raw) = vlngpt_proto::codec::decode_trajectory(&req.trajectory)?;
         if record.actor_id != req.actor_id || record.sequence != req.sequence {
             return Err(vlngpt_proto::WireError::field(
@@ -73,10 +91,17 @@ impl Item {
             length: record.steps.len() as u32,
             total_return: record.outcome.total_return,
             success: record.outcome.success,
-            payload: req.trajectory.clone(),
+            payload: Bytes::copy_from_slice(&req.trajectory),
             raw_bytes: raw as u64,
             segment: 0,
         })
+    }
+
+    /// Decodes and validates an item record of the log, as at insert; the error says what
+    /// is wrong.
+    pub fn from_log_record(payload: &[u8]) -> std::result::Result<Self, String> {
+        let req = pb::InsertRequest::decode(payload).map_err(|e| format!("insert record: {e}"))?;
+        Self::from_insert(&req).map_err(|e| format!("insert record ({}, {}): {e}", req.actor_id, req.sequence))
     }
 }
 
@@ -125,6 +150,8 @@ pub struct StoreStats {
     pub segments: u64,
     /// Bytes of segment files.
     pub bytes_on_disk: u64,
+    /// Watermarks of stale actors pruned.
+    pub pruned_watermarks: u64,
 }
 
 /// Segments of the log, with the live items each holds.
@@ -133,16 +160,26 @@ struct SegmentBook {
     live: BTreeMap<u64, (u64, u64)>,
 }
 
-/// What recovery found.
+/// What recovery found and did.
 #[derive(Debug, Default, Clone)]
 pub struct Recovery {
     /// Items restored.
     pub items: u64,
     /// Segments read.
     pub segments: u64,
-    /// Damaged frames found: (segment, offset, reason); the newest segment's torn tail is
-    /// truncated, damage elsewhere ends that segment's reading.
+    /// Damaged ranges and records: (segment, offset, reason). Every valid record around
+    /// them was recovered.
     pub damage: Vec<(std::path::PathBuf, u64, String)>,
+    /// Segments the log's headers expect that are gone.
+    pub missing: Vec<u64>,
+    /// Files named like segments that were left alone.
+    pub strays: Vec<std::path::PathBuf>,
+    /// Copies of damaged segments made in `quarantine/`.
+    pub quarantined: Vec<std::path::PathBuf>,
+    /// Torn tails cut off the newest segment: (segment, offset).
+    pub truncated: Vec<(std::path::PathBuf, u64)>,
+    /// Why no segment could be started (inserts are refused until one can).
+    pub log_error: Option<String>,
 }
 
 /// A replay shard's table.
@@ -151,15 +188,26 @@ pub struct Store {
     config: ShardConfig,
     items: VecDeque<Item>,
     watermarks: Watermarks,
+    /// When each actor's watermark last moved (a counter), to prune the stalest.
+    recency: HashMap<String, u64>,
+    tick: u64,
     stats: StoreStats,
     writer: Option<SegmentWriter>,
+    /// Number the next segment gets.
+    next_segment: u64,
+    /// Void ranges of segments still on disk, repeated in every new header.
+    voids: Vec<(u64, u64)>,
+    /// Why the log cannot be written now (inserts are refused).
+    log_error: Option<String>,
     book: SegmentBook,
     rng: Pcg64Mcg,
 }
 
 impl Store {
-    /// Opens a shard: recovers every logged item from its directory (if any) and starts a
-    /// new segment.
+    /// Opens a shard: recovers every logged item from its directory (if any) through the
+    /// shared reader ([`crate::recovery`]), quarantines damaged segments, and starts a new
+    /// segment. A disk too full for a new segment does not stop the shard: it serves what
+    /// it holds and refuses inserts until a segment can be started.
     pub fn open(config: ShardConfig) -> Result<(Self, Recovery)> {
         config.validate().map_err(Error::Config)?;
         let mut store = Self {
@@ -167,61 +215,55 @@ impl Store {
             config,
             items: VecDeque::new(),
             watermarks: Watermarks::new(),
+            recency: HashMap::new(),
+            tick: 0,
             stats: StoreStats::default(),
             writer: None,
+            next_segment: 1,
+            voids: Vec::new(),
+            log_error: None,
             book: SegmentBook::default(),
         };
         let mut recovery = Recovery::default();
         if let Some(dir) = store.config.dir.clone() {
             std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-            let numbers = list_segments(&dir)?;
-            let last = numbers.last().copied();
-            for n in &numbers {
-                let path = segment_path(&dir, *n);
-                let scan = scan_segment(&path)?;
+            let log = read_log_dir(&dir)?;
+            let repairs = repair(&dir, &log, store.config.faults.as_ref())?;
+            for s in &log.segments {
                 recovery.segments += 1;
-                store.book.live.insert(*n, (0, scan.file_bytes));
-                if let Some((offset, reason)) = scan.damage {
-                    tracing::warn!(segment = %path.display(), offset, %reason, "damaged replay segment");
-                    if Some(*n) == last {
-                        truncate_segment(&path, scan.valid_bytes)?;
-                        store.book.live.insert(*n, (0, scan.valid_bytes));
-                    }
-                    recovery.damage.push((path.clone(), offset, reason));
-                }
-                for record in scan.records {
-                    match record.kind {
-                        RecordKind::Watermarks => {
-                            let marks = decode_watermarks(&record.payload).map_err(|reason| Error::Corrupt {
-                                path: path.clone(),
-                                offset: record.offset,
-                                reason: format!("watermarks: {reason}"),
-                            })?;
-                            for (actor, seq) in marks {
-                                let e = store.watermarks.entry(actor).or_insert(seq);
-                                *e = (*e).max(seq);
-                            }
-                        }
-                        RecordKind::Item => {
-                            let corrupt =
-                                |reason: String| Error::Corrupt { path: path.clone(), offset: record.offset, reason };
-                            let req = pb::InsertRequest::decode(record.payload.as_slice())
-                                .map_err(|e| corrupt(format!("insert record: {e}")))?;
-                            let mut item = Item::from_insert(&req).map_err(|e| corrupt(e.to_string()))?;
-                            item.segment = *n;
-                            if store.is_duplicate(&item) {
-                                continue;
-                            }
-                            store.admit(item);
-                            recovery.items += 1;
-                        }
-                    }
+                let bytes = repairs.truncated.iter().find(|(p, _)| *p == s.path).map_or(s.file_bytes, |(_, at)| *at);
+                store.book.live.insert(s.number, (0, bytes));
+                for d in s.problems() {
+                    tracing::warn!(segment = %s.path.display(), offset = d.offset, end = d.end, reason = %d.reason,
+                        "damaged replay segment: skipped");
+                    recovery.damage.push((s.path.clone(), d.offset, d.reason.clone()));
                 }
             }
+            for n in &log.missing {
+                tracing::error!(segment = %segment_path(&dir, *n).display(), "replay segment missing: its items are lost");
+            }
+            for p in &log.strays {
+                tracing::warn!(file = %p.display(), "not a segment of this log: left alone");
+            }
+            for (actor, seq) in &log.watermarks {
+                store.note_watermark(actor, *seq);
+            }
+            store.voids = log.voids.clone();
+            store.next_segment = log.last().map_or(1, |n| n + 1);
+            for logged in log.items {
+                recovery.items += 1;
+                store.admit(logged.item);
+            }
+            recovery.missing = log.missing;
+            recovery.strays = log.strays;
+            recovery.quarantined = repairs.quarantined;
+            recovery.truncated = repairs.truncated;
             store.stats.inserts = store.items.len() as u64;
-            let next = last.map_or(1, |n| n + 1);
-            store.start_segment(next)?;
-            store.drop_dead_segments()?;
+            if let Err(e) = store.start_segment() {
+                tracing::error!(error = %e, "cannot start a replay segment: inserts are refused until one can");
+                recovery.log_error = Some(e.to_string());
+            }
+            store.drop_dead_segments();
         }
         Ok((store, recovery))
     }
@@ -245,18 +287,77 @@ impl Store {
         self.watermarks.get(&item.actor_id).is_some_and(|&hwm| item.sequence <= hwm)
     }
 
-    fn start_segment(&mut self, number: u64) -> Result<()> {
+    /// Raises `actor`'s watermark to `seq` and prunes the watermarks of the actors heard
+    /// from least recently beyond [`ShardConfig::max_watermarks`].
+    fn note_watermark(&mut self, actor: &str, seq: u64) {
+        let e = self.watermarks.entry(actor.to_string()).or_insert(seq);
+        *e = (*e).max(seq);
+        self.tick += 1;
+        self.recency.insert(actor.to_string(), self.tick);
+        let max = self.config.max_watermarks;
+        if self.watermarks.len() > max + max / 8 {
+            let mut by_age: Vec<(u64, String)> = self.recency.iter().map(|(a, t)| (*t, a.clone())).collect();
+            by_age.sort_unstable();
+            for (_, actor) in by_age.into_iter().take(self.watermarks.len() - max) {
+                self.watermarks.remove(&actor);
+                self.recency.remove(&actor);
+                self.stats.pruned_watermarks += 1;
+            }
+        }
+    }
+
+    /// Why inserts are refused now (`None`: the log is writable or there is none).
+    pub fn log_error(&self) -> Option<&str> {
+        self.log_error.as_deref()
+    }
+
+    /// Starts segment `next_segment`, with a header naming the segments still held and the
+    /// void ranges. On failure the number is skipped (a half-made file may remain).
+    fn start_segment(&mut self) -> Result<()> {
         let Some(dir) = self.config.dir.clone() else { return Ok(()) };
-        let writer =
-            SegmentWriter::create(&dir, number, self.config.segment_bytes, self.config.sync, &self.watermarks)?;
-        self.book.live.insert(number, (0, writer.bytes()));
-        self.writer = Some(writer);
-        Ok(())
+        let number = self.next_segment;
+        self.next_segment += 1;
+        let header = SegmentHeader { live: self.book.live.keys().copied().collect(), void: self.voids.clone() };
+        let options = WriterOptions {
+            segment_bytes: self.config.segment_bytes,
+            sync: self.config.sync,
+            faults: self.config.faults.clone(),
+        };
+        match SegmentWriter::create(&dir, number, options, &self.watermarks, &header) {
+            Ok(writer) => {
+                self.book.live.insert(number, (0, writer.bytes()));
+                self.writer = Some(writer);
+                self.log_error = None;
+                Ok(())
+            }
+            Err(e) => {
+                self.log_error = Some(e.to_string());
+                Err(Error::LogUnavailable(e.to_string()))
+            }
+        }
+    }
+
+    /// Makes sure a healthy segment is open: moves on from a poisoned one (declaring its
+    /// uncut range void) and retries starting one after an earlier failure.
+    fn ensure_writer(&mut self) -> Result<()> {
+        if self.config.dir.is_none() {
+            return Ok(());
+        }
+        if let Some(w) = &self.writer {
+            if w.poisoned().is_none() {
+                return Ok(());
+            }
+            if let Some(from) = w.void_from() {
+                self.voids.push((w.number(), from));
+            }
+            self.writer = None;
+        }
+        self.start_segment()
     }
 
     /// Adds an item in memory (already logged), evicting the oldest beyond capacity.
     fn admit(&mut self, item: Item) {
-        self.watermarks.insert(item.actor_id.clone(), item.sequence);
+        self.note_watermark(&item.actor_id, item.sequence);
         self.stats.bytes += item.payload.len() as u64;
         self.stats.raw_bytes += item.raw_bytes;
         if let Some(entry) = self.book.live.get_mut(&item.segment) {
@@ -275,10 +376,14 @@ impl Store {
     }
 
     /// Inserts a batch of validated items: each is checked against the watermarks, logged,
-    /// and the log committed once (group commit) before this returns.
+    /// and the log committed once (group commit) before this returns. `Ok` means every
+    /// stored item is in the log as durably as the sync policy promises; on `Err` none of
+    /// the batch is stored (and none of it comes back after a restart).
     pub fn insert_batch(&mut self, items: Vec<(Item, Bytes)>) -> Result<Vec<InsertOutcome>> {
+        self.ensure_writer()?;
         let mut outcomes = Vec::with_capacity(items.len());
         let mut fresh = Vec::new();
+        let mut written = 0;
         for (mut item, record) in items {
             if self.is_duplicate(&item)
                 || fresh.iter().any(|f: &Item| f.actor_id == item.actor_id && f.sequence >= item.sequence)
@@ -288,24 +393,30 @@ impl Store {
                 continue;
             }
             if let Some(writer) = self.writer.as_mut() {
-                let written = writer.append(RecordKind::Item, &record)?;
+                written += writer.append(RecordKind::Item, &record)?;
                 item.segment = writer.number();
-                if let Some(entry) = self.book.live.get_mut(&item.segment) {
-                    entry.1 += written;
-                }
             }
             fresh.push(item);
             outcomes.push(InsertOutcome::Stored);
         }
         if let Some(writer) = self.writer.as_mut() {
-            writer.commit()?;
+            if let Err(e) = writer.commit() {
+                self.log_error = Some(e.to_string());
+                return Err(e);
+            }
+            if let Some(entry) = self.book.live.get_mut(&writer.number()) {
+                entry.1 += written;
+            }
         }
         for item in fresh {
             self.stats.inserts += 1;
             self.admit(item);
         }
         if self.writer.as_ref().is_some_and(SegmentWriter::is_full) {
-            self.rotate()?;
+            // the batch is stored; a failed rotation only affects later inserts
+            if let Err(e) = self.rotate() {
+                tracing::error!(error = %e, "replay segment rotation failed");
+            }
         }
         Ok(outcomes)
     }
@@ -313,12 +424,15 @@ impl Store {
     /// Syncs the current segment, starts a new one and deletes segments whose items have
     /// all been evicted. Returns how many segments were deleted.
     pub fn rotate(&mut self) -> Result<u64> {
-        let Some(mut writer) = self.writer.take() else { return Ok(0) };
-        writer.sync_now()?;
-        let next = writer.number() + 1;
-        drop(writer);
-        self.start_segment(next)?;
-        self.drop_dead_segments()
+        if let Some(w) = self.writer.as_mut() {
+            // a failed sync poisons the segment; ensure_writer then declares what it must
+            let _ = w.sync_now();
+            if w.poisoned().is_none() {
+                self.writer = None;
+            }
+        }
+        self.ensure_writer()?;
+        Ok(self.drop_dead_segments())
     }
 
     /// fsyncs the current segment.
@@ -329,17 +443,47 @@ impl Store {
         }
     }
 
-    fn drop_dead_segments(&mut self) -> Result<u64> {
-        let Some(dir) = self.config.dir.clone() else { return Ok(0) };
+    /// Deletes segments without live items (never the active one). Each deletion is first
+    /// recorded in the active segment, so recovery can tell it from a lost segment; with no
+    /// writable segment nothing is deleted. Returns how many were deleted.
+    fn drop_dead_segments(&mut self) -> u64 {
+        let Some(dir) = self.config.dir.clone() else { return 0 };
         let active = self.writer.as_ref().map(SegmentWriter::number);
         let dead: Vec<u64> =
             self.book.live.iter().filter(|(n, (live, _))| *live == 0 && Some(**n) != active).map(|(n, _)| *n).collect();
-        for n in &dead {
-            let path = segment_path(&dir, *n);
-            std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
-            self.book.live.remove(n);
+        let mut removed = 0;
+        for n in dead {
+            let Some(writer) = self.writer.as_mut() else { break };
+            let marked = writer.append(RecordKind::Dropped, &encode_dropped(Dropped { segment: n })).and_then(|b| {
+                writer.commit()?;
+                Ok(b)
+            });
+            match marked {
+                Ok(b) => {
+                    let number = writer.number();
+                    if let Some(entry) = self.book.live.get_mut(&number) {
+                        entry.1 += b;
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "could not record a segment deletion; keeping the segment");
+                    break;
+                }
+            }
+            let path = segment_path(&dir, n);
+            let gone = faults::check(self.config.faults.as_ref(), FaultOp::Remove)
+                .and_then(|()| std::fs::remove_file(&path))
+                .or_else(|e| if e.kind() == std::io::ErrorKind::NotFound { Ok(()) } else { Err(e) });
+            match gone {
+                Ok(()) => {
+                    self.book.live.remove(&n);
+                    self.voids.retain(|(s, _)| *s != n);
+                    removed += 1;
+                }
+                Err(e) => tracing::error!(segment = %path.display(), error = %e, "could not delete a dead segment"),
+            }
         }
-        Ok(dead.len() as u64)
+        removed
     }
 
     /// Whether `item` may be returned for `spec`: demonstrations always, policy data when
@@ -361,7 +505,8 @@ impl Store {
 
     /// Samples `spec.batch_size` eligible items (with replacement); returns their payloads,
     /// policy lags and whether each is a demonstration, counting them for the rate
-    /// limiter. Empty when none is eligible.
+    /// limiter. Stops early (at least one item) where the payloads would pass
+    /// [`RESPONSE_BUDGET`]: the caller asks again for the rest. Empty when none is eligible.
     pub fn sample(&mut self, spec: &SampleSpec) -> Vec<(Bytes, u64, bool)> {
         let eligible = self.eligible(spec);
         if eligible.is_empty() {
@@ -373,14 +518,20 @@ impl Store {
             .map(|&i| weight(spec.sampler, self.items[i].length, self.items[i].total_return, max_return))
             .collect();
         let picks = pick_weighted(&weights, spec.batch_size, &mut self.rng);
-        self.stats.samples += picks.len() as u64;
-        picks
-            .into_iter()
-            .map(|p| {
-                let item = &self.items[eligible[p]];
-                (item.payload.clone(), spec.current_version.saturating_sub(item.policy_version), item.offline)
-            })
-            .collect()
+        let mut out = Vec::with_capacity(picks.len());
+        let mut bytes = 0usize;
+        for p in picks {
+            let item = &self.items[eligible[p]];
+            // each item costs its bytes plus a few for the length prefix and the lag
+            let cost = item.payload.len() + 16;
+            if !out.is_empty() && bytes + cost > RESPONSE_BUDGET {
+                break;
+            }
+            bytes += cost;
+            out.push((item.payload.clone(), spec.current_version.saturating_sub(item.policy_version), item.offline));
+        }
+        self.stats.samples += out.len() as u64;
+        out
     }
 
     /// The stored items, oldest first.
@@ -405,6 +556,7 @@ mod tests {
     use vlngpt_common::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
 
     use super::*;
+    use crate::faults::{Fault, FaultInjector};
     use crate::wal::SyncPolicy;
 
     fn insert(actor: &str, seq: u64, version: u64, steps: usize) -> pb::InsertRequest {
@@ -500,7 +652,7 @@ mod tests {
         for seq in 1..=60 {
             put(&mut store, insert("a", seq, 1, 4));
         }
-        let segments = list_segments(dir.path()).expect("list").len();
+        let segments = crate::wal::list_segments(dir.path()).expect("list").numbers.len();
         assert!(segments <= 4, "{segments} segments left for 4 live items");
         drop(store);
         let (store, _) = Store::open(config).expect("reopen");
@@ -517,5 +669,234 @@ mod tests {
         req.trajectory = Bytes::from_static(b"not zstd");
         let e = Item::from_insert(&req).expect_err("garbage");
         assert!(e.to_string().contains("zstd"), "{e}");
+    }
+
+    fn try_put(store: &mut Store, req: &pb::InsertRequest) -> Result<InsertOutcome> {
+        let item = Item::from_insert(req).expect("valid");
+        let bytes: Bytes = req.encode_to_vec().into();
+        Ok(store.insert_batch(vec![(item, bytes)])?[0])
+    }
+
+    fn shard(dir: &std::path::Path, segment_bytes: u64, faults: Option<FaultInjector>) -> ShardConfig {
+        ShardConfig {
+            dir: Some(dir.to_path_buf()),
+            capacity: 100_000,
+            segment_bytes,
+            sync: SyncPolicy::Always,
+            faults,
+            ..ShardConfig::default()
+        }
+    }
+
+    fn sequences(store: &Store) -> Vec<u64> {
+        store.items().map(|i| i.sequence).collect()
+    }
+
+    /// Inserts `seqs` of actor "a" and returns the acknowledged ones.
+    fn put_all(store: &mut Store, seqs: impl IntoIterator<Item = u64>) -> Vec<u64> {
+        seqs.into_iter()
+            .filter(|&seq| matches!(try_put(store, &insert("a", seq, 1, 3)), Ok(InsertOutcome::Stored)))
+            .collect()
+    }
+
+    #[test]
+    fn a_full_disk_at_rotation_refuses_inserts_instead_of_acknowledging_them_unlogged() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let faults = FaultInjector::new();
+        let config = shard(dir.path(), 1024, Some(faults.clone()));
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        let mut acked = put_all(&mut store, 1..=10);
+        // the disk fills: no new segment can be created or written
+        faults.fail_always(FaultOp::Create, Fault::NoSpace);
+        faults.fail_always(FaultOp::Write, Fault::NoSpace);
+        let during = put_all(&mut store, 11..=60);
+        assert!(store.log_error().is_some(), "the shard says why it refuses inserts");
+        acked.extend(&during);
+        // space comes back
+        faults.clear();
+        acked.extend(put_all(&mut store, 61..=80));
+        assert!(store.log_error().is_none());
+        assert!(acked.len() >= 30 && acked.len() < 80, "{} acknowledged", acked.len());
+        drop(store);
+        let (store, rec) = Store::open(config).expect("reopen");
+        assert_eq!(sequences(&store), acked, "exactly the acknowledged inserts come back");
+        assert!(rec.damage.is_empty(), "{:?}", rec.damage);
+    }
+
+    #[test]
+    fn a_short_write_leaves_no_half_frame_for_later_frames_to_follow() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let faults = FaultInjector::new();
+        let config = shard(dir.path(), 1 << 20, Some(faults.clone()));
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        let mut acked = put_all(&mut store, 1..=5);
+        faults.fail_nth(FaultOp::Write, 1, Fault::ShortWrite(20));
+        assert!(try_put(&mut store, &insert("a", 6, 1, 40)).is_err(), "the torn batch is refused");
+        // the actor retries: the shard moves to a fresh segment
+        acked.extend(put_all(&mut store, 6..=12));
+        drop(store);
+        let (store, rec) = Store::open(config).expect("reopen");
+        assert_eq!(sequences(&store), acked);
+        assert_eq!(acked, (1..=12).collect::<Vec<_>>());
+        assert!(rec.damage.is_empty(), "{:?}", rec.damage);
+
+        // failed fsync under `always`, and a cut that fails too: the batch is declared void
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = shard(dir.path(), 1 << 20, Some(faults.clone()));
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        let mut acked = put_all(&mut store, 1..=3);
+        faults.fail_nth(FaultOp::Sync, 1, Fault::Io);
+        faults.fail_nth(FaultOp::Truncate, 1, Fault::Io);
+        assert!(try_put(&mut store, &insert("a", 4, 1, 3)).is_err());
+        acked.extend(put_all(&mut store, 5..=6));
+        drop(store);
+        let (store, _) = Store::open(config).expect("reopen");
+        assert_eq!(sequences(&store), acked, "the unacknowledged insert does not come back");
+        assert_eq!(acked, vec![1, 2, 3, 5, 6]);
+    }
+
+    #[test]
+    fn corruption_mid_segment_costs_one_record_and_the_segment_is_quarantined() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = shard(dir.path(), 1 << 20, None);
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        put_all(&mut store, 1..=50);
+        drop(store);
+        let path = segment_path(dir.path(), 1);
+        let log = crate::recovery::read_log_dir(dir.path()).expect("read");
+        let victim = log.items[10].offset as usize + 40;
+        let mut bytes = std::fs::read(&path).expect("read");
+        bytes[victim] ^= 0x11;
+        std::fs::write(&path, &bytes).expect("write");
+        let (store, rec) = Store::open(config.clone()).expect("reopen");
+        let expected: Vec<u64> = (1..=50).filter(|&s| s != 11).collect();
+        assert_eq!(sequences(&store), expected, "every record after the bad one is recovered");
+        assert_eq!(rec.damage.len(), 1);
+        assert_eq!(rec.damage[0].1, log.items[10].offset);
+        let copy = dir.path().join(crate::recovery::QUARANTINE).join("segment-00000001.log");
+        assert_eq!(std::fs::read(&copy).expect("quarantined copy"), bytes);
+        assert_eq!(std::fs::read(&path).expect("original").len(), bytes.len(), "not the newest: left in place");
+        drop(store);
+
+        // a corrupt first frame: the segment is not taken for empty and deleted
+        let mut bytes = std::fs::read(&path).expect("read");
+        bytes[1] ^= 0xff;
+        std::fs::write(&path, &bytes).expect("write");
+        let (store, rec) = Store::open(config).expect("reopen");
+        assert_eq!(sequences(&store), expected);
+        assert_eq!(rec.damage.len(), 2);
+    }
+
+    #[test]
+    fn a_missing_segment_and_a_stray_file_are_reported_and_do_not_stop_the_shard() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = shard(dir.path(), 1024, None);
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        put_all(&mut store, 1..=40);
+        let segments = store.stats().segments;
+        assert!(segments >= 4, "{segments}");
+        drop(store);
+        std::fs::remove_file(segment_path(dir.path(), 2)).expect("rm");
+        std::fs::write(dir.path().join("segment-7.log"), b"not ours").expect("stray");
+        let (store, rec) = Store::open(config).expect("reopen");
+        assert_eq!(rec.missing, vec![2]);
+        assert_eq!(rec.strays, vec![dir.path().join("segment-7.log")]);
+        assert!(store.items().count() > 20);
+        assert!(dir.path().join("segment-7.log").exists(), "strays are left alone");
+    }
+
+    #[test]
+    fn segments_deleted_by_the_shard_are_not_reported_missing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = ShardConfig { capacity: 4, ..shard(dir.path(), 1024, None) };
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        put_all(&mut store, 1..=60);
+        drop(store);
+        let (_, rec) = Store::open(config).expect("reopen");
+        assert!(rec.missing.is_empty(), "{:?}", rec.missing);
+    }
+
+    #[test]
+    fn records_with_a_valid_checksum_but_bad_content_are_skipped_and_reported_alike_by_verify() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = shard(dir.path(), 1 << 20, None);
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        put_all(&mut store, 1..=3);
+        let mut old = insert("a", 4, 1, 3);
+        old.schema_version = 1;
+        let mut w = store.writer.take().expect("writer");
+        w.append(RecordKind::Item, &old.encode_to_vec()).expect("append");
+        w.append(RecordKind::Watermarks, b"{not json").expect("append");
+        w.commit().expect("commit");
+        drop(w);
+        drop(store);
+        let (mut store, rec) = Store::open(config.clone()).expect("serve opens it");
+        assert_eq!(sequences(&store), vec![1, 2, 3]);
+        assert_eq!(rec.damage.len(), 2, "{:?}", rec.damage);
+        assert!(rec.damage.iter().any(|d| d.2.contains("schema version 1")), "{:?}", rec.damage);
+        assert!(rec.damage.iter().any(|d| d.2.contains("watermarks")), "{:?}", rec.damage);
+        assert_eq!(put_all(&mut store, [4]), vec![4]);
+        drop(store);
+        let log = crate::inspect::read_log(dir.path()).expect("verify reads it");
+        assert_eq!(log.entries.len(), 4);
+        assert_eq!(log.problems(), 2);
+    }
+
+    #[test]
+    fn watermarks_are_pruned_and_their_record_stays_small() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = ShardConfig { capacity: 50, max_watermarks: 100, ..shard(dir.path(), 64 * 1024, None) };
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        for i in 0..3000u64 {
+            let actor = format!("actor-{i}@{}", 1_700_000_000_000u64 + i);
+            assert_eq!(try_put(&mut store, &insert(&actor, 1, 1, 2)).expect("insert"), InsertOutcome::Stored);
+        }
+        assert!(store.watermarks.len() <= 100 + 100 / 8, "{}", store.watermarks.len());
+        assert!(store.stats().pruned_watermarks >= 2800);
+        // the most recent actors are still deduplicated
+        assert_eq!(
+            try_put(&mut store, &insert("actor-2999@1700000002999", 1, 1, 2)).expect("retry"),
+            InsertOutcome::Duplicate
+        );
+        drop(store);
+        let log = crate::recovery::read_log_dir(dir.path()).expect("read");
+        assert_eq!(log.problems(), 0);
+        let (store, _) = Store::open(config).expect("reopen");
+        assert_eq!(store.items().count(), 50);
+    }
+
+    #[test]
+    fn samples_stop_short_of_the_message_limit() {
+        use rand::Rng;
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let (mut store, _) = Store::open(ShardConfig { capacity: 20, ..ShardConfig::default() }).expect("open");
+        for seq in 1..=20 {
+            let mut req = insert("a", seq, 1, 1);
+            let mut record = vlngpt_proto::codec::decode_trajectory(&req.trajectory).expect("decode").0;
+            let noise =
+                |rng: &mut Pcg64Mcg| (0..200).map(|_| rng.random_range(b'a'..=b'z') as char).collect::<String>();
+            record.steps = (0..600)
+                .map(|_| RecordedStep {
+                    viewpoint: noise(&mut rng),
+                    heading: 0.0,
+                    elevation: 0.0,
+                    candidates: (0..4).map(|_| noise(&mut rng)).collect(),
+                    action: 0,
+                    reward: 0.0,
+                    log_prob: 0.0,
+                    entropy: 0.0,
+                })
+                .collect();
+            req.trajectory = vlngpt_proto::codec::encode_trajectory(&record).into();
+            assert!(req.trajectory.len() > 300_000, "{}", req.trajectory.len());
+            put(&mut store, req);
+        }
+        let spec =
+            SampleSpec { batch_size: 20, sampler: SamplerKind::Uniform, current_version: 1, max_policy_lag: None };
+        let got = store.sample(&spec);
+        let bytes: usize = got.iter().map(|(b, _, _)| b.len()).sum();
+        assert!(!got.is_empty() && got.len() < 20, "{} items", got.len());
+        assert!(bytes <= RESPONSE_BUDGET, "{bytes}");
+        assert_eq!(store.stats().samples, got.len() as u64, "only what was returned is counted");
     }
 }

@@ -382,10 +382,10 @@ pub fn dump(args: &DumpArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Runs `replay verify`.
+/// Runs `replay verify`: the same reader as `replay serve`'s recovery, so what it reports
+/// is exactly what a shard opened on the directory would skip.
 pub fn verify(args: &VerifyArgs) -> anyhow::Result<ExitCode> {
     let log = inspect::read_log(&args.dir).with_context(|| format!("reading {}", args.dir.display()))?;
-    let mut bad = 0;
     for s in &log.segments {
         let status = if s.is_clean() { "ok" } else { "DAMAGED" };
         println!(
@@ -397,20 +397,24 @@ pub fn verify(args: &VerifyArgs) -> anyhow::Result<ExitCode> {
             s.items,
             s.watermarks
         );
-        if let Some(d) = &s.frame_damage {
-            bad += 1;
-            println!(
-                "         at byte {}: {} ({} bytes after it cannot be read)",
-                d.offset,
-                d.reason,
-                s.file_bytes - s.valid_bytes
-            );
+        for d in &s.frame_damage {
+            let what = if d.tail { "a damaged tail: nothing readable after it" } else { "reading resumes after it" };
+            println!("         at byte {}: {} ({} bytes skipped, {what})", d.offset, d.reason, d.end - d.offset);
         }
         for d in &s.record_damage {
-            bad += 1;
             println!("         record at byte {}: {}", d.offset, d.reason);
         }
+        if s.voided > 0 {
+            println!("         {} item(s) in a range declared void (never acknowledged)", s.voided);
+        }
     }
+    for n in &log.missing {
+        println!("MISSING  segment {n} (the log's headers expect it; its items are lost)");
+    }
+    for p in &log.strays {
+        println!("STRAY    {} (not a segment of this log; serve leaves it alone)", p.display());
+    }
+    let bad = log.problems();
     println!(
         "{} segment(s), {} trajectories, {} duplicate records, {} problem(s)",
         log.segments.len(),
@@ -418,5 +422,12 @@ pub fn verify(args: &VerifyArgs) -> anyhow::Result<ExitCode> {
         log.duplicates,
         bad
     );
+    if bad > 0 {
+        println!(
+            "serve recovers these {} trajectories, copies damaged segments to {}/ and cuts off the newest segment's damaged tail",
+            log.entries.len(),
+            vlngpt_replay::recovery::QUARANTINE
+        );
+    }
     Ok(if bad == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
