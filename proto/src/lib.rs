@@ -9,6 +9,7 @@
 pub mod codec;
 pub mod convert;
 pub mod error;
+pub mod grpc_codec;
 pub mod security;
 pub mod telemetry;
 pub mod transport;

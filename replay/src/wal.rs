@@ -728,7 +728,7 @@ mod tests {
             let at = pos.index(bytes.len());
             bytes[at] ^= xor;
             let scan = scan_bytes(&bytes);
-            prop_assert!(scan.records.len() + 2 >= n + 1, "{} of {} records left", scan.records.len(), n + 1);
+            prop_assert!(scan.records.len() + 1 >= n, "{} of {} records left", scan.records.len(), n + 1);
             prop_assert!(!scan.damage.is_empty());
             prop_assert!(scan.damage.iter().any(|d| d.offset as usize <= at && at < d.end as usize));
         }

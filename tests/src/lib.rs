@@ -171,6 +171,40 @@ pub fn synthetic_insert(actor: &str, sequence: u64, version: u64, steps: usize) 
     }
 }
 
+/// An insert whose compressed trajectory takes about `kib` KiB: viewpoint names of random
+/// letters (which compress to about 0.6 bytes each), for tests of byte limits and full disks.
+pub fn bulky_insert(actor: &str, sequence: u64, kib: usize) -> vlngpt_proto::pb::InsertRequest {
+    let mut r = synthetic_record(actor, sequence, 1, 1);
+    let template = r.steps[0].clone();
+    let mut state = sequence.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    let mut noise = || {
+        (0..200)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (b'a' + (state % 26) as u8) as char
+            })
+            .collect::<String>()
+    };
+    let letters = kib * 1024 * 10 / 6;
+    r.steps = (0..letters.div_ceil(9 * 200))
+        .map(|_| {
+            let mut s = template.clone();
+            s.viewpoint = noise();
+            s.candidates = (0..8).map(|_| noise()).collect();
+            s.action = 0;
+            s
+        })
+        .collect();
+    vlngpt_proto::pb::InsertRequest {
+        schema_version: vlngpt_proto::SCHEMA_VERSION,
+        actor_id: r.actor_id.clone(),
+        sequence,
+        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+    }
+}
+
 /// PEM files of a throwaway certificate authority and a server certificate it signed.
 #[derive(Debug, Clone)]
 pub struct TestCerts {

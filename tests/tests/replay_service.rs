@@ -12,7 +12,7 @@ use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::rate_limiter::RateLimiterConfig;
-use vlngpt_tests::{synthetic_insert, synthetic_record};
+use vlngpt_tests::{bulky_insert, synthetic_insert, synthetic_record};
 
 async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient<tonic::transport::Channel>, String) {
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -186,5 +186,131 @@ async fn rate_limiter_holds_samples_until_inserts_arrive() {
     assert!(e.message().contains("rate limiter"), "{}", e.message());
     let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
     assert!(info.sample_waits >= 2, "{info:?}");
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_insert_streams_are_closed_and_their_slots_freed() {
+    let cancel = CancellationToken::new();
+    let config = ShardConfig { max_insert_streams: 3, insert_idle_timeout_ms: 300, ..ShardConfig::default() };
+    let (mut client, metrics_addr) = serve(config, &cancel).await;
+    // a client that opens every slot and sends nothing
+    let mut silent = Vec::new();
+    for _ in 0..3 {
+        let s = client.insert(futures::stream::pending::<pb::InsertRequest>()).await.expect("slot").into_inner();
+        silent.push(s);
+    }
+    let refused = client.insert(tokio_stream::iter(vec![insert(1)])).await.expect_err("no slot left");
+    assert_eq!(refused.code(), tonic::Code::ResourceExhausted);
+    for mut s in silent {
+        let status = s.message().await.expect_err("closed for idleness");
+        assert_eq!(status.code(), tonic::Code::DeadlineExceeded);
+        assert!(status.message().contains("idle"), "{}", status.message());
+    }
+    // the slots are free again: an actor gets in
+    let started = Instant::now();
+    loop {
+        match client.insert(tokio_stream::iter(vec![insert(1)])).await {
+            Ok(resp) => {
+                let ack = resp.into_inner().message().await.expect("ack").expect("one ack");
+                assert!(ack.stored);
+                break;
+            }
+            Err(s) => {
+                assert_eq!(s.code(), tonic::Code::ResourceExhausted);
+                assert!(started.elapsed() < Duration::from_secs(5), "slots were never freed");
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        }
+    }
+    let body = http_get(&metrics_addr, "/metrics").await;
+    assert!(body.contains("vlngpt_replay_idle_insert_streams_closed_total{shard=\"replay-0\"} 3"), "{body}");
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn samples_and_scans_of_large_items_stay_under_the_message_limit() {
+    let cancel = CancellationToken::new();
+    let addr = client_endpoint(&cancel, ShardConfig::default()).await;
+    let mut client = connect(&addr).await;
+    let items: Vec<pb::InsertRequest> = (1..=12).map(|s| bulky_insert("client-big", s, 700)).collect();
+    let bytes: usize = items.iter().map(|i| i.trajectory.len()).sum();
+    assert!(bytes > 2 * vlngpt_proto::MAX_MESSAGE_BYTES, "{bytes} bytes in all");
+    let (acks, status) = run_stream(&mut client, items).await;
+    assert!(status.is_none(), "{status:?}");
+    assert_eq!(acks.len(), 12);
+    // one raw request gets what fits, without an error
+    let resp = client
+        .sample(pb::SampleRequest { schema_version: SCHEMA_VERSION, batch_size: 12, ..Default::default() })
+        .await
+        .expect("sample under the limit")
+        .into_inner();
+    assert!(!resp.trajectories.is_empty() && resp.trajectories.len() < 12, "{}", resp.trajectories.len());
+    // the learner's client asks again for the rest
+    let security = vlngpt_proto::security::ClientSecurity::default();
+    let shards = vlngpt_replay::client::ShardSet::new(std::slice::from_ref(&addr), Duration::from_secs(20), &security)
+        .expect("shard set");
+    let (got, errors) = shards.sample(12, pb::Sampler::Uniform, 1, None, Duration::from_millis(100)).await;
+    assert!(errors.is_empty(), "{errors:?}");
+    assert_eq!(got.len(), 12);
+    // scans page by bytes
+    let inspector =
+        vlngpt_replay::client::ShardInspector::new(&addr, Duration::from_secs(20), &security).expect("inspector");
+    let all = inspector.scan(&Default::default()).await.expect("scan");
+    assert_eq!(all.len(), 12);
+    cancel.cancel();
+}
+
+async fn connect(addr: &str) -> ReplayClient<tonic::transport::Channel> {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Ok(c) = ReplayClient::connect(addr.to_string()).await {
+            return c;
+        }
+        assert!(Instant::now() < deadline, "server did not start");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+async fn client_endpoint(cancel: &CancellationToken, config: ShardConfig) -> String {
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = format!("http://{}", listener.local_addr().expect("addr"));
+    tokio::spawn(vlngpt_replay::server::run(config, Default::default(), listener, None, cancel.clone()));
+    addr
+}
+
+/// Bytes that are not a valid `InsertRequest`: field 2 (the actor id, a string) holding
+/// invalid UTF-8.
+#[derive(Clone, PartialEq, prost::Message)]
+struct NotAnInsert {
+    #[prost(uint32, tag = "1")]
+    schema_version: u32,
+    #[prost(bytes = "vec", tag = "2")]
+    actor_id: Vec<u8>,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_protobuf_is_an_invalid_argument() {
+    let cancel = CancellationToken::new();
+    let addr = client_endpoint(&cancel, ShardConfig::default()).await;
+    drop(connect(&addr).await);
+    let channel = tonic::transport::Channel::from_shared(addr.clone()).expect("uri").connect().await.expect("connect");
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.expect("ready");
+    let bad = NotAnInsert { schema_version: SCHEMA_VERSION, actor_id: vec![0xff, 0xfe, 0xfd] };
+    let codec = vlngpt_proto::grpc_codec::StrictCodec::<NotAnInsert, pb::InsertAck>::default();
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/vlngpt.v1.Replay/Insert");
+    let status = match grpc.streaming(tonic::Request::new(tokio_stream::iter(vec![bad.clone()])), path, codec).await {
+        Ok(resp) => resp.into_inner().message().await.expect_err("refused"),
+        Err(s) => s,
+    };
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("InsertRequest"), "{}", status.message());
+    grpc.ready().await.expect("ready");
+    let codec = vlngpt_proto::grpc_codec::StrictCodec::<NotAnInsert, pb::SampleResponse>::default();
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/vlngpt.v1.Replay/Sample");
+    let status = grpc.unary(tonic::Request::new(bad), path, codec).await.expect_err("refused");
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("SampleRequest"), "{}", status.message());
     cancel.cancel();
 }

@@ -71,6 +71,16 @@ pub struct ServeArgs {
     /// Most inserts per second accepted from one actor (its stream is slowed down beyond).
     #[arg(long, default_value_t = 2000.0)]
     pub max_inserts_per_actor: f64,
+    /// Most insert streams open at once (further ones are refused).
+    #[arg(long, default_value_t = ShardConfig::default().max_insert_streams)]
+    pub max_insert_streams: usize,
+    /// Insert streams that send nothing for this long are closed, freeing their slot.
+    #[arg(long, default_value_t = ShardConfig::default().insert_idle_timeout_ms)]
+    pub insert_idle_timeout_ms: u64,
+    /// Most actors whose idempotency watermarks are kept (the least recently heard from are
+    /// forgotten beyond it).
+    #[arg(long, default_value_t = ShardConfig::default().max_watermarks)]
+    pub max_watermarks: usize,
     /// TLS and token.
     #[command(flatten)]
     pub security: SecurityArgs,
@@ -103,6 +113,9 @@ fn serve(args: &ServeArgs) -> anyhow::Result<ExitCode> {
             error_buffer: args.error_buffer,
         },
         max_inserts_per_actor: Some(args.max_inserts_per_actor),
+        max_insert_streams: args.max_insert_streams,
+        insert_idle_timeout_ms: args.insert_idle_timeout_ms,
+        max_watermarks: args.max_watermarks,
         ..ShardConfig::default()
     };
     let security = args.security.settings()?;
