@@ -57,6 +57,8 @@ pub struct ActorConfig {
     pub sim: SimConfig,
     /// TLS and token for the learner and replay clients.
     pub security: SecuritySettings,
+    /// Where to append a line for every trajectory replay acknowledged (an audit trail).
+    pub ack_log: Option<std::path::PathBuf>,
 }
 
 /// What the actor acts on.
@@ -155,8 +157,14 @@ pub async fn run(
         security.clone(),
         local.clone(),
     ));
-    let writer =
-        Arc::new(InsertWriter::start(&config.replay, config.queue, config.rpc_timeout, &security, local.clone())?);
+    let writer = Arc::new(InsertWriter::start_with_ack_log(
+        &config.replay,
+        config.queue,
+        config.rpc_timeout,
+        &security,
+        local.clone(),
+        config.ack_log.as_deref(),
+    )?);
     let (traj_tx, mut traj_rx) = mpsc::channel::<TrajectoryRecord>(config.slots * 2);
     let forwarder = {
         let writer = writer.clone();
@@ -237,6 +245,7 @@ pub async fn run(
             if let Some(w) = newest.filter(|w| policy.as_ref().is_none_or(|p| w.version > p.version)) {
                 match load_policy(&w, policy.take()) {
                     Ok(p) => {
+                        tracing::info!(actor = %thread_id, version = p.version, "policy loaded");
                         thread_metrics.policy_version.set(p.version as i64);
                         thread_counters.version.store(p.version, Ordering::Relaxed);
                         out.versions_used.push(p.version);

@@ -129,6 +129,36 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
     f.write_all(bytes).and_then(|()| f.sync_all()).map_err(io(path))
 }
 
+/// The file in a run directory holding the highest weight version ever published there.
+pub const PUBLISHED: &str = "published.json";
+
+/// Records that `version` was published from `run_dir`: written beside, fsynced, renamed
+/// over. A learner that resumes from an older checkpoint numbers its next version above
+/// this, so the versions actors see never go backwards (they ignore versions not newer
+/// than the one they hold).
+pub fn record_published(run_dir: &Path, version: u64) -> Result<()> {
+    let path = run_dir.join(PUBLISHED);
+    let tmp = run_dir.join(format!("{PUBLISHED}.tmp"));
+    write_synced(&tmp, serde_json::json!({ "version": version }).to_string().as_bytes())?;
+    std::fs::rename(&tmp, &path).map_err(io(&path))?;
+    sync(run_dir)
+}
+
+/// The highest version published from `run_dir` (0 when none was); a damaged file is an
+/// error naming it.
+pub fn published_version(run_dir: &Path) -> Result<u64> {
+    let path = run_dir.join(PUBLISHED);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(io(&path)(e)),
+    };
+    serde_json::from_str::<serde_json::Value>(&text)
+        .ok()
+        .and_then(|v| v.get("version").and_then(serde_json::Value::as_u64))
+        .ok_or_else(|| Error::Checkpoint { path: path.clone(), message: "expected {\"version\": <integer>}".into() })
+}
+
 /// Writes every file of a checkpoint into `dir` (which must not exist), fsynced.
 fn write_files(
     dir: &Path,

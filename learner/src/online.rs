@@ -314,6 +314,12 @@ impl OnlineTrainer {
         self.log_temperature.exp()
     }
 
+    /// Numbers the next version above `floor` (the highest ever published from this run
+    /// directory), so a resumed learner never reissues a version number.
+    pub fn raise_version_floor(&mut self, floor: u64) {
+        self.version = self.version.max(floor);
+    }
+
     /// The next weight version of the current parameters, carrying in its metadata what
     /// an actor needs to build and condition the policy (its configuration and the
     /// exploration and evaluation target returns).

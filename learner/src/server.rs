@@ -110,8 +110,11 @@ fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
     writeln!(f, "{value}").map_err(|e| Error::Io { path: path.to_path_buf(), source: e })
 }
 
-fn publish(trainer: &mut OnlineTrainer, shared: &LearnerShared) -> Result<()> {
-    shared.publish(trainer.next_snapshot()?);
+/// Publishes the next version, recording it in the run directory first.
+fn publish(trainer: &mut OnlineTrainer, shared: &LearnerShared, run_dir: &Path) -> Result<()> {
+    let snapshot = trainer.next_snapshot()?;
+    crate::checkpoint::record_published(run_dir, snapshot.version)?;
+    shared.publish(snapshot);
     Ok(())
 }
 
@@ -218,7 +221,10 @@ pub async fn run(
     let client_security = config.security.client().map_err(|e| Error::Config(e.to_string()))?;
     let serve_cancel = cancel.child_token();
     let shared = LearnerShared::new(metrics.clone(), serve_cancel.clone());
-    publish(&mut trainer, &shared)?;
+    // a resumed learner reports the step it resumed at before its first new step
+    shared.step.store(trainer.step(), Ordering::Relaxed);
+    trainer.raise_version_floor(crate::checkpoint::published_version(&config.run_dir)?);
+    publish(&mut trainer, &shared, &config.run_dir)?;
     vlngpt_proto::telemetry::spawn_metrics(metrics_listener, metrics.registry.clone(), serve_cancel.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<LearnerServer<LearnerService>>().await;
@@ -380,7 +386,7 @@ pub async fn run(
             ));
             let step = trainer.step();
             if step % trainer.config().publish_every.max(1) == 0 {
-                publish(&mut trainer, &train_shared)?;
+                publish(&mut trainer, &train_shared, &run_dir)?;
             }
             if trainer.config().checkpoint_every > 0 && step % trainer.config().checkpoint_every == 0 {
                 last_saved = Some((step, trainer.save(&run_dir)?));

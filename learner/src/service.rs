@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use futures::Stream;
 use tokio::sync::{mpsc, watch};
@@ -18,6 +19,64 @@ use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION, WEIGHT_CHUNK_BYTES};
 use crate::metrics::LearnerMetrics;
 use crate::weights::WeightSnapshot;
 
+/// An actor that has not reported for this long is dropped from the table (actors report
+/// every few seconds; a stopped or restarted one comes back under a new id).
+pub const ACTOR_EXPIRY: Duration = Duration::from_secs(120);
+/// Most actors tracked; beyond it the one heard from least recently is dropped (a client
+/// inventing ids cannot grow the table without bound).
+pub const MAX_ACTORS: usize = 4096;
+
+/// One actor's last report.
+#[derive(Debug, Clone)]
+pub struct ActorEntry {
+    /// What it reported.
+    pub stats: pb::ActorStats,
+    /// Its policy lag when the report arrived.
+    pub lag: u64,
+    /// When the report arrived.
+    pub seen: Instant,
+}
+
+/// The actors that reported within [`ACTOR_EXPIRY`], at most [`MAX_ACTORS`].
+#[derive(Debug, Default)]
+pub struct ActorTable {
+    entries: HashMap<String, ActorEntry>,
+}
+
+impl ActorTable {
+    /// Records a report at `now`, expiring stale actors and evicting the stalest beyond
+    /// the cap.
+    pub fn report(&mut self, stats: pb::ActorStats, lag: u64, now: Instant) {
+        self.expire(now);
+        if !self.entries.contains_key(&stats.actor_id) && self.entries.len() >= MAX_ACTORS {
+            if let Some(stalest) = self.entries.iter().min_by_key(|(_, e)| e.seen).map(|(id, _)| id.clone()) {
+                self.entries.remove(&stalest);
+            }
+        }
+        self.entries.insert(stats.actor_id.clone(), ActorEntry { stats, lag, seen: now });
+    }
+
+    /// Drops actors silent since before `now - ACTOR_EXPIRY`.
+    pub fn expire(&mut self, now: Instant) {
+        self.entries.retain(|_, e| now.saturating_duration_since(e.seen) < ACTOR_EXPIRY);
+    }
+
+    /// The live actors' entries.
+    pub fn live(&self) -> impl Iterator<Item = &ActorEntry> {
+        self.entries.values()
+    }
+
+    /// How many actors are live.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether none is.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+}
+
 /// State shared by the training thread and the service.
 #[derive(Debug)]
 pub struct LearnerShared {
@@ -25,8 +84,8 @@ pub struct LearnerShared {
     pub latest: watch::Sender<Option<Arc<WeightSnapshot>>>,
     /// The learner's step.
     pub step: AtomicU64,
-    /// Last report of each actor, with its policy lag when it arrived.
-    pub actors: Mutex<HashMap<String, (pb::ActorStats, u64)>>,
+    /// Last report of each actor that reported recently.
+    pub actors: Mutex<ActorTable>,
     /// Metrics.
     pub metrics: LearnerMetrics,
     /// Process shutdown.
@@ -39,7 +98,7 @@ impl LearnerShared {
         Arc::new(Self {
             latest: watch::channel(None).0,
             step: AtomicU64::new(0),
-            actors: Mutex::new(HashMap::new()),
+            actors: Mutex::new(ActorTable::default()),
             metrics,
             cancel,
         })
@@ -136,17 +195,19 @@ impl Learner for LearnerService {
     ) -> Result<Response<pb::VersionResponse>, Status> {
         check_schema("VersionRequest", request.get_ref().schema_version)?;
         let version = self.shared.version();
-        let actors = self.shared.actors.lock().map_err(|_| Status::internal("actor table lock poisoned"))?;
-        let episodes: u64 = actors.values().map(|(a, _)| a.episodes).sum();
-        let successes: f64 = actors.values().map(|(a, _)| a.success_rate * a.episodes as f64).sum();
-        let lag: u64 = actors.values().map(|(_, lag)| lag).sum();
+        let mut actors = self.shared.actors.lock().map_err(|_| Status::internal("actor table lock poisoned"))?;
+        actors.expire(Instant::now());
+        self.shared.metrics.actors.set(actors.len() as i64);
+        let episodes: u64 = actors.live().map(|e| e.stats.episodes).sum();
+        let successes: f64 = actors.live().map(|e| e.stats.success_rate * e.stats.episodes as f64).sum();
+        let lag: u64 = actors.live().map(|e| e.lag).sum();
         Ok(Response::new(pb::VersionResponse {
             schema_version: SCHEMA_VERSION,
             version,
             step: self.shared.step.load(Ordering::Relaxed),
             actors: actors.len() as u32,
             actor_episodes: episodes,
-            actor_env_steps: actors.values().map(|(a, _)| a.env_steps).sum(),
+            actor_env_steps: actors.live().map(|e| e.stats.env_steps).sum(),
             actor_success_rate: if episodes > 0 { successes / episodes as f64 } else { 0.0 },
             mean_actor_lag: if actors.is_empty() { 0.0 } else { lag as f64 / actors.len() as f64 },
         }))
@@ -171,8 +232,34 @@ impl Learner for LearnerService {
         let lag = latest.saturating_sub(stats.policy_version);
         self.shared.metrics.actor_lag.observe(lag as f64);
         let mut actors = self.shared.actors.lock().map_err(|_| Status::internal("actor table lock poisoned"))?;
-        actors.insert(stats.actor_id.clone(), (stats, lag));
+        actors.report(stats, lag, Instant::now());
         self.shared.metrics.actors.set(actors.len() as i64);
         Ok(Response::new(pb::StatsAck { schema_version: SCHEMA_VERSION, latest_version: latest }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(id: &str) -> pb::ActorStats {
+        pb::ActorStats { schema_version: SCHEMA_VERSION, actor_id: id.into(), episodes: 3, ..Default::default() }
+    }
+
+    #[test]
+    fn silent_actors_expire_and_the_table_is_capped() {
+        let t0 = Instant::now();
+        let mut table = ActorTable::default();
+        table.report(report("a@1"), 0, t0);
+        table.report(report("b@1"), 2, t0 + Duration::from_secs(100));
+        table.expire(t0 + ACTOR_EXPIRY + Duration::from_secs(1));
+        let ids: Vec<&str> = table.live().map(|e| e.stats.actor_id.as_str()).collect();
+        assert_eq!(ids, vec!["b@1"], "the actor that stopped reporting is gone");
+        let later = t0 + Duration::from_secs(110);
+        for i in 0..MAX_ACTORS + 10 {
+            table.report(report(&format!("spam-{i}")), 0, later + Duration::from_millis(i as u64));
+        }
+        assert_eq!(table.len(), MAX_ACTORS);
+        assert!(table.live().all(|e| e.stats.actor_id != "b@1"), "the stalest was evicted first");
     }
 }

@@ -277,6 +277,26 @@ impl InsertWriter {
         security: &ClientSecurity,
         cancel: CancellationToken,
     ) -> Result<Self> {
+        Self::start_with_ack_log(endpoints, queue, rpc_timeout, security, cancel, None)
+    }
+
+    /// As [`InsertWriter::start`], also appending a line `<actor id> <sequence> <shard
+    /// endpoint>` to `ack_log` for every trajectory a shard acknowledged as stored (an
+    /// audit trail: everything in it must be in replay).
+    pub fn start_with_ack_log(
+        endpoints: &[String],
+        queue: usize,
+        rpc_timeout: Duration,
+        security: &ClientSecurity,
+        cancel: CancellationToken,
+        ack_log: Option<&std::path::Path>,
+    ) -> Result<Self> {
+        let ack_log = match ack_log {
+            Some(path) => Some(Arc::new(std::sync::Mutex::new(
+                std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(|e| Error::io(path, e))?,
+            ))),
+            None => None,
+        };
         if endpoints.is_empty() {
             return Err(Error::Config("no replay endpoints".into()));
         }
@@ -287,7 +307,14 @@ impl InsertWriter {
             let ch = channel(endpoint, rpc_timeout, security)?;
             let (tx, rx) = mpsc::channel(queue.max(1));
             queues.push(tx);
-            tasks.push(tokio::spawn(shard_writer(endpoint.clone(), client(ch), rx, stats.clone(), cancel.clone())));
+            tasks.push(tokio::spawn(shard_writer(
+                endpoint.clone(),
+                client(ch),
+                rx,
+                stats.clone(),
+                ack_log.clone(),
+                cancel.clone(),
+            )));
         }
         Ok(Self { queues, stats, tasks })
     }
@@ -337,6 +364,7 @@ async fn shard_writer(
     client: ReplayClient<AuthChannel>,
     mut queue: mpsc::Receiver<pb::InsertRequest>,
     stats: Arc<WriterStats>,
+    ack_log: Option<Arc<std::sync::Mutex<std::fs::File>>>,
     cancel: CancellationToken,
 ) {
     let mut unacked: VecDeque<pb::InsertRequest> = VecDeque::new();
@@ -396,6 +424,15 @@ async fn shard_writer(
                             stats.pending.fetch_sub(1, Ordering::Relaxed);
                             if ack.stored {
                                 stats.acked.fetch_add(1, Ordering::Relaxed);
+                                if let Some(log) = &ack_log {
+                                    use std::io::Write;
+                                    let line = format!("{} {} {endpoint}\n", ack.actor_id, ack.sequence);
+                                    if let Ok(mut f) = log.lock() {
+                                        if let Err(e) = f.write_all(line.as_bytes()) {
+                                            tracing::warn!(error = %e, "cannot append to the ack log");
+                                        }
+                                    }
+                                }
                             } else {
                                 stats.duplicates.fetch_add(1, Ordering::Relaxed);
                             }

@@ -98,6 +98,7 @@ async fn actor_replay_learner_round_trip() {
         max_episodes: None,
         sim: Default::default(),
         security: Default::default(),
+        ack_log: None,
     };
     let actor_inputs = ActorInputs {
         episodes: data.episodes("train").expect("train"),

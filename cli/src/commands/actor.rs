@@ -54,6 +54,10 @@ pub struct ActorArgs {
     /// Where instruction embeddings are cached.
     #[arg(long, default_value = "runs/cache")]
     pub cache_dir: std::path::PathBuf,
+    /// Append `<actor id> <sequence> <shard>` here for every trajectory replay
+    /// acknowledged as stored (an audit trail: all of it must be in replay).
+    #[arg(long)]
+    pub ack_log: Option<std::path::PathBuf>,
     /// TLS and token.
     #[command(flatten)]
     pub security: SecurityArgs,
@@ -78,6 +82,7 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<ExitCode> {
         max_episodes: args.max_episodes,
         sim: Default::default(),
         security: args.security.settings()?,
+        ack_log: args.ack_log.clone(),
     };
     let inputs = ActorInputs { episodes: data.episodes(&args.split)?, texts, features };
     let (rt, cancel) = runtime_with_shutdown()?;

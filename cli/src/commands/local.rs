@@ -293,6 +293,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
                 max_episodes: None,
                 sim: Default::default(),
                 security: security.clone(),
+                ack_log: None,
             };
             let inputs = ActorInputs { episodes: train.clone(), texts: texts.clone(), features: features.clone() };
             actors.push(tokio::spawn(vlngpt_actor::runner::run(config, inputs, None, actor_cancel.clone())));
