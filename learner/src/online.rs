@@ -151,6 +151,14 @@ pub struct StepReport {
 /// The stage file of an online checkpoint.
 pub const ONLINE_STATE: &str = "online.json";
 
+/// Reads a checkpoint's `online.json`; the error names the file and what is wrong.
+pub fn read_online_state(dir: &Path) -> Result<OnlineState> {
+    let path = dir.join(ONLINE_STATE);
+    let bytes = std::fs::read(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("{ONLINE_STATE}: {e}") })
+}
+
 /// Online checkpoints kept in a run directory (the newest ones).
 pub const KEPT_CHECKPOINTS: usize = 2;
 
@@ -231,9 +239,7 @@ impl OnlineTrainer {
         let (mut step, mut version, mut log_t, mut m, mut v) = (0, 0, config.init_temperature.ln(), 0.0, 0.0);
         if online_path.exists() {
             checkpoint::load_optimizer(dir, &mut optimizer)?;
-            let bytes = std::fs::read(&online_path).map_err(|e| Error::Io { path: online_path.clone(), source: e })?;
-            let s: OnlineState = serde_json::from_slice(&bytes)
-                .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("online.json: {e}") })?;
+            let s = read_online_state(dir)?;
             (step, version, log_t, m, v) = (s.step, s.version, s.log_temperature, s.temperature_m, s.temperature_v);
             optimizer.step = s.step as i64;
         }

@@ -41,15 +41,16 @@ pub fn learner_client(
 
 /// Reassembles the chunks of one version.
 #[derive(Debug, Default)]
-struct Assembly {
+pub struct Assembly {
     version: u64,
     next: u32,
     buffer: BytesMut,
 }
 
 impl Assembly {
-    /// Adds a chunk; returns a complete version when this was its last chunk.
-    fn push(&mut self, c: pb::WeightChunk) -> std::result::Result<Option<ReceivedWeights>, String> {
+    /// Adds a chunk; returns a complete version when this was its last chunk, or says what
+    /// is wrong with the chunk (naming `WeightChunk`).
+    pub fn push(&mut self, c: pb::WeightChunk) -> std::result::Result<Option<ReceivedWeights>, String> {
         if c.schema_version != SCHEMA_VERSION {
             return Err(format!("WeightChunk: schema version {}", c.schema_version));
         }
