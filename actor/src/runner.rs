@@ -21,7 +21,7 @@ use vlngpt_common::policy::model::VlnGpt;
 use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::SimConfig;
-use vlngpt_common::trajectory::{RecordKey, TrajectoryRecord};
+use vlngpt_common::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
 use vlngpt_learner::subscriber::{learner_client, run_subscriber, ReceivedWeights};
 use vlngpt_learner::weights::{load_unpacked, metadata, unpack};
 use vlngpt_proto::security::SecuritySettings;

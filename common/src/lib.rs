@@ -16,7 +16,6 @@ pub mod embedded;
 pub mod error;
 pub mod f32_safetensors;
 pub mod features;
-pub mod fingerprint;
 pub mod floorplan;
 pub mod geometry;
 pub mod graph;
@@ -26,7 +25,6 @@ pub mod policy;
 pub mod predictions;
 pub mod progress;
 pub mod r2r;
-pub mod returns;
 pub mod reward;
 pub mod scene;
 pub mod semantic_features;
@@ -38,3 +36,5 @@ pub mod torch_check;
 pub mod trajectory;
 
 pub use error::{Error, Result};
+/// The plain trajectory model and its return formula live in the wire crate.
+pub use vlngpt_proto::{fingerprint, returns};

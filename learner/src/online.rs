@@ -28,7 +28,7 @@ use vlngpt_common::policy::observation::{collate, expert_trajectory, StepRecord,
 use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::scene::Scene;
-use vlngpt_common::trajectory::{RecordKey, TrajectoryRecord};
+use vlngpt_common::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
 
 use crate::checkpoint::{self, CheckpointState};
 use crate::error::{Error, Result};

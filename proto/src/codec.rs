@@ -1,8 +1,8 @@
 //! Trajectory payloads: prost encoding then zstd compression, and the reverse with a
 //! ceiling on the decompressed size (a small payload cannot expand into gigabytes).
 
+use crate::trajectory::TrajectoryRecord;
 use prost::Message;
-use vlngpt_common::trajectory::TrajectoryRecord;
 
 use crate::error::{Result, WireError};
 use crate::pb;

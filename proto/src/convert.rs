@@ -1,7 +1,7 @@
 //! Conversions between wire messages and domain types; every `TryFrom` validates what a
 //! peer could get wrong and names the field.
 
-use vlngpt_common::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
+use crate::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
 
 use crate::error::{Result, WireError};
 use crate::{check_schema, pb};

@@ -9,9 +9,12 @@
 pub mod codec;
 pub mod convert;
 pub mod error;
+pub mod fingerprint;
 pub mod grpc_codec;
+pub mod returns;
 pub mod security;
 pub mod telemetry;
+pub mod trajectory;
 pub mod transport;
 
 pub use error::{Result, WireError};

@@ -130,6 +130,34 @@ pub fn channel(uri: &str, connect_timeout: Duration, security: &ClientSecurity) 
     Ok(AuthChannel::new(channel, security.token.clone()))
 }
 
+/// A token cancelled on SIGTERM or Ctrl-C (spawned on the current runtime): how every
+/// vlngpt process shuts down cleanly.
+pub fn cancel_on_shutdown_signal() -> tokio_util::sync::CancellationToken {
+    let cancel = tokio_util::sync::CancellationToken::new();
+    let c = cancel.clone();
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(mut term) => {
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                }
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("shutting down");
+        c.cancel();
+    });
+    cancel
+}
+
 #[cfg(test)]
 mod tests {
     use super::{host_of, normalize_uri, parse_address_map};

@@ -19,9 +19,9 @@ use bytes::Bytes;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
-use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::security::{AuthChannel, ClientSecurity};
+use vlngpt_proto::trajectory::TrajectoryRecord;
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 
 use crate::error::{Error, Result};

@@ -6,9 +6,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use vlngpt_common::plot::BarChart;
-use vlngpt_common::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb;
+use vlngpt_proto::trajectory::TrajectoryRecord;
 
 use crate::error::Result;
 
@@ -333,11 +332,23 @@ pub fn to_json(e: &Entry, newest_version: u64) -> serde_json::Value {
     })
 }
 
+/// A histogram: bins with lower edges `edges[i]` and upper edges `edges[i + 1]` (drawn by
+/// `vlngpt replay stats`, printed by [`render_text`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Histogram {
+    /// What is counted.
+    pub title: String,
+    /// Bin edges (one more than the counts).
+    pub edges: Vec<f64>,
+    /// Count per bin.
+    pub counts: Vec<u64>,
+}
+
 /// A histogram of `values` with equal-width bins over their range, at most `bins` of them
 /// (integer data gets one bin per value when there are few); non-finite values are left
 /// out.
-pub fn histogram(title: &str, values: &[f64], bins: usize, integer: bool) -> BarChart {
-    let chart = |edges, counts| BarChart { title: title.into(), x_label: title.into(), edges, counts };
+pub fn histogram(title: &str, values: &[f64], bins: usize, integer: bool) -> Histogram {
+    let chart = |edges, counts| Histogram { title: title.into(), edges, counts };
     let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
     let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     if finite.is_empty() {
@@ -360,7 +371,7 @@ pub fn histogram(title: &str, values: &[f64], bins: usize, integer: bool) -> Bar
 }
 
 /// A histogram as text bars, one line per bin.
-pub fn render_text(h: &BarChart, width: usize) -> String {
+pub fn render_text(h: &Histogram, width: usize) -> String {
     let max = h.counts.iter().copied().max().unwrap_or(0).max(1);
     let mut out = format!("{}\n", h.title);
     for (i, c) in h.counts.iter().enumerate() {
@@ -372,7 +383,7 @@ pub fn render_text(h: &BarChart, width: usize) -> String {
 
 /// The `stats` histograms: return, length, policy lag (against the newest version) and
 /// success.
-pub fn histograms(entries: &[Entry]) -> Vec<BarChart> {
+pub fn histograms(entries: &[Entry]) -> Vec<Histogram> {
     let newest = entries.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
     let col = |f: &dyn Fn(&Entry) -> f64| entries.iter().map(f).collect::<Vec<_>>();
     vec![

@@ -10,6 +10,7 @@
 //! over several shards by episode id and samples from all of them in proportion to their
 //! sizes.
 
+pub mod cli;
 pub mod client;
 pub mod client_limits;
 pub mod config;

@@ -210,6 +210,7 @@ fn valid_prefix(batch: Vec<pb::InsertRequest>) -> (Vec<(Item, Bytes)>, Option<St
 
 async fn insert_stream(
     shard: Arc<Shard>,
+    peer: String,
     mut inbound: Streaming<pb::InsertRequest>,
     tx: mpsc::Sender<Result<pb::InsertAck, Status>>,
 ) {
@@ -226,6 +227,7 @@ async fn insert_stream(
             _ = tokio::time::sleep(idle) => {
                 // frees the slot of a client that holds a stream open without sending
                 shard.metrics.idle_streams.inc();
+                tracing::info!(%peer, idle_ms = idle.as_millis() as u64, "closing an idle insert stream");
                 let _ = tx.send(Err(Status::deadline_exceeded(format!(
                     "insert stream idle for {} ms: closed (open a new one to insert again)",
                     idle.as_millis()
@@ -240,7 +242,7 @@ async fn insert_stream(
             Err(status) => {
                 // undecodable or oversized messages, or a client that went away
                 shard.metrics.rejected.inc();
-                tracing::warn!(%status, "insert stream failed on receipt");
+                tracing::warn!(%peer, %status, "insert stream failed on receipt");
                 let _ = tx.send(Err(status)).await;
                 return;
             }
@@ -282,7 +284,7 @@ async fn insert_stream(
         }
         if let Some(status) = error {
             shard.metrics.rejected.inc();
-            tracing::warn!(%status, "rejected insert");
+            tracing::warn!(%peer, %status, "rejected insert");
             let _ = tx.send(Err(status)).await;
             return;
         }
@@ -373,14 +375,16 @@ impl Replay for ReplayService {
         if open >= limit {
             self.shard.insert_streams.fetch_sub(1, Ordering::AcqRel);
             self.shard.metrics.refused_streams.inc();
+            tracing::warn!(peer = ?request.remote_addr(), limit, "insert stream refused: every slot is taken");
             return Err(Status::resource_exhausted(format!("this shard already has {limit} insert streams open")));
         }
         self.shard.metrics.insert_streams.set(open as i64 + 1);
+        let peer = request.remote_addr().map_or_else(|| "unknown peer".to_string(), |a| a.to_string());
         let inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(2 * MAX_INSERT_BATCH);
         let shard = self.shard.clone();
         tokio::spawn(async move {
-            insert_stream(shard.clone(), inbound, tx).await;
+            insert_stream(shard.clone(), peer, inbound, tx).await;
             let now = shard.insert_streams.fetch_sub(1, Ordering::AcqRel) - 1;
             shard.metrics.insert_streams.set(now as i64);
         });

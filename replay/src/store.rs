@@ -553,7 +553,7 @@ impl Store {
 
 #[cfg(test)]
 mod tests {
-    use vlngpt_common::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
+    use vlngpt_proto::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
 
     use super::*;
     use crate::faults::{Fault, FaultInjector};

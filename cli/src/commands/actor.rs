@@ -81,7 +81,7 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         max_episodes: args.max_episodes,
         sim: Default::default(),
-        security: args.security.settings()?,
+        security: args.security.settings().map_err(anyhow::Error::msg)?,
         ack_log: args.ack_log.clone(),
     };
     let inputs = ActorInputs { episodes: data.episodes(&args.split)?, texts, features };

@@ -184,7 +184,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<ExitCode> {
         rpc_timeout: Duration::from_secs(10),
         progress: true,
         device,
-        security: args.security.settings()?,
+        security: args.security.settings().map_err(anyhow::Error::msg)?,
         linger: args.linger,
     };
     let inputs = LearnerInputs { data, texts, encoder_identity: encoder.identity() };

@@ -209,29 +209,10 @@ pub fn embed_data(
 /// A multi-threaded runtime and a cancellation token that Ctrl-C (or SIGTERM) fires.
 pub fn runtime_with_shutdown() -> anyhow::Result<(tokio::runtime::Runtime, tokio_util::sync::CancellationToken)> {
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the async runtime")?;
-    let cancel = tokio_util::sync::CancellationToken::new();
-    let c = cancel.clone();
-    rt.spawn(async move {
-        #[cfg(unix)]
-        {
-            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => {
-                    let _ = tokio::signal::ctrl_c().await;
-                    c.cancel();
-                    return;
-                }
-            };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-        }
-        #[cfg(not(unix))]
-        let _ = tokio::signal::ctrl_c().await;
-        tracing::info!("shutting down");
-        c.cancel();
-    });
+    let cancel = {
+        let _guard = rt.enter();
+        vlngpt_proto::transport::cancel_on_shutdown_signal()
+    };
     Ok((rt, cancel))
 }
 

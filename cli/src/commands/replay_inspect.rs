@@ -10,7 +10,7 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use vlngpt_common::dataset::{DataSource, NavData};
-use vlngpt_common::plot::draw_bar_charts;
+use vlngpt_common::plot::{draw_bar_charts, BarChart};
 use vlngpt_replay::client::ShardInspector;
 use vlngpt_replay::inspect::{self, Entry, Filter, Totals};
 
@@ -173,7 +173,7 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 }
 
 fn inspectors(endpoints: &[String], security: &SecurityArgs, timeout: Duration) -> anyhow::Result<Vec<ShardInspector>> {
-    let security = security.settings()?.client()?;
+    let security = security.settings().map_err(anyhow::Error::msg)?.client()?;
     endpoints.iter().map(|e| ShardInspector::new(e, timeout, &security).map_err(anyhow::Error::from)).collect()
 }
 
@@ -355,9 +355,13 @@ pub fn stats(args: &StatsArgs) -> anyhow::Result<ExitCode> {
     for (v, n) in inspect::by_version(&found) {
         println!("  {v:>6}  {n}");
     }
-    draw_bar_charts(&args.out, &hists)?;
+    let charts: Vec<BarChart> = hists
+        .into_iter()
+        .map(|h| BarChart { x_label: h.title.clone(), title: h.title, edges: h.edges, counts: h.counts })
+        .collect();
+    draw_bar_charts(&args.out, &charts)?;
     let svg = args.out.with_extension("svg");
-    draw_bar_charts(&svg, &hists)?;
+    draw_bar_charts(&svg, &charts)?;
     println!("histograms drawn in {} and {}", args.out.display(), svg.display());
     Ok(ExitCode::SUCCESS)
 }
