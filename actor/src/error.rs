@@ -6,9 +6,9 @@ pub enum Error {
     /// Simulator, data or model errors.
     #[error(transparent)]
     Common(#[from] vlngpt_common::Error),
-    /// Weights that cannot be used.
+    /// Weights that cannot be used (a bad snapshot from the learner).
     #[error(transparent)]
-    Learner(#[from] vlngpt_learner::Error),
+    Weights(#[from] vlngpt_proto::WireError),
     /// Replay failed.
     #[error(transparent)]
     Replay(#[from] vlngpt_replay::Error),

@@ -19,12 +19,12 @@ use vlngpt_common::features::FeatureStore;
 use vlngpt_common::policy::config::PolicyConfig;
 use vlngpt_common::policy::model::VlnGpt;
 use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
+use vlngpt_common::policy::weights::load_unpacked;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::SimConfig;
 use vlngpt_common::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
-use vlngpt_learner::subscriber::{learner_client, run_subscriber, ReceivedWeights};
-use vlngpt_learner::weights::{load_unpacked, metadata, unpack};
 use vlngpt_proto::security::SecuritySettings;
+use vlngpt_proto::weights::{learner_client, metadata, run_subscriber, unpack, ReceivedWeights};
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::client::InsertWriter;
 
@@ -183,7 +183,7 @@ pub async fn run(
 
     let counters = Arc::new(Progress::default());
     let reporter = {
-        let client = learner_client(&config.learner, config.rpc_timeout, &security)?;
+        let client = learner_client(&config.learner, config.rpc_timeout, &security).map_err(Error::Config)?;
         let (id, every, timeout, c) = (actor_id.clone(), config.stats_every, config.rpc_timeout, local.clone());
         let counters = counters.clone();
         let metrics = metrics.clone();

@@ -61,6 +61,9 @@ pub enum Error {
         /// What is wrong.
         message: String,
     },
+    /// A weight snapshot that cannot be made or loaded.
+    #[error("weights: {0}")]
+    Weights(String),
     /// libtorch reported an error.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),

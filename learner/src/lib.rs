@@ -15,7 +15,5 @@ pub mod optim;
 pub mod pretrain;
 pub mod server;
 pub mod service;
-pub mod subscriber;
-pub mod weights;
 
 pub use error::{Error, Result};

@@ -329,13 +329,13 @@ impl OnlineTrainer {
     /// The next weight version of the current parameters, carrying in its metadata what
     /// an actor needs to build and condition the policy (its configuration and the
     /// exploration and evaluation target returns).
-    pub fn next_snapshot(&mut self) -> Result<crate::weights::WeightSnapshot> {
+    pub fn next_snapshot(&mut self) -> Result<vlngpt_proto::weights::WeightSnapshot> {
         let metadata = HashMap::from([
             ("policy".to_string(), serde_json::to_string(self.model.config()).unwrap_or_default()),
             ("exploration_return".to_string(), self.exploration_return().to_string()),
             ("eval_return".to_string(), self.eval_return().to_string()),
         ]);
-        let snap = crate::weights::snapshot_with(
+        let snap = vlngpt_common::policy::weights::snapshot_with(
             &self.vs,
             self.version + 1,
             self.step,

@@ -14,10 +14,10 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use vlngpt_proto::pb::learner_server::Learner;
-use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION, WEIGHT_CHUNK_BYTES};
+use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
 use crate::metrics::LearnerMetrics;
-use crate::weights::WeightSnapshot;
+use vlngpt_proto::weights::{chunks, WeightSnapshot};
 
 /// An actor that has not reported for this long is dropped from the table (actors report
 /// every few seconds; a stopped or restarted one comes back under a new id).
@@ -115,27 +115,6 @@ impl LearnerShared {
         self.metrics.weight_bytes.set(snapshot.data.len() as i64);
         self.latest.send_replace(Some(Arc::new(snapshot)));
     }
-}
-
-/// Splits a snapshot into stream chunks.
-pub fn chunks(s: &WeightSnapshot) -> Vec<pb::WeightChunk> {
-    let count = s.data.len().div_ceil(WEIGHT_CHUNK_BYTES).max(1);
-    (0..count)
-        .map(|i| {
-            let start = i * WEIGHT_CHUNK_BYTES;
-            let end = (start + WEIGHT_CHUNK_BYTES).min(s.data.len());
-            pb::WeightChunk {
-                schema_version: SCHEMA_VERSION,
-                version: s.version,
-                index: i as u32,
-                count: count as u32,
-                total_bytes: s.data.len() as u64,
-                crc32: s.crc32,
-                dtype: s.dtype.to_string(),
-                data: s.data.slice(start..end),
-            }
-        })
-        .collect()
 }
 
 /// The service.

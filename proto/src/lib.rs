@@ -16,6 +16,7 @@ pub mod security;
 pub mod telemetry;
 pub mod trajectory;
 pub mod transport;
+pub mod weights;
 
 pub use error::{Result, WireError};
 

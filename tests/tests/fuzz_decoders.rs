@@ -127,7 +127,7 @@ proptest! {
             })
             .collect();
         let which = which % chunks.len();
-        let mut assembly = vlngpt_learner::subscriber::Assembly::default();
+        let mut assembly = vlngpt_proto::weights::Assembly::default();
         let mut done = None;
         for (i, c) in chunks.iter().enumerate() {
             let c = if i == which {

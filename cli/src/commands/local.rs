@@ -164,7 +164,7 @@ async fn live_summary(
     every: Duration,
     cancel: tokio_util::sync::CancellationToken,
 ) {
-    let Ok(mut client) = vlngpt_learner::subscriber::learner_client(&learner, Duration::from_secs(5), &security) else {
+    let Ok(mut client) = vlngpt_proto::weights::learner_client(&learner, Duration::from_secs(5), &security) else {
         return;
     };
     let started = Instant::now();

@@ -8,3 +8,4 @@ pub mod inference;
 pub mod model;
 pub mod observation;
 pub mod rollout;
+pub mod weights;

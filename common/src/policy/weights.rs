@@ -1,6 +1,7 @@
-//! Versioned weight snapshots for broadcast: the policy's variables as a safetensors file
-//! (f32, or f16 to halve the bytes), zstd-compressed, with a CRC-32; and the reverse, loading
-//! a received snapshot into a [`VarStore`] with its names and shapes checked.
+//! The policy's variables as a weight snapshot for broadcast (safetensors, f32 or f16 to
+//! halve the bytes, zstd-compressed, with a CRC-32; the format and the stream are
+//! `vlngpt_proto::weights`), and the reverse: loading a received snapshot into a
+//! [`VarStore`] with its names and shapes checked.
 
 use std::collections::BTreeMap;
 
@@ -9,27 +10,9 @@ use safetensors::tensor::{Dtype, TensorView};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
+use vlngpt_proto::weights::{unpack, WeightSnapshot};
+
 use crate::error::{Error, Result};
-
-/// Largest decompressed snapshot accepted (the paper preset is about 0.5 GB in f32).
-pub const MAX_SNAPSHOT_BYTES: usize = 2 << 30;
-
-/// One published version of the weights.
-#[derive(Debug, Clone)]
-pub struct WeightSnapshot {
-    /// Monotonic version (1, 2, ...).
-    pub version: u64,
-    /// Learner step it was taken at.
-    pub step: u64,
-    /// `float32` or `float16`.
-    pub dtype: &'static str,
-    /// zstd-compressed safetensors bytes.
-    pub data: Bytes,
-    /// CRC-32 of `data`.
-    pub crc32: u32,
-    /// Uncompressed size.
-    pub raw_bytes: usize,
-}
 
 fn snapshot_error(message: impl Into<String>) -> Error {
     Error::Weights(message.into())
@@ -76,24 +59,10 @@ pub fn snapshot(vs: &VarStore, version: u64, step: u64, half: bool, zstd_level: 
     snapshot_with(vs, version, step, half, zstd_level, None)
 }
 
-/// Checks and decompresses a snapshot; returns the safetensors bytes.
-pub fn unpack(data: &[u8], crc32: u32) -> Result<Vec<u8>> {
-    if crc32fast::hash(data) != crc32 {
-        return Err(snapshot_error("checksum mismatch"));
-    }
-    zstd::bulk::decompress(data, MAX_SNAPSHOT_BYTES).map_err(|e| snapshot_error(format!("zstd: {e}")))
-}
-
-/// The metadata of unpacked snapshot bytes.
-pub fn metadata(raw: &[u8]) -> Result<std::collections::HashMap<String, String>> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(raw).map_err(|e| snapshot_error(e.to_string()))?;
-    Ok(meta.metadata().clone().unwrap_or_default())
-}
-
 /// Checks, decompresses and loads a snapshot into `vs` (every variable must be present
 /// with its shape).
 pub fn load_snapshot(vs: &VarStore, data: &[u8], crc32: u32) -> Result<()> {
-    load_unpacked(vs, &unpack(data, crc32)?)
+    load_unpacked(vs, &unpack(data, crc32).map_err(|e| snapshot_error(e.to_string()))?)
 }
 
 /// Loads unpacked snapshot bytes into `vs`.
@@ -124,8 +93,8 @@ pub fn load_unpacked(vs: &VarStore, raw: &[u8]) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use vlngpt_common::policy::config::{PolicyConfig, Preset};
-    use vlngpt_common::policy::model::VlnGpt;
+    use crate::policy::config::{PolicyConfig, Preset};
+    use crate::policy::model::VlnGpt;
 
     use super::*;
 

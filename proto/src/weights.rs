@@ -1,7 +1,10 @@
-//! The actor side of the weight stream: keeps a subscription to the learner open,
-//! reassembles and checks each version's chunks, and hands complete versions over through
-//! a watch channel (only the newest matters). Reconnects with backoff; HTTP/2 keepalives
-//! detect a dead learner, so nothing waits forever.
+//! The weight protocol, in one place: a published version ([`WeightSnapshot`]: the
+//! policy's variables as zstd-compressed safetensors with a CRC-32), its chunking under the
+//! message limit ([`chunks`]), the actor side of the stream (reassembly with order, length
+//! and checksum checks, [`Assembly`]; the subscription that keeps the newest version,
+//! [`run_subscriber`]) and unpacking ([`unpack`], [`metadata`]). Turning variables into a
+//! snapshot and back needs libtorch and lives with the policy
+//! (`vlngpt_common::policy::weights`).
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -9,11 +12,70 @@ use std::time::Duration;
 use bytes::{Bytes, BytesMut};
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
-use vlngpt_proto::pb::learner_client::LearnerClient;
-use vlngpt_proto::security::{AuthChannel, ClientSecurity};
-use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 
-use crate::error::{Error, Result};
+use crate::error::WireError;
+use crate::pb::learner_client::LearnerClient;
+use crate::security::{AuthChannel, ClientSecurity};
+use crate::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION, WEIGHT_CHUNK_BYTES};
+
+fn weights_error(message: impl Into<String>) -> WireError {
+    WireError::Decode { what: "weights", reason: message.into() }
+}
+
+/// Largest decompressed snapshot accepted (the paper preset is about 0.5 GB in f32).
+pub const MAX_SNAPSHOT_BYTES: usize = 2 << 30;
+
+/// One published version of the weights.
+#[derive(Debug, Clone)]
+pub struct WeightSnapshot {
+    /// Monotonic version (1, 2, ...).
+    pub version: u64,
+    /// Learner step it was taken at.
+    pub step: u64,
+    /// `float32` or `float16`.
+    pub dtype: &'static str,
+    /// zstd-compressed safetensors bytes.
+    pub data: Bytes,
+    /// CRC-32 of `data`.
+    pub crc32: u32,
+    /// Uncompressed size.
+    pub raw_bytes: usize,
+}
+
+/// Splits a snapshot into stream chunks.
+pub fn chunks(s: &WeightSnapshot) -> Vec<pb::WeightChunk> {
+    let count = s.data.len().div_ceil(WEIGHT_CHUNK_BYTES).max(1);
+    (0..count)
+        .map(|i| {
+            let start = i * WEIGHT_CHUNK_BYTES;
+            let end = (start + WEIGHT_CHUNK_BYTES).min(s.data.len());
+            pb::WeightChunk {
+                schema_version: SCHEMA_VERSION,
+                version: s.version,
+                index: i as u32,
+                count: count as u32,
+                total_bytes: s.data.len() as u64,
+                crc32: s.crc32,
+                dtype: s.dtype.to_string(),
+                data: s.data.slice(start..end),
+            }
+        })
+        .collect()
+}
+
+/// Checks and decompresses a snapshot; returns the safetensors bytes.
+pub fn unpack(data: &[u8], crc32: u32) -> Result<Vec<u8>, WireError> {
+    if crc32fast::hash(data) != crc32 {
+        return Err(weights_error("checksum mismatch"));
+    }
+    zstd::bulk::decompress(data, MAX_SNAPSHOT_BYTES).map_err(|e| weights_error(format!("zstd: {e}")))
+}
+
+/// The metadata of unpacked snapshot bytes.
+pub fn metadata(raw: &[u8]) -> Result<std::collections::HashMap<String, String>, WireError> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(raw).map_err(|e| weights_error(e.to_string()))?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
 
 /// A complete, checksummed weight version as received.
 #[derive(Debug, Clone)]
@@ -31,9 +93,8 @@ pub fn learner_client(
     endpoint: &str,
     connect_timeout: Duration,
     security: &ClientSecurity,
-) -> Result<LearnerClient<AuthChannel>> {
-    let channel = vlngpt_proto::transport::channel(endpoint, connect_timeout, security)
-        .map_err(|e| Error::Config(format!("learner {e}")))?;
+) -> Result<LearnerClient<AuthChannel>, String> {
+    let channel = crate::transport::channel(endpoint, connect_timeout, security).map_err(|e| format!("learner {e}"))?;
     Ok(LearnerClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
@@ -54,11 +115,10 @@ impl Assembly {
         if c.schema_version != SCHEMA_VERSION {
             return Err(format!("WeightChunk: schema version {}", c.schema_version));
         }
-        if c.total_bytes > crate::weights::MAX_SNAPSHOT_BYTES as u64 {
+        if c.total_bytes > MAX_SNAPSHOT_BYTES as u64 {
             return Err(format!(
                 "WeightChunk: a {}-byte version exceeds the {}-byte limit",
-                c.total_bytes,
-                crate::weights::MAX_SNAPSHOT_BYTES
+                c.total_bytes, MAX_SNAPSHOT_BYTES
             ));
         }
         if c.index == 0 {
@@ -93,7 +153,7 @@ pub async fn run_subscriber(
     out: watch::Sender<Option<Arc<ReceivedWeights>>>,
     security: ClientSecurity,
     cancel: CancellationToken,
-) -> Result<()> {
+) -> Result<(), String> {
     let client = learner_client(&endpoint, Duration::from_secs(5), &security)?;
     let mut backoff = Duration::from_millis(100);
     loop {
