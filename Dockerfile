@@ -16,6 +16,7 @@ COPY .cargo .cargo
 COPY scripts scripts
 RUN bash scripts/setup.sh
 COPY common common
+COPY policy policy
 COPY proto proto
 COPY replay replay
 COPY learner learner
@@ -23,9 +24,10 @@ COPY actor actor
 COPY cli cli
 COPY tests tests
 COPY bench bench
-RUN cargo build --release -p vlngpt \
+RUN cargo build --release -p vlngpt -p vlngpt-replay \
  && mkdir -p /out/bin /out/torch \
  && cp target/release/vlngpt /out/bin/vlngpt \
+ && cp target/release/vlngpt-replay /out/bin/vlngpt-replay \
  && site="$(.venv/bin/python -c 'import site; print(site.getsitepackages()[0])')" \
  # libtorch finds its CUDA libraries through rpaths relative to site-packages: keep that layout
  && mkdir -p /out/torch/site-packages/torch \
@@ -42,6 +44,7 @@ RUN apt-get update \
 COPY --from=build /out/torch /opt/torch
 COPY --from=build /out/minilm /opt/minilm
 COPY --from=build /out/bin/vlngpt /usr/local/bin/vlngpt
+COPY --from=build /out/bin/vlngpt-replay /usr/local/bin/vlngpt-replay
 ENV LD_LIBRARY_PATH=/opt/torch/site-packages/torch/lib \
     VLNGPT_MINILM_DIR=/opt/minilm \
     VLNGPT_FONT=/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf

@@ -6,6 +6,9 @@ pub enum Error {
     /// Simulator, data or model errors.
     #[error(transparent)]
     Common(#[from] vlngpt_common::Error),
+    /// Policy, encoder and rollout errors.
+    #[error(transparent)]
+    Policy(#[from] vlngpt_policy::Error),
     /// Weights that cannot be used (a bad snapshot from the learner).
     #[error(transparent)]
     Weights(#[from] vlngpt_proto::WireError),

@@ -6,9 +6,9 @@ use std::time::Instant;
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
-use vlngpt_common::policy::config::{PolicyConfig, Preset};
-use vlngpt_common::policy::inference::IncrementalPolicy;
-use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
+use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::inference::IncrementalPolicy;
+use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 
 fn random_batch(b: i64, t: i64, c: &PolicyConfig, cands: i64) -> SequenceBatch {
     let f = (Kind::Float, Device::Cpu);

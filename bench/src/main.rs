@@ -251,10 +251,9 @@ fn policy(args: &Args) -> anyhow::Result<serde_json::Value> {
     // KV-cache decoding against full recompute, t = 1..=15, batch 64, small and paper; the
     // incremental side is exactly what an actor does per decision.
     let mut decoding_results = serde_json::Map::new();
-    for (name, preset) in [
-        ("small", vlngpt_common::policy::config::Preset::Small),
-        ("paper", vlngpt_common::policy::config::Preset::Paper),
-    ] {
+    for (name, preset) in
+        [("small", vlngpt_policy::config::Preset::Small), ("paper", vlngpt_policy::config::Preset::Paper)]
+    {
         let (incremental, full) = decoding::measure(preset, 64, 15, 2);
         println!(
             "decoding 15 steps x 64 episodes ({name}): kv-cache {:.3} s, full recompute {:.3} s, speed-up {:.1}x",

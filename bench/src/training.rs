@@ -12,10 +12,10 @@ use anyhow::{bail, Context};
 use serde_json::{json, Value};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
-use vlngpt_common::policy::config::{PolicyConfig, Preset};
-use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
 use vlngpt_learner::optim::AdamW;
 use vlngpt_learner::pretrain::masked_cross_entropy;
+use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 
 /// Shapes of one measurement.
 #[derive(Debug, Clone, Copy)]

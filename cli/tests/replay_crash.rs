@@ -13,24 +13,20 @@ use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::store::Store;
 use vlngpt_tests::synthetic_insert;
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+/// Starts a shard on its own port 0; returns it with its address.
+fn start(dir: &std::path::Path) -> (Child, String) {
+    vlngpt_tests::spawn_listening(
+        Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+            .args(["replay", "serve", "--listen", "127.0.0.1:0", "--sync", "always", "--dir"])
+            .arg(dir)
+            .stderr(Stdio::null()),
+    )
 }
 
-fn start(dir: &std::path::Path, port: u16) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_vlngpt"))
-        .args(["replay", "serve", "--listen", &format!("127.0.0.1:{port}"), "--sync", "always", "--dir"])
-        .arg(dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("start vlngpt replay serve")
-}
-
-async fn connect(port: u16) -> ReplayClient<tonic::transport::Channel> {
+async fn connect(addr: &str) -> ReplayClient<tonic::transport::Channel> {
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        if let Ok(mut c) = ReplayClient::connect(format!("http://127.0.0.1:{port}")).await {
+        if let Ok(mut c) = ReplayClient::connect(addr.to_string()).await {
             if c.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.is_ok() {
                 return c;
             }
@@ -48,9 +44,8 @@ fn request(seq: u64) -> pb::InsertRequest {
 async fn sigkill_mid_stream_loses_nothing_acknowledged() {
     let dir = tempfile::tempdir().expect("tempdir");
     let shard_dir = dir.path().join("shard");
-    let port = free_port();
-    let mut child = start(&shard_dir, port);
-    let mut client = connect(port).await;
+    let (mut child, addr) = start(&shard_dir);
+    let mut client = connect(&addr).await;
     let (tx, rx) = tokio::sync::mpsc::channel(64);
     let feeder = tokio::spawn(async move {
         for seq in 1..=5_000u64 {
@@ -75,9 +70,8 @@ async fn sigkill_mid_stream_loses_nothing_acknowledged() {
     assert!(acked.len() >= 300, "acknowledged {}", acked.len());
 
     // restart on the same directory: everything acknowledged is there, resends are duplicates
-    let port = free_port();
-    let mut child = start(&shard_dir, port);
-    let mut client = connect(port).await;
+    let (mut child, addr) = start(&shard_dir);
+    let mut client = connect(&addr).await;
     let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
     assert!(info.size >= acked.len() as u64, "{} stored after restart, {} acknowledged", info.size, acked.len());
     let mut some: Vec<u64> = acked.iter().copied().collect();

@@ -3,7 +3,6 @@
 //! impossible) and a client padding its inserts to pin server memory.
 
 use std::collections::BTreeSet;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -12,21 +11,14 @@ use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_tests::{bulky_insert, synthetic_insert};
 
-/// Starts a shard on port 0 and returns it with the address it printed.
+/// Starts a shard on its own port 0 and returns it with its address.
 fn start(args: &[&str]) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_vlngpt"))
-        .args(["replay", "serve", "--listen", "127.0.0.1:0"])
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start vlngpt replay serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).expect("read the listening line");
-    let addr = line.trim().rsplit(' ').next().expect("address").to_string();
-    assert!(line.contains("listening on"), "unexpected first line: {line}");
-    (child, format!("http://{addr}"))
+    vlngpt_tests::spawn_listening(
+        Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+            .args(["replay", "serve", "--listen", "127.0.0.1:0"])
+            .args(args)
+            .stderr(Stdio::inherit()),
+    )
 }
 
 async fn connect(addr: &str) -> ReplayClient<tonic::transport::Channel> {

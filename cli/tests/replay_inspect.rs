@@ -13,10 +13,6 @@ use vlngpt_tests::synthetic_record;
 
 const TOKEN: &str = "inspect-token-0123";
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
-}
-
 fn vlngpt(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_vlngpt")).args(args).env("VLNGPT_AUTH_TOKEN", TOKEN).output().expect("run vlngpt")
 }
@@ -54,18 +50,15 @@ fn file_digests(dir: &std::path::Path) -> Vec<(String, u32, u64)> {
 fn inspection_live_and_offline() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("segments");
-    let port = free_port();
-    let endpoint = format!("127.0.0.1:{port}");
-    let server = Server(
+    let (child, url) = vlngpt_tests::spawn_listening(
         Command::new(env!("CARGO_BIN_EXE_vlngpt"))
-            .args(["replay", "serve", "--listen", &endpoint, "--sync", "always", "--dir"])
+            .args(["replay", "serve", "--listen", "127.0.0.1:0", "--sync", "always", "--dir"])
             .arg(&dir)
             .env("VLNGPT_AUTH_TOKEN", TOKEN)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start replay"),
+            .stderr(Stdio::null()),
     );
+    let server = Server(child);
+    let endpoint = url.trim_start_matches("http://").to_string();
     // twelve trajectories: versions 1..=3, even sequences succeed, lengths 2..=7
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let security = SecuritySettings { token: Some(TOKEN.into()), ..Default::default() }.client().expect("security");

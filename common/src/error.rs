@@ -61,12 +61,6 @@ pub enum Error {
         /// What is wrong.
         message: String,
     },
-    /// A weight snapshot that cannot be made or loaded.
-    #[error("weights: {0}")]
-    Weights(String),
-    /// libtorch reported an error.
-    #[error("libtorch: {0}")]
-    Torch(#[from] tch::TchError),
 }
 
 /// Result alias for this crate.
@@ -95,12 +89,12 @@ impl Error {
 }
 
 /// Reads a whole file, naming it in the error.
-pub(crate) fn read_file(path: &std::path::Path) -> Result<Vec<u8>> {
+pub fn read_file(path: &std::path::Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
 
 /// Writes a whole file (creating parent directories), naming it in the error.
-pub(crate) fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+pub fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     if let Some(parent) = path.parent() {
         if !parent.as_os_str().is_empty() {
             std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;

@@ -2,9 +2,8 @@
 //! (graphs, shortest paths, panoramic candidates, rewards, batched environments), R2R data
 //! and the official metrics, the embedded environment, and the feature store.
 //!
-//! It also holds what actors and the learner both run: the text encoders ([`text`]), the
-//! VLN-GPT policy with batched incremental inference ([`policy`]), observation features
-//! built from annotations ([`semantic_features`]) and charts ([`plot`]).
+//! It is libtorch-free: the policy, the text encoders and rollouts are `vlngpt-policy`,
+//! the plain trajectory records `vlngpt-proto`. It also holds charts ([`plot`]).
 
 pub mod agents;
 pub mod batch_env;
@@ -21,19 +20,14 @@ pub mod geometry;
 pub mod graph;
 pub mod metrics;
 pub mod plot;
-pub mod policy;
 pub mod predictions;
 pub mod progress;
 pub mod r2r;
 pub mod reward;
 pub mod scene;
-pub mod semantic_features;
 pub mod shortest_paths;
 pub mod sim;
 pub mod stats;
-pub mod text;
-pub mod torch_check;
-pub mod trajectory;
 
 pub use error::{Error, Result};
 /// The plain trajectory model and its return formula live in the wire crate.

@@ -20,7 +20,7 @@ use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::Tensor;
-use vlngpt_common::policy::config::PolicyConfig;
+use vlngpt_policy::config::PolicyConfig;
 
 use crate::error::{Error, Result};
 use crate::optim::AdamW;
@@ -420,10 +420,10 @@ pub fn step_dir(run_dir: &Path, step: i64) -> PathBuf {
 pub fn load_policy(
     dir: &Path,
     device: tch::Device,
-) -> Result<(CheckpointState, VarStore, vlngpt_common::policy::model::VlnGpt)> {
+) -> Result<(CheckpointState, VarStore, vlngpt_policy::model::VlnGpt)> {
     let state = read_state(dir)?;
     let mut vs = VarStore::new(device);
-    let model = vlngpt_common::policy::model::VlnGpt::new(&vs.root(), &state.policy);
+    let model = vlngpt_policy::model::VlnGpt::new(&vs.root(), &state.policy);
     load_model(dir, &mut vs)?;
     vs.freeze();
     Ok((state, vs, model))
@@ -433,7 +433,7 @@ pub fn load_policy(
 mod tests {
     use rand::SeedableRng;
     use tch::nn::VarStore;
-    use vlngpt_common::policy::config::{PolicyConfig, Preset};
+    use vlngpt_policy::config::{PolicyConfig, Preset};
 
     use super::*;
     use crate::pretrain::PretrainConfig;

@@ -8,6 +8,9 @@ pub enum Error {
     /// Simulator, data or model errors.
     #[error(transparent)]
     Common(#[from] vlngpt_common::Error),
+    /// Policy, encoder and rollout errors.
+    #[error(transparent)]
+    Policy(#[from] vlngpt_policy::Error),
     /// libtorch errors.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use tch::{Kind, Tensor};
-use vlngpt_common::policy::config::PolicyConfig;
+use vlngpt_policy::config::PolicyConfig;
 
 use crate::checkpoint::{self, RunIdentity};
 use crate::error::{Error, Result};

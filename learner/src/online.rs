@@ -23,12 +23,12 @@ use tch::{Device, Kind, Tensor};
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::metrics::Summary;
-use vlngpt_common::policy::model::VlnGpt;
-use vlngpt_common::policy::observation::{collate, expert_trajectory, StepRecord, Window};
-use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::scene::Scene;
-use vlngpt_common::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
+use vlngpt_policy::model::VlnGpt;
+use vlngpt_policy::observation::{collate, expert_trajectory, StepRecord, Window};
+use vlngpt_policy::rollout::{rollout, RolloutConfig};
+use vlngpt_policy::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
 
 use crate::checkpoint::{self, CheckpointState};
 use crate::error::{Error, Result};
@@ -335,7 +335,7 @@ impl OnlineTrainer {
             ("exploration_return".to_string(), self.exploration_return().to_string()),
             ("eval_return".to_string(), self.eval_return().to_string()),
         ]);
-        let snap = vlngpt_common::policy::weights::snapshot_with(
+        let snap = vlngpt_policy::weights::snapshot_with(
             &self.vs,
             self.version + 1,
             self.step,
@@ -484,7 +484,7 @@ impl OnlineTrainer {
         &self,
         split: &str,
         limit: Option<usize>,
-    ) -> Result<Option<(Summary, vlngpt_common::policy::rollout::RolloutResult)>> {
+    ) -> Result<Option<(Summary, vlngpt_policy::rollout::RolloutResult)>> {
         let Some(episodes) = self.val.get(split) else { return Ok(None) };
         let n = limit.unwrap_or(episodes.len()).min(episodes.len());
         let config = RolloutConfig {
@@ -563,7 +563,7 @@ pub fn seed_records(
     let mut experts = episodes
         .iter()
         .map(|e| expert_trajectory(e, sim).map(|t| (t.conditioning_return(), t)))
-        .collect::<vlngpt_common::Result<Vec<_>>>()?;
+        .collect::<vlngpt_policy::Result<Vec<_>>>()?;
     experts
         .sort_by(|(ra, a), (rb, b)| rb.total_cmp(ra).then(a.episode.episode.instr_id.cmp(&b.episode.episode.instr_id)));
     Ok(experts

@@ -23,13 +23,13 @@ use vlngpt_common::dataset::NavData;
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::fingerprint::Fnv1a;
 use vlngpt_common::metrics::Summary;
-use vlngpt_common::policy::config::{PolicyConfig, Preset};
-use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
-use vlngpt_common::policy::observation::{collate, expert_trajectory, noisy_expert_trajectory, Trajectory, Window};
-use vlngpt_common::policy::rollout::{rollout, RolloutConfig, RolloutResult};
 use vlngpt_common::progress::progress_bar;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::SimConfig;
+use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::model::{SequenceBatch, VlnGpt};
+use vlngpt_policy::observation::{collate, expert_trajectory, noisy_expert_trajectory, Trajectory, Window};
+use vlngpt_policy::rollout::{rollout, RolloutConfig, RolloutResult};
 
 use crate::checkpoint::{self, CheckpointState, RunIdentity, CHECKPOINT_VERSION};
 use crate::error::{Error, Result};
@@ -87,7 +87,7 @@ fn default_perturb_noise() -> f64 {
     0.3
 }
 
-pub use vlngpt_common::policy::observation::WindowStart;
+pub use vlngpt_policy::observation::WindowStart;
 
 impl PretrainConfig {
     /// Defaults for a preset.
@@ -247,7 +247,7 @@ impl Pretrainer {
         let vs = VarStore::new(device);
         let model = VlnGpt::new(&vs.root(), &policy);
         if let Some(path) = &config.init_gpt2 {
-            let copied = vlngpt_common::policy::hf_init::load_gpt2_blocks(&vs, path)?;
+            let copied = vlngpt_policy::hf_init::load_gpt2_blocks(&vs, path)?;
             tracing::info!(path = %path.display(), tensors = copied, "transformer initialised from GPT-2");
         }
         let optimizer = AdamW::new(&vs, config.weight_decay);

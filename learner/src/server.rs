@@ -25,7 +25,7 @@ use tonic::service::interceptor::InterceptedService;
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::progress::progress_bar;
-use vlngpt_common::trajectory::TrajectoryRecord;
+use vlngpt_policy::trajectory::TrajectoryRecord;
 use vlngpt_proto::pb::learner_server::LearnerServer;
 use vlngpt_proto::security::SecuritySettings;
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES};

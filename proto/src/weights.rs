@@ -4,7 +4,7 @@
 //! and checksum checks, [`Assembly`]; the subscription that keeps the newest version,
 //! [`run_subscriber`]) and unpacking ([`unpack`], [`metadata`]). Turning variables into a
 //! snapshot and back needs libtorch and lives with the policy
-//! (`vlngpt_common::policy::weights`).
+//! (`vlngpt_policy::weights`).
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -85,7 +85,14 @@ pub struct ShardSet {
     endpoints: Vec<String>,
     clients: Vec<ReplayClient<AuthChannel>>,
     rpc_timeout: Duration,
+    /// Each shard's size as its last response said, and when: batches are split by these,
+    /// so a sample costs one round trip per shard (`Info` only for unknown, empty or stale
+    /// sizes).
+    sizes: Arc<std::sync::Mutex<Vec<Option<(u64, std::time::Instant)>>>>,
 }
+
+/// How long a shard size learnt from a response is trusted.
+pub const SIZE_TTL: Duration = Duration::from_secs(5);
 
 impl ShardSet {
     /// Connects lazily to every endpoint; every call gets `rpc_timeout`.
@@ -94,7 +101,8 @@ impl ShardSet {
             return Err(Error::Config("no replay endpoints".into()));
         }
         let clients = endpoints.iter().map(|e| channel(e, rpc_timeout, security).map(client)).collect::<Result<_>>()?;
-        Ok(Self { endpoints: endpoints.to_vec(), clients, rpc_timeout })
+        let sizes = Arc::new(std::sync::Mutex::new(vec![None; endpoints.len()]));
+        Ok(Self { endpoints: endpoints.to_vec(), clients, rpc_timeout, sizes })
     }
 
     /// The endpoints.
@@ -150,18 +158,7 @@ impl ShardSet {
         wait: Duration,
     ) -> (Vec<Sampled>, Vec<Error>) {
         let mut errors = Vec::new();
-        let sizes: Vec<u64> = self
-            .info()
-            .await
-            .into_iter()
-            .map(|r| match r {
-                Ok(info) => info.size,
-                Err(e) => {
-                    errors.push(e);
-                    0
-                }
-            })
-            .collect();
+        let sizes = self.shard_sizes(&mut errors).await;
         let split = split_batch(batch_size, &sizes);
         let calls = split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
             let c = self.clients[i].clone();
@@ -172,7 +169,15 @@ impl ShardSet {
             }
         });
         let mut out = Vec::with_capacity(batch_size);
-        for (endpoint, result) in futures::future::join_all(calls).await {
+        let results = futures::future::join_all(calls).await;
+        if let Ok(mut cached) = self.sizes.lock() {
+            for (endpoint, result) in &results {
+                if let Some(i) = self.endpoints.iter().position(|e| e == endpoint) {
+                    cached[i] = result.as_ref().ok().map(|r| (r.size, std::time::Instant::now()));
+                }
+            }
+        }
+        for (endpoint, result) in results {
             match result {
                 Ok(resp) => {
                     for (bytes, lag) in
@@ -195,6 +200,43 @@ impl ShardSet {
 }
 
 impl ShardSet {
+    /// Every shard's size: cached from recent responses, else asked with `Info` (a shard
+    /// that fails counts as empty for this batch and its error is kept).
+    async fn shard_sizes(&self, errors: &mut Vec<Error>) -> Vec<u64> {
+        let now = std::time::Instant::now();
+        let cached: Vec<Option<u64>> = match self.sizes.lock() {
+            Ok(c) => c
+                .iter()
+                .map(|s| s.filter(|(n, at)| *n > 0 && now.duration_since(*at) < SIZE_TTL).map(|(n, _)| n))
+                .collect(),
+            Err(_) => vec![None; self.endpoints.len()],
+        };
+        let asks = cached.iter().enumerate().filter(|(_, s)| s.is_none()).map(|(i, _)| {
+            let mut c = self.clients[i].clone();
+            let req = self.request(pb::InfoRequest { schema_version: SCHEMA_VERSION }, self.rpc_timeout);
+            async move {
+                let r = c.info(req).await.map(tonic::Response::into_inner).map_err(|status| Error::Peer {
+                    endpoint: self.endpoints[i].clone(),
+                    status: Box::new(status),
+                });
+                (i, r)
+            }
+        });
+        let mut sizes: Vec<u64> = cached.iter().map(|s| s.unwrap_or(0)).collect();
+        for (i, r) in futures::future::join_all(asks).await {
+            match r {
+                Ok(info) => {
+                    sizes[i] = info.size;
+                    if let Ok(mut c) = self.sizes.lock() {
+                        c[i] = Some((info.size, now));
+                    }
+                }
+                Err(e) => errors.push(e),
+            }
+        }
+        sizes
+    }
+
     /// Samples `n` items from one shard. A shard answers with fewer items than asked when
     /// more would pass the message limit; the rest is asked for again.
     #[allow(clippy::too_many_arguments)]

@@ -37,6 +37,8 @@ pub struct ReplayMetrics {
     pub log_writable: IntGauge,
     /// Damaged ranges, missing segments and stray files found when the shard opened.
     pub recovery_problems: IntGauge,
+    /// `Info` requests served.
+    pub info_requests: IntCounter,
     /// Policy lag of sampled items.
     pub sampled_lag: Histogram,
 }
@@ -77,6 +79,7 @@ impl ReplayMetrics {
             throttled: counter("throttled_insert_batches_total", "insert batches slowed by the per-actor rate limit"),
             refused_streams: counter("refused_insert_streams_total", "insert streams refused: too many open"),
             insert_streams: gauge("insert_streams", "insert streams open"),
+            info_requests: counter("info_requests_total", "Info requests served"),
             idle_streams: counter("idle_insert_streams_closed_total", "insert streams closed for being idle"),
             log_errors: counter("log_errors_total", "insert batches refused: the log could not be written"),
             log_writable: gauge("log_writable", "1 while the log accepts writes"),

@@ -467,6 +467,7 @@ impl Replay for ReplayService {
 
     async fn info(&self, request: Request<pb::InfoRequest>) -> Result<Response<pb::InfoResponse>, Status> {
         check_schema("InfoRequest", request.get_ref().schema_version)?;
+        self.shard.metrics.info_requests.inc();
         let store = self.shard.lock()?;
         let s = store.stats();
         let c = store.config();

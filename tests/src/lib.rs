@@ -97,7 +97,7 @@ pub fn small_embedded(train_houses: usize, unseen_houses: usize, feature_dim: us
 }
 
 /// Instruction embeddings of every episode of every split (no cache).
-pub fn embed_all(data: &NavData, encoder: &dyn vlngpt_common::text::TextEncoder) -> HashMap<String, Vec<f32>> {
+pub fn embed_all(data: &NavData, encoder: &dyn vlngpt_policy::text::TextEncoder) -> HashMap<String, Vec<f32>> {
     let episodes: Vec<Episode> = data
         .split_names()
         .iter()
@@ -105,7 +105,7 @@ pub fn embed_all(data: &NavData, encoder: &dyn vlngpt_common::text::TextEncoder)
         .map(|e| e.episode.clone())
         .collect();
     let refs: Vec<&Episode> = episodes.iter().collect();
-    vlngpt_common::text::cache::embed_episodes(encoder, &refs, None).expect("embeds")
+    vlngpt_policy::text::cache::embed_episodes(encoder, &refs, None).expect("embeds")
 }
 
 /// A synthetic trajectory record of `steps` steps (for replay tests).
@@ -114,10 +114,10 @@ pub fn synthetic_record(
     sequence: u64,
     version: u64,
     steps: usize,
-) -> vlngpt_common::trajectory::TrajectoryRecord {
-    use vlngpt_common::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
+) -> vlngpt_policy::trajectory::TrajectoryRecord {
+    use vlngpt_policy::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
     TrajectoryRecord {
-        episode_id: vlngpt_common::trajectory::episode_id(actor, sequence),
+        episode_id: vlngpt_policy::trajectory::episode_id(actor, sequence),
         actor_id: actor.into(),
         sequence,
         policy_version: version,
@@ -169,6 +169,29 @@ pub fn synthetic_insert(actor: &str, sequence: u64, version: u64, steps: usize) 
         sequence,
         trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
     }
+}
+
+/// Spawns a server command that was told to listen on port 0 (`--listen 127.0.0.1:0`) and
+/// prints `... listening on <address>` on stdout once bound, as `vlngpt replay serve`,
+/// `vlngpt-replay` and `vlngpt learner` do; returns the child and `http://<address>`. The
+/// port is the server's own: nothing is bound, dropped and reused.
+pub fn spawn_listening(cmd: &mut std::process::Command) -> (std::process::Child, String) {
+    use std::io::{BufRead, BufReader};
+    let mut child = cmd.stdout(std::process::Stdio::piped()).spawn().expect("spawn the server");
+    let mut reader = BufReader::new(child.stdout.take().expect("stdout"));
+    let mut line = String::new();
+    loop {
+        line.clear();
+        let n = reader.read_line(&mut line).expect("read the server's stdout");
+        assert!(n > 0, "the server exited before listening");
+        if line.contains("listening on") {
+            break;
+        }
+    }
+    // keep draining stdout so the server never blocks on a full pipe
+    std::thread::spawn(move || for _ in reader.lines() {});
+    let addr = line.trim().rsplit(' ').next().expect("address").to_string();
+    (child, format!("http://{addr}"))
 }
 
 /// An insert whose compressed trajectory takes about `kib` KiB: viewpoint names of random

@@ -5,12 +5,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use tch::{Device, Tensor};
-use vlngpt_common::policy::config::Preset;
-use vlngpt_common::policy::model::SequenceBatch;
-use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::TextEncoder;
 use vlngpt_learner::export::{describe, export_checkpoint, ExportDtype};
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_policy::config::Preset;
+use vlngpt_policy::model::SequenceBatch;
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::{embed_all, small_embedded, venv_python};
 
 fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {

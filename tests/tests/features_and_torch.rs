@@ -99,7 +99,7 @@ fn angle_features_follow_hamt() {
 
 #[test]
 fn libtorch_is_linked_and_computes() {
-    let info = vlngpt_common::torch_check::torch_info().expect("libtorch works");
+    let info = vlngpt_policy::torch_check::torch_info().expect("libtorch works");
     assert_eq!(info.matmul_check, vec![19.0, 22.0, 43.0, 50.0]);
     assert!(info.cpu_threads >= 1);
 }

@@ -81,7 +81,7 @@ proptest! {
         // the uncompressed message too
         let raw = pb::Trajectory::from(&synthetic_record("fuzz", 3, 1, 6)).encode_to_vec();
         if let Ok(msg) = pb::Trajectory::decode(mutate(&raw, &m).as_slice()) {
-            if let Err(e) = vlngpt_common::trajectory::TrajectoryRecord::try_from(msg) {
+            if let Err(e) = vlngpt_policy::trajectory::TrajectoryRecord::try_from(msg) {
                 prop_assert!(e.to_string().contains("Trajectory"), "{e}");
             }
         }
@@ -244,16 +244,15 @@ fn checkpoint_state() -> String {
     static STATE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
     STATE
         .get_or_init(|| {
-            use vlngpt_common::text::TextEncoder;
+            use vlngpt_policy::text::TextEncoder;
             let dir = tempfile::tempdir().expect("tempdir");
             let data = vlngpt_common::dataset::NavData::load(&vlngpt_common::dataset::DataSource::Embedded(
                 vlngpt_common::embedded::EmbeddedConfig::default(),
             ))
             .expect("embedded");
-            let encoder = vlngpt_common::text::hash::HashEncoder::new(16);
+            let encoder = vlngpt_policy::text::hash::HashEncoder::new(16);
             let texts = vlngpt_tests::embed_all(&data, &encoder);
-            let config =
-                vlngpt_learner::pretrain::PretrainConfig::for_preset(vlngpt_common::policy::config::Preset::Tiny);
+            let config = vlngpt_learner::pretrain::PretrainConfig::for_preset(vlngpt_policy::config::Preset::Tiny);
             let pre =
                 vlngpt_learner::pretrain::Pretrainer::new(&data, texts, &encoder.identity(), config, tch::Device::Cpu)
                     .expect("pretrainer");

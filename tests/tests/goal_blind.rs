@@ -8,12 +8,12 @@ use std::sync::Arc;
 
 use tch::Device;
 use vlngpt_common::metrics::Summary;
-use vlngpt_common::policy::config::Preset;
-use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
 use vlngpt_common::r2r::NavEpisode;
-use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::TextEncoder;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_policy::config::Preset;
+use vlngpt_policy::rollout::{rollout, RolloutConfig};
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::{embed_all, small_embedded};
 
 /// The same episode with its goal moved as far as the house allows (the reference path
@@ -89,8 +89,8 @@ fn trajectories_do_not_depend_on_the_goal() {
 #[test]
 fn noisy_teacher_rollouts_carry_their_own_outcomes() {
     use rand::SeedableRng;
-    use vlngpt_common::policy::observation::{expert_trajectory, noisy_expert_trajectory};
     use vlngpt_common::sim::SimConfig;
+    use vlngpt_policy::observation::{expert_trajectory, noisy_expert_trajectory};
     let data = small_embedded(4, 1, 16);
     let episodes = data.episodes("train").expect("train");
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(3);

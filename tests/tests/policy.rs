@@ -4,9 +4,9 @@
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
-use vlngpt_common::policy::config::{PolicyConfig, Preset};
-use vlngpt_common::policy::inference::{ActionDistribution, IncrementalPolicy};
-use vlngpt_common::policy::model::{SequenceBatch, VlnGpt};
+use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::inference::{ActionDistribution, IncrementalPolicy};
+use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 
 const C: i64 = 3;
 
@@ -193,7 +193,7 @@ fn transformer_blocks_initialise_from_an_hf_gpt2_file() {
 
     let vs = VarStore::new(Device::Cpu);
     let _model = VlnGpt::new(&vs.root(), &c);
-    let copied = vlngpt_common::policy::hf_init::load_gpt2_blocks(&vs, &path).expect("loads");
+    let copied = vlngpt_policy::hf_init::load_gpt2_blocks(&vs, &path).expect("loads");
     let vars = vs.variables();
     assert_eq!(copied, vars.keys().filter(|k| k.starts_with("transformer.")).count());
     let expected = named.iter().find(|(n, _)| n == "h.1.attn.c_attn.weight").expect("present");
@@ -204,6 +204,6 @@ fn transformer_blocks_initialise_from_an_hf_gpt2_file() {
     wide.n_embd = 128;
     let vs = VarStore::new(Device::Cpu);
     let _model = VlnGpt::new(&vs.root(), &wide);
-    let e = vlngpt_common::policy::hf_init::load_gpt2_blocks(&vs, &path).expect_err("shape mismatch").to_string();
+    let e = vlngpt_policy::hf_init::load_gpt2_blocks(&vs, &path).expect_err("shape mismatch").to_string();
     assert!(e.contains("gpt2.safetensors") && e.contains("shape"), "{e}");
 }

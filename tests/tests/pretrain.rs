@@ -9,11 +9,11 @@ use tch::Device;
 use vlngpt_common::agents::{run_baseline, Baseline};
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::metrics::Summary;
-use vlngpt_common::policy::config::Preset;
 use vlngpt_common::sim::SimConfig;
-use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::TextEncoder;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_policy::config::Preset;
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::{embed_all, small_embedded};
 
 fn data() -> NavData {
@@ -29,7 +29,7 @@ fn chance_accuracy(data: &NavData, split: &str) -> f64 {
     let mut total = 0.0;
     let mut n = 0.0;
     for e in data.episodes(split).expect("episodes") {
-        let t = vlngpt_common::policy::observation::expert_trajectory(&e, SimConfig::default()).expect("expert");
+        let t = vlngpt_policy::observation::expert_trajectory(&e, SimConfig::default()).expect("expert");
         for s in &t.steps {
             total += 1.0 / (e.scene.candidates_at(s.viewpoint).len() as f64 + 1.0);
             n += 1.0;

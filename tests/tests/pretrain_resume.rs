@@ -6,10 +6,10 @@ use std::collections::HashMap;
 
 use tch::Device;
 use vlngpt_common::dataset::NavData;
-use vlngpt_common::policy::config::Preset;
-use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::TextEncoder;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_policy::config::Preset;
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::{embed_all, small_embedded};
 
 fn data() -> NavData {

@@ -314,3 +314,42 @@ async fn malformed_protobuf_is_an_invalid_argument() {
     assert!(status.message().contains("SampleRequest"), "{}", status.message());
     cancel.cancel();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_learner_client_samples_in_one_round_trip_per_batch() {
+    let cancel = CancellationToken::new();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let metrics = TcpListener::bind("127.0.0.1:0").await.expect("bind metrics");
+    let addr = format!("http://{}", listener.local_addr().expect("addr"));
+    let metrics_addr = metrics.local_addr().expect("addr").to_string();
+    tokio::spawn(vlngpt_replay::server::run(
+        ShardConfig::default(),
+        Default::default(),
+        listener,
+        Some(metrics),
+        cancel.clone(),
+    ));
+    let mut client = connect(&addr).await;
+    let (acks, _) = run_stream(&mut client, (1..=10).map(insert).collect()).await;
+    assert_eq!(acks.len(), 10);
+    let shards = vlngpt_replay::client::ShardSet::new(
+        std::slice::from_ref(&addr),
+        Duration::from_secs(5),
+        &vlngpt_proto::security::ClientSecurity::default(),
+    )
+    .expect("shard set");
+    for _ in 0..5 {
+        let (got, errors) = shards.sample(4, pb::Sampler::Uniform, 3, None, Duration::from_millis(100)).await;
+        assert!(errors.is_empty(), "{errors:?}");
+        assert_eq!(got.len(), 4);
+    }
+    let body = http_get(&metrics_addr, "/metrics").await;
+    let infos: u64 = body
+        .lines()
+        .find(|l| l.starts_with("vlngpt_replay_info_requests_total"))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .expect("info counter");
+    assert_eq!(infos, 1, "sizes come from sample responses after the first batch");
+    cancel.cancel();
+}

@@ -6,8 +6,8 @@ use std::io::BufRead;
 
 use vlngpt_common::geometry::NUM_VIEWS;
 use vlngpt_common::scene::World;
-use vlngpt_common::semantic_features::{build_features, caption_sector, FeatureSource, GEOMETRY_DIM};
-use vlngpt_common::text::hash::HashEncoder;
+use vlngpt_policy::semantic_features::{build_features, caption_sector, FeatureSource, GEOMETRY_DIM};
+use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_tests::r2r_dir;
 
 const SCAN: &str = "17DRP5sb8fy";

@@ -4,10 +4,10 @@
 
 use std::path::Path;
 
-use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::minilm::{find_model_dir, MiniLmEncoder};
-use vlngpt_common::text::precomputed::PrecomputedEncoder;
-use vlngpt_common::text::{cosine, TextEncoder};
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder};
+use vlngpt_policy::text::precomputed::PrecomputedEncoder;
+use vlngpt_policy::text::{cosine, TextEncoder};
 
 #[derive(serde::Deserialize)]
 struct Fixture {

@@ -14,7 +14,7 @@ pub struct DoctorArgs {
 
 /// Runs the command.
 pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
-    let info = vlngpt_common::torch_check::torch_info()?;
+    let info = vlngpt_policy::torch_check::torch_info()?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
     } else {

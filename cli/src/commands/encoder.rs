@@ -5,10 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
-use vlngpt_common::text::hash::HashEncoder;
-use vlngpt_common::text::minilm::{find_model_dir, MiniLmEncoder};
-use vlngpt_common::text::precomputed::PrecomputedEncoder;
-use vlngpt_common::text::TextEncoder;
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder};
+use vlngpt_policy::text::precomputed::PrecomputedEncoder;
+use vlngpt_policy::text::TextEncoder;
 
 /// Encoder choice.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -8,12 +8,12 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::Args;
 use vlngpt_common::metrics::{format_table, Summary};
-use vlngpt_common::policy::rollout::{rollout, RolloutConfig};
 use vlngpt_common::predictions::write_predictions;
 use vlngpt_common::r2r::Episode;
-use vlngpt_common::text::cache::embed_episodes;
 use vlngpt_learner::checkpoint::load_policy;
 use vlngpt_learner::pretrain::{data_identity, feature_identity};
+use vlngpt_policy::rollout::{rollout, RolloutConfig};
+use vlngpt_policy::text::cache::embed_episodes;
 
 use super::encoder::{DeviceChoice, EncoderArgs};
 use super::{write_metrics, DataArgs};

@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use vlngpt_common::scene::World;
-use vlngpt_common::semantic_features::{build_features, FeatureSource};
+use vlngpt_policy::semantic_features::{build_features, FeatureSource};
 
 use super::encoder::EncoderArgs;
 

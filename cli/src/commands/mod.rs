@@ -188,7 +188,7 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<
 /// Embeds the instructions of every split but `test` (cached on disk).
 pub fn embed_data(
     data: &NavData,
-    encoder: &dyn vlngpt_common::text::TextEncoder,
+    encoder: &dyn vlngpt_policy::text::TextEncoder,
     cache_dir: &Path,
 ) -> anyhow::Result<std::collections::HashMap<String, Vec<f32>>> {
     let episodes: Vec<vlngpt_common::r2r::Episode> = data
@@ -203,7 +203,7 @@ pub fn embed_data(
         .collect();
     let refs: Vec<&vlngpt_common::r2r::Episode> = episodes.iter().collect();
     tracing::info!(count = refs.len(), encoder = %encoder.identity(), "embedding instructions");
-    vlngpt_common::text::cache::embed_episodes(encoder, &refs, Some(cache_dir)).context("embedding instructions")
+    vlngpt_policy::text::cache::embed_episodes(encoder, &refs, Some(cache_dir)).context("embedding instructions")
 }
 
 /// A multi-threaded runtime and a cancellation token that Ctrl-C (or SIGTERM) fires.

@@ -10,9 +10,9 @@ use std::time::Instant;
 
 use clap::Args;
 use vlngpt_common::metrics::{format_table, Summary};
-use vlngpt_common::policy::config::Preset;
 use vlngpt_common::predictions::write_predictions;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
+use vlngpt_policy::config::Preset;
 
 use super::encoder::{DeviceChoice, EncoderArgs};
 use super::{write_json, write_metrics, DataArgs};

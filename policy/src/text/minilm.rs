@@ -14,7 +14,9 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 use super::TextEncoder;
-use crate::error::{read_file, Error, Result};
+use vlngpt_common::error::read_file;
+
+use crate::error::{Error, Result};
 
 /// HF `config.json` fields a BERT encoder needs.
 #[derive(Debug, Clone, Deserialize)]

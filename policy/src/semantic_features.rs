@@ -17,11 +17,11 @@ use std::path::Path;
 use serde::Deserialize;
 
 use crate::error::{Error, Result};
-use crate::features::FeatureStore;
-use crate::geometry::{view_heading, NUM_VIEWS};
-use crate::progress::progress_bar;
-use crate::scene::World;
 use crate::text::TextEncoder;
+use vlngpt_common::features::FeatureStore;
+use vlngpt_common::geometry::{view_heading, NUM_VIEWS};
+use vlngpt_common::progress::progress_bar;
+use vlngpt_common::scene::World;
 
 /// The annotation a feature file is built from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

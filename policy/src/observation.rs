@@ -3,7 +3,7 @@
 //! step windows into a [`SequenceBatch`] with features looked up in the feature store.
 //!
 //! Action indices: 0 is STOP, `i + 1` is candidate `i` of the viewpoint (in the order of
-//! [`crate::candidates::CandidateTable`]).
+//! [`vlngpt_common::candidates::CandidateTable`]).
 
 use std::sync::Arc;
 
@@ -13,15 +13,15 @@ use tch::{Device, Tensor};
 use super::config::PolicyConfig;
 use super::model::SequenceBatch;
 use crate::error::{Error, Result};
-use crate::features::FeatureStore;
-use crate::geometry::{view_angle_features, write_angle_feature, NUM_VIEWS};
-use crate::graph::NodeId;
-use crate::metrics::{score_episode, SplLength};
-use crate::r2r::NavEpisode;
-use crate::returns::conditioning_returns;
-use crate::scene::Scene;
-use crate::sim::{Action, EpisodeSim, SimConfig};
 use crate::trajectory::{EpisodeOutcome, UNREACHABLE_ERROR};
+use vlngpt_common::features::FeatureStore;
+use vlngpt_common::geometry::{view_angle_features, write_angle_feature, NUM_VIEWS};
+use vlngpt_common::graph::NodeId;
+use vlngpt_common::metrics::{score_episode, SplLength};
+use vlngpt_common::r2r::NavEpisode;
+use vlngpt_common::returns::conditioning_returns;
+use vlngpt_common::scene::Scene;
+use vlngpt_common::sim::{Action, EpisodeSim, SimConfig};
 
 /// One step of a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -116,7 +116,7 @@ impl Trajectory {
         }
     }
 
-    /// The return every step is conditioned on (the outcome, see [`crate::returns`]).
+    /// The return every step is conditioned on (the outcome, see [`vlngpt_common::returns`]).
     pub fn conditioning_return(&self) -> f32 {
         self.outcome().conditioning_return()
     }
@@ -149,7 +149,7 @@ fn teacher_rollout(
     while !env.is_done() {
         let state = env.state();
         let expert = env.expert_action().ok_or_else(|| {
-            Error::InvalidAction(format!(
+            Error::invalid_action(format!(
                 "{}: no expert action (no goal, or goal unreachable)",
                 episode.episode.instr_id
             ))
@@ -170,7 +170,7 @@ fn teacher_rollout(
 /// Rolls a noisy teacher through an episode: at each step the shortest-path teacher's
 /// action with probability `1 - noise`, else an action drawn uniformly among STOP and the
 /// candidates. The trajectory records the actions taken (its outcome return is what they
-/// achieved: see [`crate::returns`]), so pre-training sees the failures and detours that
+/// achieved: see [`vlngpt_common::returns`]), so pre-training sees the failures and detours that
 /// online exploration will produce.
 pub fn noisy_expert_trajectory(
     episode: &Arc<NavEpisode>,

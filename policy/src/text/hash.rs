@@ -5,7 +5,7 @@
 
 use super::{l2_normalize, TextEncoder};
 use crate::error::Result;
-use crate::fingerprint::fnv1a;
+use vlngpt_common::fingerprint::fnv1a;
 
 /// Hashed bag-of-words encoder.
 #[derive(Debug, Clone)]

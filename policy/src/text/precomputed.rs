@@ -6,8 +6,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::TextEncoder;
-use crate::error::{read_file, Error, Result};
-use crate::f32_safetensors::f32_values;
+use vlngpt_common::error::read_file;
+
+use crate::error::{Error, Result};
+use vlngpt_common::f32_safetensors::f32_values;
 
 /// Vectors keyed by instr_id (or text).
 #[derive(Debug, Clone)]

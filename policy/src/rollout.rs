@@ -1,6 +1,6 @@
 //! Policy rollouts over a set of episodes: a batched environment in `Once` order driven by
 //! [`IncrementalPolicy`], conditioned on a target return held fixed for the whole episode
-//! (see [`crate::returns`]). Greedy for evaluation, sampled for exploration. Produces
+//! (see [`vlngpt_common::returns`]). Greedy for evaluation, sampled for exploration. Produces
 //! official-format predictions, metrics and the trajectories.
 //!
 //! Goal-blind by construction: the policy's inputs at each decision are the instruction
@@ -17,13 +17,13 @@ use tch::{Device, Tensor};
 use super::inference::{ActionDistribution, IncrementalPolicy};
 use super::model::VlnGpt;
 use super::observation::{action_of_index, collate, Behaviour, StepRecord, Trajectory, Window};
-use crate::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
 use crate::error::{Error, Result};
-use crate::features::FeatureStore;
-use crate::metrics::{EpisodeMetrics, SplLength};
-use crate::predictions::Prediction;
-use crate::r2r::NavEpisode;
-use crate::sim::{Action, SimConfig};
+use vlngpt_common::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
+use vlngpt_common::features::FeatureStore;
+use vlngpt_common::metrics::{EpisodeMetrics, SplLength};
+use vlngpt_common::predictions::Prediction;
+use vlngpt_common::r2r::NavEpisode;
+use vlngpt_common::sim::{Action, SimConfig};
 
 /// How to roll out.
 #[derive(Debug, Clone, Copy)]
@@ -82,8 +82,7 @@ pub fn rollout(
     let mut trajectories: Vec<Option<Trajectory>> = vec![None; episodes.len()];
     let mut actions = vec![Action::Stop; batch];
     while !env.is_exhausted() {
-        let stand_in =
-            env.slots().iter().flatten().next().ok_or_else(|| Error::InvalidAction("no active slot".into()))?;
+        let stand_in = env.slots().iter().flatten().next().ok_or_else(|| Error::invalid_action("no active slot"))?;
         let mut records = Vec::with_capacity(batch);
         let mut windows = Vec::with_capacity(batch);
         for sim in env.slots() {

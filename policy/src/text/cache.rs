@@ -9,9 +9,9 @@ use std::path::{Path, PathBuf};
 use super::precomputed::PrecomputedEncoder;
 use super::TextEncoder;
 use crate::error::{Error, Result};
-use crate::f32_safetensors::write_f32_tensors;
-use crate::fingerprint::Fnv1a;
-use crate::r2r::Episode;
+use vlngpt_common::f32_safetensors::write_f32_tensors;
+use vlngpt_common::fingerprint::Fnv1a;
+use vlngpt_common::r2r::Episode;
 
 /// FNV-1a over the encoder identity and the instructions.
 pub fn data_key(identity: &str, episodes: &[&Episode]) -> u64 {

@@ -71,7 +71,7 @@ impl PolicyConfig {
             text_dim,
             view_dim,
             angle_repeat: 4,
-            // conditioning returns are outcomes in [0, 1] (crate::returns)
+            // conditioning returns are outcomes in [0, 1] (vlngpt_common::returns)
             return_scale: 1.0,
         }
     }

@@ -4,8 +4,8 @@
 
 pub use vlngpt_proto::trajectory::{episode_id, EpisodeOutcome, RecordedStep, TrajectoryRecord, UNREACHABLE_ERROR};
 
-use crate::policy::observation::{StepRecord, Trajectory};
-use crate::scene::Scene;
+use crate::observation::{StepRecord, Trajectory};
+use vlngpt_common::scene::Scene;
 
 /// Identity of a record for [`RecordExt::from_trajectory`].
 #[derive(Debug, Clone)]

@@ -93,8 +93,8 @@ pub fn load_unpacked(vs: &VarStore, raw: &[u8]) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use crate::policy::config::{PolicyConfig, Preset};
-    use crate::policy::model::VlnGpt;
+    use crate::config::{PolicyConfig, Preset};
+    use crate::model::VlnGpt;
 
     use super::*;
 
