@@ -158,41 +158,57 @@ impl ShardSet {
         wait: Duration,
     ) -> (Vec<Sampled>, Vec<Error>) {
         let mut errors = Vec::new();
-        let sizes = self.shard_sizes(&mut errors).await;
-        let split = split_batch(batch_size, &sizes);
-        let calls = split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
-            let c = self.clients[i].clone();
-            let endpoint = self.endpoints[i].clone();
-            async move {
-                let result = self.sample_shard(c, &endpoint, n, sampler, current_version, max_policy_lag, wait).await;
-                (endpoint, result)
-            }
-        });
+        let mut sizes = self.shard_sizes(&mut errors).await;
         let mut out = Vec::with_capacity(batch_size);
-        let results = futures::future::join_all(calls).await;
-        if let Ok(mut cached) = self.sizes.lock() {
-            for (endpoint, result) in &results {
-                if let Some(i) = self.endpoints.iter().position(|e| e == endpoint) {
-                    cached[i] = result.as_ref().ok().map(|r| (r.size, std::time::Instant::now()));
-                }
+        // a shard that fails mid-batch (its cached size said it was up) leaves a shortfall:
+        // the shards that answered are asked for it once more
+        for _round in 0..2 {
+            let wanted = batch_size - out.len();
+            let split = split_batch(wanted, &sizes);
+            if wanted == 0 || split.iter().all(|&n| n == 0) {
+                break;
             }
-        }
-        for (endpoint, result) in results {
-            match result {
-                Ok(resp) => {
-                    for (bytes, lag) in
-                        resp.trajectories.iter().zip(resp.policy_lags.iter().chain(std::iter::repeat(&0)))
-                    {
-                        match vlngpt_proto::codec::decode_trajectory(bytes) {
-                            Ok((record, _)) => out.push(Sampled { record, lag: *lag, compressed_bytes: bytes.len() }),
-                            Err(e) => errors.push(Error::Peer {
-                                endpoint: endpoint.clone(),
-                                status: Box::new(tonic::Status::data_loss(format!("sampled trajectory: {e}"))),
-                            }),
+            let calls =
+                split.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, &n)| {
+                    let c = self.clients[i].clone();
+                    let endpoint = self.endpoints[i].clone();
+                    async move {
+                        (i, self.sample_shard(c, &endpoint, n, sampler, current_version, max_policy_lag, wait).await)
+                    }
+                });
+            let results = futures::future::join_all(calls).await;
+            let mut failed = false;
+            for (i, result) in results {
+                let now = std::time::Instant::now();
+                if let Ok(mut cached) = self.sizes.lock() {
+                    cached[i] = result.as_ref().ok().map(|r| (r.size, now));
+                }
+                match result {
+                    Ok(resp) => {
+                        sizes[i] = resp.size;
+                        for (bytes, lag) in
+                            resp.trajectories.iter().zip(resp.policy_lags.iter().chain(std::iter::repeat(&0)))
+                        {
+                            match vlngpt_proto::codec::decode_trajectory(bytes) {
+                                Ok((record, _)) => {
+                                    out.push(Sampled { record, lag: *lag, compressed_bytes: bytes.len() })
+                                }
+                                Err(e) => errors.push(Error::Peer {
+                                    endpoint: self.endpoints[i].clone(),
+                                    status: Box::new(tonic::Status::data_loss(format!("sampled trajectory: {e}"))),
+                                }),
+                            }
                         }
                     }
+                    Err(e) => {
+                        failed = true;
+                        sizes[i] = 0;
+                        errors.push(e);
+                    }
                 }
-                Err(e) => errors.push(e),
+            }
+            if !failed {
+                break;
             }
         }
         (out, errors)
@@ -215,10 +231,11 @@ impl ShardSet {
             let mut c = self.clients[i].clone();
             let req = self.request(pb::InfoRequest { schema_version: SCHEMA_VERSION }, self.rpc_timeout);
             async move {
-                let r = c.info(req).await.map(tonic::Response::into_inner).map_err(|status| Error::Peer {
-                    endpoint: self.endpoints[i].clone(),
-                    status: Box::new(status),
-                });
+                let r = c
+                    .info(req)
+                    .await
+                    .map(tonic::Response::into_inner)
+                    .map_err(|status| Error::Peer { endpoint: self.endpoints[i].clone(), status: Box::new(status) });
                 (i, r)
             }
         });
