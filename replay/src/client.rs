@@ -88,8 +88,11 @@ pub struct ShardSet {
     /// Each shard's size as its last response said, and when: batches are split by these,
     /// so a sample costs one round trip per shard (`Info` only for unknown, empty or stale
     /// sizes).
-    sizes: Arc<std::sync::Mutex<Vec<Option<(u64, std::time::Instant)>>>>,
+    sizes: Arc<std::sync::Mutex<Vec<Option<KnownSize>>>>,
 }
+
+/// A shard's size and when a response said so.
+type KnownSize = (u64, std::time::Instant);
 
 /// How long a shard size learnt from a response is trusted.
 pub const SIZE_TTL: Duration = Duration::from_secs(5);
