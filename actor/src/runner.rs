@@ -17,14 +17,13 @@ use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::r2r::NavEpisode;
-use vlngpt_common::sim::SimConfig;
-use vlngpt_policy::config::PolicyConfig;
 use vlngpt_policy::model::VlnGpt;
 use vlngpt_policy::rollout::{rollout, RolloutConfig};
 use vlngpt_policy::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
 use vlngpt_policy::weights::load_unpacked;
+use vlngpt_policy::weights::WeightManifest;
 use vlngpt_proto::security::SecuritySettings;
-use vlngpt_proto::weights::{learner_client, metadata, run_subscriber, unpack, ReceivedWeights};
+use vlngpt_proto::weights::{learner_client, run_subscriber, unpack, ReceivedWeights};
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::client::InsertWriter;
 
@@ -53,8 +52,6 @@ pub struct ActorConfig {
     pub seed: u64,
     /// Stop after this many episodes.
     pub max_episodes: Option<u64>,
-    /// Simulator settings.
-    pub sim: SimConfig,
     /// TLS and token for the learner and replay clients.
     pub security: SecuritySettings,
     /// Where to append a line for every trajectory replay acknowledged (an audit trail).
@@ -107,31 +104,26 @@ struct Progress {
 
 struct Policy {
     version: u64,
-    config: PolicyConfig,
+    /// What the learner shipped with the weights (network, simulator settings, returns).
+    manifest: WeightManifest,
     _vs: VarStore,
     model: VlnGpt,
-    exploration_return: f32,
 }
 
 fn load_policy(weights: &ReceivedWeights, current: Option<Policy>) -> Result<Policy> {
     let raw = unpack(&weights.data, weights.crc32)?;
-    let meta = metadata(&raw)?;
-    let config: PolicyConfig = serde_json::from_str(meta.get("policy").map_or("", String::as_str))
-        .map_err(|e| Error::Config(format!("weights version {}: policy metadata: {e}", weights.version)))?;
-    let exploration_return: f32 = meta
-        .get("exploration_return")
-        .and_then(|v| v.parse().ok())
-        .ok_or_else(|| Error::Config(format!("weights version {}: no exploration_return", weights.version)))?;
+    let manifest = WeightManifest::from_snapshot(&raw)
+        .map_err(|e| Error::Config(format!("weights version {}: {e}", weights.version)))?;
     let (vs, model) = match current {
-        Some(p) if p.config == config => (p._vs, p.model),
+        Some(p) if p.manifest.policy == manifest.policy => (p._vs, p.model),
         _ => {
             let vs = VarStore::new(Device::Cpu);
-            let model = VlnGpt::new(&vs.root(), &config);
+            let model = VlnGpt::new(&vs.root(), &manifest.policy);
             (vs, model)
         }
     };
     load_unpacked(&vs, &raw)?;
-    Ok(Policy { version: weights.version, config, _vs: vs, model, exploration_return })
+    Ok(Policy { version: weights.version, manifest, _vs: vs, model })
 }
 
 /// Runs an actor until `cancel` fires or it has done `max_episodes`.
@@ -274,9 +266,9 @@ pub async fn run(
             let started = Instant::now();
             let rollout_config = RolloutConfig {
                 batch_size: thread_config.slots,
-                target_return: p.exploration_return,
+                target_return: p.manifest.exploration_return,
                 greedy: false,
-                sim: thread_config.sim,
+                sim: p.manifest.sim,
                 zero_text: false,
             };
             let result = tch::no_grad(|| rollout(&p.model, &chunk, &texts, &features, &rollout_config, Device::Cpu))?;
@@ -290,7 +282,7 @@ pub async fn run(
                         actor_id: thread_id.clone(),
                         sequence,
                         policy_version: p.version,
-                        target_return: p.exploration_return,
+                        target_return: p.manifest.exploration_return,
                         offline: false,
                     },
                 );

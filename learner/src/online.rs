@@ -305,6 +305,11 @@ impl OnlineTrainer {
         &self.vs
     }
 
+    /// The simulator settings of the checkpoint (shipped to actors with every version).
+    pub fn sim(&self) -> vlngpt_common::sim::SimConfig {
+        self.state.train.sim
+    }
+
     /// Return-to-go evaluation rollouts condition on.
     pub fn eval_return(&self) -> f32 {
         self.state.target_return
@@ -326,23 +331,18 @@ impl OnlineTrainer {
         self.version = self.version.max(floor);
     }
 
-    /// The next weight version of the current parameters, carrying in its metadata what
-    /// an actor needs to build and condition the policy (its configuration and the
-    /// exploration and evaluation target returns).
+    /// The next weight version of the current parameters, with its manifest: what an actor
+    /// needs to build, condition and run the policy (configuration, simulator settings,
+    /// target returns, dtype).
     pub fn next_snapshot(&mut self) -> Result<vlngpt_proto::weights::WeightSnapshot> {
-        let metadata = HashMap::from([
-            ("policy".to_string(), serde_json::to_string(self.model.config()).unwrap_or_default()),
-            ("exploration_return".to_string(), self.exploration_return().to_string()),
-            ("eval_return".to_string(), self.eval_return().to_string()),
-        ]);
-        let snap = vlngpt_policy::weights::snapshot_with(
-            &self.vs,
-            self.version + 1,
-            self.step,
-            self.config.half_weights,
-            3,
-            Some(metadata),
-        )?;
+        let manifest = vlngpt_policy::weights::WeightManifest {
+            policy: self.model.config().clone(),
+            sim: self.sim(),
+            exploration_return: self.exploration_return(),
+            eval_return: self.eval_return(),
+            dtype: if self.config.half_weights { "float16" } else { "float32" }.to_string(),
+        };
+        let snap = vlngpt_policy::weights::snapshot_with_manifest(&self.vs, self.version + 1, self.step, &manifest, 3)?;
         self.version += 1;
         Ok(snap)
     }
@@ -491,7 +491,7 @@ impl OnlineTrainer {
             batch_size: 64,
             target_return: self.eval_return(),
             greedy: true,
-            sim: self.state.train.sim,
+            sim: self.sim(),
             zero_text: false,
         };
         let result =

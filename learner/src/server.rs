@@ -245,7 +245,7 @@ pub async fn run(
 
     // seed replay with demonstrations (idempotent: fixed actor id and sequences)
     if trainer.step() == 0 && config.online.seed_trajectories > 0 {
-        let records = seed_records(&data, config.online.seed_trajectories, Default::default(), trainer.eval_return())?;
+        let records = seed_records(&data, config.online.seed_trajectories, trainer.sim(), trainer.eval_return())?;
         let writer =
             InsertWriter::start(&config.replay, 256, config.rpc_timeout, &client_security, cancel.child_token())?;
         for r in &records {

@@ -14,6 +14,57 @@ use vlngpt_proto::weights::{unpack, WeightSnapshot};
 
 use crate::error::{Error, Result};
 
+/// What an actor needs besides the variables to act exactly as the learner intends,
+/// shipped with every version (under [`MANIFEST_KEY`] in the snapshot's metadata): the
+/// policy's configuration, the simulator settings the policy was trained for, the target
+/// returns and the variables' dtype.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WeightManifest {
+    /// The network to build.
+    pub policy: crate::config::PolicyConfig,
+    /// The simulator settings (step limit, reward) rollouts must use.
+    pub sim: vlngpt_common::sim::SimConfig,
+    /// Return exploration rollouts condition on.
+    pub exploration_return: f32,
+    /// Return evaluation rollouts condition on.
+    pub eval_return: f32,
+    /// `float32` or `float16`.
+    pub dtype: String,
+}
+
+/// Metadata key of the [`WeightManifest`].
+pub const MANIFEST_KEY: &str = "vlngpt.manifest";
+
+impl WeightManifest {
+    /// Reads the manifest of unpacked snapshot bytes; the error says what is missing.
+    pub fn from_snapshot(raw: &[u8]) -> Result<Self> {
+        let meta = vlngpt_proto::weights::metadata(raw).map_err(|e| snapshot_error(e.to_string()))?;
+        let text =
+            meta.get(MANIFEST_KEY).ok_or_else(|| snapshot_error(format!("no {MANIFEST_KEY} in the metadata")))?;
+        let manifest: Self = serde_json::from_str(text).map_err(|e| snapshot_error(format!("{MANIFEST_KEY}: {e}")))?;
+        manifest.policy.validate()?;
+        Ok(manifest)
+    }
+}
+
+/// Snapshots the variables of `vs` with `manifest` (f16 when its dtype says so).
+pub fn snapshot_with_manifest(
+    vs: &VarStore,
+    version: u64,
+    step: u64,
+    manifest: &WeightManifest,
+    zstd_level: i32,
+) -> Result<WeightSnapshot> {
+    let half = match manifest.dtype.as_str() {
+        "float16" => true,
+        "float32" => false,
+        other => return Err(snapshot_error(format!("dtype {other} (float32 or float16)"))),
+    };
+    let json = serde_json::to_string(manifest).map_err(|e| snapshot_error(e.to_string()))?;
+    let metadata = std::collections::HashMap::from([(MANIFEST_KEY.to_string(), json)]);
+    snapshot_with(vs, version, step, half, zstd_level, Some(metadata))
+}
+
 fn snapshot_error(message: impl Into<String>) -> Error {
     Error::Weights(message.into())
 }
@@ -124,5 +175,28 @@ mod tests {
         let _mo = VlnGpt::new(&other.root(), &PolicyConfig { max_timestep: 32, ..config.clone() });
         let e = load_snapshot(&other, &s.data, s.crc32).expect_err("other shape");
         assert!(e.to_string().contains("shape"), "{e}");
+    }
+
+    #[test]
+    fn the_manifest_travels_with_the_weights_and_is_required() {
+        let config = PolicyConfig::preset(Preset::Tiny, 8, 8);
+        let vs = VarStore::new(tch::Device::Cpu);
+        let _m = VlnGpt::new(&vs.root(), &config);
+        let manifest = WeightManifest {
+            policy: config.clone(),
+            sim: vlngpt_common::sim::SimConfig { max_steps: 7, ..Default::default() },
+            exploration_return: 0.9,
+            eval_return: 1.0,
+            dtype: "float16".into(),
+        };
+        let s = snapshot_with_manifest(&vs, 2, 5, &manifest, 1).expect("snapshot");
+        let raw = unpack(&s.data, s.crc32).expect("unpack");
+        assert_eq!(WeightManifest::from_snapshot(&raw).expect("manifest"), manifest);
+        assert_eq!(s.dtype, "float16");
+        let bare = snapshot(&vs, 3, 6, false, 1).expect("snapshot");
+        let e = WeightManifest::from_snapshot(&unpack(&bare.data, bare.crc32).expect("unpack")).expect_err("none");
+        assert!(e.to_string().contains(MANIFEST_KEY), "{e}");
+        let bad = WeightManifest { dtype: "int8".into(), ..manifest };
+        assert!(snapshot_with_manifest(&vs, 4, 7, &bad, 1).is_err());
     }
 }

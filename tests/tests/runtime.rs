@@ -96,7 +96,6 @@ async fn actor_replay_learner_round_trip() {
         stats_every: Duration::from_millis(200),
         seed: 1,
         max_episodes: None,
-        sim: Default::default(),
         security: Default::default(),
         ack_log: None,
     };

@@ -80,7 +80,6 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<ExitCode> {
         stats_every: Duration::from_secs(5),
         seed: args.seed,
         max_episodes: args.max_episodes,
-        sim: Default::default(),
         security: args.security.settings().map_err(anyhow::Error::msg)?,
         ack_log: args.ack_log.clone(),
     };

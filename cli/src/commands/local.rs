@@ -291,7 +291,6 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
                 stats_every: Duration::from_secs(5),
                 seed: args.seed.wrapping_mul(1000).wrapping_add(i as u64),
                 max_episodes: None,
-                sim: Default::default(),
                 security: security.clone(),
                 ack_log: None,
             };
