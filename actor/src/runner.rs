@@ -98,6 +98,8 @@ struct Progress {
     episodes: AtomicU64,
     env_steps: AtomicU64,
     successes: AtomicU64,
+    /// Sum of the episodes' conditioning returns, in millionths.
+    return_micros: AtomicU64,
     /// Weight version in use.
     version: AtomicU64,
 }
@@ -114,6 +116,12 @@ fn load_policy(weights: &ReceivedWeights, current: Option<Policy>) -> Result<Pol
     let raw = unpack(&weights.data, weights.crc32)?;
     let manifest = WeightManifest::from_snapshot(&raw)
         .map_err(|e| Error::Config(format!("weights version {}: {e}", weights.version)))?;
+    if manifest.dtype != weights.dtype {
+        return Err(Error::Config(format!(
+            "weights version {}: streamed as {} but the manifest says {}",
+            weights.version, weights.dtype, manifest.dtype
+        )));
+    }
     let (vs, model) = match current {
         Some(p) if p.manifest.policy == manifest.policy => (p._vs, p.model),
         _ => {
@@ -202,7 +210,11 @@ pub async fn run(
                     episodes,
                     env_steps: steps,
                     success_rate: if episodes > 0 { successes as f64 / episodes as f64 } else { 0.0 },
-                    mean_return: 0.0,
+                    mean_return: if episodes > 0 {
+                        counters.return_micros.load(Ordering::Relaxed) as f64 / 1e6 / episodes as f64
+                    } else {
+                        0.0
+                    },
                     steps_per_second: steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
                     buffered,
                 });
@@ -274,6 +286,7 @@ pub async fn run(
             let result = tch::no_grad(|| rollout(&p.model, &chunk, &texts, &features, &rollout_config, Device::Cpu))?;
             let mut steps = 0u64;
             let mut successes = 0u64;
+            let mut return_micros = 0u64;
             for t in &result.trajectories {
                 sequence += 1;
                 let record = TrajectoryRecord::from_trajectory(
@@ -288,6 +301,7 @@ pub async fn run(
                 );
                 steps += record.steps.len() as u64;
                 successes += u64::from(record.outcome.success);
+                return_micros += (f64::from(record.conditioning_return()) * 1e6).round() as u64;
                 if traj_tx.blocking_send(record).is_err() {
                     return Ok(out);
                 }
@@ -299,6 +313,7 @@ pub async fn run(
             thread_counters.episodes.fetch_add(n, Ordering::Relaxed);
             thread_counters.env_steps.fetch_add(steps, Ordering::Relaxed);
             thread_counters.successes.fetch_add(successes, Ordering::Relaxed);
+            thread_counters.return_micros.fetch_add(return_micros, Ordering::Relaxed);
             thread_metrics.episodes.inc_by(n);
             thread_metrics.env_steps.inc_by(steps);
             thread_metrics.successes.inc_by(successes);

@@ -14,6 +14,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use vlngpt_proto::pb::learner_server::Learner;
+use vlngpt_proto::requests::{ActorReport, Subscription};
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
 use crate::metrics::LearnerMetrics;
@@ -30,7 +31,7 @@ pub const MAX_ACTORS: usize = 4096;
 #[derive(Debug, Clone)]
 pub struct ActorEntry {
     /// What it reported.
-    pub stats: pb::ActorStats,
+    pub stats: ActorReport,
     /// Its policy lag when the report arrived.
     pub lag: u64,
     /// When the report arrived.
@@ -46,7 +47,7 @@ pub struct ActorTable {
 impl ActorTable {
     /// Records a report at `now`, expiring stale actors and evicting the stalest beyond
     /// the cap.
-    pub fn report(&mut self, stats: pb::ActorStats, lag: u64, now: Instant) {
+    pub fn report(&mut self, stats: ActorReport, lag: u64, now: Instant) {
         self.expire(now);
         if !self.entries.contains_key(&stats.actor_id) && self.entries.len() >= MAX_ACTORS {
             if let Some(stalest) = self.entries.iter().min_by_key(|(_, e)| e.seen).map(|(id, _)| id.clone()) {
@@ -137,9 +138,9 @@ impl Learner for LearnerService {
     type SubscribeWeightsStream = ChunkStream;
 
     async fn subscribe_weights(&self, request: Request<pb::SubscribeRequest>) -> Result<Response<ChunkStream>, Status> {
-        let req = request.into_inner();
-        check_schema("SubscribeRequest", req.schema_version)?;
-        let mut have = req.have_version;
+        let sub = Subscription::try_from(request.get_ref())?;
+        tracing::info!(actor = %sub.actor_id, have = sub.have_version, "weight subscriber connected");
+        let mut have = sub.have_version;
         let mut rx = self.shared.latest.subscribe();
         let (tx, out) = mpsc::channel(4);
         let shared = self.shared.clone();
@@ -193,20 +194,7 @@ impl Learner for LearnerService {
     }
 
     async fn report_actor_stats(&self, request: Request<pb::ActorStats>) -> Result<Response<pb::StatsAck>, Status> {
-        let stats = request.into_inner();
-        check_schema("ActorStats", stats.schema_version)?;
-        if stats.actor_id.is_empty() || stats.actor_id.len() > 256 {
-            return Err(Status::invalid_argument("ActorStats.actor_id: must be 1..=256 bytes"));
-        }
-        for (field, v) in [
-            ("success_rate", stats.success_rate),
-            ("mean_return", stats.mean_return),
-            ("steps_per_second", stats.steps_per_second),
-        ] {
-            if !v.is_finite() {
-                return Err(Status::invalid_argument(format!("ActorStats.{field}: {v} is not finite")));
-            }
-        }
+        let stats = ActorReport::try_from(request.get_ref())?;
         let latest = self.shared.version();
         let lag = latest.saturating_sub(stats.policy_version);
         self.shared.metrics.actor_lag.observe(lag as f64);
@@ -221,8 +209,10 @@ impl Learner for LearnerService {
 mod tests {
     use super::*;
 
-    fn report(id: &str) -> pb::ActorStats {
-        pb::ActorStats { schema_version: SCHEMA_VERSION, actor_id: id.into(), episodes: 3, ..Default::default() }
+    fn report(id: &str) -> ActorReport {
+        let wire =
+            pb::ActorStats { schema_version: SCHEMA_VERSION, actor_id: id.into(), episodes: 3, ..Default::default() };
+        ActorReport::try_from(&wire).expect("valid")
     }
 
     #[test]

@@ -11,6 +11,7 @@ pub mod convert;
 pub mod error;
 pub mod fingerprint;
 pub mod grpc_codec;
+pub mod requests;
 pub mod returns;
 pub mod security;
 pub mod telemetry;

@@ -86,7 +86,12 @@ pub struct ReceivedWeights {
     pub data: Bytes,
     /// Their CRC-32.
     pub crc32: u32,
+    /// `float32` or `float16`, as every chunk said.
+    pub dtype: String,
 }
+
+/// The dtypes a snapshot may hold.
+pub const DTYPES: [&str; 2] = ["float32", "float16"];
 
 /// A lazily connected learner client.
 pub fn learner_client(
@@ -106,6 +111,7 @@ pub struct Assembly {
     version: u64,
     next: u32,
     buffer: BytesMut,
+    dtype: String,
 }
 
 impl Assembly {
@@ -121,8 +127,19 @@ impl Assembly {
                 c.total_bytes, MAX_SNAPSHOT_BYTES
             ));
         }
+        if !DTYPES.contains(&c.dtype.as_str()) {
+            return Err(format!("WeightChunk: dtype '{}' (expected one of {DTYPES:?})", c.dtype));
+        }
+        if c.index > 0 && c.dtype != self.dtype {
+            return Err(format!("WeightChunk: dtype {} after chunks of {}", c.dtype, self.dtype));
+        }
         if c.index == 0 {
-            *self = Assembly { version: c.version, next: 0, buffer: BytesMut::with_capacity(c.total_bytes as usize) };
+            *self = Assembly {
+                version: c.version,
+                next: 0,
+                buffer: BytesMut::with_capacity(c.total_bytes as usize),
+                dtype: c.dtype.clone(),
+            };
         }
         if c.version != self.version || c.index != self.next || c.count == 0 || c.index >= c.count {
             return Err(format!(
@@ -142,7 +159,7 @@ impl Assembly {
         if data.len() as u64 != c.total_bytes || crc32fast::hash(&data) != c.crc32 {
             return Err(format!("WeightChunk: version {} failed its length or checksum check", c.version));
         }
-        Ok(Some(ReceivedWeights { version: c.version, data, crc32: c.crc32 }))
+        Ok(Some(ReceivedWeights { version: c.version, data, crc32: c.crc32, dtype: std::mem::take(&mut self.dtype) }))
     }
 }
 
@@ -241,5 +258,14 @@ mod tests {
         assert!(a.push(chunk(3, 1, 2, b"xyz", 6, crc)).is_err(), "checksum");
         let mut a = Assembly::default();
         assert!(a.push(chunk(5, 0, 1, b"a", u64::MAX, crc)).is_err(), "absurd size refused before allocating");
+        let mut a = Assembly::default();
+        let mut odd = chunk(6, 0, 2, b"abc", 6, crc);
+        odd.dtype = "int8".into();
+        assert!(a.push(odd).expect_err("dtype").contains("dtype"));
+        let mut a = Assembly::default();
+        a.push(chunk(7, 0, 2, b"abc", 6, crc)).expect("first");
+        let mut half = chunk(7, 1, 2, b"def", 6, crc);
+        half.dtype = "float16".into();
+        assert!(a.push(half).expect_err("mixed").contains("dtype"));
     }
 }

@@ -17,6 +17,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 use vlngpt_proto::pb::replay_server::Replay;
+use vlngpt_proto::requests::SampleQuery;
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
 use crate::client_limits::InsertRates;
@@ -31,8 +32,6 @@ pub const MAX_INSERT_BATCH: usize = 128;
 pub const MAX_WAIT: Duration = Duration::from_secs(60);
 /// Longest an insert waits on the rate limiter before the stream is failed.
 pub const INSERT_WAIT: Duration = Duration::from_secs(30);
-/// Most items one sample request may ask for.
-pub const MAX_SAMPLE_BATCH: u32 = 4096;
 
 /// A shard shared by the service's handlers.
 #[derive(Debug)]
@@ -294,12 +293,11 @@ async fn insert_stream(
     }
 }
 
-fn sampler_kind(sampler: i32, temperature: f64) -> Result<SamplerKind, Status> {
-    match pb::Sampler::try_from(sampler) {
-        Ok(pb::Sampler::Uniform) | Ok(pb::Sampler::Unspecified) => Ok(SamplerKind::Uniform),
-        Ok(pb::Sampler::LengthWeighted) => Ok(SamplerKind::LengthWeighted),
-        Ok(pb::Sampler::PrioritizedReturn) => Ok(SamplerKind::PrioritizedReturn { temperature }),
-        Err(_) => Err(Status::invalid_argument(format!("SampleRequest.sampler: unknown value {sampler}"))),
+fn sampler_kind(sampler: pb::Sampler, temperature: f64) -> SamplerKind {
+    match sampler {
+        pb::Sampler::Uniform | pb::Sampler::Unspecified => SamplerKind::Uniform,
+        pb::Sampler::LengthWeighted => SamplerKind::LengthWeighted,
+        pb::Sampler::PrioritizedReturn => SamplerKind::PrioritizedReturn { temperature },
     }
 }
 
@@ -392,14 +390,7 @@ impl Replay for ReplayService {
     }
 
     async fn sample(&self, request: Request<pb::SampleRequest>) -> Result<Response<pb::SampleResponse>, Status> {
-        let req = request.into_inner();
-        check_schema("SampleRequest", req.schema_version)?;
-        if req.batch_size == 0 || req.batch_size > MAX_SAMPLE_BATCH {
-            return Err(Status::invalid_argument(format!(
-                "SampleRequest.batch_size: {} (expected 1..={MAX_SAMPLE_BATCH})",
-                req.batch_size
-            )));
-        }
+        let req = SampleQuery::try_from(request.get_ref())?;
         let (temperature, rate) = {
             let store = self.shard.lock()?;
             (store.config().priority_temperature, store.config().rate)
@@ -412,7 +403,7 @@ impl Replay for ReplayService {
         }
         let spec = SampleSpec {
             batch_size: req.batch_size as usize,
-            sampler: sampler_kind(req.sampler, temperature)?,
+            sampler: sampler_kind(req.sampler, temperature),
             current_version: req.current_version,
             max_policy_lag: req.max_policy_lag,
         };

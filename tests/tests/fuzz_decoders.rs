@@ -122,7 +122,7 @@ proptest! {
                 count: pieces.len() as u32,
                 total_bytes: data.len() as u64,
                 crc32: crc,
-                dtype: "f32".into(),
+                dtype: "float32".into(),
                 data: Bytes::copy_from_slice(d),
             })
             .collect();
