@@ -95,13 +95,21 @@ fn one() -> f64 {
     1.0
 }
 
+impl OnlineConfig {
+    /// The warm-up of a run of `iterations` steps (a fifteenth, 1..=1000): the one formula
+    /// behind the default and the command line.
+    pub fn warmup_for(iterations: u64) -> i64 {
+        (iterations as i64 / 15).clamp(1, 1000)
+    }
+}
+
 impl Default for OnlineConfig {
     fn default() -> Self {
         Self {
             iterations: 300,
             batch_size: 32,
             lr: 3e-5,
-            warmup: 20,
+            warmup: Self::warmup_for(300),
             weight_decay: 0.01,
             grad_clip: 0.25,
             init_temperature: 0.01,
@@ -109,7 +117,7 @@ impl Default for OnlineConfig {
             target_entropy_fraction: 0.1,
             publish_every: 5,
             checkpoint_every: 100,
-            eval_every: 100,
+            eval_every: 50,
             eval_episodes: None,
             periodic_eval_episodes: default_periodic_eval_episodes(),
             max_policy_lag: Some(2),

@@ -82,7 +82,7 @@ pub struct OnlineArgs {
     pub checkpoint_every: u64,
     /// Evaluate every N steps on the first `--periodic-eval-episodes` of each validation
     /// split, and once before the first step (0: only the final evaluation).
-    #[arg(long = "online-eval-every", default_value_t = 50)]
+    #[arg(long = "online-eval-every", default_value_t = OnlineConfig::default().eval_every)]
     pub eval_every: u64,
     /// Episodes per split of the final evaluation (all when omitted).
     #[arg(long)]
@@ -106,7 +106,7 @@ impl OnlineArgs {
             iterations: self.iterations,
             batch_size: self.batch_size,
             lr: self.lr,
-            warmup: (self.iterations as i64 / 15).clamp(1, 1000),
+            warmup: OnlineConfig::warmup_for(self.iterations),
             publish_every: self.publish_every,
             max_policy_lag: Some(self.max_policy_lag),
             target_entropy_fraction: self.target_entropy_fraction,
