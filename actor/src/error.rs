@@ -18,6 +18,14 @@ pub enum Error {
     /// libtorch errors.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
+    /// A worker thread or task that panicked or was cancelled.
+    #[error("{what} failed: {reason}")]
+    Task {
+        /// The worker.
+        what: &'static str,
+        /// The join error.
+        reason: String,
+    },
     /// Bad settings or inputs.
     #[error("actor: {0}")]
     Config(String),

@@ -325,7 +325,7 @@ pub async fn run(
         Ok(out)
     })
     .await
-    .map_err(|e| Error::Config(format!("policy thread: {e}")))?;
+    .map_err(|e| Error::Task { what: "the policy thread", reason: e.to_string() })?;
     // finished (or cancelled): hand over what is buffered, then stop the tasks
     let _ = forwarder.await;
     if !cancel.is_cancelled() {

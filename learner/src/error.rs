@@ -31,6 +31,14 @@ pub enum Error {
     /// A transport failure.
     #[error("transport: {0}")]
     Transport(String),
+    /// A worker thread or task that panicked or was cancelled.
+    #[error("{what} failed: {reason}")]
+    Task {
+        /// The worker.
+        what: &'static str,
+        /// The join error.
+        reason: String,
+    },
     /// Bad training settings.
     #[error("invalid training configuration: {0}")]
     Config(String),

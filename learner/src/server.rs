@@ -214,7 +214,7 @@ pub async fn run(
         OnlineTrainer::from_checkpoint(&start_from, &data, texts, &encoder_identity, online, device).map(|t| (t, data))
     })
     .await
-    .map_err(|e| Error::Transport(format!("trainer setup: {e}")))??;
+    .map_err(|e| Error::Task { what: "trainer setup", reason: e.to_string() })??;
 
     let metrics = LearnerMetrics::new();
     let server_security = config.security.server(&metrics.registry).map_err(|e| Error::Config(e.to_string()))?;
@@ -418,7 +418,7 @@ pub async fn run(
         })
     })
     .await
-    .map_err(|e| Error::Transport(format!("training thread: {e}")));
+    .map_err(|e| Error::Task { what: "the training thread", reason: e.to_string() });
     stop.store(true, Ordering::Relaxed);
     let _ = prefetch.await;
     if config.linger && matches!(&outcome, Ok(Ok(o)) if !o.interrupted) {

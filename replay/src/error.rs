@@ -43,6 +43,14 @@ pub enum Error {
         /// Its size.
         bytes: usize,
     },
+    /// A worker thread or task that panicked or was cancelled.
+    #[error("{what} failed: {reason}")]
+    Task {
+        /// The worker.
+        what: &'static str,
+        /// The join error.
+        reason: String,
+    },
     /// Invalid configuration.
     #[error("invalid replay configuration: {0}")]
     Config(String),

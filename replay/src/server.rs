@@ -47,7 +47,7 @@ pub async fn run(
     let sync = config.sync;
     let (store, recovery) = tokio::task::spawn_blocking(move || Store::open(config))
         .await
-        .map_err(|e| Error::Config(format!("opening the store: {e}")))??;
+        .map_err(|e| Error::Task { what: "opening the store", reason: e.to_string() })??;
     tracing::info!(
         shard = %name,
         items = recovery.items,

@@ -281,7 +281,8 @@ pub type Watermarks = BTreeMap<String, u64>;
 
 /// Encodes watermarks as a record payload; refuses (never writes) a record over the limit.
 pub fn encode_watermarks(w: &Watermarks) -> Result<Vec<u8>> {
-    let bytes = serde_json::to_vec(w).map_err(|e| Error::Config(format!("encoding watermarks: {e}")))?;
+    // a map of strings to integers always serializes
+    let bytes = serde_json::to_vec(w).unwrap_or_default();
     if bytes.len() > MAX_RECORD_BYTES as usize {
         return Err(Error::Oversized { what: format!("the watermarks of {} actors", w.len()), bytes: bytes.len() });
     }

@@ -64,15 +64,17 @@ impl Default for EmbeddedConfig {
     fn default() -> Self {
         Self {
             seed: 7,
-            // 72 rather than 24: with 24 houses the policy overfits them (SAP accuracy 83 %
-            // on train vs 71 % on val_unseen after 400 steps; docs/results.md)
-            train_houses: 72,
+            // the policy overfits the houses it trains on: with 24 SAP accuracy was 83 % on
+            // train vs 71 % on val_unseen after 400 steps; going from 72 to 216 houses took
+            // val_unseen SR from 50.5 to 63.1 at the same budget (docs/results.md)
+            train_houses: 216,
             unseen_houses: 6,
             feature_dim: 128,
             noise: 0.1,
             train_starts_per_house: 12,
             goals_per_start: 4,
-            val_seen_paths_per_house: 3,
+            // one per house: 648 val_seen episodes, as many as val_unseen
+            val_seen_paths_per_house: 1,
             val_unseen_paths_per_house: 40,
             instructions_per_path: 3,
         }
