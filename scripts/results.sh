@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates docs/results.md from run directories: every table in it is `vlngpt report`
 # output over the runs named below (missing runs are listed as missing, not invented).
-#   scripts/results.sh            # after scripts/seeds.sh 3 and scripts/variants.sh runs/seeds/seed-0
+#   scripts/results.sh            # after scripts/seeds.sh 3 runs/seeds-h216 and scripts/variants.sh runs/seeds/seed-0
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bin=${VLNGPT:-target/debug/vlngpt}
@@ -28,13 +28,16 @@ by hand. Every evaluation is goal-blind (the policy's inputs never depend on the
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
-  section "make run defaults, 3 seeds (vlngpt local --seed S)" runs/seeds/seed-0 runs/seeds/seed-1 runs/seeds/seed-2
+  section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses)" \
+    runs/seeds-h216/seed-0 runs/seeds-h216/seed-1 runs/seeds-h216/seed-2
+  section "The previous default, 72 training houses and 3 val_seen paths per house, 3 seeds" \
+    runs/seeds/seed-0 runs/seeds/seed-1 runs/seeds/seed-2
   section "Fine-tuning objectives from the seed-0 checkpoint (teacher-relabelled imitation is beyond the paper)" \
     runs/variants/odt+teacher runs/variants/teacher-only --against runs/seeds/seed-0
   # these metrics files predate per-split identities (their identity covers train too, which
   # differs), so they are not paired: their intervals are, on the same 648 episodes
-  section "Pre-training levers (vlngpt pretrain, one seed; val_unseen is the same 648 episodes in every run; base400: 24 houses, lr 5e-4; h72: 72 houses)" \
-    runs/exp3/base400 runs/exp3/h72-800 runs/exp3/h72-800-lr1e3
+  section "Pre-training levers (vlngpt pretrain, one seed; val_unseen is the same 648 episodes in every run; base400: 24 houses, lr 5e-4; h72: 72 houses; h216: 216 houses, lr 1e-3)" \
+    runs/exp3/base400 runs/exp3/h72-800 runs/exp3/h72-800-lr1e3 runs/exp4/h216
   section "Earlier pre-training levers on the previous val_unseen houses (684 episodes; 24 train houses)" \
     runs/exp/hash runs/exp/lr1e3 runs/exp/it800 --against runs/exp/base-s0/pretrain
 } > "$out"

@@ -1,5 +1,5 @@
 //! Property-based fuzzing of every decoder that reads bytes a peer or a file could get
-//! wrong: gRPC messages through the validation they pass at the edge, replay segments,
+//! wrong: gRPC messages through the `TryFrom` validation they pass at the edge, replay segments,
 //! weight chunks, checkpoint state files, feature files and R2R JSON. Random and mutated
 //! valid inputs never panic, and every failure is an error naming what was wrong (the
 //! message and field, or the file).
@@ -101,6 +101,40 @@ proptest! {
             if let Ok(req) = pb::ScanRequest::decode(bytes.as_slice()) {
                 if let Err(e) = vlngpt_replay::inspect::Filter::try_from(&req) {
                     prop_assert!(e.to_string().contains("ScanRequest"), "{e}");
+                }
+            }
+        }
+    }
+
+    /// The other requests, through the `TryFrom` their handlers call.
+    #[test]
+    fn requests(random in prop::collection::vec(any::<u8>(), 0..80), m in mutations()) {
+        let sample = pb::SampleRequest { schema_version: vlngpt_proto::SCHEMA_VERSION, batch_size: 8, sampler: 2, ..Default::default() };
+        let stats = pb::ActorStats {
+            schema_version: vlngpt_proto::SCHEMA_VERSION,
+            actor_id: "a@1".into(),
+            success_rate: 0.5,
+            ..Default::default()
+        };
+        let sub = pb::SubscribeRequest { schema_version: vlngpt_proto::SCHEMA_VERSION, actor_id: "a@1".into(), have_version: 2 };
+        for bytes in [random.clone(), mutate(&sample.encode_to_vec(), &m)] {
+            if let Ok(r) = pb::SampleRequest::decode(bytes.as_slice()) {
+                if let Err(e) = vlngpt_proto::requests::SampleQuery::try_from(&r) {
+                    prop_assert!(e.to_string().contains("SampleRequest"), "{e}");
+                }
+            }
+        }
+        for bytes in [random.clone(), mutate(&stats.encode_to_vec(), &m)] {
+            if let Ok(r) = pb::ActorStats::decode(bytes.as_slice()) {
+                if let Err(e) = vlngpt_proto::requests::ActorReport::try_from(&r) {
+                    prop_assert!(e.to_string().contains("ActorStats"), "{e}");
+                }
+            }
+        }
+        for bytes in [random, mutate(&sub.encode_to_vec(), &m)] {
+            if let Ok(r) = pb::SubscribeRequest::decode(bytes.as_slice()) {
+                if let Err(e) = vlngpt_proto::requests::Subscription::try_from(&r) {
+                    prop_assert!(e.to_string().contains("SubscribeRequest"), "{e}");
                 }
             }
         }
