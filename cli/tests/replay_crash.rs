@@ -4,10 +4,8 @@
 
 use std::collections::HashSet;
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 use tokio_stream::wrappers::ReceiverStream;
-use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_replay::config::ShardConfig;
 use vlngpt_replay::store::Store;
@@ -23,19 +21,6 @@ fn start(dir: &std::path::Path) -> (Child, String) {
     )
 }
 
-async fn connect(addr: &str) -> ReplayClient<tonic::transport::Channel> {
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(mut c) = ReplayClient::connect(addr.to_string()).await {
-            if c.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.is_ok() {
-                return c;
-            }
-        }
-        assert!(Instant::now() < deadline, "replay did not come up");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
 fn request(seq: u64) -> pb::InsertRequest {
     synthetic_insert("crash-test", seq, 1, 6)
 }
@@ -45,7 +30,7 @@ async fn sigkill_mid_stream_loses_nothing_acknowledged() {
     let dir = tempfile::tempdir().expect("tempdir");
     let shard_dir = dir.path().join("shard");
     let (mut child, addr) = start(&shard_dir);
-    let mut client = connect(&addr).await;
+    let mut client = vlngpt_tests::connect_replay(&addr).await;
     let (tx, rx) = tokio::sync::mpsc::channel(64);
     let feeder = tokio::spawn(async move {
         for seq in 1..=5_000u64 {
@@ -71,7 +56,7 @@ async fn sigkill_mid_stream_loses_nothing_acknowledged() {
 
     // restart on the same directory: everything acknowledged is there, resends are duplicates
     let (mut child, addr) = start(&shard_dir);
-    let mut client = connect(&addr).await;
+    let mut client = vlngpt_tests::connect_replay(&addr).await;
     let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
     assert!(info.size >= acked.len() as u64, "{} stored after restart, {} acknowledged", info.size, acked.len());
     let mut some: Vec<u64> = acked.iter().copied().collect();

@@ -5,7 +5,6 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
@@ -19,19 +18,6 @@ fn start(args: &[&str]) -> (Child, String) {
             .args(args)
             .stderr(Stdio::inherit()),
     )
-}
-
-async fn connect(addr: &str) -> ReplayClient<tonic::transport::Channel> {
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(mut c) = ReplayClient::connect(addr.to_string()).await {
-            if c.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.is_ok() {
-                return c;
-            }
-        }
-        assert!(Instant::now() < deadline, "replay did not come up at {addr}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
 }
 
 /// Inserts one item on its own stream: `Ok(stored)` or the status it was refused with.
@@ -89,7 +75,7 @@ async fn a_full_disk_loses_nothing_acknowledged_and_brings_back_nothing_refused(
     let shard_arg = shard.to_str().expect("utf8").to_string();
     let args = ["--sync", "always", "--segment-bytes", "65536", "--dir", &shard_arg];
     let (mut child, addr) = start(&args);
-    let mut client = connect(&addr).await;
+    let mut client = vlngpt_tests::connect_replay(&addr).await;
 
     let mut acked = BTreeSet::new();
     let mut refused = Vec::new();
@@ -121,7 +107,7 @@ async fn a_full_disk_loses_nothing_acknowledged_and_brings_back_nothing_refused(
     let _ = child.wait();
 
     let (mut child, addr) = start(&args);
-    let mut client = connect(&addr).await;
+    let mut client = vlngpt_tests::connect_replay(&addr).await;
     let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
     child.kill().expect("stop");
     let _ = child.wait();
@@ -173,7 +159,7 @@ async fn padded_inserts_do_not_pin_memory_beyond_what_is_accounted() {
     // buffer, every stored item pinned its 2 MiB message (600 MiB here)
     const BOUND_MIB: u64 = 64;
     let (mut child, addr) = start(&["--capacity-bytes", "4194304"]);
-    let mut client = connect(&addr).await;
+    let mut client = vlngpt_tests::connect_replay(&addr).await;
     for seq in 1..=20 {
         assert!(insert_one(&mut client, synthetic_insert("warmup", seq, 1, 6)).await.expect("warm-up"));
     }

@@ -217,9 +217,7 @@ impl LogContents {
 
     /// Problems found: damaged ranges and records, missing segments, stray files.
     pub fn problems(&self) -> usize {
-        self.segments.iter().map(|s| s.frame_damage.len() + s.record_damage.len()).sum::<usize>()
-            + self.missing.len()
-            + self.strays.len()
+        crate::recovery::count_problems(&self.segments, &self.missing, &self.strays)
     }
 }
 

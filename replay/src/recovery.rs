@@ -108,15 +108,18 @@ pub struct LogRead {
 impl LogRead {
     /// Problems found: damaged ranges and records, missing segments, stray files.
     pub fn problems(&self) -> usize {
-        self.segments.iter().map(|s| s.frame_damage.len() + s.record_damage.len()).sum::<usize>()
-            + self.missing.len()
-            + self.strays.len()
+        count_problems(&self.segments, &self.missing, &self.strays)
     }
 
     /// The newest segment's number.
     pub fn last(&self) -> Option<u64> {
         self.segments.last().map(|s| s.number)
     }
+}
+
+/// Damaged ranges and records of `segments`, plus missing segments and stray files.
+pub fn count_problems(segments: &[SegmentReport], missing: &[u64], strays: &[PathBuf]) -> usize {
+    segments.iter().map(|s| s.frame_damage.len() + s.record_damage.len()).sum::<usize>() + missing.len() + strays.len()
 }
 
 enum Event {

@@ -194,6 +194,22 @@ pub fn spawn_listening(cmd: &mut std::process::Command) -> (std::process::Child,
     (child, format!("http://{addr}"))
 }
 
+/// A client of the replay shard at `addr` (`http://...`), once it answers `Info` (within
+/// 30 s).
+pub async fn connect_replay(addr: &str) -> vlngpt_proto::pb::replay_client::ReplayClient<tonic::transport::Channel> {
+    use vlngpt_proto::pb;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        if let Ok(mut c) = pb::replay_client::ReplayClient::connect(addr.to_string()).await {
+            if c.info(pb::InfoRequest { schema_version: vlngpt_proto::SCHEMA_VERSION }).await.is_ok() {
+                return c;
+            }
+        }
+        assert!(std::time::Instant::now() < deadline, "replay did not come up at {addr}");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+}
+
 /// An insert whose compressed trajectory takes about `kib` KiB: viewpoint names of random
 /// letters (which compress to about 0.6 bytes each), for tests of byte limits and full disks.
 pub fn bulky_insert(actor: &str, sequence: u64, kib: usize) -> vlngpt_proto::pb::InsertRequest {
