@@ -393,7 +393,14 @@ impl Store {
                 continue;
             }
             if let Some(writer) = self.writer.as_mut() {
-                written += writer.append(RecordKind::Item, &record)?;
+                match writer.append(RecordKind::Item, &record) {
+                    Ok(n) => written += n,
+                    Err(e) => {
+                        // nothing of a refused batch may reach the log later
+                        writer.discard_pending();
+                        return Err(e);
+                    }
+                }
                 item.segment = writer.number();
             }
             fresh.push(item);

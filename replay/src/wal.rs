@@ -438,6 +438,11 @@ impl SegmentWriter {
         Ok(framed.len() as u64)
     }
 
+    /// Drops the records buffered since the last commit (a batch refused before its commit).
+    pub fn discard_pending(&mut self) {
+        self.pending.clear();
+    }
+
     fn check(&self, op: FaultOp) -> std::io::Result<()> {
         faults::check(self.options.faults.as_ref(), op)
     }
