@@ -535,11 +535,6 @@ pub fn truncate_segment(path: &Path, valid_bytes: u64, faults: Option<&FaultInje
     file.sync_all().map_err(|e| Error::io(path, e))
 }
 
-/// Encodes a segment header record payload.
-pub fn encode_header(h: &SegmentHeader) -> Vec<u8> {
-    json(h)
-}
-
 /// Encodes a deletion record payload.
 pub fn encode_dropped(d: Dropped) -> Vec<u8> {
     json(&d)
