@@ -22,6 +22,7 @@ test: setup
 
 # Benchmarks (release build): figures printed and written to bench-results/.
 bench: setup
+	$(CARGO) build --release -p vlngpt-replay --bin vlngpt-replay
 	$(CARGO) run --release -p vlngpt-bench
 
 lint:

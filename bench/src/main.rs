@@ -8,6 +8,7 @@
 //! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
 
 mod decoding;
+mod replay_scale;
 mod runtime;
 mod training;
 
@@ -64,7 +65,10 @@ struct Args {
     /// Trajectories inserted by the replay benchmark.
     #[arg(long, default_value_t = 20_000)]
     replay_trajectories: u64,
-    /// Sections to run (env, runtime, policy); all when empty.
+    /// Stored trajectories of the replay-at-scale benchmark, one shard per size.
+    #[arg(long, value_delimiter = ',', default_values_t = [10_000u64, 100_000, 1_000_000])]
+    replay_scale: Vec<u64>,
+    /// Sections to run (env, runtime, replay-scale, policy); all when empty.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
 }
@@ -87,6 +91,10 @@ fn main() -> anyhow::Result<()> {
     if wants("runtime") {
         let result = runtime::run(args.replay_trajectories)?;
         write_result(&args.out.join("runtime.json"), &result)?;
+    }
+    if wants("replay-scale") {
+        let result = replay_scale::run(&args.replay_scale)?;
+        write_result(&args.out.join("replay_scale.json"), &result)?;
     }
     if wants("policy") {
         let result = policy(&args)?;

@@ -50,21 +50,43 @@ impl From<&TrajectoryRecord> for pb::Trajectory {
     }
 }
 
-fn id(field: &str, value: String, allow_empty: bool) -> Result<String> {
+/// A field's name, built only when a check fails (this runs for every step of every
+/// trajectory received or recovered).
+trait FieldName {
+    fn name(&self) -> String;
+}
+
+impl FieldName for &str {
+    fn name(&self) -> String {
+        (*self).to_string()
+    }
+}
+
+impl<F: Fn() -> String> FieldName for F {
+    fn name(&self) -> String {
+        self()
+    }
+}
+
+fn id(field: impl FieldName, value: String, allow_empty: bool) -> Result<String> {
     if value.is_empty() && !allow_empty {
-        return Err(WireError::field("Trajectory", field, "must not be empty"));
+        return Err(WireError::field("Trajectory", field.name(), "must not be empty"));
     }
     if value.len() > MAX_ID_LEN {
-        return Err(WireError::field("Trajectory", field, format!("{} bytes, at most {MAX_ID_LEN}", value.len())));
+        return Err(WireError::field(
+            "Trajectory",
+            field.name(),
+            format!("{} bytes, at most {MAX_ID_LEN}", value.len()),
+        ));
     }
     Ok(value)
 }
 
-fn finite(field: String, value: f64) -> Result<f64> {
+fn finite(field: impl FieldName, value: f64) -> Result<f64> {
     if value.is_finite() {
         Ok(value)
     } else {
-        Err(WireError::field("Trajectory", field, format!("{value} is not finite")))
+        Err(WireError::field("Trajectory", field.name(), format!("{value} is not finite")))
     }
 }
 
@@ -102,17 +124,17 @@ impl TryFrom<pb::Trajectory> for TrajectoryRecord {
                 ));
             }
             for (field, v) in [("reward", s.reward), ("log_prob", s.log_prob), ("entropy", s.entropy)] {
-                finite(format!("steps[{i}].{field}"), f64::from(v))?;
+                finite(|| format!("steps[{i}].{field}"), f64::from(v))?;
             }
             steps.push(RecordedStep {
-                viewpoint: id(&format!("steps[{i}].viewpoint"), s.viewpoint, false)?,
-                heading: finite(format!("steps[{i}].heading"), s.heading)?,
-                elevation: finite(format!("steps[{i}].elevation"), s.elevation)?,
+                viewpoint: id(|| format!("steps[{i}].viewpoint"), s.viewpoint, false)?,
+                heading: finite(|| format!("steps[{i}].heading"), s.heading)?,
+                elevation: finite(|| format!("steps[{i}].elevation"), s.elevation)?,
                 candidates: s
                     .candidates
                     .into_iter()
                     .enumerate()
-                    .map(|(j, c)| id(&format!("steps[{i}].candidates[{j}]"), c, false))
+                    .map(|(j, c)| id(|| format!("steps[{i}].candidates[{j}]"), c, false))
                     .collect::<Result<_>>()?,
                 action: s.action,
                 reward: s.reward,
@@ -127,13 +149,13 @@ impl TryFrom<pb::Trajectory> for TrajectoryRecord {
             policy_version: m.policy_version,
             instr_id: id("instr_id", m.instr_id, false)?,
             scan: id("scan", m.scan, false)?,
-            target_return: finite("target_return".into(), f64::from(m.target_return))? as f32,
+            target_return: finite("target_return", f64::from(m.target_return))? as f32,
             steps,
             outcome: EpisodeOutcome {
                 success: outcome.success,
-                nav_error: finite("outcome.nav_error".into(), outcome.nav_error)?,
-                path_length: finite("outcome.path_length".into(), outcome.path_length)?,
-                total_return: finite("outcome.total_return".into(), f64::from(outcome.total_return))? as f32,
+                nav_error: finite("outcome.nav_error", outcome.nav_error)?,
+                path_length: finite("outcome.path_length", outcome.path_length)?,
+                total_return: finite("outcome.total_return", f64::from(outcome.total_return))? as f32,
                 spl: unit("outcome.spl", outcome.spl)?,
             },
             offline: m.offline,

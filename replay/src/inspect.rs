@@ -153,7 +153,7 @@ pub struct Fields<'a> {
 
 impl Fields<'_> {
     /// Whether `id` names this trajectory: its key, or its episode id.
-    fn is_named(&self, id: &str) -> bool {
+    pub fn is_named(&self, id: &str) -> bool {
         id.parse::<u64>().is_ok_and(|e| e == self.episode_id)
             || id.rsplit_once(':').is_some_and(|(actor, seq)| {
                 actor == self.actor_id && seq.parse::<u64>().is_ok_and(|s| s == self.sequence)

@@ -16,6 +16,7 @@ pub mod client_limits;
 pub mod config;
 pub mod error;
 pub mod faults;
+pub mod index;
 pub mod inspect;
 pub mod metrics;
 pub mod rate_limiter;

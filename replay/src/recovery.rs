@@ -127,6 +127,30 @@ enum Event {
     Item(LoggedItem),
 }
 
+/// Decodes and validates the item records of a segment, in order, on every core: the
+/// decoding (zstd and protobuf) is most of the time recovery takes.
+fn decode_items(records: &[crate::wal::Record]) -> Vec<std::result::Result<Item, String>> {
+    let items: Vec<&[u8]> =
+        records.iter().filter(|r| r.kind == RecordKind::Item).map(|r| r.payload.as_slice()).collect();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(16);
+    if threads == 1 || items.len() < 1024 {
+        return items.into_iter().map(Item::from_log_record).collect();
+    }
+    let chunk = items.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        let workers: Vec<_> = items
+            .chunks(chunk)
+            .map(|part| {
+                (part.len(), scope.spawn(move || part.iter().map(|p| Item::from_log_record(p)).collect::<Vec<_>>()))
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|(n, w)| w.join().unwrap_or_else(|_| vec![Err("decoder thread panicked".to_string()); n]))
+            .collect()
+    })
+}
+
 /// Reads every segment of `dir` without modifying anything.
 pub fn read_log_dir(dir: &Path) -> Result<LogRead> {
     if !dir.is_dir() {
@@ -152,6 +176,7 @@ pub fn read_log_dir(dir: &Path) -> Result<LogRead> {
             record_damage: Vec::new(),
             voided: 0,
         };
+        let mut decoded = decode_items(&scan.records).into_iter();
         for record in scan.records {
             let bad = |reason: String| Damage {
                 offset: record.offset,
@@ -183,7 +208,7 @@ pub fn read_log_dir(dir: &Path) -> Result<LogRead> {
                     }
                     Err(e) => report.record_damage.push(bad(format!("deletion record: {e}"))),
                 },
-                RecordKind::Item => match Item::from_log_record(&record.payload) {
+                RecordKind::Item => match decoded.next().unwrap_or_else(|| Err("not decoded".into())) {
                     Ok(mut item) => {
                         report.items += 1;
                         item.segment = number;

@@ -56,6 +56,8 @@ pub async fn run(
         missing = recovery.missing.len(),
         strays = recovery.strays.len(),
         quarantined = recovery.quarantined.len(),
+        read_seconds = format!("{:.2}", recovery.read_seconds),
+        index_seconds = format!("{:.2}", recovery.index_seconds),
         "replay shard opened"
     );
     let metrics = ReplayMetrics::new(&name);

@@ -307,40 +307,76 @@ type ScanStream = Pin<Box<dyn Stream<Item = Result<pb::ScanResponse, Status>> + 
 /// Most trajectories per scan page (pages are also cut at [`RESPONSE_BUDGET`] bytes).
 pub const SCAN_PAGE: usize = 64;
 
-/// Sends the stored items that passed [`Filter::admits`], page by page (off the runtime),
-/// decoding them only when the instruction filter needs the trajectory.
-fn scan_items(
-    items: Vec<(Bytes, u64)>,
-    filter: Filter,
-    tx: mpsc::Sender<Result<pb::ScanResponse, Status>>,
-    cancel: CancellationToken,
-) {
+/// Stored items collected per hold of the shard's lock during a scan.
+const SCAN_CHUNK: usize = 4096;
+
+/// Sends the stored items that pass `filter`, page by page (off the runtime). A lookup by
+/// id goes through the shard's id index; any other scan walks the items in chunks of
+/// [`SCAN_CHUNK`], taking the lock once per chunk (inserts and samples go on between
+/// them), and decodes a trajectory only when the instruction filter needs it.
+fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::ScanResponse, Status>>) {
     let limit = filter.limit.unwrap_or(usize::MAX);
     let mut sent = 0usize;
     let mut page = Vec::with_capacity(SCAN_PAGE);
     let mut page_bytes = 0usize;
-    for (payload, segment) in items {
-        if sent >= limit || cancel.is_cancelled() {
+    let mut cursor = 0u64;
+    loop {
+        let chunk: Vec<(Bytes, u64)> = {
+            let Ok(store) = shard.store.lock() else {
+                let _ = tx.blocking_send(Err(Status::internal("replay store lock poisoned")));
+                return;
+            };
+            if let Some(id) = &filter.id {
+                store
+                    .find(id)
+                    .into_iter()
+                    .filter(|i| filter.admits(&Fields::from(*i)))
+                    .map(|i| (i.payload.clone(), i.segment))
+                    .collect()
+            } else {
+                let mut chunk = Vec::new();
+                let mut next = cursor.max(store.first_ordinal());
+                for (ordinal, item) in store.items_from(cursor, SCAN_CHUNK) {
+                    next = ordinal + 1;
+                    if filter.admits(&Fields::from(item)) {
+                        chunk.push((item.payload.clone(), item.segment));
+                    }
+                }
+                if next == cursor.max(store.first_ordinal()) {
+                    // nothing past the cursor: the scan is done
+                    cursor = u64::MAX;
+                } else {
+                    cursor = next;
+                }
+                chunk
+            }
+        };
+        for (payload, segment) in chunk {
+            if sent >= limit || shard.cancel.is_cancelled() {
+                break;
+            }
+            if filter.instr_id.is_some() {
+                // stored items were validated on insert; one that no longer decodes is skipped
+                let Ok((record, _)) = vlngpt_proto::codec::decode_trajectory(&payload) else { continue };
+                if !filter.matches_instruction(&record) {
+                    continue;
+                }
+            }
+            let cost = payload.len() + 24;
+            if !page.is_empty() && (page.len() == SCAN_PAGE || page_bytes + cost > RESPONSE_BUDGET) {
+                let items = std::mem::take(&mut page);
+                page_bytes = 0;
+                if tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items })).is_err() {
+                    return;
+                }
+            }
+            sent += 1;
+            page_bytes += cost;
+            page.push(pb::ScannedItem { trajectory: payload, segment });
+        }
+        if filter.id.is_some() || cursor == u64::MAX || sent >= limit || shard.cancel.is_cancelled() {
             break;
         }
-        if filter.instr_id.is_some() {
-            // stored items were validated on insert; one that no longer decodes is skipped
-            let Ok((record, _)) = vlngpt_proto::codec::decode_trajectory(&payload) else { continue };
-            if !filter.matches_instruction(&record) {
-                continue;
-            }
-        }
-        let cost = payload.len() + 24;
-        if !page.is_empty() && (page.len() == SCAN_PAGE || page_bytes + cost > RESPONSE_BUDGET) {
-            let items = std::mem::take(&mut page);
-            page_bytes = 0;
-            if tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items })).is_err() {
-                return;
-            }
-        }
-        sent += 1;
-        page_bytes += cost;
-        page.push(pb::ScannedItem { trajectory: payload, segment });
     }
     if !page.is_empty() {
         let _ = tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items: page }));
@@ -354,16 +390,9 @@ impl Replay for ReplayService {
 
     async fn scan(&self, request: Request<pb::ScanRequest>) -> Result<Response<ScanStream>, Status> {
         let filter = Filter::try_from(request.get_ref()).map_err(Status::from)?;
-        let items: Vec<(Bytes, u64)> = self
-            .shard
-            .lock()?
-            .items()
-            .filter(|i| filter.admits(&Fields::from(*i)))
-            .map(|i| (i.payload.clone(), i.segment))
-            .collect();
         let (tx, rx) = mpsc::channel(4);
-        let cancel = self.shard.cancel.clone();
-        tokio::task::spawn_blocking(move || scan_items(items, filter, tx, cancel));
+        let shard = self.shard.clone();
+        tokio::task::spawn_blocking(move || scan_items(shard, filter, tx));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 

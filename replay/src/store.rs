@@ -15,9 +15,10 @@ use vlngpt_proto::pb;
 use crate::config::ShardConfig;
 use crate::error::{Error, Result};
 use crate::faults::{self, FaultOp};
+use crate::index::WeightIndex;
 use crate::rate_limiter::Counters;
 use crate::recovery::{read_log_dir, repair};
-use crate::sampler::{pick_weighted, weight, SamplerKind};
+use crate::sampler::SamplerKind;
 use crate::wal::{
     encode_dropped, segment_path, Dropped, RecordKind, SegmentHeader, SegmentWriter, Watermarks, WriterOptions,
 };
@@ -180,6 +181,10 @@ pub struct Recovery {
     pub truncated: Vec<(std::path::PathBuf, u64)>,
     /// Why no segment could be started (inserts are refused until one can).
     pub log_error: Option<String>,
+    /// Seconds spent reading and decoding the log.
+    pub read_seconds: f64,
+    /// Seconds spent rebuilding the table and its indexes.
+    pub index_seconds: f64,
 }
 
 /// A replay shard's table.
@@ -201,6 +206,74 @@ pub struct Store {
     log_error: Option<String>,
     book: SegmentBook,
     rng: Pcg64Mcg,
+    /// Ordinal (insertion number) of `items[0]`.
+    head: u64,
+    /// Sampling index over every item (see [`crate::index`]).
+    index: WeightIndex,
+    /// Items per policy version (of policy data), for the oldest and newest in O(log n).
+    versions: BTreeMap<u64, u64>,
+    /// Ordinals by key hash and by episode id, for lookups by id.
+    ids: IdIndex,
+}
+
+/// Ordinals by a 64-bit id; ids shared by several items (collisions, or clients that
+/// reuse episode ids) spill into a list.
+#[derive(Debug, Default)]
+struct IdIndex {
+    first: HashMap<u64, u64>,
+    more: HashMap<u64, Vec<u64>>,
+}
+
+impl IdIndex {
+    fn add(&mut self, id: u64, ordinal: u64) {
+        match self.first.entry(id) {
+            std::collections::hash_map::Entry::Vacant(v) => {
+                v.insert(ordinal);
+            }
+            std::collections::hash_map::Entry::Occupied(_) => self.more.entry(id).or_default().push(ordinal),
+        }
+    }
+
+    fn remove(&mut self, id: u64, ordinal: u64) {
+        if self.first.get(&id) == Some(&ordinal) {
+            match self.more.get_mut(&id) {
+                Some(rest) => {
+                    let next = rest.remove(0);
+                    if rest.is_empty() {
+                        self.more.remove(&id);
+                    }
+                    self.first.insert(id, next);
+                }
+                None => {
+                    self.first.remove(&id);
+                }
+            }
+        } else if let Some(rest) = self.more.get_mut(&id) {
+            rest.retain(|&o| o != ordinal);
+            if rest.is_empty() {
+                self.more.remove(&id);
+            }
+        }
+    }
+
+    fn get(&self, id: u64) -> impl Iterator<Item = u64> + '_ {
+        self.first.get(&id).copied().into_iter().chain(self.more.get(&id).into_iter().flatten().copied())
+    }
+}
+
+/// The ids an item is found by: the hash of its key, and its episode id when that differs.
+fn item_ids(item: &Item) -> (u64, Option<u64>) {
+    let key = vlngpt_proto::trajectory::episode_id(&item.actor_id, item.sequence);
+    (key, (item.episode_id != key).then_some(item.episode_id))
+}
+
+/// The sampling index's rank of an item: demonstrations always pass the lag bound.
+fn rank(item: &Item) -> u64 {
+    if item.offline {
+        u64::MAX
+    } else {
+        item.policy_version
+    }
 }
 
 impl Store {
@@ -210,6 +283,7 @@ impl Store {
     /// it holds and refuses inserts until a segment can be started.
     pub fn open(config: ShardConfig) -> Result<(Self, Recovery)> {
         config.validate().map_err(Error::Config)?;
+        let config_temperature = config.priority_temperature;
         let mut store = Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed),
             config,
@@ -223,11 +297,17 @@ impl Store {
             voids: Vec::new(),
             log_error: None,
             book: SegmentBook::default(),
+            head: 0,
+            index: WeightIndex::new(config_temperature),
+            versions: BTreeMap::new(),
+            ids: IdIndex::default(),
         };
         let mut recovery = Recovery::default();
         if let Some(dir) = store.config.dir.clone() {
             std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+            let started = std::time::Instant::now();
             let log = read_log_dir(&dir)?;
+            recovery.read_seconds = started.elapsed().as_secs_f64();
             let repairs = repair(&dir, &log, store.config.faults.as_ref())?;
             for s in &log.segments {
                 recovery.segments += 1;
@@ -250,10 +330,12 @@ impl Store {
             }
             store.voids = log.voids.clone();
             store.next_segment = log.last().map_or(1, |n| n + 1);
+            let started = std::time::Instant::now();
             for logged in log.items {
                 recovery.items += 1;
                 store.admit(logged.item);
             }
+            recovery.index_seconds = started.elapsed().as_secs_f64();
             recovery.missing = log.missing;
             recovery.strays = log.strays;
             recovery.quarantined = repairs.quarantined;
@@ -290,10 +372,20 @@ impl Store {
     /// Raises `actor`'s watermark to `seq` and prunes the watermarks of the actors heard
     /// from least recently beyond [`ShardConfig::max_watermarks`].
     fn note_watermark(&mut self, actor: &str, seq: u64) {
-        let e = self.watermarks.entry(actor.to_string()).or_insert(seq);
-        *e = (*e).max(seq);
         self.tick += 1;
-        self.recency.insert(actor.to_string(), self.tick);
+        // known actors (nearly every insert) cost no allocation
+        match self.watermarks.get_mut(actor) {
+            Some(e) => *e = (*e).max(seq),
+            None => {
+                self.watermarks.insert(actor.to_string(), seq);
+            }
+        }
+        match self.recency.get_mut(actor) {
+            Some(t) => *t = self.tick,
+            None => {
+                self.recency.insert(actor.to_string(), self.tick);
+            }
+        }
         let max = self.config.max_watermarks;
         if self.watermarks.len() > max + max / 8 {
             let mut by_age: Vec<(u64, String)> = self.recency.iter().map(|(a, t)| (*t, a.clone())).collect();
@@ -363,9 +455,35 @@ impl Store {
         if let Some(entry) = self.book.live.get_mut(&item.segment) {
             entry.0 += 1;
         }
+        let ordinal = self.head + self.items.len() as u64;
+        self.index.insert((rank(&item), ordinal), item.length, item.total_return);
+        if !item.offline {
+            *self.versions.entry(item.policy_version).or_insert(0) += 1;
+        }
+        let (key, episode) = item_ids(&item);
+        self.ids.add(key, ordinal);
+        if let Some(e) = episode {
+            self.ids.add(e, ordinal);
+        }
         self.items.push_back(item);
         while self.items.len() as u64 > self.config.capacity || self.stats.bytes > self.config.capacity_bytes {
             let Some(old) = self.items.pop_front() else { break };
+            let ordinal = self.head;
+            self.head += 1;
+            self.index.remove((rank(&old), ordinal));
+            if !old.offline {
+                if let std::collections::btree_map::Entry::Occupied(mut e) = self.versions.entry(old.policy_version) {
+                    *e.get_mut() -= 1;
+                    if *e.get() == 0 {
+                        e.remove();
+                    }
+                }
+            }
+            let (key, episode) = item_ids(&old);
+            self.ids.remove(key, ordinal);
+            if let Some(e) = episode {
+                self.ids.remove(e, ordinal);
+            }
             self.stats.bytes -= old.payload.len() as u64;
             self.stats.raw_bytes -= old.raw_bytes;
             self.stats.evictions += 1;
@@ -493,42 +611,27 @@ impl Store {
         removed
     }
 
-    /// Whether `item` may be returned for `spec`: demonstrations always, policy data when
-    /// within the lag bound.
-    fn is_eligible(item: &Item, spec: &SampleSpec) -> bool {
-        let floor = spec.max_policy_lag.map_or(0, |lag| spec.current_version.saturating_sub(lag));
-        item.offline || item.policy_version >= floor
+    /// The lowest policy version `spec` accepts (demonstrations are always eligible).
+    fn floor(spec: &SampleSpec) -> u64 {
+        spec.max_policy_lag.map_or(0, |lag| spec.current_version.saturating_sub(lag))
     }
 
-    /// Indices of the items a request may return.
-    fn eligible(&self, spec: &SampleSpec) -> Vec<usize> {
-        (0..self.items.len()).filter(|&i| Self::is_eligible(&self.items[i], spec)).collect()
-    }
-
-    /// Whether any item is eligible for `spec`.
+    /// Whether any item is eligible for `spec` (O(log n)).
     pub fn has_eligible(&self, spec: &SampleSpec) -> bool {
-        self.items.iter().any(|i| Self::is_eligible(i, spec))
+        self.index.count_from(Self::floor(spec)) > 0
     }
 
-    /// Samples `spec.batch_size` eligible items (with replacement); returns their payloads,
-    /// policy lags and whether each is a demonstration, counting them for the rate
-    /// limiter. Stops early (at least one item) where the payloads would pass
-    /// [`RESPONSE_BUDGET`]: the caller asks again for the rest. Empty when none is eligible.
+    /// Samples `spec.batch_size` eligible items (with replacement) through the index, in
+    /// O(log n) each; returns their payloads, policy lags and whether each is a
+    /// demonstration, counting them for the rate limiter. Stops early (at least one item)
+    /// where the payloads would pass [`RESPONSE_BUDGET`]: the caller asks again for the
+    /// rest. Empty when none is eligible.
     pub fn sample(&mut self, spec: &SampleSpec) -> Vec<(Bytes, u64, bool)> {
-        let eligible = self.eligible(spec);
-        if eligible.is_empty() {
-            return Vec::new();
-        }
-        let max_return = eligible.iter().map(|&i| self.items[i].total_return).fold(f32::MIN, f32::max);
-        let weights: Vec<f64> = eligible
-            .iter()
-            .map(|&i| weight(spec.sampler, self.items[i].length, self.items[i].total_return, max_return))
-            .collect();
-        let picks = pick_weighted(&weights, spec.batch_size, &mut self.rng);
+        let picks = self.index.sample(Self::floor(spec), spec.sampler, spec.batch_size, &mut self.rng);
         let mut out = Vec::with_capacity(picks.len());
         let mut bytes = 0usize;
-        for p in picks {
-            let item = &self.items[eligible[p]];
+        for ordinal in picks {
+            let item = &self.items[(ordinal - self.head) as usize];
             // each item costs its bytes plus a few for the length prefix and the lag
             let cost = item.payload.len() + 16;
             if !out.is_empty() && bytes + cost > RESPONSE_BUDGET {
@@ -546,12 +649,44 @@ impl Store {
         self.items.iter()
     }
 
+    /// The ordinal (insertion number) of the oldest stored item; the newest is
+    /// `first_ordinal() + size - 1`. Ordinals are never reused.
+    pub fn first_ordinal(&self) -> u64 {
+        self.head
+    }
+
+    /// Up to `max` stored items from ordinal `from` on (or from the oldest, if that was
+    /// evicted), each with its ordinal.
+    pub fn items_from(&self, from: u64, max: usize) -> impl Iterator<Item = (u64, &Item)> {
+        let start = from.saturating_sub(self.head) as usize;
+        self.items.iter().enumerate().skip(start).take(max).map(move |(i, item)| (self.head + i as u64, item))
+    }
+
+    /// The items named by `id` (a key `<actor_id>:<sequence>` or an episode id), found
+    /// through the id index in O(1), oldest first.
+    pub fn find(&self, id: &str) -> Vec<&Item> {
+        let hash = match id.parse::<u64>() {
+            Ok(episode) => Some(episode),
+            Err(_) => id.rsplit_once(':').and_then(|(actor, seq)| {
+                seq.parse::<u64>().ok().map(|s| vlngpt_proto::trajectory::episode_id(actor, s))
+            }),
+        };
+        let mut ordinals: Vec<u64> = hash.map(|h| self.ids.get(h).collect()).unwrap_or_default();
+        ordinals.sort_unstable();
+        ordinals.dedup();
+        ordinals
+            .into_iter()
+            .map(|o| &self.items[(o - self.head) as usize])
+            .filter(|i| crate::inspect::Fields::from(*i).is_named(id))
+            .collect()
+    }
+
     /// Sizes and counters.
     pub fn stats(&self) -> StoreStats {
         let mut s = self.stats.clone();
         s.size = self.items.len() as u64;
-        let policy = self.items.iter().filter(|i| !i.offline).map(|i| i.policy_version);
-        s.versions = policy.clone().min().zip(policy.max());
+        s.versions =
+            self.versions.first_key_value().map(|(v, _)| *v).zip(self.versions.last_key_value().map(|(v, _)| *v));
         s.segments = self.book.live.len() as u64;
         s.bytes_on_disk = self.book.live.values().map(|(_, b)| b).sum();
         s
@@ -643,6 +778,34 @@ mod tests {
         let mut store = store;
         assert_eq!(put(&mut store, insert("a", 2, 2, 3)), InsertOutcome::Duplicate, "watermarks survive restarts");
         assert_eq!(put(&mut store, insert("b", 1, 9, 3)), InsertOutcome::Stored);
+    }
+
+    #[test]
+    fn lookups_by_id_and_version_bounds_follow_evictions() {
+        let (mut store, _) = Store::open(ShardConfig { capacity: 4, ..ShardConfig::default() }).expect("open");
+        for (seq, version) in [(1, 9), (2, 3), (3, 5), (4, 5), (5, 7), (6, 4)] {
+            put(&mut store, insert("a:b", seq, version, 2));
+        }
+        // items 1 and 2 (versions 9 and 3) were evicted
+        assert_eq!(store.stats().versions, Some((4, 7)));
+        assert!(store.find("a:b:1").is_empty(), "evicted");
+        let found = store.find("a:b:4");
+        assert_eq!(found.iter().map(|i| i.sequence).collect::<Vec<_>>(), vec![4], "a key with a colon in the actor id");
+        // episode ids here are not the key hash: found by episode id too
+        assert_eq!(store.find(&(5 * 31 + 7).to_string()).len(), 1);
+        assert!(store.find("nobody:4").is_empty());
+        assert!(store.find("garbage").is_empty());
+        let ordinals: Vec<u64> = store.items_from(0, 10).map(|(o, _)| o).collect();
+        assert_eq!(ordinals, vec![2, 3, 4, 5]);
+        assert_eq!(store.items_from(4, 10).count(), 2);
+        let spec = SampleSpec {
+            batch_size: 200,
+            sampler: SamplerKind::LengthWeighted,
+            current_version: 7,
+            max_policy_lag: Some(2),
+        };
+        let lags: std::collections::BTreeSet<u64> = store.sample(&spec).into_iter().map(|(_, lag, _)| lag).collect();
+        assert_eq!(lags, [0, 2].into_iter().collect(), "versions 7 and 5 only");
     }
 
     #[test]
