@@ -233,13 +233,33 @@ pub fn run(trajectories: u64) -> anyhow::Result<Value> {
             [("small", Preset::Small, false), ("paper", Preset::Paper, false), ("paper_f16", Preset::Paper, true)]
         {
             let mut rows = serde_json::Map::new();
-            for n in [1usize, 4, 8] {
+            // every subscriber holds two versions while the second arrives: 32 paper f32
+            // subscribers in one process would need ~21 GB here (on a cluster each actor
+            // is its own pod)
+            let counts: &[usize] = if name == "paper" { &[1, 4, 8, 16] } else { &[1, 4, 8, 16, 32] };
+            let mut one_stream = None;
+            for &n in counts {
                 let (secs, bytes) = broadcast_bench(preset, n, half).await?;
-                println!("weight broadcast ({name}, {:.1} MB compressed) to {n} subscriber(s): {secs:.3} s", bytes as f64 / 1e6);
-                rows.insert(n.to_string(), json!({ "seconds": secs, "compressed_bytes": bytes }));
+                // the loopback limit: the bytes to deliver at the rate one large gRPC stream
+                // (one subscriber) reaches in this run
+                let single = *one_stream.get_or_insert(secs);
+                let limit = single * n as f64;
+                println!(
+                    "weight broadcast ({name}, {:.1} MB compressed) to {n} subscriber(s): {secs:.3} s ({:.2}x the loopback limit of {limit:.3} s, one stream at {:.0} MB/s)",
+                    bytes as f64 / 1e6,
+                    secs / limit,
+                    bytes as f64 / single / 1e6
+                );
+                rows.insert(
+                    n.to_string(),
+                    json!({ "seconds": secs, "compressed_bytes": bytes, "loopback_limit_seconds": limit, "over_limit": secs / limit }),
+                );
             }
             broadcast.insert(name.to_string(), Value::Object(rows));
         }
-        Ok(json!({ "replay": replay, "broadcast": broadcast, "target_paper_broadcast_8_seconds": 3.0 }))
+        Ok(json!({
+            "replay": replay, "broadcast": broadcast,
+            "targets_seconds": { "paper_8": 3.0, "paper_32": 12.0, "paper_f16_32": 6.0 },
+        }))
     })
 }

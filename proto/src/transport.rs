@@ -17,6 +17,10 @@ use crate::security::{AuthChannel, ClientSecurity, ServerSecurity};
 pub const STREAM_WINDOW: u32 = 8 << 20;
 /// HTTP/2 connection window.
 pub const CONNECTION_WINDOW: u32 = 32 << 20;
+/// Largest HTTP/2 frame a peer may send us: 1 MiB instead of the 16 KiB default, so a
+/// weight chunk travels in one frame rather than 64 (framing was the ceiling of one
+/// large stream).
+pub const MAX_FRAME: u32 = 1 << 20;
 /// Keepalive ping interval.
 pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 /// A peer that does not answer a keepalive ping within this is dead.
@@ -31,6 +35,7 @@ pub fn server(security: &ServerSecurity) -> Result<Server, String> {
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
         .initial_stream_window_size(Some(STREAM_WINDOW))
         .initial_connection_window_size(Some(CONNECTION_WINDOW))
+        .max_frame_size(Some(MAX_FRAME))
         .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
     match &security.tls {
         Some(tls) => builder.tls_config(tls.clone()).map_err(|e| format!("TLS settings: {e}")),
@@ -121,7 +126,8 @@ pub fn endpoint(uri: &str, connect_timeout: Duration, security: &ClientSecurity)
         .keep_alive_timeout(KEEPALIVE_TIMEOUT)
         .keep_alive_while_idle(true)
         .initial_stream_window_size(STREAM_WINDOW)
-        .initial_connection_window_size(CONNECTION_WINDOW))
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .max_frame_size(MAX_FRAME))
 }
 
 /// A lazily connected channel to `uri` whose calls carry the client's token.

@@ -112,6 +112,8 @@ pub struct Assembly {
     next: u32,
     buffer: BytesMut,
     dtype: String,
+    /// CRC-32 of the chunks so far, computed as they arrive (while they are in cache).
+    crc: crc32fast::Hasher,
 }
 
 impl Assembly {
@@ -139,6 +141,7 @@ impl Assembly {
                 next: 0,
                 buffer: BytesMut::with_capacity(c.total_bytes as usize),
                 dtype: c.dtype.clone(),
+                crc: crc32fast::Hasher::new(),
             };
         }
         if c.version != self.version || c.index != self.next || c.count == 0 || c.index >= c.count {
@@ -148,6 +151,7 @@ impl Assembly {
             ));
         }
         self.buffer.extend_from_slice(&c.data);
+        self.crc.update(&c.data);
         if self.buffer.len() as u64 > c.total_bytes {
             return Err(format!("WeightChunk: {} bytes for a {}-byte version", self.buffer.len(), c.total_bytes));
         }
@@ -156,7 +160,8 @@ impl Assembly {
             return Ok(None);
         }
         let data = std::mem::take(&mut self.buffer).freeze();
-        if data.len() as u64 != c.total_bytes || crc32fast::hash(&data) != c.crc32 {
+        let crc = std::mem::take(&mut self.crc).finalize();
+        if data.len() as u64 != c.total_bytes || crc != c.crc32 {
             return Err(format!("WeightChunk: version {} failed its length or checksum check", c.version));
         }
         Ok(Some(ReceivedWeights { version: c.version, data, crc32: c.crc32, dtype: std::mem::take(&mut self.dtype) }))
