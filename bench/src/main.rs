@@ -68,7 +68,13 @@ struct Args {
     /// Stored trajectories of the replay-at-scale benchmark, one shard per size.
     #[arg(long, value_delimiter = ',', default_values_t = [10_000u64, 100_000, 1_000_000])]
     replay_scale: Vec<u64>,
-    /// Sections to run (env, runtime, replay-scale, policy); all when empty.
+    /// Actor counts of the many-actors benchmark.
+    #[arg(long, value_delimiter = ',', default_values_t = [1usize, 4, 16, 64])]
+    replay_actors: Vec<usize>,
+    /// Trajectories each actor sends in the many-actors benchmark.
+    #[arg(long, default_value_t = 500)]
+    replay_per_actor: u64,
+    /// Sections to run (env, runtime, replay-scale, replay-actors, policy); all when empty.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
 }
@@ -95,6 +101,10 @@ fn main() -> anyhow::Result<()> {
     if wants("replay-scale") {
         let result = replay_scale::run(&args.replay_scale)?;
         write_result(&args.out.join("replay_scale.json"), &result)?;
+    }
+    if wants("replay-actors") {
+        let result = replay_scale::run_actors(&args.replay_actors, args.replay_per_actor)?;
+        write_result(&args.out.join("replay_actors.json"), &result)?;
     }
     if wants("policy") {
         let result = policy(&args)?;

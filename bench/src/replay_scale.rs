@@ -319,3 +319,75 @@ pub fn run(sizes: &[u64]) -> anyhow::Result<Value> {
         "targets_at_1m": { "inserts_per_second": 20_000, "samples_per_second": 50_000, "open_seconds": 10.0 },
     }))
 }
+
+/// Many actors: `n` real insert writers against two durable shards (in this process,
+/// over loopback) while a learner-side shard set samples under a lag bound; every
+/// trajectory is checked to be stored exactly once.
+pub fn run_actors(counts: &[usize], per_actor: u64) -> anyhow::Result<Value> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("runtime")?;
+    println!("many actors (2 shards, fsync always, {per_actor} trajectories per actor, a sampler with max lag 3):");
+    let rows = rt.block_on(async {
+        let mut rows = Vec::new();
+        for &actors in counts {
+            let dir = tempfile::tempdir()?;
+            let cancel = tokio_util::sync::CancellationToken::new();
+            let mut endpoints = Vec::new();
+            for i in 0..2 {
+                let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+                endpoints.push(format!("http://{}", listener.local_addr()?));
+                let config = ShardConfig {
+                    name: format!("replay-{i}"),
+                    dir: Some(dir.path().join(format!("shard-{i}"))),
+                    capacity: 10_000_000,
+                    ..ShardConfig::default()
+                };
+                tokio::spawn(vlngpt_replay::server::run(config, Default::default(), listener, None, cancel.clone()));
+            }
+            let config = vlngpt_replay::load::LoadConfig {
+                endpoints,
+                actors,
+                per_actor,
+                steps: 6,
+                sample_batch: 32,
+                max_policy_lag: Some(3),
+                batches_per_version: 20,
+            };
+            let r = vlngpt_replay::load::run(&config).await?;
+            cancel.cancel();
+            let sent = actors as u64 * per_actor;
+            anyhow::ensure!(
+                r.acked == sent && r.stored == sent && r.duplicated == 0 && r.missing == 0,
+                "{actors} actors: {r:?}"
+            );
+            let total: u64 = r.lags.values().sum();
+            let lag_share: serde_json::Map<String, Value> =
+                r.lags.iter().map(|(l, n)| (l.to_string(), json!(*n as f64 / total.max(1) as f64))).collect();
+            let row = json!({
+                "actors": actors,
+                "trajectories": sent,
+                "seconds": r.seconds,
+                "inserts_per_second": sent as f64 / r.seconds,
+                "per_shard_inserts_per_second": r.per_shard_inserts.iter().map(|&n| n as f64 / r.seconds).collect::<Vec<_>>(),
+                "ack_latency_p50_ms": r.ack_p50 * 1e3,
+                "ack_latency_p99_ms": r.ack_p99 * 1e3,
+                "sampled": r.sampled,
+                "lag_share": lag_share,
+                "lag_violations": r.lag_violations,
+                "lost": r.missing,
+                "duplicated": r.duplicated,
+            });
+            println!(
+                "  {actors:>2} actors: {:.0} inserts/s ({:?} per shard), ack p50 {:.1} ms p99 {:.1} ms, {} sampled, lags {:?}, nothing lost or duplicated",
+                row["inserts_per_second"].as_f64().unwrap_or(0.0),
+                r.per_shard_inserts.iter().map(|&n| (n as f64 / r.seconds).round()).collect::<Vec<_>>(),
+                r.ack_p50 * 1e3,
+                r.ack_p99 * 1e3,
+                r.sampled,
+                r.lags,
+            );
+            rows.push(row);
+        }
+        Ok::<_, anyhow::Error>(rows)
+    })?;
+    Ok(json!({ "per_actor": per_actor, "rows": rows }))
+}

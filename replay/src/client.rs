@@ -317,12 +317,14 @@ pub struct WriterStats {
     pub reconnects: AtomicU64,
     /// Trajectories queued or in flight.
     pub pending: AtomicU64,
+    /// Time from [`InsertWriter::send`] to the shard's acknowledgement.
+    pub ack_latency: crate::latency::LatencyHistogram,
 }
 
 /// Actor-side inserts into a set of shards, with retry, backoff and a bounded queue.
 #[derive(Debug)]
 pub struct InsertWriter {
-    queues: Vec<mpsc::Sender<pb::InsertRequest>>,
+    queues: Vec<mpsc::Sender<(pb::InsertRequest, std::time::Instant)>>,
     stats: Arc<WriterStats>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
@@ -396,7 +398,10 @@ impl InsertWriter {
             trajectory: Bytes::from(vlngpt_proto::codec::encode_trajectory(record)),
         };
         self.stats.pending.fetch_add(1, Ordering::Relaxed);
-        self.queues[shard].send(req).await.map_err(|_| Error::Transport("the insert writer has stopped".into()))
+        self.queues[shard]
+            .send((req, std::time::Instant::now()))
+            .await
+            .map_err(|_| Error::Transport("the insert writer has stopped".into()))
     }
 
     /// Waits until everything queued so far is acknowledged, or `timeout` passes; returns
@@ -424,12 +429,12 @@ impl InsertWriter {
 async fn shard_writer(
     endpoint: String,
     client: ReplayClient<AuthChannel>,
-    mut queue: mpsc::Receiver<pb::InsertRequest>,
+    mut queue: mpsc::Receiver<(pb::InsertRequest, std::time::Instant)>,
     stats: Arc<WriterStats>,
     ack_log: Option<Arc<std::sync::Mutex<std::fs::File>>>,
     cancel: CancellationToken,
 ) {
-    let mut unacked: VecDeque<pb::InsertRequest> = VecDeque::new();
+    let mut unacked: VecDeque<(pb::InsertRequest, std::time::Instant)> = VecDeque::new();
     let mut backoff = Duration::from_millis(50);
     let mut queue_open = true;
     loop {
@@ -437,7 +442,7 @@ async fn shard_writer(
             return;
         }
         let (tx, rx) = mpsc::channel::<pb::InsertRequest>(MAX_IN_FLIGHT);
-        for req in &unacked {
+        for (req, _) in &unacked {
             if tx.try_send(req.clone()).is_err() {
                 break;
             }
@@ -464,8 +469,8 @@ async fn shard_writer(
         let failure = loop {
             tokio::select! {
                 next = queue.recv(), if queue_open && unacked.len() < MAX_IN_FLIGHT => match next {
-                    Some(req) => {
-                        unacked.push_back(req.clone());
+                    Some((req, queued)) => {
+                        unacked.push_back((req.clone(), queued));
                         if tx.send(req).await.is_err() {
                             break Some("request stream closed".to_string());
                         }
@@ -481,8 +486,10 @@ async fn shard_writer(
                 ack = acks.message() => match ack {
                     Ok(Some(ack)) => {
                         backoff = Duration::from_millis(50);
-                        if let Some(pos) = unacked.iter().position(|r| r.actor_id == ack.actor_id && r.sequence == ack.sequence) {
-                            unacked.remove(pos);
+                        if let Some(pos) = unacked.iter().position(|(r, _)| r.actor_id == ack.actor_id && r.sequence == ack.sequence) {
+                            if let Some((_, queued)) = unacked.remove(pos) {
+                                stats.ack_latency.record(queued.elapsed());
+                            }
                             stats.pending.fetch_sub(1, Ordering::Relaxed);
                             if ack.stored {
                                 stats.acked.fetch_add(1, Ordering::Relaxed);
@@ -501,7 +508,7 @@ async fn shard_writer(
                         }
                         // resend what did not fit into the stream's buffer at reconnect
                         while sent < unacked.len() {
-                            if tx.send(unacked[sent].clone()).await.is_err() {
+                            if tx.send(unacked[sent].0.clone()).await.is_err() {
                                 break;
                             }
                             sent += 1;
@@ -519,7 +526,7 @@ async fn shard_writer(
                     Err(status) => {
                         if status.code() == tonic::Code::InvalidArgument || status.code() == tonic::Code::FailedPrecondition {
                             // the shard refuses the first unacknowledged insert: drop it, or it blocks the rest forever
-                            if let Some(bad) = unacked.pop_front() {
+                            if let Some((bad, _)) = unacked.pop_front() {
                                 stats.pending.fetch_sub(1, Ordering::Relaxed);
                                 tracing::error!(%endpoint, actor = %bad.actor_id, sequence = bad.sequence, %status, "replay refused a trajectory; dropped");
                             }

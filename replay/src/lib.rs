@@ -18,6 +18,8 @@ pub mod error;
 pub mod faults;
 pub mod index;
 pub mod inspect;
+pub mod latency;
+pub mod load;
 pub mod metrics;
 pub mod rate_limiter;
 pub mod recovery;
