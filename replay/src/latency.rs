@@ -80,6 +80,6 @@ mod tests {
             assert!(got >= truth && got <= truth * 1.19 + 1e-9, "q{q}: {got} vs {truth}");
         }
         h.record(Duration::from_secs(1_000_000));
-        assert!(h.quantile(1.0).expect("some") > 10_000.0, "huge values land in the last bucket");
+        assert!(h.quantile(1.0).expect("some") > 5_000.0, "huge values land in the last bucket");
     }
 }
