@@ -15,5 +15,6 @@ pub mod optim;
 pub mod pretrain;
 pub mod server;
 pub mod service;
+pub mod tensorboard;
 
 pub use error::{Error, Result};

@@ -543,6 +543,11 @@ impl Pretrainer {
                 tracing::info!(step, total = self.config.iterations, loss = smoothed, "pre-training");
             }
             writeln!(metrics, "{line}").map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
+            let mut scalars = line.clone();
+            if let Some(m) = scalars.as_object_mut() {
+                m.remove("sap_breakdown");
+            }
+            crate::tensorboard::mirror(run_dir, "pretrain", &scalars);
             if self.config.checkpoint_every > 0 && step % self.config.checkpoint_every == 0 && !at_end {
                 self.save_in_run(run_dir)?;
             }

@@ -101,7 +101,11 @@ pub struct LearnerOutcome {
 
 pub use crate::checkpoint::latest_checkpoint;
 
-fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
+/// Appends a record to a JSONL file of `run_dir`, mirrored into its TensorBoard events
+/// under `section` ([`crate::tensorboard::mirror`]).
+fn append_jsonl(run_dir: &Path, file: &str, section: &str, value: &serde_json::Value) -> Result<()> {
+    crate::tensorboard::mirror(run_dir, section, value);
+    let path = &run_dir.join(file);
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -139,8 +143,11 @@ fn log_evaluation(
     summary: &Summary,
     periodic: bool,
 ) -> Result<()> {
+    let section = format!("{}/{split}", if periodic { "eval_periodic" } else { "eval" });
     append_jsonl(
-        &run_dir.join("eval.jsonl"),
+        run_dir,
+        "eval.jsonl",
+        &section,
         &json!({
             "step": trainer.step(), "version": trainer.version(), "split": split, "summary": summary,
             "episodes": summary.episodes, "periodic": periodic,
@@ -366,7 +373,9 @@ pub async fn run(
             train_shared.step.store(trainer.step(), Ordering::Relaxed);
             let mean_lag = lags.iter().sum::<u64>() as f64 / lags.len().max(1) as f64;
             append_jsonl(
-                &run_dir.join("metrics.jsonl"),
+                &run_dir,
+                "metrics.jsonl",
+                "online",
                 &json!({
                     "step": report.step, "loss": report.loss, "nll": report.nll, "teacher_nll": report.teacher_nll,
                     "entropy": report.entropy,

@@ -47,6 +47,7 @@ fn pretraining_learns_and_uses_language() {
     config.iterations = std::env::var("PRETRAIN_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(1500);
     config.batch_size = 32;
     config.eval_every = 0;
+    let config_iterations = config.iterations as usize;
     let mut run = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("run");
     let dir = tempfile::tempdir().expect("tempdir");
     let started = std::time::Instant::now();
@@ -67,6 +68,30 @@ fn pretraining_learns_and_uses_language() {
     assert!(learned.sr > random.sr + 15.0, "learned SR {:.1} vs random {:.1}", learned.sr, random.sr);
     assert!(learned.sr > blind.sr + 8.0, "learned SR {:.1} vs zeroed instruction {:.1}", learned.sr, blind.sr);
     assert!(dir.path().join("metrics.jsonl").exists());
+    // TensorBoard: one loss scalar per step, read back by our reader and by TensorBoard's
+    let events = vlngpt_learner::tensorboard::event_files(dir.path());
+    assert_eq!(events.len(), 1, "one event file: {events:?}");
+    let scalars = vlngpt_learner::tensorboard::read_scalars(&events[0]).expect("events read back");
+    let losses = scalars.iter().filter(|(_, tag, _)| tag == "pretrain/loss").count();
+    assert_eq!(losses, config_iterations, "a loss scalar per step");
+    assert!(scalars.iter().any(|(_, tag, _)| tag == "pretrain/sap_accuracy/val_unseen"));
+    if let Some(python) = vlngpt_tests::venv_python() {
+        let script = "import sys\n\
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
+acc = EventAccumulator(sys.argv[1]); acc.Reload()\n\
+print(len(acc.Scalars('pretrain/loss')), acc.Scalars('pretrain/sap_accuracy/val_unseen')[-1].value)\n";
+        let out = std::process::Command::new(python)
+            .args(["-c", script])
+            .arg(dir.path().join("tb"))
+            .output()
+            .expect("python");
+        assert!(out.status.success(), "TensorBoard cannot read the events: {}", String::from_utf8_lossy(&out.stderr));
+        let text = String::from_utf8_lossy(&out.stdout);
+        let mut fields = text.split_whitespace();
+        assert_eq!(fields.next().and_then(|n| n.parse::<usize>().ok()), Some(config_iterations), "{text}");
+        let sap_tb: f64 = fields.next().and_then(|v| v.parse().ok()).expect("sap value");
+        assert!((sap_tb - sap).abs() < 1e-3, "TensorBoard reads SAP {sap_tb}, the run reported {sap}");
+    }
     let png = std::fs::read(dir.path().join("learning_curves.png")).expect("learning curve drawn");
     assert_eq!(&png[1..4], b"PNG");
     assert!(vlngpt_learner::pretrain::latest_checkpoint(dir.path())
