@@ -67,6 +67,19 @@ class VlnGptPolicy:
         m = F.gelu(self._conv1d(p + ".mlp.c_fc", self._ln(p + ".ln_2", x)), approximate="tanh")
         return x + self._dropout(self._conv1d(p + ".mlp.c_proj", m), train)
 
+    def transformer(self, tokens, bias=None, train=False):
+        """The GPT-2 stack on token embeddings `[B, N, n_embd]` (the blocks and `ln_f`);
+        `bias` is an additive attention mask `[B, 1, N, N]`, causal when omitted. The
+        bundle's `hf-gpt2/` folder holds the same weights for `transformers.GPT2Model`."""
+        if bias is None:
+            n = tokens.shape[1]
+            causal = torch.ones(n, n, dtype=torch.bool, device=tokens.device).tril()
+            bias = torch.zeros(n, n, device=tokens.device).masked_fill(~causal, MASKED).view(1, 1, n, n)
+        out = tokens
+        for i in range(self.config["n_layer"]):
+            out = self._block(i, out, bias, train)
+        return self._ln("transformer.ln_f", out)
+
     @torch.no_grad()
     def forward(self, batch):
         """Inference logits `[B, T, C + 1]` (no dropout, no autograd)."""
@@ -102,10 +115,7 @@ class VlnGptPolicy:
         causal = torch.ones(3 * t, 3 * t, dtype=torch.bool, device=views.device).tril()
         allowed = causal.unsqueeze(0) & valid.unsqueeze(1)
         bias = torch.zeros(allowed.shape, device=views.device).masked_fill(~allowed, MASKED).unsqueeze(1)
-        out = tokens
-        for i in range(c["n_layer"]):
-            out = self._block(i, out, bias, train)
-        out = self._ln("transformer.ln_f", out)
+        out = self.transformer(tokens, bias, train)
         state_out = out.view(b, t, 3, h)[:, :, 1]
         z = state_out.unsqueeze(-2) * candidates
         z = self._dropout(self._ln("sap_head.ln", F.relu(self._linear("sap_head.fc1", z))), train)

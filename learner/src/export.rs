@@ -8,6 +8,11 @@
 //!   encoder, the evaluation target return, and the layout of the model's inputs.
 //! - `tensors.json`: name, shape, dtype and a description of every tensor.
 //! - `vlngpt_policy.py`: the forward pass in plain PyTorch, reading the bundle.
+//! - `hf-gpt2/`: the transformer alone as a Hugging Face GPT-2 checkpoint
+//!   (`config.json` + `model.safetensors`): `transformers.GPT2Model.from_pretrained` loads
+//!   it with no missing or unexpected keys. vlngpt feeds the transformer input embeddings
+//!   (return, state and action tokens) with no positions and no vocabulary, so `wpe` is
+//!   zero and `wte` a single zero row; call it with `inputs_embeds`.
 
 use std::path::{Path, PathBuf};
 
@@ -147,6 +152,68 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io { path: path.to_path_buf(), source }
 }
 
+/// Folder of a bundle holding the transformer as a Hugging Face GPT-2 checkpoint.
+pub const HF_DIR: &str = "hf-gpt2";
+
+/// Writes the transformer's tensors under their `transformers.GPT2Model` names, with a
+/// zero `wpe` (vlngpt's tokens carry no positions) and a one-row zero `wte` (nor a
+/// vocabulary), and an HF `config.json` of the same shape.
+fn write_hf_gpt2(dir: &Path, policy: &PolicyConfig, tensors: &[(String, Tensor)], dtype: &'static str) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let kind = if dtype == "float16" { Kind::Half } else { Kind::Float };
+    let positions = 3 * policy.context_steps;
+    let mut named: Vec<(String, Tensor)> = tensors
+        .iter()
+        .filter_map(|(n, t)| n.strip_prefix("transformer.").map(|hf| (hf.to_string(), t.shallow_clone())))
+        .collect();
+    let inner = named.iter().find(|(n, _)| n == "h.0.mlp.c_fc.weight").map_or(4 * policy.n_embd, |(_, t)| t.size()[1]);
+    named.push(("wpe.weight".into(), Tensor::zeros([positions, policy.n_embd], (kind, tch::Device::Cpu))));
+    named.push(("wte.weight".into(), Tensor::zeros([1, policy.n_embd], (kind, tch::Device::Cpu))));
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let st_dtype = if kind == Kind::Half { safetensors::Dtype::F16 } else { safetensors::Dtype::F32 };
+    let buffers: Vec<(String, Vec<usize>, Vec<u8>)> = named
+        .iter()
+        .map(|(n, t)| {
+            let t = t.to_kind(kind).contiguous();
+            let numel = t.numel();
+            let mut bytes = vec![0u8; numel * t.kind().elt_size_in_bytes()];
+            t.copy_data_u8(&mut bytes, numel);
+            (n.clone(), t.size().iter().map(|&d| d as usize).collect(), bytes)
+        })
+        .collect();
+    let mut views = Vec::with_capacity(buffers.len());
+    for (n, shape, bytes) in &buffers {
+        let view = safetensors::tensor::TensorView::new(st_dtype, shape.clone(), bytes)
+            .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("{n}: {e}") })?;
+        views.push((n.clone(), view));
+    }
+    let metadata = Some(std::collections::HashMap::from([("format".to_string(), "pt".to_string())]));
+    let weights = dir.join("model.safetensors");
+    safetensors::tensor::serialize_to_file(views, metadata, &weights)
+        .map_err(|e| Error::Checkpoint { path: weights.clone(), message: e.to_string() })?;
+    let config = serde_json::json!({
+        "model_type": "gpt2",
+        "architectures": ["GPT2Model"],
+        "n_embd": policy.n_embd,
+        "n_layer": policy.n_layer,
+        "n_head": policy.n_head,
+        "n_inner": inner,
+        "n_positions": positions,
+        "n_ctx": positions,
+        "vocab_size": 1,
+        "activation_function": "gelu_new",
+        "layer_norm_epsilon": 1e-5,
+        "resid_pdrop": 0.0,
+        "embd_pdrop": 0.0,
+        "attn_pdrop": 0.0,
+        "torch_dtype": dtype,
+        "vlngpt_note": "the transformer of a vlngpt policy: feed inputs_embeds (wpe is zero, wte has one zero row)",
+    });
+    let path = dir.join("config.json");
+    let text = serde_json::to_vec_pretty(&config).map_err(|e| json_error(&path, e))?;
+    std::fs::write(&path, text).map_err(io(&path))
+}
+
 fn json_error(path: &Path, e: serde_json::Error) -> Error {
     Error::Checkpoint { path: path.to_path_buf(), message: e.to_string() }
 }
@@ -198,6 +265,7 @@ pub fn export_checkpoint(checkpoint_dir: &Path, out_dir: &Path, dtype: ExportDty
 
     let python = out_dir.join("vlngpt_policy.py");
     std::fs::write(&python, PYTHON_POLICY).map_err(io(&python))?;
+    write_hf_gpt2(&out_dir.join(HF_DIR), &state.policy, &converted, dtype_name)?;
 
     let weight_bytes = std::fs::metadata(&weights).map_err(io(&weights))?.len();
     Ok(ExportSummary {

@@ -77,10 +77,36 @@ fn python_reproduces_rust_logits_from_the_bundle() {
     let small = export_checkpoint(&ckpt, &half, ExportDtype::F16).expect("export f16");
     assert!(small.weight_bytes * 10 < summary.weight_bytes * 6, "f16 weights are about half the size");
 
+    assert!(bundle.join("hf-gpt2/config.json").exists() && bundle.join("hf-gpt2/model.safetensors").exists());
+    // --init-gpt2 takes the exported HF file back: every block tensor is copied unchanged
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let _model = vlngpt_policy::model::VlnGpt::new(&vs.root(), &trainer.policy);
+    let copied =
+        vlngpt_policy::hf_init::load_gpt2_blocks(&vs, &bundle.join("hf-gpt2/model.safetensors")).expect("init");
+    let trained = trainer.var_store().variables();
+    let blocks = trained.keys().filter(|k| k.starts_with("transformer.")).count();
+    assert_eq!(copied, blocks, "every transformer tensor copied");
+    for (name, t) in vs.variables() {
+        if name.starts_with("transformer.") {
+            assert!(t.equal(&trained[&name]), "{name} differs after the round trip");
+        }
+    }
+
     let Some(python) = venv_python() else { return };
     python_check(&python, &bundle, &io, 1e-4);
     // f16 weights (computed in f32 by the script) stay close
     python_check(&python, &half, &io, 5e-2);
+    // the hf-gpt2 folder loads into transformers.GPT2Model and computes the same states
+    hf_check(&python, &bundle, 1e-4);
+    hf_check(&python, &half, 1e-4);
+}
+
+fn hf_check(python: &Path, bundle: &Path, tolerance: f64) {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/check_hf.py");
+    let out = Command::new(python).arg(&script).arg(bundle).arg(tolerance.to_string()).output().expect("python runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{stdout}");
+    assert!(out.status.success(), "transformers check failed: {stdout}{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]
