@@ -1,5 +1,5 @@
 # vlngpt: the two fresh-machine entry points are `make run` and `make test`.
-.PHONY: setup build run test bench lint fmt
+.PHONY: setup build run test bench lint fmt install
 
 CARGO ?= cargo
 
@@ -19,6 +19,12 @@ test: setup
 	$(CARGO) fmt --all -- --check
 	bash scripts/k8s-check.sh
 	$(CARGO) test --workspace
+
+# Installs a vlngpt that runs from anywhere (PREFIX, default ~/.local; see scripts/install.sh).
+PREFIX ?= $(HOME)/.local
+install: setup
+	$(CARGO) build --release -p vlngpt -p vlngpt-replay
+	bash scripts/install.sh --prefix $(PREFIX) --from target/release
 
 # Benchmarks (release build): figures printed and written to bench-results/.
 bench: setup
