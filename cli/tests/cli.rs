@@ -479,3 +479,62 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
         assert!(!t.is_empty() && t.len() <= 16, "{p}");
     }
 }
+
+/// A HAMT-style HDF5 file: `[36, 12]` datasets (10 features, then 2 "logit" columns) for
+/// every viewpoint of `store` but those in `leave_out`, a group and a dataset that are not
+/// features.
+fn write_hamt(path: &Path, store: &vlngpt_common::features::FeatureStore, leave_out: usize) {
+    let file = hdf5::File::create(path).expect("create h5");
+    for (scan, viewpoint) in store.keys().into_iter().skip(leave_out) {
+        let row = store.get(&scan, &viewpoint).expect("row");
+        let wide: Vec<f32> = row.chunks_exact(10).flat_map(|r| r.iter().copied().chain([7.0, 7.0])).collect();
+        let ds = file.new_dataset::<f32>().shape([36, 12]).create(format!("{scan}_{viewpoint}").as_str()).expect("ds");
+        ds.write_raw(&wide).expect("write");
+    }
+    file.create_group("extras").expect("group");
+    file.new_dataset::<f32>().shape([2]).create("notes").expect("notes").write_raw(&[1.0f32, 2.0]).expect("write");
+}
+
+#[test]
+fn hamt_features_are_checked_narrowed_and_identified_by_content() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("data");
+    let d = data.to_str().expect("utf-8");
+    ok(&["data", "gen-embedded", "--out", d, "--train-houses", "2", "--unseen-houses", "1", "--feature-dim", "10"]);
+    let views = vlngpt_common::features::FeatureStore::load(&data.join("features/views.safetensors")).expect("views");
+
+    let partial = dir.path().join("partial.h5");
+    write_hamt(&partial, &views, 1);
+    let p = partial.to_str().expect("utf-8");
+    let out = vlngpt(&["data", "check", "--data-dir", d, "--features", p, "--feature-dim", "10"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "a viewpoint without features fails the check:\n{text}");
+    let (scan, vp) = &views.keys()[0];
+    assert!(text.contains(&format!("1 of {} viewpoints have no features", views.len())), "{text}");
+    assert!(text.contains(&format!("{scan}_{vp}")), "the missing viewpoint is named:\n{text}");
+    assert!(text.contains("width 12 in the file, 10 used"), "{text}");
+    assert!(text.contains("2 member(s) that are not <scan>_<viewpoint> datasets skipped"), "{text}");
+
+    let full = dir.path().join("full.h5");
+    write_hamt(&full, &views, 0);
+    let f = full.to_str().expect("utf-8");
+    let text = ok(&["data", "check", "--data-dir", d, "--features", f, "--feature-dim", "10"]);
+    assert!(text.contains("check passed"), "{text}");
+
+    // the first 10 columns are exactly the features; asking for more than the file has fails
+    let narrowed = vlngpt_common::features::FeatureStore::load_with_dim(&full, Some(10)).expect("load");
+    assert_eq!(narrowed.get(scan, vp), views.get(scan, vp));
+    assert_eq!(narrowed.content_hash(), {
+        let mut same = views.clone();
+        same.set_metadata("source", "hdf5");
+        same.content_hash()
+    });
+    let err = vlngpt_common::features::FeatureStore::load_with_dim(&full, Some(13)).expect_err("too wide");
+    assert!(err.to_string().contains("--feature-dim 13"), "{err}");
+    // same shape, one value changed: another identity
+    let mut changed = narrowed.clone();
+    let mut row = changed.get(scan, vp).expect("row").to_vec();
+    row[3] += 1.0;
+    changed.insert(scan, vp, &row).expect("insert");
+    assert_ne!(changed.content_hash(), narrowed.content_hash());
+}

@@ -67,6 +67,36 @@ impl DataReport {
 
 /// Checks a data directory; a problem is reported, never raised.
 pub fn check_data_dir(root: &Path) -> DataReport {
+    check_data_dir_with(root, None)
+}
+
+/// The directory's own feature file, if any (its absence is a note: R2R's features come
+/// separately).
+fn default_features(path: &Path, report: &mut DataReport) -> Option<FeatureStore> {
+    if !path.exists() {
+        report.notes.push(format!("no feature file at {} (features are supplied separately for R2R)", path.display()));
+        return None;
+    }
+    match FeatureStore::load_safetensors(path) {
+        Ok(f) => {
+            report.features = Some((path.to_path_buf(), f.dim(), f.len()));
+            Some(f)
+        }
+        Err(e) => {
+            report.problems.push(e.to_string());
+            None
+        }
+    }
+}
+
+/// [`check_data_dir`] with a feature file of the caller's (e.g. HAMT's HDF5 given with
+/// `--features`) instead of the directory's own: beside the path-level counts it reports
+/// every viewpoint of every connectivity graph without features (an agent may step onto
+/// any of them), so a file that does not cover the data fails here, before training.
+pub fn check_data_dir_with(
+    root: &Path,
+    supplied: Option<(PathBuf, std::result::Result<FeatureStore, String>)>,
+) -> DataReport {
     let mut report = DataReport { root: root.to_path_buf(), ..DataReport::default() };
     let scans = match list_scans(root) {
         Ok(scans) => scans,
@@ -95,24 +125,56 @@ pub fn check_data_dir(root: &Path) -> DataReport {
             Vec::new()
         }
     };
-    let features_path = root.join(FEATURE_FILE);
-    let features = if features_path.exists() {
-        match FeatureStore::load_safetensors(&features_path) {
+    let (features_path, features) = match supplied {
+        Some((path, loaded)) => match loaded {
             Ok(f) => {
-                report.features = Some((features_path.clone(), f.dim(), f.len()));
-                Some(f)
+                report.features = Some((path.clone(), f.dim(), f.len()));
+                report.notes.push(format!(
+                    "features {}: width {} in the file, {} used, {:.1} MB in memory{}",
+                    path.display(),
+                    f.metadata().get("file_dim").cloned().unwrap_or_else(|| f.dim().to_string()),
+                    f.dim(),
+                    f.resident_bytes() as f64 / 1e6,
+                    f.metadata()
+                        .get("skipped_members")
+                        .map(|n| format!(", {n} member(s) that are not <scan>_<viewpoint> datasets skipped"))
+                        .unwrap_or_default()
+                ));
+                (path, Some(f))
             }
             Err(e) => {
-                report.problems.push(e.to_string());
-                None
+                report.problems.push(e);
+                (path, None)
+            }
+        },
+        None => {
+            let path = root.join(FEATURE_FILE);
+            let f = default_features(&path, &mut report);
+            (path, f)
+        }
+    };
+    if let Some(f) = &features {
+        let mut missing = Vec::new();
+        let mut total = 0usize;
+        for scan in &scans {
+            if let Ok(scene) = world.scene(scan) {
+                for id in scene.graph.ids() {
+                    total += 1;
+                    if f.get(scan, id).is_none() {
+                        missing.push(format!("{scan}_{id}"));
+                    }
+                }
             }
         }
-    } else {
-        report
-            .notes
-            .push(format!("no feature file at {} (features are supplied separately for R2R)", features_path.display()));
-        None
-    };
+        if !missing.is_empty() {
+            report.problems.push(format!(
+                "{} of {total} viewpoints have no features in {} (e.g. {})",
+                missing.len(),
+                features_path.display(),
+                missing.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+            ));
+        }
+    }
     for split in splits {
         let path = task_path(root, &split);
         let paths = match read_task_file(&path) {

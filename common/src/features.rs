@@ -6,7 +6,13 @@
 //!   `<scan>_<viewpoint>` and metadata (`format = vlngpt-features`, `source`, `dim`), which
 //!   Python reads with `safetensors.safe_open` and no code of ours;
 //! - HAMT's HDF5 files (datasets `<scan>_<viewpoint>` of shape `[36, >= D]`), read-only,
-//!   taking the first D columns (HAMT's `[36, 1768]` files carry logits after 768).
+//!   taking the first D columns (HAMT's `[36, 1768]` files carry logits after 768; pick D
+//!   with `--feature-dim`). Members that are not such datasets (groups, other names) are
+//!   skipped and counted; only the D columns kept are held in memory, one dataset read at
+//!   a time.
+//!
+//! A store's identity ([`FeatureStore::content_hash`]) covers its keys and every value, so
+//! two files of the same shape but different contents are told apart.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -51,6 +57,44 @@ impl FeatureStore {
     /// Free-form metadata (source, encoder, seed...).
     pub fn metadata(&self) -> &BTreeMap<String, String> {
         &self.metadata
+    }
+
+    /// Bytes the store holds in memory (values and keys).
+    pub fn resident_bytes(&self) -> usize {
+        let keys: usize =
+            self.rows.iter().map(|(s, vps)| s.len() + vps.keys().map(|v| v.len() + 48).sum::<usize>()).sum();
+        self.data.len() * std::mem::size_of::<f32>() + keys
+    }
+
+    /// A 64-bit hash of the keys and values, in key order: FNV-1a over each key and the
+    /// CRC-32 of its row (fast enough for a gigabyte of features).
+    pub fn content_hash(&self) -> u64 {
+        let mut h = crate::fingerprint::Fnv1a::new();
+        h.field(&(self.dim as u64).to_le_bytes());
+        for (scan, viewpoint) in self.keys() {
+            h.field(scan.as_bytes()).field(viewpoint.as_bytes());
+            let row = self.get(&scan, &viewpoint).unwrap_or_default();
+            let bytes: Vec<u8> = row.iter().flat_map(|v| v.to_le_bytes()).collect();
+            h.update(&crc32fast::hash(&bytes).to_le_bytes());
+        }
+        h.finish()
+    }
+
+    /// Keeps the first `dim` columns of every matrix (`dim` at most the current width).
+    pub fn truncate_columns(&mut self, dim: usize) -> Result<()> {
+        if dim == 0 || dim > self.dim {
+            return Err(Error::features(
+                "<memory>",
+                format!("--feature-dim {dim}: the features are {} wide", self.dim),
+            ));
+        }
+        if dim == self.dim {
+            return Ok(());
+        }
+        let old = self.dim;
+        self.data = self.data.chunks_exact(old).flat_map(|row| row[..dim].iter().copied()).collect();
+        self.dim = dim;
+        Ok(())
     }
 
     /// Sets a metadata entry.
@@ -170,8 +214,19 @@ impl FeatureStore {
         let mut names = file.member_names().map_err(h5)?;
         names.sort();
         let mut store: Option<FeatureStore> = None;
+        let mut skipped = Vec::new();
+        let mut file_width = 0;
         for name in names {
-            let dataset = file.dataset(&name).map_err(|e| Error::features(path, format!("member {name}: {e}")))?;
+            // groups, links to nothing and anything not named <scan>_<viewpoint> are not
+            // features: skipped and counted, never fatal
+            let Some((scan, viewpoint)) = split_key(&name) else {
+                skipped.push(name);
+                continue;
+            };
+            let Ok(dataset) = file.dataset(&name) else {
+                skipped.push(name);
+                continue;
+            };
             let shape = dataset.shape();
             if shape.len() != 2 || shape[0] != NUM_VIEWS {
                 return Err(Error::features(path, format!("dataset {name}: shape {shape:?}, expected [36, D]")));
@@ -180,20 +235,25 @@ impl FeatureStore {
             if width == 0 || shape[1] < width {
                 return Err(Error::features(
                     path,
-                    format!("dataset {name}: width {} is less than the requested {width}", shape[1]),
+                    format!("dataset {name}: width {} is less than the requested --feature-dim {width}", shape[1]),
                 ));
             }
+            file_width = file_width.max(shape[1]);
             let store = store.get_or_insert_with(|| FeatureStore::new(width));
             let raw: Vec<f32> =
                 dataset.read_raw::<f32>().map_err(|e| Error::features(path, format!("dataset {name}: {e}")))?;
             let values: Vec<f32> =
                 raw.chunks_exact(shape[1]).flat_map(|row| row[..store.dim].iter().copied()).collect();
-            let (scan, viewpoint) = split_key(&name)
-                .ok_or_else(|| Error::features(path, format!("dataset name '{name}' is not <scan>_<viewpoint>")))?;
             store.insert(scan, viewpoint, &values)?;
         }
-        let mut store = store.ok_or_else(|| Error::features(path, "the file holds no datasets"))?;
+        let mut store = store.ok_or_else(|| Error::features(path, "the file holds no <scan>_<viewpoint> datasets"))?;
         store.set_metadata("source", "hdf5");
+        store.set_metadata("file_dim", &file_width.to_string());
+        if !skipped.is_empty() {
+            tracing::warn!(file = %path.display(), skipped = skipped.len(), first = %skipped[0],
+                "members that are not <scan>_<viewpoint> datasets were skipped");
+            store.set_metadata("skipped_members", &skipped.len().to_string());
+        }
         Ok(store)
     }
 
@@ -215,10 +275,27 @@ impl FeatureStore {
 
     /// Loads a feature file by extension: `.h5`/`.hdf5` as HAMT HDF5, else safetensors.
     pub fn load(path: &Path) -> Result<Self> {
-        match path.extension().and_then(|e| e.to_str()) {
-            Some("h5" | "hdf5") => Self::load_hdf5(path, None),
-            _ => Self::load_safetensors(path),
-        }
+        Self::load_with_dim(path, None)
+    }
+
+    /// [`FeatureStore::load`] keeping the first `dim` columns (all when `None`); the
+    /// file's own width is kept in the `file_dim` metadata entry.
+    pub fn load_with_dim(path: &Path, dim: Option<usize>) -> Result<Self> {
+        let store = match path.extension().and_then(|e| e.to_str()) {
+            Some("h5" | "hdf5") => Self::load_hdf5(path, dim)?,
+            _ => {
+                let mut s = Self::load_safetensors(path)?;
+                s.set_metadata("file_dim", &s.dim().to_string());
+                if let Some(d) = dim {
+                    s.truncate_columns(d).map_err(|e| Error::features(path, e.to_string()))?;
+                }
+                s
+            }
+        };
+        tracing::info!(file = %path.display(), viewpoints = store.len(), dim = store.dim(),
+            file_dim = %store.metadata().get("file_dim").cloned().unwrap_or_default(),
+            resident_mb = store.resident_bytes() as f64 / 1e6, "view features loaded");
+        Ok(store)
     }
 }
 

@@ -398,7 +398,7 @@ pub fn check_identity(dir: &Path, saved: &RunIdentity, current: &RunIdentity) ->
     if saved.data != current.data {
         diffs.push(format!("data: checkpoint '{}', now '{}'", saved.data, current.data));
     }
-    if saved.features != current.features {
+    if !crate::pretrain::features_match(&saved.features, &current.features) {
         diffs.push(format!("features: checkpoint '{}', now '{}'", saved.features, current.features));
     }
     if saved.encoder != current.encoder {

@@ -165,12 +165,21 @@ pub fn split_identity(data: &NavData, split: &str) -> String {
     format!("{} {split}:{:016x}", data.name, h.finish())
 }
 
-/// Identity of a feature store.
+/// Identity of a feature store: source, shape and a hash of the content
+/// ([`FeatureStore::content_hash`]), so features of the same shape but other values are
+/// told apart.
 pub fn feature_identity(features: &FeatureStore) -> String {
     let meta = features.metadata();
     let source = meta.get("source").cloned().unwrap_or_else(|| "unknown".into());
     let seed = meta.get("seed").map(|s| format!(" seed {s}")).unwrap_or_default();
-    format!("{source}{seed} [36, {}] x {}", features.dim(), features.len())
+    format!("{source}{seed} [36, {}] x {} content {:016x}", features.dim(), features.len(), features.content_hash())
+}
+
+/// Whether a checkpoint's feature identity names `current`: equal, or (checkpoints from
+/// before identities carried a content hash) equal up to the hash.
+pub fn features_match(saved: &str, current: &str) -> bool {
+    saved == current
+        || (!saved.contains(" content ") && current.rsplit_once(" content ").is_some_and(|(shape, _)| shape == saved))
 }
 
 /// One training run (fresh or resumed).

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use vlngpt_common::check::{check_data_dir, DataReport};
+use vlngpt_common::check::{check_data_dir_with, DataReport};
 use vlngpt_common::embedded::{goal_diversity, EmbeddedConfig, EmbeddedEnv, GoalDiversity};
 
 use super::write_json;
@@ -30,6 +30,13 @@ pub struct CheckArgs {
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Check this feature file (HAMT HDF5 or ours) against the data instead of the
+    /// directory's own: its width, size in memory, and every viewpoint it lacks.
+    #[arg(long)]
+    pub features: Option<PathBuf>,
+    /// Keep the first D columns of the feature file (as training would with --feature-dim).
+    #[arg(long)]
+    pub feature_dim: Option<usize>,
 }
 
 /// Arguments of `vlngpt data gen-embedded`.
@@ -61,7 +68,12 @@ pub fn run(command: DataCommand) -> anyhow::Result<ExitCode> {
 }
 
 fn check(args: &CheckArgs) -> anyhow::Result<ExitCode> {
-    let report = check_data_dir(&args.data_dir);
+    let supplied = args.features.as_ref().map(|path| {
+        let loaded =
+            vlngpt_common::features::FeatureStore::load_with_dim(path, args.feature_dim).map_err(|e| e.to_string());
+        (path.clone(), loaded)
+    });
+    let report = check_data_dir_with(&args.data_dir, supplied);
     print_report(&report);
     if let Some(path) = &args.json {
         write_json(path, &report)?;

@@ -57,7 +57,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let (state, _vs, model) = load_policy(&dir, device).with_context(|| format!("loading {}", dir.display()))?;
     let data = args.data.load()?;
     let features = data.features.clone().context("the data source has no view features (use --features)")?;
-    if feature_identity(&features) != state.identity.features {
+    if !vlngpt_learner::pretrain::features_match(&state.identity.features, &feature_identity(&features)) {
         bail!(
             "features differ from the checkpoint's: '{}' vs '{}'",
             feature_identity(&features),

@@ -132,6 +132,10 @@ pub struct DataArgs {
     /// (default: the data directory's `features/views.safetensors`, or the embedded ones).
     #[arg(long)]
     pub features: Option<PathBuf>,
+    /// Keep the first D columns of every view feature (HAMT's `[36, 1768]` files hold 768
+    /// features then logits: `--feature-dim 768`); the file's width is reported.
+    #[arg(long)]
+    pub feature_dim: Option<usize>,
 }
 
 impl DataArgs {
@@ -151,9 +155,13 @@ impl DataArgs {
         })?;
         if let Some(path) = &self.features {
             data.features = Some(
-                vlngpt_common::features::FeatureStore::load(path)
+                vlngpt_common::features::FeatureStore::load_with_dim(path, self.feature_dim)
                     .with_context(|| format!("loading features {}", path.display()))?,
             );
+        } else if let Some(dim) = self.feature_dim {
+            if let Some(f) = data.features.as_mut() {
+                f.truncate_columns(dim).context("--feature-dim")?;
+            }
         }
         Ok(data)
     }
