@@ -14,10 +14,10 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use rand::SeedableRng;
 use serde_json::{json, Value};
-use vlngpt_policy::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
 use vlngpt_proto::pb::replay_client::ReplayClient;
 use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 use vlngpt_replay::config::ShardConfig;
+use vlngpt_replay::load::synthetic_trajectory;
 use vlngpt_replay::sampler::{pick_weighted, weight, SamplerKind};
 use vlngpt_replay::store::{SampleSpec, Store};
 
@@ -36,35 +36,8 @@ const LAG: u64 = 100;
 fn request(actor: u64, seq: u64) -> pb::InsertRequest {
     let actor_id = format!("bench-actor-{actor}");
     let global = seq * ACTORS + actor;
-    let record = TrajectoryRecord {
-        episode_id: vlngpt_policy::trajectory::episode_id(&actor_id, seq),
-        actor_id: actor_id.clone(),
-        sequence: seq,
-        policy_version: global / PER_VERSION,
-        instr_id: format!("{}_{}", global % 5000, global % 3),
-        scan: "17DRP5sb8fy".into(),
-        target_return: 4.0,
-        steps: (0..(4 + global % 5))
-            .map(|i| RecordedStep {
-                viewpoint: format!("{:032x}", (global * 7 + i) % 10_000),
-                heading: 0.5 * i as f64,
-                elevation: 0.0,
-                candidates: (0..4).map(|c| format!("{:032x}", (global + c) % 10_000)).collect(),
-                action: (i % 5) as u32,
-                reward: 0.7,
-                log_prob: -0.9,
-                entropy: 1.1,
-            })
-            .collect(),
-        outcome: EpisodeOutcome {
-            success: global.is_multiple_of(2),
-            nav_error: 1.0,
-            path_length: 10.0,
-            total_return: (global % 11) as f32 - 3.0,
-            spl: 0.5,
-        },
-        offline: false,
-    };
+    // versions rise with the insert order; lengths vary from 4 to 8 steps
+    let record = synthetic_trajectory(&actor_id, seq, global / PER_VERSION, 4 + (global % 5) as usize);
     pb::InsertRequest {
         schema_version: SCHEMA_VERSION,
         actor_id,

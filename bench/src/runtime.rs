@@ -17,7 +17,7 @@ use vlngpt_learner::metrics::LearnerMetrics;
 use vlngpt_learner::service::{LearnerService, LearnerShared};
 use vlngpt_policy::config::{PolicyConfig, Preset};
 use vlngpt_policy::model::VlnGpt;
-use vlngpt_policy::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
+use vlngpt_policy::trajectory::TrajectoryRecord;
 use vlngpt_policy::weights::snapshot;
 use vlngpt_proto::pb::learner_server::LearnerServer;
 use vlngpt_proto::pb::replay_client::ReplayClient;
@@ -29,29 +29,7 @@ use vlngpt_replay::store::{Item, SampleSpec, Store};
 use vlngpt_replay::wal::SyncPolicy;
 
 fn record(seq: u64) -> TrajectoryRecord {
-    TrajectoryRecord {
-        episode_id: seq,
-        actor_id: "bench".into(),
-        sequence: seq,
-        policy_version: 1,
-        instr_id: format!("{}_{}", seq % 5000, seq % 3),
-        scan: "17DRP5sb8fy".into(),
-        target_return: 4.0,
-        steps: (0..7)
-            .map(|i| RecordedStep {
-                viewpoint: format!("{:032x}", (seq * 7 + i) % 10_000),
-                heading: 0.5 * i as f64,
-                elevation: 0.0,
-                candidates: (0..4).map(|c| format!("{:032x}", (seq + c) % 10_000)).collect(),
-                action: (i % 5) as u32,
-                reward: 0.7,
-                log_prob: -0.9,
-                entropy: 1.1,
-            })
-            .collect(),
-        outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 10.0, total_return: 4.9, spl: 0.9 },
-        offline: false,
-    }
+    vlngpt_replay::load::synthetic_trajectory("bench", seq, 1, 7)
 }
 
 fn request(seq: u64) -> pb::InsertRequest {

@@ -33,6 +33,8 @@ pub struct LearnerMetrics {
     pub actor_lag: Histogram,
     /// Sample requests that came back short or failed.
     pub sample_failures: IntCounter,
+    /// Trajectories in replay, as the shards' latest sample responses said.
+    pub replay_size: IntGauge,
 }
 
 impl LearnerMetrics {
@@ -74,6 +76,7 @@ impl LearnerMetrics {
             policy_lag: lag("policy_lag", "policy lag of trajectories trained on (versions)"),
             actor_lag: lag("actor_policy_lag", "policy lag reported by actors (versions)"),
             sample_failures: counter("sample_failures_total", "sample requests that failed or came back empty"),
+            replay_size: igauge("replay_size", "trajectories in replay (from the shards' sample responses)"),
             registry,
         }
     }

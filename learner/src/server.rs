@@ -276,6 +276,7 @@ pub async fn run(
         tokio::spawn(async move {
             while !cancel.is_cancelled() && !stop.load(Ordering::Relaxed) {
                 let (batch, errors) = shards.sample(batch_size, sampler, shared.version(), lag, wait).await;
+                metrics.replay_size.set(shards.known_size() as i64);
                 for e in &errors {
                     tracing::debug!(error = %e, "sample failed on a shard");
                 }
@@ -381,6 +382,7 @@ pub async fn run(
                     "entropy": report.entropy,
                     "target_entropy": report.target_entropy, "temperature": report.temperature, "lr": report.lr,
                     "version": trainer.version(), "policy_lag_mean": mean_lag, "skipped": report.skipped,
+                    "steps_per_second": per_s, "replay_size": m.replay_size.get(), "actors": m.actors.get(),
                     "wall_seconds": started.elapsed().as_secs_f64(),
                 }),
             )?;

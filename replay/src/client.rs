@@ -98,6 +98,11 @@ type KnownSize = (u64, std::time::Instant);
 pub const SIZE_TTL: Duration = Duration::from_secs(5);
 
 impl ShardSet {
+    /// Trajectories in every shard whose size a recent response reported (no request).
+    pub fn known_size(&self) -> u64 {
+        self.sizes.lock().map_or(0, |s| s.iter().flatten().map(|(n, _)| n).sum())
+    }
+
     /// Connects lazily to every endpoint; every call gets `rpc_timeout`.
     pub fn new(endpoints: &[String], rpc_timeout: Duration, security: &ClientSecurity) -> Result<Self> {
         if endpoints.is_empty() {
