@@ -80,13 +80,11 @@ impl FeatureStore {
         h.finish()
     }
 
-    /// Keeps the first `dim` columns of every matrix (`dim` at most the current width).
-    pub fn truncate_columns(&mut self, dim: usize) -> Result<()> {
+    /// Keeps the first `dim` columns of every matrix (`dim` at most the current width);
+    /// the error says why not.
+    pub fn truncate_columns(&mut self, dim: usize) -> std::result::Result<(), String> {
         if dim == 0 || dim > self.dim {
-            return Err(Error::features(
-                "<memory>",
-                format!("--feature-dim {dim}: the features are {} wide", self.dim),
-            ));
+            return Err(format!("--feature-dim {dim}: the features are {} wide", self.dim));
         }
         if dim == self.dim {
             return Ok(());
@@ -287,7 +285,7 @@ impl FeatureStore {
                 let mut s = Self::load_safetensors(path)?;
                 s.set_metadata("file_dim", &s.dim().to_string());
                 if let Some(d) = dim {
-                    s.truncate_columns(d).map_err(|e| Error::features(path, e.to_string()))?;
+                    s.truncate_columns(d).map_err(|e| Error::features(path, e))?;
                 }
                 s
             }

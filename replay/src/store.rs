@@ -658,8 +658,9 @@ impl Store {
     /// Up to `max` stored items from ordinal `from` on (or from the oldest, if that was
     /// evicted), each with its ordinal.
     pub fn items_from(&self, from: u64, max: usize) -> impl Iterator<Item = (u64, &Item)> {
-        let start = from.saturating_sub(self.head) as usize;
-        self.items.iter().enumerate().skip(start).take(max).map(move |(i, item)| (self.head + i as u64, item))
+        let start = (from.saturating_sub(self.head) as usize).min(self.items.len());
+        let first = self.head + start as u64;
+        self.items.range(start..).take(max).enumerate().map(move |(i, item)| (first + i as u64, item))
     }
 
     /// The items named by `id` (a key `<actor_id>:<sequence>` or an episode id), found

@@ -160,7 +160,7 @@ impl DataArgs {
             );
         } else if let Some(dim) = self.feature_dim {
             if let Some(f) = data.features.as_mut() {
-                f.truncate_columns(dim).context("--feature-dim")?;
+                f.truncate_columns(dim).map_err(anyhow::Error::msg)?;
             }
         }
         Ok(data)
