@@ -24,7 +24,7 @@ use vlngpt_policy::config::PolicyConfig;
 
 use crate::error::{Error, Result};
 use crate::optim::AdamW;
-use crate::pretrain::PretrainConfig;
+use crate::pretrain_config::PretrainConfig;
 
 /// Version of the checkpoint layout.
 /// Version 2: returns-to-go are the episode's outcome held fixed (`vlngpt_common::returns`);
@@ -398,7 +398,7 @@ pub fn check_identity(dir: &Path, saved: &RunIdentity, current: &RunIdentity) ->
     if saved.data != current.data {
         diffs.push(format!("data: checkpoint '{}', now '{}'", saved.data, current.data));
     }
-    if !crate::pretrain::features_match(&saved.features, &current.features) {
+    if !crate::identity::features_match(&saved.features, &current.features) {
         diffs.push(format!("features: checkpoint '{}', now '{}'", saved.features, current.features));
     }
     if saved.encoder != current.encoder {
@@ -436,7 +436,7 @@ mod tests {
     use vlngpt_policy::config::{PolicyConfig, Preset};
 
     use super::*;
-    use crate::pretrain::PretrainConfig;
+    use crate::pretrain_config::PretrainConfig;
 
     fn state(step: i64) -> CheckpointState {
         CheckpointState {

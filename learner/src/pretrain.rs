@@ -21,12 +21,11 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 use vlngpt_common::dataset::NavData;
 use vlngpt_common::features::FeatureStore;
-use vlngpt_common::fingerprint::Fnv1a;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::progress::progress_bar;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::SimConfig;
-use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::config::PolicyConfig;
 use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 use vlngpt_policy::observation::{collate, expert_trajectory, noisy_expert_trajectory, Trajectory, Window};
 use vlngpt_policy::rollout::{rollout, RolloutConfig, RolloutResult};
@@ -35,99 +34,8 @@ use crate::checkpoint::{self, CheckpointState, RunIdentity, CHECKPOINT_VERSION};
 use crate::error::{Error, Result};
 use crate::optim::{learning_rate, AdamW};
 
-/// Pre-training settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PretrainConfig {
-    /// Model preset.
-    pub preset: Preset,
-    /// Optimizer steps.
-    pub iterations: i64,
-    /// Windows per batch (paper: 64).
-    pub batch_size: usize,
-    /// Peak learning rate (paper: 5e-5 for GPT-2 base; smaller presets train faster
-    /// with larger rates).
-    pub lr: f64,
-    /// Warm-up steps.
-    pub warmup: i64,
-    /// Decoupled weight decay.
-    pub weight_decay: f64,
-    /// Gradient-norm clip.
-    pub grad_clip: f64,
-    /// Steps between SAP-accuracy evaluations (0: only at the end).
-    pub eval_every: i64,
-    /// Steps between checkpoints (0: only at the end).
-    pub checkpoint_every: i64,
-    /// Seed of batch sampling, initialisation and dropout.
-    pub seed: u64,
-    /// Context length K in steps.
-    pub context_steps: i64,
-    /// Simulator settings for teacher and rollouts.
-    pub sim: SimConfig,
-    /// Dropout override (the preset's when `None`).
-    #[serde(default)]
-    pub dropout: Option<f64>,
-    /// Initialise the transformer blocks from an HF GPT-2 safetensors file (the paper's
-    /// language-pretraining ablation; widths and depth must match the preset).
-    #[serde(default)]
-    pub init_gpt2: Option<PathBuf>,
-    /// Where training windows start.
-    #[serde(default)]
-    pub windows: WindowStart,
-    /// Share of training windows drawn from noisy-teacher rollouts of the train split
-    /// instead of expert trajectories (0: experts only). Each is conditioned on the outcome
-    /// it achieved, so the return token means something before online fine-tuning.
-    #[serde(default)]
-    pub perturbed_fraction: f64,
-    /// Probability of a random action at each step of a noisy-teacher rollout.
-    #[serde(default = "default_perturb_noise")]
-    pub perturb_noise: f64,
-}
-
-fn default_perturb_noise() -> f64 {
-    0.3
-}
-
-pub use vlngpt_policy::observation::WindowStart;
-
-impl PretrainConfig {
-    /// Defaults for a preset.
-    pub fn for_preset(preset: Preset) -> Self {
-        let (iterations, lr) = match preset {
-            Preset::Paper => (50_000, 5e-5),
-            Preset::Small => (1500, 1e-3),
-            Preset::Tiny => (300, 2e-3),
-        };
-        Self {
-            preset,
-            iterations: 0,
-            batch_size: 64,
-            lr,
-            warmup: 0,
-            weight_decay: 0.01,
-            grad_clip: 1.0,
-            eval_every: 0,
-            checkpoint_every: 0,
-            seed: 0,
-            context_steps: 16,
-            sim: SimConfig::default(),
-            dropout: None,
-            init_gpt2: None,
-            windows: WindowStart::default(),
-            perturbed_fraction: 0.0,
-            perturb_noise: default_perturb_noise(),
-        }
-        .with_iterations(iterations)
-    }
-
-    /// Sets the length of the run and what scales with it: a warm-up of a twentieth (at
-    /// most 1,000 steps) and SAP evaluations every fifth.
-    pub fn with_iterations(mut self, iterations: i64) -> Self {
-        self.iterations = iterations;
-        self.warmup = (iterations / 20).clamp(1, 1000);
-        self.eval_every = (iterations / 5).max(1);
-        self
-    }
-}
+pub use crate::identity::{data_identity, feature_identity, features_match, split_identity};
+pub use crate::pretrain_config::{PretrainConfig, WindowStart};
 
 /// An expert trajectory with its returns-to-go.
 #[derive(Debug, Clone)]
@@ -145,41 +53,6 @@ fn demos(episodes: &[Arc<NavEpisode>], sim: SimConfig) -> Result<Vec<Demo>> {
             Ok(Demo { trajectory, returns })
         })
         .collect()
-}
-
-/// Identity of a data source for checkpoints: its name and a hash of its task paths.
-pub fn data_identity(data: &NavData) -> String {
-    let mut h = Fnv1a::new();
-    for (split, paths) in &data.splits {
-        h.field(split.as_bytes()).field(&serde_json::to_vec(paths).unwrap_or_default());
-    }
-    format!("{} tasks:{:016x}", data.name, h.finish())
-}
-
-/// Identity of one split's task data (the source's name and a hash of that split's
-/// paths): what an evaluation of the split was made on, so two evaluations pair only when
-/// their episodes are the same, whatever else differs between the data sources.
-pub fn split_identity(data: &NavData, split: &str) -> String {
-    let mut h = Fnv1a::new();
-    h.field(split.as_bytes()).field(&serde_json::to_vec(&data.splits.get(split)).unwrap_or_default());
-    format!("{} {split}:{:016x}", data.name, h.finish())
-}
-
-/// Identity of a feature store: source, shape and a hash of the content
-/// ([`FeatureStore::content_hash`]), so features of the same shape but other values are
-/// told apart.
-pub fn feature_identity(features: &FeatureStore) -> String {
-    let meta = features.metadata();
-    let source = meta.get("source").cloned().unwrap_or_else(|| "unknown".into());
-    let seed = meta.get("seed").map(|s| format!(" seed {s}")).unwrap_or_default();
-    format!("{source}{seed} [36, {}] x {} content {:016x}", features.dim(), features.len(), features.content_hash())
-}
-
-/// Whether a checkpoint's feature identity names `current`: equal, or (checkpoints from
-/// before identities carried a content hash) equal up to the hash.
-pub fn features_match(saved: &str, current: &str) -> bool {
-    saved == current
-        || (!saved.contains(" content ") && current.rsplit_once(" content ").is_some_and(|(shape, _)| shape == saved))
 }
 
 /// One training run (fresh or resumed).

@@ -1,0 +1,103 @@
+//! Pre-training settings, apart from the trainer so the checkpoint state (which records
+//! them) and the trainer (which writes checkpoints) both depend on this and not on each
+//! other.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+use vlngpt_common::sim::SimConfig;
+use vlngpt_policy::config::Preset;
+
+/// Pre-training settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainConfig {
+    /// Model preset.
+    pub preset: Preset,
+    /// Optimizer steps.
+    pub iterations: i64,
+    /// Windows per batch (paper: 64).
+    pub batch_size: usize,
+    /// Peak learning rate (paper: 5e-5 for GPT-2 base; smaller presets train faster
+    /// with larger rates).
+    pub lr: f64,
+    /// Warm-up steps.
+    pub warmup: i64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// Gradient-norm clip.
+    pub grad_clip: f64,
+    /// Steps between SAP-accuracy evaluations (0: only at the end).
+    pub eval_every: i64,
+    /// Steps between checkpoints (0: only at the end).
+    pub checkpoint_every: i64,
+    /// Seed of batch sampling, initialisation and dropout.
+    pub seed: u64,
+    /// Context length K in steps.
+    pub context_steps: i64,
+    /// Simulator settings for teacher and rollouts.
+    pub sim: SimConfig,
+    /// Dropout override (the preset's when `None`).
+    #[serde(default)]
+    pub dropout: Option<f64>,
+    /// Initialise the transformer blocks from an HF GPT-2 safetensors file (the paper's
+    /// language-pretraining ablation; widths and depth must match the preset).
+    #[serde(default)]
+    pub init_gpt2: Option<PathBuf>,
+    /// Where training windows start.
+    #[serde(default)]
+    pub windows: WindowStart,
+    /// Share of training windows drawn from noisy-teacher rollouts of the train split
+    /// instead of expert trajectories (0: experts only). Each is conditioned on the outcome
+    /// it achieved, so the return token means something before online fine-tuning.
+    #[serde(default)]
+    pub perturbed_fraction: f64,
+    /// Probability of a random action at each step of a noisy-teacher rollout.
+    #[serde(default = "default_perturb_noise")]
+    pub perturb_noise: f64,
+}
+
+fn default_perturb_noise() -> f64 {
+    0.3
+}
+
+pub use vlngpt_policy::observation::WindowStart;
+
+impl PretrainConfig {
+    /// Defaults for a preset.
+    pub fn for_preset(preset: Preset) -> Self {
+        let (iterations, lr) = match preset {
+            Preset::Paper => (50_000, 5e-5),
+            Preset::Small => (1500, 1e-3),
+            Preset::Tiny => (300, 2e-3),
+        };
+        Self {
+            preset,
+            iterations: 0,
+            batch_size: 64,
+            lr,
+            warmup: 0,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            eval_every: 0,
+            checkpoint_every: 0,
+            seed: 0,
+            context_steps: 16,
+            sim: SimConfig::default(),
+            dropout: None,
+            init_gpt2: None,
+            windows: WindowStart::default(),
+            perturbed_fraction: 0.0,
+            perturb_noise: default_perturb_noise(),
+        }
+        .with_iterations(iterations)
+    }
+
+    /// Sets the length of the run and what scales with it: a warm-up of a twentieth (at
+    /// most 1,000 steps) and SAP evaluations every fifth.
+    pub fn with_iterations(mut self, iterations: i64) -> Self {
+        self.iterations = iterations;
+        self.warmup = (iterations / 20).clamp(1, 1000);
+        self.eval_every = (iterations / 5).max(1);
+        self
+    }
+}
