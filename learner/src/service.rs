@@ -91,6 +91,62 @@ pub struct LearnerShared {
     pub metrics: LearnerMetrics,
     /// Process shutdown.
     pub cancel: CancellationToken,
+    /// Weight streams moving data at once (see [`send_chunk`]).
+    lanes: Arc<tokio::sync::Semaphore>,
+}
+
+/// Weight streams that move chunks at the same time: one per core (at least two). With
+/// every stream at once, each byte of a large broadcast cost about twice what one stream
+/// pays (every chunk is copied through the encoder and the kernel; measured in
+/// docs/benchmarks.md), so streams take turns in lanes, a chunk at a time.
+pub fn lane_count() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get()).max(2)
+}
+
+/// How long a stream may hold a lane waiting for its peer to take a chunk. A subscriber
+/// slower than that gives the lane up and sends the rest of the version without one, so
+/// it never holds the others up.
+const LANE_HOLD: Duration = Duration::from_millis(50);
+
+/// How one chunk went.
+enum Sent {
+    /// Sent, the peer keeping up.
+    KeptUp,
+    /// Sent, but the peer was too slow for a lane.
+    Slow,
+    /// The stream is closed.
+    Closed,
+}
+
+/// Sends one chunk on a subscriber's stream (capacity one chunk), in a lane when `lanes`
+/// is given.
+async fn send_chunk(
+    lanes: Option<&tokio::sync::Semaphore>,
+    tx: &mpsc::Sender<Result<pb::WeightChunk, Status>>,
+    chunk: pb::WeightChunk,
+) -> Sent {
+    let lane = match lanes {
+        Some(l) => l.acquire().await.ok(),
+        None => None,
+    };
+    if lane.is_none() {
+        return if tx.send(Ok(chunk)).await.is_ok() { Sent::Slow } else { Sent::Closed };
+    }
+    match tokio::time::timeout(LANE_HOLD, tx.reserve()).await {
+        Ok(Ok(slot)) => {
+            slot.send(Ok(chunk));
+            Sent::KeptUp
+        }
+        Ok(Err(_)) => Sent::Closed,
+        Err(_) => {
+            drop(lane);
+            if tx.send(Ok(chunk)).await.is_ok() {
+                Sent::Slow
+            } else {
+                Sent::Closed
+            }
+        }
+    }
 }
 
 impl LearnerShared {
@@ -102,6 +158,7 @@ impl LearnerShared {
             actors: Mutex::new(ActorTable::default()),
             metrics,
             cancel,
+            lanes: Arc::new(tokio::sync::Semaphore::new(lane_count())),
         })
     }
 
@@ -142,17 +199,22 @@ impl Learner for LearnerService {
         tracing::info!(actor = %sub.actor_id, have = sub.have_version, "weight subscriber connected");
         let mut have = sub.have_version;
         let mut rx = self.shared.latest.subscribe();
-        let (tx, out) = mpsc::channel(4);
+        let (tx, out) = mpsc::channel(1);
         let shared = self.shared.clone();
         shared.metrics.subscribers.inc();
         tokio::spawn(async move {
             loop {
                 let snapshot = rx.borrow_and_update().clone();
                 if let Some(s) = snapshot.filter(|s| s.version > have) {
+                    let mut laned = true;
                     for chunk in chunks(&s) {
-                        if tx.send(Ok(chunk)).await.is_err() {
-                            shared.metrics.subscribers.dec();
-                            return;
+                        match send_chunk(laned.then_some(&*shared.lanes), &tx, chunk).await {
+                            Sent::KeptUp => {}
+                            Sent::Slow => laned = false,
+                            Sent::Closed => {
+                                shared.metrics.subscribers.dec();
+                                return;
+                            }
                         }
                     }
                     have = s.version;
