@@ -89,8 +89,7 @@ impl FeatureStore {
         if dim == self.dim {
             return Ok(());
         }
-        let old = self.dim;
-        self.data = self.data.chunks_exact(old).flat_map(|row| row[..dim].iter().copied()).collect();
+        self.data = first_columns(&self.data, self.dim, dim);
         self.dim = dim;
         Ok(())
     }
@@ -240,8 +239,7 @@ impl FeatureStore {
             let store = store.get_or_insert_with(|| FeatureStore::new(width));
             let raw: Vec<f32> =
                 dataset.read_raw::<f32>().map_err(|e| Error::features(path, format!("dataset {name}: {e}")))?;
-            let values: Vec<f32> =
-                raw.chunks_exact(shape[1]).flat_map(|row| row[..store.dim].iter().copied()).collect();
+            let values = first_columns(&raw, shape[1], store.dim);
             store.insert(scan, viewpoint, &values)?;
         }
         let mut store = store.ok_or_else(|| Error::features(path, "the file holds no <scan>_<viewpoint> datasets"))?;
@@ -295,6 +293,11 @@ impl FeatureStore {
             resident_mb = store.resident_bytes() as f64 / 1e6, "view features loaded");
         Ok(store)
     }
+}
+
+/// The first `dim` columns of row-major `values` that are `width` wide.
+fn first_columns(values: &[f32], width: usize, dim: usize) -> Vec<f32> {
+    values.chunks_exact(width).flat_map(|row| row[..dim].iter().copied()).collect()
 }
 
 /// Splits `<scan>_<viewpoint>` at the first underscore (scan ids have none).

@@ -158,9 +158,15 @@ pub const HF_DIR: &str = "hf-gpt2";
 /// Writes the transformer's tensors under their `transformers.GPT2Model` names, with a
 /// zero `wpe` (vlngpt's tokens carry no positions) and a one-row zero `wte` (nor a
 /// vocabulary), and an HF `config.json` of the same shape.
-fn write_hf_gpt2(dir: &Path, policy: &PolicyConfig, tensors: &[(String, Tensor)], dtype: &'static str) -> Result<()> {
+/// `tensors` are the bundle's, already of `kind`.
+fn write_hf_gpt2(
+    dir: &Path,
+    policy: &PolicyConfig,
+    tensors: &[(String, Tensor)],
+    kind: Kind,
+    dtype: &'static str,
+) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let kind = if dtype == "float16" { Kind::Half } else { Kind::Float };
     let positions = 3 * policy.context_steps;
     let mut named: Vec<(String, Tensor)> = tensors
         .iter()
@@ -174,7 +180,6 @@ fn write_hf_gpt2(dir: &Path, policy: &PolicyConfig, tensors: &[(String, Tensor)]
     let buffers: Vec<(String, Vec<usize>, Vec<u8>)> = named
         .iter()
         .map(|(n, t)| {
-            let t = t.to_kind(kind).contiguous();
             let numel = t.numel();
             let mut bytes = vec![0u8; numel * t.kind().elt_size_in_bytes()];
             t.copy_data_u8(&mut bytes, numel);
@@ -265,7 +270,7 @@ pub fn export_checkpoint(checkpoint_dir: &Path, out_dir: &Path, dtype: ExportDty
 
     let python = out_dir.join("vlngpt_policy.py");
     std::fs::write(&python, PYTHON_POLICY).map_err(io(&python))?;
-    write_hf_gpt2(&out_dir.join(HF_DIR), &state.policy, &converted, dtype_name)?;
+    write_hf_gpt2(&out_dir.join(HF_DIR), &state.policy, &converted, kind, dtype_name)?;
 
     let weight_bytes = std::fs::metadata(&weights).map_err(io(&weights))?.len();
     Ok(ExportSummary {

@@ -221,6 +221,31 @@ impl WeightIndex {
         count as u64
     }
 
+    /// The lowest and highest rank below `limit` of any item (`None` when there is none):
+    /// with `limit = u64::MAX`, the oldest and newest policy version held.
+    pub fn rank_bounds_below(&self, limit: u64) -> Option<(u64, u64)> {
+        let mut n = self.root;
+        let mut low = None;
+        while n != NIL {
+            let node = &self.nodes[n as usize];
+            low = Some(node.key.0);
+            n = node.left;
+        }
+        let low = low.filter(|&r| r < limit)?;
+        // the largest key below (limit, 0)
+        let (mut n, mut high) = (self.root, low);
+        while n != NIL {
+            let node = &self.nodes[n as usize];
+            if node.key.0 < limit {
+                high = high.max(node.key.0);
+                n = node.right;
+            } else {
+                n = node.left;
+            }
+        }
+        Some((low, high))
+    }
+
     /// The ordinals of `n` picks (with replacement) among the items at or above `rank`,
     /// each with probability proportional to its `kind` weight. Empty when no such item
     /// has a positive weight.
@@ -328,6 +353,9 @@ mod tests {
             prop_assert_eq!(index.len(), live.len() as u64);
             let eligible: Vec<&Member> = live.iter().copied().filter(|m| m.rank >= floor).collect();
             prop_assert_eq!(index.count_from(floor), eligible.len() as u64);
+            let policy: Vec<u64> = live.iter().map(|m| m.rank).filter(|&r| r < u64::MAX).collect();
+            let bounds = policy.iter().min().copied().zip(policy.iter().max().copied());
+            prop_assert_eq!(index.rank_bounds_below(u64::MAX), bounds);
             let mut rng = Pcg64Mcg::seed_from_u64(seed);
             for kind in [SamplerKind::Uniform, SamplerKind::LengthWeighted, SamplerKind::PrioritizedReturn { temperature: 2.0 }] {
                 let picks = index.sample(floor, kind, 20, &mut rng);

@@ -130,25 +130,8 @@ enum Event {
 /// Decodes and validates the item records of a segment, in order, on every core: the
 /// decoding (zstd and protobuf) is most of the time recovery takes.
 fn decode_items(records: &[crate::wal::Record]) -> Vec<std::result::Result<Item, String>> {
-    let items: Vec<&[u8]> =
-        records.iter().filter(|r| r.kind == RecordKind::Item).map(|r| r.payload.as_slice()).collect();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(16);
-    if threads == 1 || items.len() < 1024 {
-        return items.into_iter().map(Item::from_log_record).collect();
-    }
-    let chunk = items.len().div_ceil(threads);
-    std::thread::scope(|scope| {
-        let workers: Vec<_> = items
-            .chunks(chunk)
-            .map(|part| {
-                (part.len(), scope.spawn(move || part.iter().map(|p| Item::from_log_record(p)).collect::<Vec<_>>()))
-            })
-            .collect();
-        workers
-            .into_iter()
-            .flat_map(|(n, w)| w.join().unwrap_or_else(|_| vec![Err("decoder thread panicked".to_string()); n]))
-            .collect()
-    })
+    use rayon::prelude::*;
+    records.par_iter().filter(|r| r.kind == RecordKind::Item).map(|r| Item::from_log_record(&r.payload)).collect()
 }
 
 /// Reads every segment of `dir` without modifying anything.

@@ -208,10 +208,9 @@ pub struct Store {
     rng: Pcg64Mcg,
     /// Ordinal (insertion number) of `items[0]`.
     head: u64,
-    /// Sampling index over every item (see [`crate::index`]).
+    /// Sampling index over every item (see [`crate::index`]); also gives the oldest and
+    /// newest policy version held.
     index: WeightIndex,
-    /// Items per policy version (of policy data), for the oldest and newest in O(log n).
-    versions: BTreeMap<u64, u64>,
     /// Ordinals by key hash and by episode id, for lookups by id.
     ids: IdIndex,
 }
@@ -256,6 +255,25 @@ impl IdIndex {
         }
     }
 
+    /// Indexes `item` at `ordinal` by the hash of its key, and by its episode id when that
+    /// differs.
+    fn add_item(&mut self, item: &Item, ordinal: u64) {
+        let (key, episode) = item_ids(item);
+        self.add(key, ordinal);
+        if let Some(e) = episode {
+            self.add(e, ordinal);
+        }
+    }
+
+    /// Undoes [`IdIndex::add_item`].
+    fn remove_item(&mut self, item: &Item, ordinal: u64) {
+        let (key, episode) = item_ids(item);
+        self.remove(key, ordinal);
+        if let Some(e) = episode {
+            self.remove(e, ordinal);
+        }
+    }
+
     fn get(&self, id: u64) -> impl Iterator<Item = u64> + '_ {
         self.first.get(&id).copied().into_iter().chain(self.more.get(&id).into_iter().flatten().copied())
     }
@@ -283,9 +301,9 @@ impl Store {
     /// it holds and refuses inserts until a segment can be started.
     pub fn open(config: ShardConfig) -> Result<(Self, Recovery)> {
         config.validate().map_err(Error::Config)?;
-        let config_temperature = config.priority_temperature;
         let mut store = Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed),
+            index: WeightIndex::new(config.priority_temperature),
             config,
             items: VecDeque::new(),
             watermarks: Watermarks::new(),
@@ -298,8 +316,6 @@ impl Store {
             log_error: None,
             book: SegmentBook::default(),
             head: 0,
-            index: WeightIndex::new(config_temperature),
-            versions: BTreeMap::new(),
             ids: IdIndex::default(),
         };
         let mut recovery = Recovery::default();
@@ -457,33 +473,14 @@ impl Store {
         }
         let ordinal = self.head + self.items.len() as u64;
         self.index.insert((rank(&item), ordinal), item.length, item.total_return);
-        if !item.offline {
-            *self.versions.entry(item.policy_version).or_insert(0) += 1;
-        }
-        let (key, episode) = item_ids(&item);
-        self.ids.add(key, ordinal);
-        if let Some(e) = episode {
-            self.ids.add(e, ordinal);
-        }
+        self.ids.add_item(&item, ordinal);
         self.items.push_back(item);
         while self.items.len() as u64 > self.config.capacity || self.stats.bytes > self.config.capacity_bytes {
             let Some(old) = self.items.pop_front() else { break };
             let ordinal = self.head;
             self.head += 1;
             self.index.remove((rank(&old), ordinal));
-            if !old.offline {
-                if let std::collections::btree_map::Entry::Occupied(mut e) = self.versions.entry(old.policy_version) {
-                    *e.get_mut() -= 1;
-                    if *e.get() == 0 {
-                        e.remove();
-                    }
-                }
-            }
-            let (key, episode) = item_ids(&old);
-            self.ids.remove(key, ordinal);
-            if let Some(e) = episode {
-                self.ids.remove(e, ordinal);
-            }
+            self.ids.remove_item(&old, ordinal);
             self.stats.bytes -= old.payload.len() as u64;
             self.stats.raw_bytes -= old.raw_bytes;
             self.stats.evictions += 1;
@@ -686,8 +683,7 @@ impl Store {
     pub fn stats(&self) -> StoreStats {
         let mut s = self.stats.clone();
         s.size = self.items.len() as u64;
-        s.versions =
-            self.versions.first_key_value().map(|(v, _)| *v).zip(self.versions.last_key_value().map(|(v, _)| *v));
+        s.versions = self.index.rank_bounds_below(u64::MAX);
         s.segments = self.book.live.len() as u64;
         s.bytes_on_disk = self.book.live.values().map(|(_, b)| b).sum();
         s
