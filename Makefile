@@ -15,10 +15,16 @@ run: setup
 	$(CARGO) run -p vlngpt -- local
 
 # Sets up and runs every test (R2R data from ../shared/data/r2r; required when CI=true).
+# The container images are built from the test build's binaries without their libtorch layer
+# (scripts/image.sh --reduced: libtorch is mounted at run time) and run as a cluster by
+# cli/tests/k8s_manifests.rs; `scripts/image.sh` alone builds and runs the full image.
 test: setup
 	$(CARGO) fmt --all -- --check
 	bash scripts/k8s-check.sh
-	$(CARGO) test --workspace
+	$(CARGO) test --workspace --no-run
+	bash scripts/image.sh build --reduced --bin-dir target/debug \
+	  || { [ "$${CI:-}" != true ] && echo "[image] not built: the container test skips (under CI=true it fails)"; }
+	env $$(cat target/image/test-env 2>/dev/null) $(CARGO) test --workspace
 
 # Installs a vlngpt that runs from anywhere (PREFIX, default ~/.local; see scripts/install.sh).
 PREFIX ?= $(HOME)/.local

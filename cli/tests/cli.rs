@@ -486,7 +486,7 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
 fn write_hamt(path: &Path, store: &vlngpt_common::features::FeatureStore, leave_out: usize) {
     let file = hdf5::File::create(path).expect("create h5");
     for (scan, viewpoint) in store.keys().into_iter().skip(leave_out) {
-        let row = store.get(&scan, &viewpoint).expect("row");
+        let row = store.get(&scan, &viewpoint).expect("read").expect("row");
         let wide: Vec<f32> = row.chunks_exact(10).flat_map(|r| r.iter().copied().chain([7.0, 7.0])).collect();
         let ds = file.new_dataset::<f32>().shape([36, 12]).create(format!("{scan}_{viewpoint}").as_str()).expect("ds");
         ds.write_raw(&wide).expect("write");
@@ -523,7 +523,7 @@ fn hamt_features_are_checked_narrowed_and_identified_by_content() {
 
     // the first 10 columns are exactly the features; asking for more than the file has fails
     let narrowed = vlngpt_common::features::FeatureStore::load_with_dim(&full, Some(10)).expect("load");
-    assert_eq!(narrowed.get(scan, vp), views.get(scan, vp));
+    assert_eq!(narrowed.get(scan, vp).expect("read"), views.get(scan, vp).expect("read"));
     assert_eq!(narrowed.content_hash(), {
         let mut same = views.clone();
         same.set_metadata("source", "hdf5");
@@ -533,7 +533,7 @@ fn hamt_features_are_checked_narrowed_and_identified_by_content() {
     assert!(err.to_string().contains("--feature-dim 13"), "{err}");
     // same shape, one value changed: another identity
     let mut changed = narrowed.clone();
-    let mut row = changed.get(scan, vp).expect("row").to_vec();
+    let mut row = changed.get(scan, vp).expect("read").expect("row").to_vec();
     row[3] += 1.0;
     changed.insert(scan, vp, &row).expect("insert");
     assert_ne!(changed.content_hash(), narrowed.content_hash());

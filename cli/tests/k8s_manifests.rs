@@ -9,10 +9,16 @@
 //! with the TLS component added and its Secret materialised at its mount path: everything
 //! then speaks TLS (a plain-text client is refused) and the cluster still trains.
 //!
-//! Skipped (with a message) where kubectl is not installed; a failure under `CI=true`.
+//! The TLS run is repeated with the container images (`scripts/image.sh`, which `make test`
+//! runs): each container of each pod is a container of its image in one podman pod, with
+//! the manifests' security context, volumes and Secret files.
+//!
+//! Skipped (with a message) where kubectl is not installed or the images were not built; a
+//! failure under `CI=true`.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{Read, Write};
+use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -86,18 +92,23 @@ fn strings(v: &Value) -> Vec<String> {
 #[derive(Debug, Clone)]
 struct Container {
     name: String,
+    /// The image name as rendered, e.g. `vlngpt:0.1.0`.
+    image: String,
     command: Vec<String>,
     args: Vec<String>,
     env: Vec<Value>,
     env_from: Vec<Value>,
     working_dir: Option<String>,
     ports: Vec<(String, u16)>,
+    /// Volume mounts: volume name, mount path.
+    mounts: Vec<(String, String)>,
 }
 
 impl Container {
     fn parse(v: &Value) -> Self {
         Self {
             name: v["name"].as_str().expect("container name").to_string(),
+            image: v["image"].as_str().expect("container image").to_string(),
             command: strings(&v["command"]),
             args: strings(&v["args"]),
             env: v["env"].as_array().cloned().unwrap_or_default(),
@@ -116,6 +127,17 @@ impl Container {
                         .collect()
                 })
                 .unwrap_or_default(),
+            mounts: v["volumeMounts"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .map(|m| {
+                    (
+                        m["name"].as_str().expect("volume name").to_string(),
+                        m["mountPath"].as_str().expect("mountPath").to_string(),
+                    )
+                })
+                .collect(),
         }
     }
 
@@ -164,6 +186,8 @@ struct Pod {
     containers: Vec<Container>,
     /// Secret volumes: secret name and mount path.
     secret_mounts: Vec<(String, String)>,
+    /// Every volume by name: the Secret it holds, or `None` for an emptyDir or a claim.
+    volumes: HashMap<String, Option<String>>,
 }
 
 fn pods(docs: &[Value]) -> Vec<Pod> {
@@ -181,23 +205,32 @@ fn pods(docs: &[Value]) -> Vec<Pod> {
             .expect("component label")
             .to_string();
         let parse = |v: &Value| v.as_array().map(|a| a.iter().map(Container::parse).collect()).unwrap_or_default();
-        let secrets: HashMap<&str, &str> = spec["volumes"]
-            .as_array()
-            .map(|vs| {
-                vs.iter().filter_map(|v| Some((v["name"].as_str()?, v["secret"]["secretName"].as_str()?))).collect()
-            })
-            .unwrap_or_default();
-        let mut secret_mounts = Vec::new();
-        for c in spec["containers"]
+        let mut volumes: HashMap<String, Option<String>> = spec["volumes"]
             .as_array()
             .into_iter()
             .flatten()
-            .chain(spec["initContainers"].as_array().into_iter().flatten())
-        {
-            for m in c["volumeMounts"].as_array().into_iter().flatten() {
-                if let Some(secret) = m["name"].as_str().and_then(|n| secrets.get(n)) {
-                    let path = m["mountPath"].as_str().expect("mountPath").to_string();
-                    secret_mounts.push((secret.to_string(), path));
+            .map(|v| {
+                let name = v["name"].as_str().expect("volume name").to_string();
+                let source = if let Some(secret) = v["secret"]["secretName"].as_str() {
+                    Some(secret.to_string())
+                } else {
+                    assert!(v["emptyDir"].is_object(), "{name}: only Secret and emptyDir volumes are used");
+                    None
+                };
+                (name, source)
+            })
+            .collect();
+        for claim in d["spec"]["volumeClaimTemplates"].as_array().into_iter().flatten() {
+            volumes.insert(claim["metadata"]["name"].as_str().expect("claim name").to_string(), None);
+        }
+        let init: Vec<Container> = parse(&spec["initContainers"]);
+        let containers: Vec<Container> = parse(&spec["containers"]);
+        let mut secret_mounts = Vec::new();
+        for c in containers.iter().chain(&init) {
+            for (volume, path) in &c.mounts {
+                let source = volumes.get(volume).unwrap_or_else(|| panic!("{name}: volume {volume} is not declared"));
+                if let Some(secret) = source {
+                    secret_mounts.push((secret.clone(), path.clone()));
                 }
             }
         }
@@ -206,9 +239,10 @@ fn pods(docs: &[Value]) -> Vec<Pod> {
             out.push(Pod {
                 name: pod,
                 component: component.clone(),
-                init: parse(&spec["initContainers"]),
-                containers: parse(&spec["containers"]),
+                init: init.clone(),
+                containers: containers.clone(),
                 secret_mounts: secret_mounts.clone(),
+                volumes: volumes.clone(),
             });
         }
     }
@@ -225,10 +259,13 @@ struct Network {
     ports: HashMap<(String, u16), u16>,
     /// `name:port` the manifests dial → `127.0.0.1:port`.
     services: Vec<(String, String)>,
+    /// Where servers listen: loopback for processes; every address of the pod's network
+    /// namespace for containers, so that ports published to the host reach them.
+    listen_host: &'static str,
 }
 
 impl Network {
-    fn new(docs: &[Value], pods: &[Pod]) -> Self {
+    fn new(docs: &[Value], pods: &[Pod], listen_host: &'static str) -> Self {
         let mut ports = HashMap::new();
         for p in pods {
             for c in &p.containers {
@@ -264,7 +301,7 @@ impl Network {
                 }
             }
         }
-        Self { ports, services }
+        Self { ports, services, listen_host }
     }
 
     /// The address map of `pod`: its own listen addresses, then every service name.
@@ -272,7 +309,7 @@ impl Network {
         let mut entries: Vec<String> = Vec::new();
         for c in &pod.containers {
             for &(_, port) in &c.ports {
-                entries.push(format!("0.0.0.0:{port}=127.0.0.1:{}", self.ports[&(pod.name.clone(), port)]));
+                entries.push(format!("0.0.0.0:{port}={}:{}", self.listen_host, self.ports[&(pod.name.clone(), port)]));
             }
         }
         entries.extend(self.services.iter().map(|(a, b)| format!("{a}={b}")));
@@ -285,29 +322,158 @@ impl Network {
     }
 }
 
+/// How the pods' containers are started.
+enum Engine {
+    /// As local processes of the binaries this test was built with, in a directory per pod.
+    Process,
+    /// As containers of the images, all in one podman pod (one network namespace).
+    Podman(Podman),
+}
+
+/// The images under test and the podman pod they run in.
+struct Podman {
+    /// Manifest image name (`vlngpt`, `vlngpt-replay`) → local image.
+    images: HashMap<String, String>,
+    /// site-packages of the venv whose libtorch is mounted read-only into a reduced image
+    /// (built without its libtorch layer, `scripts/image.sh --reduced`).
+    torch_site: Option<PathBuf>,
+    pod: String,
+}
+
+impl Podman {
+    /// The images named by `VLNGPT_TEST_IMAGE` and `VLNGPT_TEST_REPLAY_IMAGE` (set by
+    /// `scripts/image.sh smoke`); `None` (skip, or a failure under `CI=true`) without them.
+    fn from_env() -> Option<Self> {
+        let (Ok(vlngpt), Ok(replay)) = (std::env::var("VLNGPT_TEST_IMAGE"), std::env::var("VLNGPT_TEST_REPLAY_IMAGE"))
+        else {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "CI=true but VLNGPT_TEST_IMAGE / VLNGPT_TEST_REPLAY_IMAGE are not set: the images must be \
+                 tested (make test builds them with scripts/image.sh)"
+            );
+            eprintln!("skipping: VLNGPT_TEST_IMAGE is not set (scripts/image.sh builds the images and sets it)");
+            return None;
+        };
+        let images = HashMap::from([("vlngpt".to_string(), vlngpt), ("vlngpt-replay".to_string(), replay)]);
+        let torch_site = std::env::var_os("VLNGPT_TEST_TORCH_SITE").map(PathBuf::from);
+        Some(Self { images, torch_site, pod: format!("vlngpt-manifest-test-{}", std::process::id()) })
+    }
+
+    /// Creates the pod with every allocated port published on the host's loopback.
+    fn create_pod(&self, net: &Network) -> PodmanPod {
+        let mut cmd = Command::new("podman");
+        cmd.args(["pod", "create", "--name", &self.pod]);
+        for port in net.ports.values() {
+            cmd.arg("--publish").arg(format!("127.0.0.1:{port}:{port}"));
+        }
+        let out = cmd.output().expect("podman runs");
+        assert!(out.status.success(), "podman pod create failed: {}", String::from_utf8_lossy(&out.stderr));
+        PodmanPod(self.pod.clone())
+    }
+}
+
+/// Removes the podman pod (and whatever still runs in it) when dropped.
+struct PodmanPod(String);
+
+impl Drop for PodmanPod {
+    fn drop(&mut self) {
+        let _ = Command::new("podman").args(["pod", "rm", "--force", "--time", "5", &self.0]).output();
+    }
+}
+
+/// The uid and gid the images run as (`USER` in the Dockerfile, `runAsUser` in the manifests).
+const IMAGE_UID: u32 = 10001;
+
+/// The binary the image's `argv[0]` names, as this build made it.
+fn local_binary(name: &str) -> PathBuf {
+    let vlngpt = PathBuf::from(env!("CARGO_BIN_EXE_vlngpt"));
+    let path = match name {
+        "vlngpt" => vlngpt,
+        "vlngpt-replay" => vlngpt.with_file_name("vlngpt-replay"),
+        other => panic!("the images hold vlngpt and vlngpt-replay, not {other}"),
+    };
+    assert!(path.exists(), "{} is missing: cargo build -p vlngpt-replay", path.display());
+    path
+}
+
+/// The host directory that holds volume `volume` of `pod` (a claim or an emptyDir), made
+/// writable by the image's user.
+fn volume_dir(root: &Path, pod: &Pod, volume: &str) -> PathBuf {
+    let dir = root.join(&pod.name).join("volumes").join(volume);
+    if !dir.exists() {
+        std::fs::create_dir_all(&dir).expect("volume dir");
+        std::os::unix::fs::chown(&dir, Some(IMAGE_UID), Some(IMAGE_UID)).expect("chown volume to the image's user");
+    }
+    dir
+}
+
+/// Where the test materialises Secret `secret` for the containers of `pod`.
+fn secret_dir(root: &Path, pod: &Pod, secret: &str) -> PathBuf {
+    root.join(&pod.name).join("secrets").join(secret)
+}
+
+/// The command that runs container `c` of `pod`: a process in `root/<pod>` or a container.
 fn command_for(
+    engine: &Engine,
     c: &Container,
     pod: &Pod,
-    cwd: &Path,
+    root: &Path,
     address_map: &str,
     cms: &HashMap<String, BTreeMap<String, String>>,
 ) -> Command {
     assert_eq!(c.working_dir.as_deref(), Some("/var/lib/vlngpt"), "{}: paths are relative to the working dir", c.name);
-    let env = c.environment(&pod.name, cms);
+    let mut env = c.environment(&pod.name, cms);
+    env.insert(vlngpt_proto::transport::ADDRESS_MAP_ENV.to_string(), address_map.to_string());
     let argv: Vec<String> = c.command.iter().chain(&c.args).map(|a| expand(a, &env)).collect();
     for a in &argv {
         assert!(!a.contains("$("), "{}: unexpanded variable in {a}", c.name);
     }
-    assert_eq!(argv[0], "vlngpt", "the image's binary");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vlngpt"));
-    cmd.args(&argv[1..])
-        .current_dir(cwd)
-        .env_clear()
-        .env("PATH", std::env::var("PATH").unwrap_or_default())
-        .env("HOME", cwd)
-        .envs(&env)
-        .env(vlngpt_proto::transport::ADDRESS_MAP_ENV, address_map);
-    cmd
+    let image = c.image.split(':').next().expect("image name");
+    assert_eq!(
+        argv[0],
+        if image == "vlngpt-replay" { "vlngpt-replay" } else { "vlngpt" },
+        "{}: the binary of image {image}",
+        c.name
+    );
+    match engine {
+        Engine::Process => {
+            let cwd = root.join(&pod.name);
+            let mut cmd = Command::new(local_binary(&argv[0]));
+            cmd.args(&argv[1..])
+                .current_dir(&cwd)
+                .env_clear()
+                .env("PATH", std::env::var("PATH").unwrap_or_default())
+                .env("HOME", &cwd)
+                .envs(&env);
+            cmd
+        }
+        Engine::Podman(p) => {
+            let local = p.images.get(image).unwrap_or_else(|| panic!("{}: no test image for {image}", c.name));
+            let mut cmd = Command::new("podman");
+            cmd.args(["run", "--rm", "--pod", &p.pod, "--name", &format!("{}-{}-{}", p.pod, pod.name, c.name)])
+                // what the manifests' securityContext asks for
+                .args(["--read-only", "--user", &format!("{IMAGE_UID}:{IMAGE_UID}"), "--cap-drop", "ALL"])
+                .args(["--security-opt", "no-new-privileges", "--workdir", "/var/lib/vlngpt"])
+                .args(["--entrypoint", &argv[0]]);
+            for (volume, path) in &c.mounts {
+                let spec = match &pod.volumes[volume] {
+                    Some(secret) => format!("{}:{path}:ro", secret_dir(root, pod, secret).display()),
+                    None => format!("{}:{path}", volume_dir(root, pod, volume).display()),
+                };
+                cmd.arg("--volume").arg(spec);
+            }
+            if let Some(site) = &p.torch_site {
+                for (from, to) in [("torch/lib", "torch/lib"), ("nvidia", "nvidia")] {
+                    cmd.arg("--volume").arg(format!("{}:/opt/torch/site-packages/{to}:ro", site.join(from).display()));
+                }
+            }
+            for (k, v) in &env {
+                cmd.arg("--env").arg(format!("{k}={v}"));
+            }
+            cmd.arg(local).args(&argv[1..]);
+            cmd
+        }
+    }
 }
 
 fn http_get(addr: &str, path: &str) -> Option<String> {
@@ -386,18 +552,37 @@ fn config_maps(docs: &[Value]) -> HashMap<String, BTreeMap<String, String>> {
 #[test]
 fn the_smoke_overlay_trains_when_run_as_written() {
     let Some(docs) = render("smoke") else { return };
-    run_and_check(&docs, &HashMap::new());
+    run_and_check(&Engine::Process, &docs, &HashMap::new());
 }
 
 #[test]
 fn the_smoke_overlay_with_the_tls_component_trains_over_tls() {
     let tmp = tempfile::tempdir().expect("tempdir");
+    let Some((docs, secrets)) = smoke_with_tls(tmp.path()) else { return };
+    run_and_check(&Engine::Process, &docs, &secrets);
+}
+
+/// The images themselves, as a cluster would run them: every workload of the smoke overlay
+/// with TLS is a container of its image in one podman pod, as the manifests' user with a
+/// read-only root file system, dropped capabilities, claims and emptyDirs as writable
+/// volumes, the TLS Secret as read-only files and the ConfigMap as environment.
+#[test]
+fn the_smoke_overlay_with_tls_trains_as_containers_of_the_images() {
+    let Some(podman) = Podman::from_env() else { return };
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let Some((docs, secrets)) = smoke_with_tls(tmp.path()) else { return };
+    run_and_check(&Engine::Podman(podman), &docs, &secrets);
+}
+
+/// The smoke overlay with the TLS component, rendered, and its Secret `vlngpt-tls`
+/// written under `dir`.
+fn smoke_with_tls(dir: &Path) -> Option<(Vec<Value>, Secrets)> {
     let root = repo_root().canonicalize().expect("repo root");
     // kustomize takes only relative paths: climb from the temporary directory to /
-    let up = "../".repeat(tmp.path().canonicalize().expect("tmp").components().count() - 1);
+    let up = "../".repeat(dir.canonicalize().expect("tmp").components().count() - 1);
     let root = PathBuf::from(format!("{up}{}", root.display().to_string().trim_start_matches('/')));
     std::fs::write(
-        tmp.path().join("kustomization.yaml"),
+        dir.join("kustomization.yaml"),
         format!(
             "apiVersion: kustomize.config.k8s.io/v1beta1\nkind: Kustomization\nresources:\n  - {}\ncomponents:\n  - {}\n",
             root.join("k8s/overlays/smoke").display(),
@@ -405,55 +590,68 @@ fn the_smoke_overlay_with_the_tls_component_trains_over_tls() {
         ),
     )
     .expect("kustomization");
-    let Some(docs) = render_dir(tmp.path()) else { return };
+    let docs = render_dir(dir)?;
     // the Secret vlngpt-tls: one certificate, named as k8s/README.md says, for every server
-    let certs = vlngpt_tests::write_test_certs(&tmp.path().join("secret"), &["vlngpt"]);
+    let certs = vlngpt_tests::write_test_certs(&dir.join("secret"), &["vlngpt"]);
     let files = vec![("tls.crt", certs.cert), ("tls.key", certs.key), ("ca.crt", certs.ca)];
-    run_and_check(&docs, &HashMap::from([("vlngpt-tls".to_string(), files)]));
+    Some((docs, HashMap::from([("vlngpt-tls".to_string(), files)])))
 }
 
 /// Secret contents by name: file name in the volume and where the test keeps it.
 type Secrets = HashMap<String, Vec<(&'static str, PathBuf)>>;
 
 /// Runs every pod of `docs` as written and checks that the cluster trains.
-fn run_and_check(docs: &[Value], secrets: &Secrets) {
+fn run_and_check(engine: &Engine, docs: &[Value], secrets: &Secrets) {
     let docs = docs.to_vec();
     let config_maps = config_maps(&docs);
     let pods = pods(&docs);
     let count = |c: &str| pods.iter().filter(|p| p.component == c).count();
     assert_eq!((count("replay"), count("learner"), count("actor")), (2, 1, 2), "{pods:?}");
-    let net = Network::new(&docs, &pods);
+    let net = Network::new(&docs, &pods, if matches!(engine, Engine::Podman(_)) { "0.0.0.0" } else { "127.0.0.1" });
     let tmp = tempfile::tempdir().expect("tempdir");
-    let logs = tmp.path().join("logs");
+    let root = tmp.path();
+    let logs = root.join("logs");
     std::fs::create_dir_all(&logs).expect("logs");
+    let _pod = match engine {
+        Engine::Podman(p) => Some(p.create_pod(&net)),
+        Engine::Process => None,
+    };
 
-    // secret volumes at their mount paths, then init containers run to completion first,
-    // as in the pod
+    // secret volumes (at their mount paths for processes), then init containers run to
+    // completion first, as in the pod
     for pod in &pods {
-        let cwd = tmp.path().join(&pod.name);
+        let cwd = root.join(&pod.name);
         std::fs::create_dir_all(&cwd).expect("pod dir");
         for (secret, mount) in &pod.secret_mounts {
-            let relative = mount.strip_prefix("/var/lib/vlngpt/").expect("secrets mounted under the working directory");
+            let dir = match engine {
+                Engine::Process => cwd
+                    .join(mount.strip_prefix("/var/lib/vlngpt/").expect("secrets mounted under the working directory")),
+                Engine::Podman(_) => secret_dir(root, pod, secret),
+            };
             let files = secrets.get(secret).unwrap_or_else(|| panic!("the test has no Secret {secret}"));
-            std::fs::create_dir_all(cwd.join(relative)).expect("mount dir");
+            std::fs::create_dir_all(&dir).expect("mount dir");
             for (name, source) in files {
-                std::fs::copy(source, cwd.join(relative).join(name)).expect("secret file");
+                std::fs::copy(source, dir.join(name)).expect("secret file");
+                // a Secret volume's default mode: readable by the pod's user
+                std::fs::set_permissions(dir.join(name), std::fs::Permissions::from_mode(0o644))
+                    .expect("secret file mode");
             }
         }
         for c in &pod.init {
             let log = logs.join(format!("{}-{}.log", pod.name, c.name));
-            let out = command_for(c, pod, &cwd, &net.map_for(pod), &config_maps).output().expect("run init container");
+            let out = command_for(engine, c, pod, root, &net.map_for(pod), &config_maps)
+                .output()
+                .expect("run init container");
             std::fs::write(&log, [&out.stdout[..], &out.stderr[..]].concat()).expect("log");
             assert!(out.status.success(), "init container {} of {} failed:\n{}", c.name, pod.name, tail(&log));
         }
     }
     let mut running = Running(Vec::new());
     for pod in &pods {
-        let cwd = tmp.path().join(&pod.name);
         for c in &pod.containers {
             let path = logs.join(format!("{}-{}.log", pod.name, c.name));
             let log = std::fs::File::create(&path).expect("log");
-            let child = command_for(c, pod, &cwd, &net.map_for(pod), &config_maps)
+            let child = command_for(engine, c, pod, root, &net.map_for(pod), &config_maps)
                 .stdout(log.try_clone().expect("log"))
                 .stderr(log)
                 .spawn()

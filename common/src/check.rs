@@ -130,11 +130,12 @@ pub fn check_data_dir_with(
             Ok(f) => {
                 report.features = Some((path.clone(), f.dim(), f.len()));
                 report.notes.push(format!(
-                    "features {}: width {} in the file, {} used, {:.1} MB in memory{}",
+                    "features {}: width {} in the file, {} used, {:.1} MB in memory ({}){}",
                     path.display(),
                     f.metadata().get("file_dim").cloned().unwrap_or_else(|| f.dim().to_string()),
                     f.dim(),
                     f.resident_bytes() as f64 / 1e6,
+                    if f.is_lazy() { "values read from the file on demand" } else { "values held in memory" },
                     f.metadata()
                         .get("skipped_members")
                         .map(|n| format!(", {n} member(s) that are not <scan>_<viewpoint> datasets skipped"))
@@ -160,7 +161,7 @@ pub fn check_data_dir_with(
             if let Ok(scene) = world.scene(scan) {
                 for id in scene.graph.ids() {
                     total += 1;
-                    if f.get(scan, id).is_none() {
+                    if !f.contains(scan, id) {
                         missing.push(format!("{scan}_{id}"));
                     }
                 }
@@ -216,7 +217,7 @@ pub fn check_data_dir_with(
             }
             let nodes: Vec<_> = nodes.into_iter().filter_map(|(_, n)| n).collect();
             if let Some(features) = &features {
-                missing_features += p.path.iter().filter(|v| features.get(&p.scan, v).is_none()).count();
+                missing_features += p.path.iter().filter(|v| !features.contains(&p.scan, v)).count();
             }
             if nodes.len() < 2 {
                 continue;

@@ -18,3 +18,5 @@ resources:
 images:
   - name: vlngpt
     newTag: 0.1.0
+  - name: vlngpt-replay
+    newTag: 0.1.0

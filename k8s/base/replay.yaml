@@ -52,13 +52,12 @@ spec:
       terminationGracePeriodSeconds: 30
       containers:
         - name: replay
-          image: vlngpt
+          # the torch-free shard binary in its own small image (Dockerfile target `replay`)
+          image: vlngpt-replay
           workingDir: /var/lib/vlngpt
-          command: ["vlngpt"]
+          command: ["vlngpt-replay"]
           args:
             - --log-level=$(VLNGPT_LOG)
-            - replay
-            - serve
             - --name=$(POD_NAME)
             - --listen=0.0.0.0:50051
             - --metrics-listen=0.0.0.0:9090

@@ -288,9 +288,9 @@ pub fn collate(
             let slot = i * t + pad + k;
             let viewpoint = w.scene.graph.id(s.viewpoint);
             let f = features
-                .get(w.scan, viewpoint)
+                .get(w.scan, viewpoint)?
                 .ok_or_else(|| Error::features("<feature store>", format!("no features for {}_{viewpoint}", w.scan)))?;
-            views[slot * NUM_VIEWS * v..(slot + 1) * NUM_VIEWS * v].copy_from_slice(f);
+            views[slot * NUM_VIEWS * v..(slot + 1) * NUM_VIEWS * v].copy_from_slice(&f);
             view_angles[slot * NUM_VIEWS * a..(slot + 1) * NUM_VIEWS * a]
                 .copy_from_slice(&view_angle_features(s.heading, repeat));
             let candidates = w.scene.candidates_at(s.viewpoint);

@@ -123,7 +123,7 @@ fn view_features_carry_the_room_and_objects_in_view() {
     for house in &env.houses {
         for vp in &house.viewpoints {
             let Place::Room(room) = vp.place else { continue };
-            let f = env.features.get(&house.scan, &vp.id).expect("features for every viewpoint");
+            let f = env.features.get(&house.scan, &vp.id).expect("in memory").expect("features for every viewpoint");
             let d = env.config.feature_dim;
             // averaged over the panorama, the own room is what the views see most
             let mean: Vec<f32> = (0..d).map(|k| (0..36).map(|view| f[view * d + k]).sum::<f32>() / 36.0).collect();
@@ -179,7 +179,7 @@ fn written_environment_reads_back_and_passes_the_data_check() {
     assert_eq!(from_disk.splits, in_memory.splits);
     let disk_features = from_disk.features.as_ref().expect("features");
     let (scan, vp) = &disk_features.keys()[0];
-    assert_eq!(disk_features.get(scan, vp), env.features.get(scan, vp));
+    assert_eq!(disk_features.get(scan, vp).expect("read"), env.features.get(scan, vp).expect("in memory"));
     assert_eq!(
         from_disk.episodes("val_unseen").expect("episodes").len(),
         in_memory.episodes("val_unseen").expect("episodes").len()

@@ -7,6 +7,11 @@ use vlngpt_common::features::FeatureStore;
 use vlngpt_common::geometry::{angle_feature, view_angle_features};
 use vlngpt_tests::venv_python;
 
+/// The features of a viewpoint, read.
+fn row(store: &FeatureStore, scan: &str, viewpoint: &str) -> Option<Vec<f32>> {
+    store.get(scan, viewpoint).expect("read").map(|r| r.into_owned())
+}
+
 fn sample_store(dim: usize) -> FeatureStore {
     let mut store = FeatureStore::new(dim);
     for (s, scan) in ["scanA", "scanB"].iter().enumerate() {
@@ -30,7 +35,7 @@ fn safetensors_round_trip_keeps_values_and_metadata() {
     assert_eq!(back.len(), 6);
     assert_eq!(back.keys(), store.keys());
     for (scan, vp) in store.keys() {
-        assert_eq!(back.get(&scan, &vp), store.get(&scan, &vp));
+        assert_eq!(row(&back, &scan, &vp), row(&store, &scan, &vp));
     }
     assert_eq!(back.metadata().get("source").map(String::as_str), Some("test"));
 }
@@ -44,12 +49,12 @@ fn hdf5_round_trip_and_first_columns_of_wider_files() {
     let back = FeatureStore::load(&path).expect("load by extension");
     assert_eq!(back.dim(), 6);
     for (scan, vp) in store.keys() {
-        assert_eq!(back.get(&scan, &vp), store.get(&scan, &vp));
+        assert_eq!(row(&back, &scan, &vp), row(&store, &scan, &vp));
     }
     // HAMT's [36, 768 + 1000] files: readers take the first D columns.
     let narrow = FeatureStore::load_hdf5(&path, Some(4)).expect("first 4 columns");
-    let full = store.get("scanA", "vp1abc").expect("present");
-    let cut = narrow.get("scanA", "vp1abc").expect("present");
+    let full = row(&store, "scanA", "vp1abc").expect("present");
+    let cut = row(&narrow, "scanA", "vp1abc").expect("present");
     for view in 0..36 {
         assert_eq!(&cut[view * 4..view * 4 + 4], &full[view * 6..view * 6 + 4]);
     }
@@ -80,9 +85,81 @@ print("ok")
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let store = FeatureStore::load_hdf5(&theirs, Some(8)).expect("reads h5py output");
     assert_eq!(store.dim(), 8);
-    let f = store.get("scanZ", "vp1").expect("dataset");
+    assert!(store.is_lazy(), "h5py's default layout is read on demand");
+    let f = row(&store, "scanZ", "vp1").expect("dataset");
     assert_eq!(f[0], 1.0);
     assert_eq!(f[8], 11.0, "row 1 starts at column 10 of the file");
+}
+
+/// HAMT-sized files are not loaded into memory: contiguous f32 datasets are read on
+/// demand, with the same values, narrowing and identity as a store held in memory; other
+/// layouts (here chunked) are read into memory.
+#[test]
+fn hdf5_features_are_read_on_demand_with_the_values_and_identity_of_memory() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("wide.h5");
+    let store = sample_store(40);
+    store.save_hdf5(&path).expect("save hdf5");
+    let lazy = FeatureStore::load_hdf5(&path, None).expect("load");
+    assert!(lazy.is_lazy() && !store.is_lazy());
+    assert_eq!(lazy.metadata().get("storage").map(String::as_str), Some("read on demand"));
+    assert!(
+        lazy.resident_bytes() * 20 < store.resident_bytes(),
+        "lazy {} B vs in memory {} B",
+        lazy.resident_bytes(),
+        store.resident_bytes()
+    );
+    for (scan, vp) in store.keys() {
+        assert_eq!(row(&lazy, &scan, &vp), row(&store, &scan, &vp));
+    }
+    assert_eq!(lazy.content_hash(), store.content_hash(), "the identity does not depend on the storage");
+    assert_eq!(row(&lazy, "scanA", "nope"), None);
+    // the first 7 columns, on demand and in memory
+    let narrow = FeatureStore::load_hdf5(&path, Some(7)).expect("first 7");
+    assert!(narrow.is_lazy());
+    let mut in_memory = store.clone();
+    in_memory.truncate_columns(7).expect("truncate");
+    for (scan, vp) in store.keys() {
+        assert_eq!(row(&narrow, &scan, &vp), row(&in_memory, &scan, &vp));
+    }
+    assert_eq!(narrow.content_hash(), in_memory.content_hash());
+    let mut narrowed_later = lazy.clone();
+    narrowed_later.truncate_columns(7).expect("truncate a lazy store");
+    assert_eq!(narrowed_later.content_hash(), in_memory.content_hash());
+    // adding a viewpoint reads the store into memory and keeps every value
+    let mut grown = lazy.clone();
+    grown.insert("scanC", "vp9abc", &vec![2.5; 36 * 40]).expect("insert");
+    assert!(!grown.is_lazy());
+    assert_eq!(grown.len(), store.len() + 1);
+    assert_eq!(row(&grown, "scanB", "vp2abc"), row(&store, "scanB", "vp2abc"));
+    // a chunked dataset has no single offset: read into memory, same values
+    let chunked = dir.path().join("chunked.h5");
+    {
+        let file = hdf5::File::create(&chunked).expect("create");
+        for (scan, vp) in store.keys() {
+            let values = row(&store, &scan, &vp).expect("row");
+            let ds = file
+                .new_dataset::<f32>()
+                .shape([36, 40])
+                .chunk([6, 40])
+                .create(format!("{scan}_{vp}").as_str())
+                .expect("dataset");
+            ds.write_raw(&values).expect("write");
+        }
+    }
+    let from_chunks = FeatureStore::load_hdf5(&chunked, None).expect("load chunked");
+    assert!(!from_chunks.is_lazy());
+    assert_eq!(from_chunks.content_hash(), store.content_hash());
+    // a file cut short after load: reads fail with the file's name, never garbage
+    let cut = dir.path().join("cut.h5");
+    std::fs::copy(&path, &cut).expect("copy");
+    let opened = FeatureStore::load_hdf5(&cut, None).expect("load");
+    let len = std::fs::metadata(&cut).expect("meta").len();
+    std::fs::OpenOptions::new().write(true).open(&cut).expect("open").set_len(len / 2).expect("truncate");
+    let failures = opened.keys().iter().filter(|(s, v)| opened.get(s, v).is_err()).count();
+    assert!(failures > 0, "some rows lie past the cut");
+    let err = opened.keys().iter().find_map(|(s, v)| opened.get(s, v).err()).expect("an error");
+    assert!(err.to_string().contains("cut.h5"), "{err}");
 }
 
 #[test]

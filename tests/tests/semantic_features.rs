@@ -49,7 +49,7 @@ fn objects_captions_and_geometry_features() {
             }
         }
     }
-    let got = objects.get(SCAN, vp).expect("viewpoint present");
+    let got = objects.get(SCAN, vp).expect("read").expect("viewpoint present");
     let worst = got.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     assert!(worst < 1e-5, "objects feature differs by {worst}");
     assert!(expected.iter().any(|&x| x != 0.0));
@@ -58,7 +58,7 @@ fn objects_captions_and_geometry_features() {
         build_features(&dir, &world, FeatureSource::Captions, Some(&encoder), Some(&scans), false).expect("captions");
     let line = first_line(&dir.join("semantics/navgpt_captions.jsonl.zst"));
     let vp = line["viewpoint"].as_str().expect("viewpoint");
-    let got = captions.get(SCAN, vp).expect("present");
+    let got = captions.get(SCAN, vp).expect("read").expect("present");
     for view in [0usize, 13, 35] {
         // view 13: heading 30 deg -> sector 0, middle; view 35: heading 330 -> sector 7, top
         let caption = line["sectors"][caption_sector(view)][view / 12].as_str().expect("caption");
@@ -70,7 +70,7 @@ fn objects_captions_and_geometry_features() {
     assert_eq!(geometry.dim(), GEOMETRY_DIM);
     let scene = world.scene(SCAN).expect("scene");
     for node in 0..scene.graph.len() as u32 {
-        let f = geometry.get(SCAN, scene.graph.id(node)).expect("present");
+        let f = geometry.get(SCAN, scene.graph.id(node)).expect("read").expect("present");
         let seen: f32 = (0..NUM_VIEWS).map(|v| f[v * GEOMETRY_DIM + 1]).sum();
         assert_eq!(seen as usize, scene.candidates_at(node).len());
     }
