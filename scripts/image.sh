@@ -91,8 +91,16 @@ build() {
     $sudo_cmd rm -rf "$rootfs"
     $sudo_cmd debootstrap --variant=minbase bookworm "$rootfs" "${DEBIAN_MIRROR:-http://deb.debian.org/debian}" \
       >"$work/debootstrap.log" 2>&1 || die "debootstrap failed; see $work/debootstrap.log"
-    # what a slim image leaves out: apt caches and lists
-    $sudo_cmd rm -rf "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
+    # what Debian's slim images leave out: documentation, manuals, translations (also from
+    # packages installed later, through dpkg's path excludes), apt's caches and lists
+    printf '%s\n' 'path-exclude /usr/share/doc/*' 'path-include /usr/share/doc/*/copyright' \
+      'path-exclude /usr/share/man/*' 'path-exclude /usr/share/info/*' \
+      'path-exclude /usr/share/locale/*' 'path-include /usr/share/locale/locale.alias' \
+      | $sudo_cmd tee "$rootfs/etc/dpkg/dpkg.cfg.d/vlngpt-slim" >/dev/null
+    $sudo_cmd find "$rootfs/usr/share/doc" -type f ! -name copyright -delete
+    $sudo_cmd find "$rootfs/usr/share/locale" -mindepth 1 -maxdepth 1 ! -name locale.alias -exec rm -rf {} +
+    $sudo_cmd rm -rf "$rootfs"/usr/share/man/* "$rootfs"/usr/share/info/* \
+      "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
     $sudo_cmd tar -C "$rootfs" -c . | "${podman[@]}" import --change 'CMD ["bash"]' - "$base" >/dev/null
     $sudo_cmd rm -rf "$rootfs"
     say "made $base ($(date +%s) - $t0 s so far)"
@@ -117,13 +125,22 @@ build() {
     bash "$root/scripts/image-artifacts.sh" "$ctx/out" "$bin_dir" --link --torch "$torch"
     args+=(--build-arg ARTIFACTS=prebuilt)
   fi
+  # the replay target needs one binary: a context of its own keeps the prebuilt stage
+  # from copying libtorch for it
+  local replay_ctx="$ctx"
+  if [ "$from_source" = 0 ]; then
+    replay_ctx="$work/ctx-replay"
+    rm -rf "$replay_ctx"
+    mkdir -p "$replay_ctx/out/bin"
+    cp -al "$ctx/out/bin/vlngpt-replay" "$replay_ctx/out/bin/"
+  fi
   say "building $replay_image (Dockerfile target replay)"
-  "${podman[@]}" build "${args[@]}" --target replay -t "$replay_image" "$ctx" >"$work/build-replay.log" 2>&1 \
+  "${podman[@]}" build "${args[@]}" --target replay -t "$replay_image" "$replay_ctx" >"$work/build-replay.log" 2>&1 \
     || { tail -n 30 "$work/build-replay.log"; die "podman build --target replay failed; see $work/build-replay.log"; }
   say "building $image (Dockerfile target runtime)"
   "${podman[@]}" build "${args[@]}" --target runtime -t "$image" "$ctx" >"$work/build-runtime.log" 2>&1 \
     || { tail -n 30 "$work/build-runtime.log"; die "podman build --target runtime failed; see $work/build-runtime.log"; }
-  [ "$from_source" = 1 ] || rm -rf "$ctx"
+  [ "$from_source" = 1 ] || rm -rf "$ctx" "$replay_ctx"
 
   # --- what the images hold ----------------------------------------------------------------
   {

@@ -1,6 +1,6 @@
-//! The command line of a replay shard, shared by `vlngpt replay serve` and the
-//! libtorch-free `vlngpt-replay` binary: the arguments, and serving until SIGTERM or
-//! Ctrl-C.
+//! The command line of a replay shard, shared by `vlngpt replay serve`/`verify` and the
+//! libtorch-free `vlngpt-replay` binary: the arguments, serving until SIGTERM or Ctrl-C,
+//! and the offline check of a segment directory.
 
 use std::path::PathBuf;
 
@@ -116,4 +116,63 @@ pub fn serve(args: &ServeArgs) -> Result<()> {
         println!("replay shard {} listening on {addr}", args.name);
         crate::server::run(config, security, listener, metrics, cancel).await
     })
+}
+
+/// Arguments of `replay verify`.
+#[derive(Debug, clap::Args)]
+pub struct VerifyArgs {
+    /// The shard's segment directory (read only: safe on a running shard's directory).
+    #[arg(long)]
+    pub dir: PathBuf,
+}
+
+/// Checks a segment directory with the same reader as a shard's recovery, so what it
+/// reports is exactly what a shard opened on the directory would skip; prints a line per
+/// segment and per problem. Returns whether the log is clean.
+pub fn verify(args: &VerifyArgs) -> Result<bool> {
+    let log = crate::inspect::read_log(&args.dir)?;
+    for s in &log.segments {
+        let status = if s.is_clean() { "ok" } else { "DAMAGED" };
+        println!(
+            "{:<8} {} ({} bytes, {} valid; {} items, {} watermark records)",
+            status,
+            s.path.display(),
+            s.file_bytes,
+            s.valid_bytes,
+            s.items,
+            s.watermarks
+        );
+        for d in &s.frame_damage {
+            let what = if d.tail { "a damaged tail: nothing readable after it" } else { "reading resumes after it" };
+            println!("         at byte {}: {} ({} bytes skipped, {what})", d.offset, d.reason, d.end - d.offset);
+        }
+        for d in &s.record_damage {
+            println!("         record at byte {}: {}", d.offset, d.reason);
+        }
+        if s.voided > 0 {
+            println!("         {} item(s) in a range declared void (never acknowledged)", s.voided);
+        }
+    }
+    for n in &log.missing {
+        println!("MISSING  segment {n} (the log's headers expect it; its items are lost)");
+    }
+    for p in &log.strays {
+        println!("STRAY    {} (not a segment of this log; serve leaves it alone)", p.display());
+    }
+    let bad = log.problems();
+    println!(
+        "{} segment(s), {} trajectories, {} duplicate records, {} problem(s)",
+        log.segments.len(),
+        log.entries.len(),
+        log.duplicates,
+        bad
+    );
+    if bad > 0 {
+        println!(
+            "serve recovers these {} trajectories, copies damaged segments to {}/ and cuts off the newest segment's damaged tail",
+            log.entries.len(),
+            crate::recovery::QUARANTINE
+        );
+    }
+    Ok(bad == 0)
 }

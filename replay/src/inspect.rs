@@ -226,13 +226,18 @@ impl LogContents {
 /// recover, and an integrity report per segment. A live shard may already have evicted
 /// the oldest of these from memory (its capacity is not recorded in the log).
 pub fn read_log(dir: &Path) -> Result<LogContents> {
-    let log = crate::recovery::read_log_dir(dir)?;
-    let mut entries = Vec::with_capacity(log.items.len());
-    for logged in log.items {
-        // the reader validated every item by decoding it, so this decodes again
-        let entry = Entry::decode(&logged.item.payload, logged.item.segment, Some(logged.offset))?;
-        entries.push(entry);
-    }
+    let log = crate::recovery::read_log_dir_with(dir, true)?;
+    let entries = log
+        .items
+        .into_iter()
+        .map(|logged| Entry {
+            record: logged.record.expect("read_log_dir_with(.., true) keeps every record"),
+            compressed_bytes: logged.item.payload.len() as u64,
+            raw_bytes: logged.item.raw_bytes,
+            segment: logged.item.segment,
+            offset: Some(logged.offset),
+        })
+        .collect();
     Ok(LogContents {
         entries,
         segments: log.segments,

@@ -25,6 +25,7 @@ use std::path::{Path, PathBuf};
 use crate::error::{Error, Result};
 use crate::faults::{self, FaultInjector, FaultOp};
 use crate::store::Item;
+use vlngpt_proto::trajectory::TrajectoryRecord;
 use crate::wal::{
     decode_watermarks, list_segments, scan_segment, segment_path, sync_dir, truncate_segment, Damage, Dropped,
     RecordKind, SegmentHeader, Watermarks,
@@ -40,6 +41,8 @@ pub struct LoggedItem {
     pub item: Item,
     /// Offset of its frame.
     pub offset: u64,
+    /// The decoded trajectory, when the reader asked for it ([`read_log_dir_with`]).
+    pub record: Option<TrajectoryRecord>,
 }
 
 /// The integrity report of one segment file.
@@ -129,13 +132,26 @@ enum Event {
 
 /// Decodes and validates the item records of a segment, in order, on every core: the
 /// decoding (zstd and protobuf) is most of the time recovery takes.
-fn decode_items(records: &[crate::wal::Record]) -> Vec<std::result::Result<Item, String>> {
+type Decoded = std::result::Result<(Item, Option<TrajectoryRecord>), String>;
+
+fn decode_items(records: &[crate::wal::Record], keep_records: bool) -> Vec<Decoded> {
     use rayon::prelude::*;
-    records.par_iter().filter(|r| r.kind == RecordKind::Item).map(|r| Item::from_log_record(&r.payload)).collect()
+    records
+        .par_iter()
+        .filter(|r| r.kind == RecordKind::Item)
+        .map(|r| Item::from_log_record(&r.payload, keep_records))
+        .collect()
 }
 
-/// Reads every segment of `dir` without modifying anything.
+/// Reads every segment of `dir` without modifying anything (what a shard's recovery
+/// reads: the items without their decoded trajectories).
 pub fn read_log_dir(dir: &Path) -> Result<LogRead> {
+    read_log_dir_with(dir, false)
+}
+
+/// [`read_log_dir`], keeping each item's decoded trajectory when `keep_records` (offline
+/// inspection, which shows them): every item is decoded once either way, to validate it.
+pub fn read_log_dir_with(dir: &Path, keep_records: bool) -> Result<LogRead> {
     if !dir.is_dir() {
         return Err(Error::Config(format!("'{}' is not a replay segment directory", dir.display())));
     }
@@ -159,7 +175,7 @@ pub fn read_log_dir(dir: &Path) -> Result<LogRead> {
             record_damage: Vec::new(),
             voided: 0,
         };
-        let mut decoded = decode_items(&scan.records).into_iter();
+        let mut decoded = decode_items(&scan.records, keep_records).into_iter();
         for record in scan.records {
             let bad = |reason: String| Damage {
                 offset: record.offset,
@@ -192,10 +208,10 @@ pub fn read_log_dir(dir: &Path) -> Result<LogRead> {
                     Err(e) => report.record_damage.push(bad(format!("deletion record: {e}"))),
                 },
                 RecordKind::Item => match decoded.next().unwrap_or_else(|| Err("not decoded".into())) {
-                    Ok(mut item) => {
+                    Ok((mut item, decoded_record)) => {
                         report.items += 1;
                         item.segment = number;
-                        events.push(Event::Item(LoggedItem { item, offset: record.offset }));
+                        events.push(Event::Item(LoggedItem { item, offset: record.offset, record: decoded_record }));
                     }
                     Err(reason) => report.record_damage.push(bad(reason)),
                 },

@@ -11,6 +11,7 @@ use prost::Message;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use vlngpt_proto::pb;
+use vlngpt_proto::trajectory::TrajectoryRecord;
 
 use crate::config::ShardConfig;
 use crate::error::{Error, Result};
@@ -62,6 +63,12 @@ impl Item {
     /// The payload is copied: a slice would pin the whole receive buffer (and whatever
     /// padding a client sent with it) for as long as the item is stored.
     pub fn from_insert(req: &pb::InsertRequest) -> Result<Self> {
+        Self::from_insert_with_record(req).map(|(item, _)| item)
+    }
+
+    /// [`Item::from_insert`], also returning the decoded trajectory (for readers that want
+    /// it, so they do not decode it again).
+    pub fn from_insert_with_record(req: &pb::InsertRequest) -> Result<(Self, TrajectoryRecord)> {
         vlngpt_proto::check_schema("InsertRequest", req.schema_version)?;
         if req.trajectory.len() > MAX_ITEM_BYTES {
             return Err(vlngpt_proto::WireError::field(
@@ -83,8 +90,8 @@ impl Item {
             )
             .into());
         }
-        Ok(Self {
-            actor_id: record.actor_id,
+        let item = Self {
+            actor_id: record.actor_id.clone(),
             sequence: record.sequence,
             episode_id: record.episode_id,
             policy_version: record.policy_version,
@@ -95,14 +102,20 @@ impl Item {
             payload: Bytes::copy_from_slice(&req.trajectory),
             raw_bytes: raw as u64,
             segment: 0,
-        })
+        };
+        Ok((item, record))
     }
 
-    /// Decodes and validates an item record of the log, as at insert; the error says what
-    /// is wrong.
-    pub fn from_log_record(payload: &[u8]) -> std::result::Result<Self, String> {
+    /// Decodes and validates an item record of the log, as at insert, with the decoded
+    /// trajectory when `keep_record`; the error says what is wrong.
+    pub fn from_log_record(
+        payload: &[u8],
+        keep_record: bool,
+    ) -> std::result::Result<(Self, Option<TrajectoryRecord>), String> {
         let req = pb::InsertRequest::decode(payload).map_err(|e| format!("insert record: {e}"))?;
-        Self::from_insert(&req).map_err(|e| format!("insert record ({}, {}): {e}", req.actor_id, req.sequence))
+        Self::from_insert_with_record(&req)
+            .map(|(item, record)| (item, keep_record.then_some(record)))
+            .map_err(|e| format!("insert record ({}, {}): {e}", req.actor_id, req.sequence))
     }
 }
 

@@ -17,7 +17,8 @@ use vlngpt_policy::config::Preset;
 use super::encoder::{DeviceChoice, EncoderArgs};
 use super::{write_json, write_metrics, DataArgs};
 
-/// What pre-training windows are drawn from (shared by `pretrain` and `local`).
+/// What pre-training windows are drawn from, and the regularisation (shared by `pretrain`
+/// and `local`).
 #[derive(Debug, Clone, Args)]
 pub struct WindowArgs {
     /// Where training windows start: `episode` (at the first step, the history a rollout
@@ -31,6 +32,9 @@ pub struct WindowArgs {
     /// Probability of a random action at each step of a noisy-teacher rollout.
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturb_noise)]
     pub perturb_noise: f64,
+    /// Dropout of the transformer (default: the preset's).
+    #[arg(long)]
+    pub dropout: Option<f64>,
 }
 
 impl WindowArgs {
@@ -39,6 +43,9 @@ impl WindowArgs {
         config.windows = self.windows;
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
+        if self.dropout.is_some() {
+            config.dropout = self.dropout;
+        }
     }
 }
 

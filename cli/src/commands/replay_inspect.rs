@@ -161,12 +161,7 @@ pub struct DumpArgs {
 }
 
 /// Arguments of `replay verify`.
-#[derive(Debug, Args)]
-pub struct VerifyArgs {
-    /// The shard's segment directory (read only: safe on a running shard's directory).
-    #[arg(long)]
-    pub dir: PathBuf,
-}
+pub use vlngpt_replay::cli::VerifyArgs;
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the runtime")
@@ -386,52 +381,8 @@ pub fn dump(args: &DumpArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Runs `replay verify`: the same reader as `replay serve`'s recovery, so what it reports
-/// is exactly what a shard opened on the directory would skip.
+/// Runs `replay verify` (also `vlngpt-replay verify`, in the replay image).
 pub fn verify(args: &VerifyArgs) -> anyhow::Result<ExitCode> {
-    let log = inspect::read_log(&args.dir).with_context(|| format!("reading {}", args.dir.display()))?;
-    for s in &log.segments {
-        let status = if s.is_clean() { "ok" } else { "DAMAGED" };
-        println!(
-            "{:<8} {} ({} bytes, {} valid; {} items, {} watermark records)",
-            status,
-            s.path.display(),
-            s.file_bytes,
-            s.valid_bytes,
-            s.items,
-            s.watermarks
-        );
-        for d in &s.frame_damage {
-            let what = if d.tail { "a damaged tail: nothing readable after it" } else { "reading resumes after it" };
-            println!("         at byte {}: {} ({} bytes skipped, {what})", d.offset, d.reason, d.end - d.offset);
-        }
-        for d in &s.record_damage {
-            println!("         record at byte {}: {}", d.offset, d.reason);
-        }
-        if s.voided > 0 {
-            println!("         {} item(s) in a range declared void (never acknowledged)", s.voided);
-        }
-    }
-    for n in &log.missing {
-        println!("MISSING  segment {n} (the log's headers expect it; its items are lost)");
-    }
-    for p in &log.strays {
-        println!("STRAY    {} (not a segment of this log; serve leaves it alone)", p.display());
-    }
-    let bad = log.problems();
-    println!(
-        "{} segment(s), {} trajectories, {} duplicate records, {} problem(s)",
-        log.segments.len(),
-        log.entries.len(),
-        log.duplicates,
-        bad
-    );
-    if bad > 0 {
-        println!(
-            "serve recovers these {} trajectories, copies damaged segments to {}/ and cuts off the newest segment's damaged tail",
-            log.entries.len(),
-            vlngpt_replay::recovery::QUARANTINE
-        );
-    }
-    Ok(if bad == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    let clean = vlngpt_replay::cli::verify(args).with_context(|| format!("reading {}", args.dir.display()))?;
+    Ok(if clean { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }

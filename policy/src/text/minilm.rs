@@ -298,11 +298,8 @@ impl MiniLmEncoder {
         })
     }
 
-    fn embed_batch(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
-        let encodings = self
-            .tokenizer
-            .encode_batch(texts.to_vec(), true)
-            .map_err(|e| Error::invalid(&self.dir, format!("tokenizing: {e}")))?;
+    /// Embeds tokenized texts in one forward pass, padded to the longest of them.
+    fn embed_batch(&self, encodings: &[&tokenizers::Encoding]) -> Result<Vec<Vec<f32>>> {
         let t = encodings.iter().map(|e| e.get_ids().len()).max().unwrap_or(1).max(1);
         let b = encodings.len();
         let mut ids = vec![0i64; b * t];
@@ -351,11 +348,26 @@ impl TextEncoder for MiniLmEncoder {
         self.dim
     }
 
+    /// Batches of 64 texts of similar length (sorted by token count, then put back in
+    /// order): padding to the longest text of a batch then costs little.
     fn embed(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
-        let mut out = Vec::with_capacity(texts.len());
-        for chunk in texts.chunks(64) {
-            out.extend(self.embed_batch(chunk)?);
+        let encodings = self
+            .tokenizer
+            .encode_batch(texts.to_vec(), true)
+            .map_err(|e| Error::invalid(&self.dir, format!("tokenizing: {e}")))?;
+        let mut order: Vec<usize> = (0..texts.len()).collect();
+        order.sort_by_key(|&i| encodings[i].get_ids().len());
+        let mut out = vec![Vec::new(); texts.len()];
+        // embedding a dataset's instructions takes minutes on a CPU
+        let bar = vlngpt_common::progress::progress_bar(texts.len() as u64, "embedding instructions", "", texts.len() >= 512);
+        for chunk in order.chunks(64) {
+            let batch: Vec<&tokenizers::Encoding> = chunk.iter().map(|&i| &encodings[i]).collect();
+            for (&i, embedding) in chunk.iter().zip(self.embed_batch(&batch)?) {
+                out[i] = embedding;
+            }
+            bar.inc(chunk.len() as u64);
         }
+        bar.finish_and_clear();
         Ok(out)
     }
 }
