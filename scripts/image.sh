@@ -60,14 +60,11 @@ sudo_cmd=""
 if [ "$(id -u)" -ne 0 ]; then sudo_cmd="sudo"; fi
 
 # --- tools ------------------------------------------------------------------------------
-need=()
-command -v podman >/dev/null 2>&1 || need+=(podman)
-command -v runc >/dev/null 2>&1 || need+=(runc)
-command -v debootstrap >/dev/null 2>&1 || need+=(debootstrap)
-if [ ${#need[@]} -gt 0 ]; then
-  say "installing ${need[*]} (apt-get)"
+# the set this script is tested with (Debian bookworm: podman 4.3 with netavark)
+if ! command -v podman >/dev/null 2>&1 || ! command -v runc >/dev/null 2>&1 || ! command -v debootstrap >/dev/null 2>&1; then
+  say "installing podman, buildah, runc, debootstrap and uidmap (apt-get)"
   $sudo_cmd apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq "${need[@]}" >/dev/null
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq podman buildah runc debootstrap uidmap >/dev/null
 fi
 if [ -z "${CONTAINERS_CONF:-}" ]; then
   printf '[containers]\ndefault_ulimits = []\n\n[engine]\nruntime = "runc"\n' >"$work/containers.conf"
@@ -103,7 +100,7 @@ build() {
       "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
     $sudo_cmd tar -C "$rootfs" -c . | "${podman[@]}" import --change 'CMD ["bash"]' - "$base" >/dev/null
     $sudo_cmd rm -rf "$rootfs"
-    say "made $base ($(date +%s) - $t0 s so far)"
+    say "made $base in $(( $(date +%s) - t0 )) s"
   fi
 
   # --- the artifacts and the build -------------------------------------------------------

@@ -231,7 +231,7 @@ pub fn read_log(dir: &Path) -> Result<LogContents> {
         .items
         .into_iter()
         .map(|logged| Entry {
-            record: logged.record.expect("read_log_dir_with(.., true) keeps every record"),
+            record: *logged.record.expect("read_log_dir_with(.., true) keeps every record"),
             compressed_bytes: logged.item.payload.len() as u64,
             raw_bytes: logged.item.raw_bytes,
             segment: logged.item.segment,

@@ -25,11 +25,11 @@ use std::path::{Path, PathBuf};
 use crate::error::{Error, Result};
 use crate::faults::{self, FaultInjector, FaultOp};
 use crate::store::Item;
-use vlngpt_proto::trajectory::TrajectoryRecord;
 use crate::wal::{
     decode_watermarks, list_segments, scan_segment, segment_path, sync_dir, truncate_segment, Damage, Dropped,
     RecordKind, SegmentHeader, Watermarks,
 };
+use vlngpt_proto::trajectory::TrajectoryRecord;
 
 /// Directory (inside a shard's) holding copies of damaged segments.
 pub const QUARANTINE: &str = "quarantine";
@@ -42,7 +42,7 @@ pub struct LoggedItem {
     /// Offset of its frame.
     pub offset: u64,
     /// The decoded trajectory, when the reader asked for it ([`read_log_dir_with`]).
-    pub record: Option<TrajectoryRecord>,
+    pub record: Option<Box<TrajectoryRecord>>,
 }
 
 /// The integrity report of one segment file.
@@ -211,7 +211,11 @@ pub fn read_log_dir_with(dir: &Path, keep_records: bool) -> Result<LogRead> {
                     Ok((mut item, decoded_record)) => {
                         report.items += 1;
                         item.segment = number;
-                        events.push(Event::Item(LoggedItem { item, offset: record.offset, record: decoded_record }));
+                        events.push(Event::Item(LoggedItem {
+                            item,
+                            offset: record.offset,
+                            record: decoded_record.map(Box::new),
+                        }));
                     }
                     Err(reason) => report.record_damage.push(bad(reason)),
                 },

@@ -359,7 +359,8 @@ impl TextEncoder for MiniLmEncoder {
         order.sort_by_key(|&i| encodings[i].get_ids().len());
         let mut out = vec![Vec::new(); texts.len()];
         // embedding a dataset's instructions takes minutes on a CPU
-        let bar = vlngpt_common::progress::progress_bar(texts.len() as u64, "embedding instructions", "", texts.len() >= 512);
+        let bar =
+            vlngpt_common::progress::progress_bar(texts.len() as u64, "embedding instructions", "", texts.len() >= 512);
         for chunk in order.chunks(64) {
             let batch: Vec<&tokenizers::Encoding> = chunk.iter().map(|&i| &encodings[i]).collect();
             for (&i, embedding) in chunk.iter().zip(self.embed_batch(&batch)?) {
