@@ -34,6 +34,8 @@ HEAD
     runs/seeds/seed-0 runs/seeds/seed-1 runs/seeds/seed-2
   section "Fine-tuning objectives from the seed-0 checkpoint (teacher-relabelled imitation is beyond the paper)" \
     runs/variants/odt+teacher runs/variants/teacher-only --against runs/seeds/seed-0
+  section "Pre-training levers at 216 houses (vlngpt pretrain --iterations 800, seed 0): base, --dropout 0, --env-train-houses 432" \
+    runs/exp5/base runs/exp5/drop0 runs/exp5/h432 --against runs/exp5/base
   # these metrics files predate per-split identities (their identity covers train too, which
   # differs), so they are not paired: their intervals are, on the same 648 episodes
   section "Pre-training levers (vlngpt pretrain, one seed; val_unseen is the same 648 episodes in every run; base400: 24 houses, lr 5e-4; h72: 72 houses; h216: 216 houses, lr 1e-3)" \

@@ -158,7 +158,15 @@ async fn padded_inserts_do_not_pin_memory_beyond_what_is_accounted() {
     // receive buffers and the allocator; before payloads were copied out of the receive
     // buffer, every stored item pinned its 2 MiB message (600 MiB here)
     const BOUND_MIB: u64 = 64;
-    let (mut child, addr) = start(&["--capacity-bytes", "4194304"]);
+    // glibc's dynamic mmap threshold would serve 2 MiB receive buffers from the heap after
+    // the first is freed, and keep them resident once freed: a fixed threshold returns a
+    // freed buffer to the system, so what stays resident is what something still holds
+    let (mut child, addr) = vlngpt_tests::spawn_listening(
+        Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+            .args(["replay", "serve", "--listen", "127.0.0.1:0", "--capacity-bytes", "4194304"])
+            .env("MALLOC_MMAP_THRESHOLD_", "131072")
+            .stderr(Stdio::inherit()),
+    );
     let mut client = vlngpt_tests::connect_replay(&addr).await;
     for seq in 1..=20 {
         assert!(insert_one(&mut client, synthetic_insert("warmup", seq, 1, 6)).await.expect("warm-up"));
