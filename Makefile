@@ -22,6 +22,7 @@ test: setup
 	$(CARGO) fmt --all -- --check
 	bash scripts/k8s-check.sh
 	$(CARGO) test --workspace --no-run
+	rm -f target/image/test-env
 	bash scripts/image.sh build --reduced --bin-dir target/debug \
 	  || { [ "$${CI:-}" != true ] && echo "[image] not built: the container test skips (under CI=true it fails)"; }
 	env $$(cat target/image/test-env 2>/dev/null) $(CARGO) test --workspace

@@ -55,23 +55,24 @@ image="localhost/vlngpt:$tag"
 replay_image="localhost/vlngpt-replay:$tag"
 work="$root/target/image"
 mkdir -p "$work"
-
-sudo_cmd=""
-if [ "$(id -u)" -ne 0 ]; then sudo_cmd="sudo"; fi
+# what the container test reads: only ever from a build that finished
+[ "$action" = smoke ] || rm -f "$work/test-env"
+[ "$from_source" = 1 ] && [ "$reduced" = 1 ] && die "--reduced takes the host's binaries; it does not combine with --from-source"
+# rootful podman: the test hands volumes to the images' uid 10001, which takes root
+[ "$(id -u)" -eq 0 ] || die "run as root (rootful podman; volumes are chowned to the images' user 10001)"
 
 # --- tools ------------------------------------------------------------------------------
 # the set this script is tested with (Debian bookworm: podman 4.3 with netavark)
 if ! command -v podman >/dev/null 2>&1 || ! command -v runc >/dev/null 2>&1 || ! command -v debootstrap >/dev/null 2>&1; then
   say "installing podman, buildah, runc, debootstrap and uidmap (apt-get)"
-  $sudo_cmd apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq podman buildah runc debootstrap uidmap >/dev/null
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman buildah runc debootstrap uidmap >/dev/null
 fi
 if [ -z "${CONTAINERS_CONF:-}" ]; then
   printf '[containers]\ndefault_ulimits = []\n\n[engine]\nruntime = "runc"\n' >"$work/containers.conf"
   export CONTAINERS_CONF="$work/containers.conf"
 fi
 podman=(podman)
-[ "$(id -u)" -eq 0 ] || podman=($sudo_cmd podman)
 
 build() {
   local t0 base="docker.io/library/debian:bookworm-slim"
@@ -85,21 +86,21 @@ build() {
   else
     say "no registry answers: making $base with debootstrap (minbase bookworm, about a minute)"
     local rootfs="$work/rootfs"
-    $sudo_cmd rm -rf "$rootfs"
-    $sudo_cmd debootstrap --variant=minbase bookworm "$rootfs" "${DEBIAN_MIRROR:-http://deb.debian.org/debian}" \
+    rm -rf "$rootfs"
+    debootstrap --variant=minbase bookworm "$rootfs" "${DEBIAN_MIRROR:-http://deb.debian.org/debian}" \
       >"$work/debootstrap.log" 2>&1 || die "debootstrap failed; see $work/debootstrap.log"
     # what Debian's slim images leave out: documentation, manuals, translations (also from
     # packages installed later, through dpkg's path excludes), apt's caches and lists
     printf '%s\n' 'path-exclude /usr/share/doc/*' 'path-include /usr/share/doc/*/copyright' \
       'path-exclude /usr/share/man/*' 'path-exclude /usr/share/info/*' \
       'path-exclude /usr/share/locale/*' 'path-include /usr/share/locale/locale.alias' \
-      | $sudo_cmd tee "$rootfs/etc/dpkg/dpkg.cfg.d/vlngpt-slim" >/dev/null
-    $sudo_cmd find "$rootfs/usr/share/doc" -type f ! -name copyright -delete
-    $sudo_cmd find "$rootfs/usr/share/locale" -mindepth 1 -maxdepth 1 ! -name locale.alias -exec rm -rf {} +
-    $sudo_cmd rm -rf "$rootfs"/usr/share/man/* "$rootfs"/usr/share/info/* \
+      | tee "$rootfs/etc/dpkg/dpkg.cfg.d/vlngpt-slim" >/dev/null
+    find "$rootfs/usr/share/doc" -type f ! -name copyright -delete
+    find "$rootfs/usr/share/locale" -mindepth 1 -maxdepth 1 ! -name locale.alias -exec rm -rf {} +
+    rm -rf "$rootfs"/usr/share/man/* "$rootfs"/usr/share/info/* \
       "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
-    $sudo_cmd tar -C "$rootfs" -c . | "${podman[@]}" import --change 'CMD ["bash"]' - "$base" >/dev/null
-    $sudo_cmd rm -rf "$rootfs"
+    tar -C "$rootfs" -c . | "${podman[@]}" import --change 'CMD ["bash"]' - "$base" >/dev/null
+    rm -rf "$rootfs"
     say "made $base in $(( $(date +%s) - t0 )) s"
   fi
 

@@ -34,6 +34,7 @@ HEAD
     runs/seeds/seed-0 runs/seeds/seed-1 runs/seeds/seed-2
   section "Fine-tuning objectives from the seed-0 checkpoint (teacher-relabelled imitation is beyond the paper)" \
     runs/variants/odt+teacher runs/variants/teacher-only --against runs/seeds/seed-0
+  # the wall times of these three include other work running beside them (2 cores)
   section "Pre-training levers at 216 houses (vlngpt pretrain --iterations 800, seed 0): base, --dropout 0, --env-train-houses 432" \
     runs/exp5/base runs/exp5/drop0 runs/exp5/h432 --against runs/exp5/base
   # these metrics files predate per-split identities (their identity covers train too, which

@@ -148,15 +148,24 @@ impl FeatureStore {
         if dim == self.dim {
             return Ok(());
         }
-        match &mut self.values {
-            Values::Memory(data) => *data = first_columns(data, self.dim, dim),
-            // a lazily read file is narrowed by reading fewer columns
-            Values::File(_) => {}
+        if self.is_lazy() {
+            // a lazily read file is narrowed by reading fewer columns; the identity changes
+            // with it, and nothing changes when the file cannot be read
+            let wide = self.dim;
+            self.dim = dim;
+            match self.hash_rows() {
+                Ok(hash) => self.file_hash = Some(hash),
+                Err(e) => {
+                    self.dim = wide;
+                    return Err(e.to_string());
+                }
+            }
+            return Ok(());
+        }
+        if let Values::Memory(data) = &mut self.values {
+            *data = first_columns(data, self.dim, dim);
         }
         self.dim = dim;
-        if self.is_lazy() {
-            self.file_hash = Some(self.hash_rows().map_err(|e| e.to_string())?);
-        }
         Ok(())
     }
 

@@ -11,7 +11,7 @@ use clap::Parser;
 #[command(name = "vlngpt-replay", version, args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 struct Cli {
     /// Log filter (tracing syntax), as `vlngpt --log-level`; RUST_LOG overrides it.
-    #[arg(long, default_value = "info")]
+    #[arg(long, global = true, default_value = "info")]
     log_level: String,
     /// Serve (the default) or check a segment directory.
     #[command(subcommand)]
