@@ -72,16 +72,15 @@ if [ -z "${CONTAINERS_CONF:-}" ]; then
   printf '[containers]\ndefault_ulimits = []\n\n[engine]\nruntime = "runc"\n' >"$work/containers.conf"
   export CONTAINERS_CONF="$work/containers.conf"
 fi
-podman=(podman)
 
 build() {
   local t0 base="docker.io/library/debian:bookworm-slim"
   t0=$(date +%s)
   rm -f "$work/test-env"
   # --- the Debian base ------------------------------------------------------------------
-  if "${podman[@]}" image exists "$base"; then
+  if podman image exists "$base"; then
     say "base $base present"
-  elif timeout 60 "${podman[@]}" pull -q "$base" >/dev/null 2>&1; then
+  elif timeout 60 podman pull -q "$base" >/dev/null 2>&1; then
     say "pulled $base"
   else
     say "no registry answers: making $base with debootstrap (minbase bookworm, about a minute)"
@@ -99,7 +98,7 @@ build() {
     find "$rootfs/usr/share/locale" -mindepth 1 -maxdepth 1 ! -name locale.alias -exec rm -rf {} +
     rm -rf "$rootfs"/usr/share/man/* "$rootfs"/usr/share/info/* \
       "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
-    tar -C "$rootfs" -c . | "${podman[@]}" import --change 'CMD ["bash"]' - "$base" >/dev/null
+    tar -C "$rootfs" -c . | podman import --change 'CMD ["bash"]' - "$base" >/dev/null
     rm -rf "$rootfs"
     say "made $base in $(( $(date +%s) - t0 )) s"
   fi
@@ -133,18 +132,18 @@ build() {
     cp -al "$ctx/out/bin/vlngpt-replay" "$replay_ctx/out/bin/"
   fi
   say "building $replay_image (Dockerfile target replay)"
-  "${podman[@]}" build "${args[@]}" --target replay -t "$replay_image" "$replay_ctx" >"$work/build-replay.log" 2>&1 \
+  podman build "${args[@]}" --target replay -t "$replay_image" "$replay_ctx" >"$work/build-replay.log" 2>&1 \
     || { tail -n 30 "$work/build-replay.log"; die "podman build --target replay failed; see $work/build-replay.log"; }
   say "building $image (Dockerfile target runtime)"
-  "${podman[@]}" build "${args[@]}" --target runtime -t "$image" "$ctx" >"$work/build-runtime.log" 2>&1 \
+  podman build "${args[@]}" --target runtime -t "$image" "$ctx" >"$work/build-runtime.log" 2>&1 \
     || { tail -n 30 "$work/build-runtime.log"; die "podman build --target runtime failed; see $work/build-runtime.log"; }
   [ "$from_source" = 1 ] || rm -rf "$ctx" "$replay_ctx"
 
   # --- what the images hold ----------------------------------------------------------------
   {
     for i in "$image" "$replay_image"; do
-      printf '%s: %s MB\n' "$i" "$(( $("${podman[@]}" image inspect --format '{{.Size}}' "$i") / 1000000 ))"
-      "${podman[@]}" history --format '  {{.Size}}\t{{.CreatedBy}}' "$i" | cut -c1-150
+      printf '%s: %s MB\n' "$i" "$(( $(podman image inspect --format '{{.Size}}' "$i") / 1000000 ))"
+      podman history --format '  {{.Size}}\t{{.CreatedBy}}' "$i" | cut -c1-150
     done
   } | tee "$work/report.txt"
   # what the container test needs to find these images (make test passes it on)
@@ -158,7 +157,7 @@ build() {
 }
 
 smoke() {
-  "${podman[@]}" image exists "$image" || die "$image is missing: scripts/image.sh build first"
+  podman image exists "$image" || die "$image is missing: scripts/image.sh build first"
   [ -e "$work/test-env" ] || die "$work/test-env is missing: scripts/image.sh build first"
   say "the smoke overlay with TLS as containers of $image and $replay_image"
   # shellcheck disable=SC2046

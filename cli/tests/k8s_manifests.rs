@@ -184,10 +184,20 @@ struct Pod {
     component: String,
     init: Vec<Container>,
     containers: Vec<Container>,
-    /// Secret volumes: secret name and mount path.
-    secret_mounts: Vec<(String, String)>,
     /// Every volume by name: the Secret it holds, or `None` for an emptyDir or a claim.
     volumes: HashMap<String, Option<String>>,
+}
+
+impl Pod {
+    /// Secret volumes of its containers: secret name and mount path.
+    fn secret_mounts(&self) -> Vec<(String, String)> {
+        self.containers
+            .iter()
+            .chain(&self.init)
+            .flat_map(|c| c.mounts.iter())
+            .filter_map(|(volume, path)| Some((self.volumes[volume].clone()?, path.clone())))
+            .collect()
+    }
 }
 
 fn pods(docs: &[Value]) -> Vec<Pod> {
@@ -225,13 +235,9 @@ fn pods(docs: &[Value]) -> Vec<Pod> {
         }
         let init: Vec<Container> = parse(&spec["initContainers"]);
         let containers: Vec<Container> = parse(&spec["containers"]);
-        let mut secret_mounts = Vec::new();
         for c in containers.iter().chain(&init) {
-            for (volume, path) in &c.mounts {
-                let source = volumes.get(volume).unwrap_or_else(|| panic!("{name}: volume {volume} is not declared"));
-                if let Some(secret) = source {
-                    secret_mounts.push((secret.clone(), path.clone()));
-                }
+            for (volume, _) in &c.mounts {
+                assert!(volumes.contains_key(volume), "{name}: volume {volume} is not declared");
             }
         }
         for i in 0..replicas {
@@ -241,7 +247,6 @@ fn pods(docs: &[Value]) -> Vec<Pod> {
                 component: component.clone(),
                 init: init.clone(),
                 containers: containers.clone(),
-                secret_mounts: secret_mounts.clone(),
                 volumes: volumes.clone(),
             });
         }
@@ -622,7 +627,7 @@ fn run_and_check(engine: &Engine, docs: &[Value], secrets: &Secrets) {
     for pod in &pods {
         let cwd = root.join(&pod.name);
         std::fs::create_dir_all(&cwd).expect("pod dir");
-        for (secret, mount) in &pod.secret_mounts {
+        for (secret, mount) in &pod.secret_mounts() {
             let dir = match engine {
                 Engine::Process => cwd
                     .join(mount.strip_prefix("/var/lib/vlngpt/").expect("secrets mounted under the working directory")),
