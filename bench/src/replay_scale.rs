@@ -178,9 +178,10 @@ async fn sample_rate(
 /// The sampler the index replaced: weights of every eligible item, then picks.
 fn scan_reference(store: &Store, spec: &SampleSpec, rng: &mut rand_pcg::Pcg64Mcg) -> usize {
     let floor = spec.max_policy_lag.map_or(0, |lag| spec.current_version.saturating_sub(lag));
-    let eligible: Vec<_> = store.items().filter(|i| i.offline || i.policy_version >= floor).collect();
-    let max = eligible.iter().map(|i| i.total_return).fold(f32::MIN, f32::max);
-    let weights: Vec<f64> = eligible.iter().map(|i| weight(spec.sampler, i.length, i.total_return, max)).collect();
+    let eligible: Vec<_> = store.items().filter(|i| i.meta.offline || i.meta.policy_version >= floor).collect();
+    let max = eligible.iter().map(|i| i.meta.total_return).fold(f32::MIN, f32::max);
+    let weights: Vec<f64> =
+        eligible.iter().map(|i| weight(spec.sampler, i.meta.length, i.meta.total_return, max)).collect();
     pick_weighted(&weights, spec.batch_size, rng).len()
 }
 

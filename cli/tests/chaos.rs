@@ -16,6 +16,7 @@ use rand::{Rng, SeedableRng};
 use tch::Device;
 use vlngpt_common::dataset::{DataSource, NavData};
 use vlngpt_common::embedded::EmbeddedConfig;
+use vlngpt_common::sim::SimConfig;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_policy::config::Preset;
 use vlngpt_policy::text::hash::HashEncoder;
@@ -128,7 +129,8 @@ async fn random_sigkills_lose_nothing_acknowledged_and_nothing_goes_backwards() 
     let texts = embed_all(&data, &encoder);
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 8;
-    let mut pre = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("pretrainer");
+    let mut pre = Pretrainer::new(&data, texts, &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+        .expect("pretrainer");
     pre.train_step().expect("step");
     let init = root.join("init");
     pre.save(&init).expect("save");

@@ -14,6 +14,7 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use vlngpt_common::dataset::{DataSource, NavData};
 use vlngpt_common::embedded::EmbeddedConfig;
+use vlngpt_common::sim::SimConfig;
 use vlngpt_learner::online::OnlineConfig;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
@@ -71,7 +72,8 @@ async fn learner_restart_and_actor_sigkill() {
     let texts = embed_all(&data, &encoder);
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 8;
-    let mut pre = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Device::Cpu).expect("pretrainer");
+    let mut pre = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+        .expect("pretrainer");
     pre.train_step().expect("step");
     let init = dir.path().join("init");
     pre.save(&init).expect("save");

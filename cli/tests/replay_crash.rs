@@ -74,7 +74,7 @@ async fn sigkill_mid_stream_loses_nothing_acknowledged() {
 
     // offline: the segments hold every acknowledged sequence
     let (store, _) = Store::open(ShardConfig { dir: Some(shard_dir), ..ShardConfig::default() }).expect("open offline");
-    let stored: HashSet<u64> = store.items().map(|i| i.sequence).collect();
+    let stored: HashSet<u64> = store.items().map(|i| i.meta.sequence).collect();
     let missing: Vec<_> = acked.difference(&stored).collect();
     assert!(missing.is_empty(), "acknowledged but lost: {missing:?}");
 }

@@ -1,9 +1,12 @@
 //! Checkpoints: a directory with the model weights (`model.safetensors`, the variable
-//! names of the model), the optimizer moments (`optimizer.safetensors`) and `state.json`
-//! (step, sampling RNG, policy and training configuration, and the identity of the data,
-//! features and text encoder), plus any stage files (the learner's `online.json`).
+//! names of the model), the optimizer moments (`optimizer.safetensors`), `state.json`
+//! (what every reader of the policy needs: step, policy shape, simulator settings, the
+//! conditioning return and the identity of the data, features and text encoder) and one
+//! file per training stage: `pretrain.json` (the pre-training settings and its sampling
+//! generator, [`PretrainState`]) and, in online checkpoints, the learner's `online.json`.
 //! Resuming with different data, features or encoder is refused with an error naming
-//! what differs.
+//! what differs. Layout-2 checkpoints (pre-training settings and simulator inside
+//! `state.json`) are still read.
 //!
 //! In a run directory, checkpoints live in `checkpoints/step-NNNNNNN[.k]/` and the text
 //! file `checkpoints/latest` names the newest complete one. A save ([`save_in_run`]) is
@@ -24,12 +27,17 @@ use vlngpt_policy::config::PolicyConfig;
 
 use crate::error::{Error, Result};
 use crate::optim::AdamW;
+use vlngpt_common::sim::SimConfig;
+
 use crate::pretrain_config::PretrainConfig;
 
 /// Version of the checkpoint layout.
-/// Version 2: returns-to-go are the episode's outcome held fixed (`vlngpt_common::returns`);
-/// version-1 checkpoints were conditioned on reward-decremented returns and are refused.
-pub const CHECKPOINT_VERSION: u32 = 2;
+/// Version 3: the pre-training settings live in `pretrain.json` and the simulator
+/// settings in `state.json`. Version 2 (both inside `state.json`) is read and converted.
+/// Version 2 introduced returns-to-go that are the episode's outcome held fixed
+/// (`vlngpt_common::returns`); version-1 checkpoints were conditioned on reward-decremented
+/// returns and are refused.
+pub const CHECKPOINT_VERSION: u32 = 3;
 
 /// What a run was trained on; all three must match to resume.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,7 +50,8 @@ pub struct RunIdentity {
     pub encoder: String,
 }
 
-/// `state.json`.
+/// `state.json`: what every stage and every reader of the policy (evaluation, export,
+/// the learner, through its weight manifest the actors) needs.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CheckpointState {
     /// Layout version.
@@ -51,14 +60,68 @@ pub struct CheckpointState {
     pub step: i64,
     /// Policy shape.
     pub policy: PolicyConfig,
-    /// Training settings.
-    pub train: PretrainConfig,
+    /// Simulator settings the policy was trained under (and is evaluated and run under).
+    pub sim: SimConfig,
     /// What the run trains on.
     pub identity: RunIdentity,
-    /// The batch-sampling generator.
-    pub rng: Pcg64Mcg,
     /// Return that evaluation rollouts condition on (held fixed; see `vlngpt_common::returns`).
     pub target_return: f32,
+}
+
+/// The pre-training stage file of a checkpoint.
+pub const PRETRAIN_STATE: &str = "pretrain.json";
+
+/// `pretrain.json`: what resuming pre-training needs beyond `state.json`. Online
+/// checkpoints carry their pre-training's file forward unchanged.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PretrainState {
+    /// The pre-training settings.
+    pub config: PretrainConfig,
+    /// The batch-sampling generator.
+    pub rng: Pcg64Mcg,
+}
+
+impl PretrainState {
+    /// The file's bytes, as a stage file for [`save_in_run`].
+    pub fn to_stage_file(&self) -> Result<(&'static str, Vec<u8>)> {
+        let bytes = serde_json::to_vec_pretty(self)
+            .map_err(|e| Error::Checkpoint { path: PRETRAIN_STATE.into(), message: e.to_string() })?;
+        Ok((PRETRAIN_STATE, bytes))
+    }
+}
+
+/// Layout 2's `state.json`: the pre-training settings (with the simulator's inside) and the
+/// generator sat beside the policy state.
+#[derive(Deserialize)]
+struct StateV2 {
+    step: i64,
+    policy: PolicyConfig,
+    train: PretrainConfigV2,
+    identity: RunIdentity,
+    rng: Pcg64Mcg,
+    target_return: f32,
+}
+
+/// Layout 2's pre-training settings: today's plus the simulator settings.
+#[derive(Deserialize)]
+struct PretrainConfigV2 {
+    sim: SimConfig,
+    #[serde(flatten)]
+    config: PretrainConfig,
+}
+
+impl StateV2 {
+    fn split(self) -> (CheckpointState, PretrainState) {
+        let state = CheckpointState {
+            version: CHECKPOINT_VERSION,
+            step: self.step,
+            policy: self.policy,
+            sim: self.train.sim,
+            identity: self.identity,
+            target_return: self.target_return,
+        };
+        (state, PretrainState { config: self.train.config, rng: self.rng })
+    }
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
@@ -194,12 +257,18 @@ fn write_files(
 
 /// Writes a standalone checkpoint directory `dir`: into `dir.partial` first, then renamed
 /// into place (an existing `dir` is moved aside before and removed after).
-pub fn save(dir: &Path, vs: &VarStore, optimizer: &AdamW, state: &CheckpointState) -> Result<()> {
+pub fn save(
+    dir: &Path,
+    vs: &VarStore,
+    optimizer: &AdamW,
+    state: &CheckpointState,
+    extras: &[(&str, Vec<u8>)],
+) -> Result<()> {
     let tmp = dir.with_extension("partial");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
-    write_files(&tmp, vs, optimizer, state, &[], &mut Faults { fault: None, step: 0 })?;
+    write_files(&tmp, vs, optimizer, state, extras, &mut Faults { fault: None, step: 0 })?;
     let old = dir.with_extension("replaced");
     if dir.exists() {
         if old.exists() {
@@ -349,23 +418,47 @@ fn step_dirs(root: &Path) -> Result<Vec<(i64, u32, PathBuf)>> {
     Ok(dirs)
 }
 
-/// Reads `state.json` of a checkpoint.
-pub fn read_state(dir: &Path) -> Result<CheckpointState> {
+/// A checkpoint's `state.json`, and for layout 2 the pre-training state it also held.
+fn read_state_file(dir: &Path) -> Result<(CheckpointState, Option<PretrainState>)> {
     let path = dir.join("state.json");
     let bytes = std::fs::read(&path).map_err(io(&path))?;
-    let state: CheckpointState = serde_json::from_slice(&bytes)
-        .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("state.json: {e}") })?;
-    if state.version != CHECKPOINT_VERSION {
-        return Err(Error::Checkpoint {
+    let bad = |e: serde_json::Error| Error::Checkpoint { path: dir.to_path_buf(), message: format!("state.json: {e}") };
+    #[derive(Deserialize)]
+    struct Version {
+        version: u32,
+    }
+    match serde_json::from_slice::<Version>(&bytes).map_err(bad)?.version {
+        CHECKPOINT_VERSION => Ok((serde_json::from_slice(&bytes).map_err(bad)?, None)),
+        2 => {
+            let (state, pretrain) = serde_json::from_slice::<StateV2>(&bytes).map_err(bad)?.split();
+            Ok((state, Some(pretrain)))
+        }
+        version => Err(Error::Checkpoint {
             path: dir.to_path_buf(),
             message: format!(
-                "layout version {} (expected {CHECKPOINT_VERSION}; version 1 conditioned on reward-decremented \
-                 returns that leak the goal at test time: retrain)",
-                state.version
+                "state.json: layout version {version} (expected {CHECKPOINT_VERSION} or 2; version 1 conditioned on \
+                 reward-decremented returns that leak the goal at test time: retrain)"
             ),
-        });
+        }),
     }
-    Ok(state)
+}
+
+/// Reads `state.json` of a checkpoint (layout 3, or 2 converted).
+pub fn read_state(dir: &Path) -> Result<CheckpointState> {
+    read_state_file(dir).map(|(state, _)| state)
+}
+
+/// Reads the pre-training state of a checkpoint: its `pretrain.json` (layout 2: from
+/// `state.json`). `None` when the checkpoint has none (one written without pre-training).
+pub fn read_pretrain_state(dir: &Path) -> Result<Option<PretrainState>> {
+    let path = dir.join(PRETRAIN_STATE);
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes)
+            .map(Some)
+            .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("{PRETRAIN_STATE}: {e}") }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(read_state_file(dir)?.1),
+        Err(e) => Err(Error::Io { path, source: e }),
+    }
 }
 
 /// Loads model weights into `vs` (whose variables must match).
@@ -443,9 +536,8 @@ mod tests {
             version: CHECKPOINT_VERSION,
             step,
             policy: PolicyConfig::preset(Preset::Tiny, 8, 8),
-            train: PretrainConfig::for_preset(Preset::Tiny),
+            sim: SimConfig { max_steps: 9, ..SimConfig::default() },
             identity: RunIdentity { data: "d".into(), features: "f".into(), encoder: "e".into() },
-            rng: Pcg64Mcg::seed_from_u64(1),
             target_return: 1.0,
         }
     }
@@ -549,6 +641,52 @@ mod tests {
     }
 
     fn save_standalone(dir: &Path, vs: &VarStore, opt: &AdamW) {
-        super::save(dir, vs, opt, &state(1)).expect("standalone save");
+        super::save(dir, vs, opt, &state(1), &[]).expect("standalone save");
+    }
+
+    #[test]
+    fn a_layout_2_state_is_read_as_state_and_pretraining_state() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dir = tmp.path();
+        let mut train = serde_json::to_value(PretrainConfig::for_preset(Preset::Tiny)).expect("json");
+        train["sim"] = serde_json::to_value(SimConfig { max_steps: 11, ..SimConfig::default() }).expect("json");
+        let v2 = serde_json::json!({
+            "version": 2,
+            "step": 42,
+            "policy": PolicyConfig::preset(Preset::Tiny, 8, 8),
+            "train": train,
+            "identity": { "data": "d", "features": "f", "encoder": "e" },
+            "rng": "RNG",
+            "target_return": 0.75,
+        });
+        // the generator's 128-bit state does not fit a JSON value: spliced in as text
+        let rng = serde_json::to_string(&Pcg64Mcg::seed_from_u64(5)).expect("json");
+        let v2_text = |v: &serde_json::Value| v.to_string().replace("\"RNG\"", &rng);
+        std::fs::write(dir.join("state.json"), v2_text(&v2)).expect("write");
+        let read = read_state(dir).expect("layout 2 reads");
+        assert_eq!((read.step, read.sim.max_steps, read.target_return), (42, 11, 0.75));
+        let pre = read_pretrain_state(dir).expect("reads").expect("layout 2 holds the pre-training state");
+        assert_eq!(pre.config, PretrainConfig::for_preset(Preset::Tiny));
+        assert_eq!(pre.rng, Pcg64Mcg::seed_from_u64(5));
+
+        // layout 3: the pre-training state is its own file, and a checkpoint without one has none
+        let (vs, opt) = store();
+        let stage =
+            PretrainState { config: PretrainConfig::for_preset(Preset::Small), rng: Pcg64Mcg::seed_from_u64(6) };
+        let with = dir.join("with");
+        super::save(&with, &vs, &opt, &state(3), &[stage.to_stage_file().expect("bytes")]).expect("save");
+        let read = read_pretrain_state(&with).expect("reads").expect("pretrain.json");
+        assert_eq!((read.config, read.rng), (stage.config, stage.rng));
+        assert_eq!(read_state(&with).expect("state").sim.max_steps, 9);
+        let without = dir.join("without");
+        super::save(&without, &vs, &opt, &state(3), &[]).expect("save");
+        assert!(read_pretrain_state(&without).expect("reads").is_none());
+
+        // a version it does not know is refused, naming the file and the version
+        let mut v1 = v2.clone();
+        v1["version"] = 1.into();
+        std::fs::write(dir.join("state.json"), v2_text(&v1)).expect("write");
+        let e = read_state(dir).expect_err("layout 1 is refused").to_string();
+        assert!(e.contains("state.json") && e.contains("layout version 1"), "{e}");
     }
 }

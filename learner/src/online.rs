@@ -187,15 +187,31 @@ pub struct OnlineState {
     pub config: OnlineConfig,
 }
 
-/// A sampled trajectory resolved against its scene: the record, the scene, its steps,
-/// returns-to-go and the start of its training window.
-type Resolved<'a> = (&'a TrajectoryRecord, Arc<Scene>, Vec<StepRecord>, Vec<f32>, usize);
+/// A sampled trajectory resolved against its scene: the steps and returns-to-go its record
+/// describes, and where its training window starts.
+struct Resolved<'a> {
+    record: &'a TrajectoryRecord,
+    scene: Arc<Scene>,
+    steps: Vec<StepRecord>,
+    returns: Vec<f32>,
+    start: usize,
+}
+
+impl Resolved<'_> {
+    /// Its training window of at most `len` steps, with the instruction embedding `text`.
+    fn window<'a>(&'a self, text: &'a [f32], len: usize) -> Window<'a> {
+        Window::cut(text, &self.scene, &self.record.scan, &self.steps, &self.returns, self.start, len)
+    }
+}
 
 /// The online trainer.
 #[derive(Debug)]
 pub struct OnlineTrainer {
     config: OnlineConfig,
     state: CheckpointState,
+    /// The pre-training stage file, carried into every online checkpoint (`None` for a
+    /// checkpoint written without pre-training).
+    pretrain: Option<checkpoint::PretrainState>,
     vs: VarStore,
     model: VlnGpt,
     optimizer: AdamW,
@@ -229,6 +245,7 @@ impl OnlineTrainer {
         device: Device,
     ) -> Result<Self> {
         let state = checkpoint::read_state(dir)?;
+        let pretrain = checkpoint::read_pretrain_state(dir)?;
         let features =
             data.features.clone().ok_or_else(|| Error::Config("the data source has no view features".into()))?;
         let mut current = state.identity.clone();
@@ -267,6 +284,7 @@ impl OnlineTrainer {
             rng: Pcg64Mcg::seed_from_u64(config.seed ^ step),
             config,
             state,
+            pretrain,
             vs,
             model,
             optimizer,
@@ -315,7 +333,7 @@ impl OnlineTrainer {
 
     /// The simulator settings of the checkpoint (shipped to actors with every version).
     pub fn sim(&self) -> vlngpt_common::sim::SimConfig {
-        self.state.train.sim
+        self.state.sim
     }
 
     /// Return-to-go evaluation rollouts condition on.
@@ -372,8 +390,15 @@ impl OnlineTrainer {
             }
             match r.step_records(scene) {
                 Ok(steps) => {
-                    let start = self.state.train.windows.pick(steps.len(), k, &mut self.rng);
-                    resolved.push((r, scene.clone(), steps, r.returns_to_go(), start));
+                    let windows = self.pretrain.as_ref().map(|p| p.config.windows).unwrap_or_default();
+                    let start = windows.pick(steps.len(), k, &mut self.rng);
+                    resolved.push(Resolved {
+                        record: r,
+                        scene: scene.clone(),
+                        steps,
+                        returns: r.returns_to_go(),
+                        start,
+                    });
                 }
                 Err(reason) => {
                     tracing::warn!(actor = %r.actor_id, sequence = r.sequence, %reason, "trajectory does not match the scene; skipped");
@@ -384,20 +409,7 @@ impl OnlineTrainer {
         if resolved.is_empty() {
             return Ok(None);
         }
-        let windows: Vec<Window<'_>> = resolved
-            .iter()
-            .map(|(r, scene, steps, returns, start)| {
-                let end = (start + k).min(steps.len());
-                Window {
-                    text: &self.texts[&r.instr_id],
-                    scene,
-                    scan: &r.scan,
-                    steps: &steps[*start..end],
-                    returns: &returns[*start..end],
-                    first_timestep: *start as i64,
-                }
-            })
-            .collect();
+        let windows: Vec<Window<'_>> = resolved.iter().map(|r| r.window(&self.texts[&r.record.instr_id], k)).collect();
         let batch = collate(&windows, &self.features, &self.state.policy, self.device)?;
         tch::manual_seed((self.config.seed as i64).wrapping_mul(7_919).wrapping_add(self.step as i64));
         let logits = self.model.forward(&batch, true);
@@ -459,8 +471,8 @@ impl OnlineTrainer {
             windows.iter().zip(&fixed).map(|(w, r)| Window { returns: r, ..*w }).collect();
         let mut labels = vec![0i64; windows.len() * t];
         let mut mask = vec![false; windows.len() * t];
-        for (i, (w, (r, ..))) in windows.iter().zip(resolved).enumerate() {
-            let Some(&goal) = self.goals.get(&r.instr_id) else { continue };
+        for (i, (w, r)) in windows.iter().zip(resolved).enumerate() {
+            let Some(&goal) = self.goals.get(&r.record.instr_id) else { continue };
             let pad = t - w.steps.len();
             for (j, s) in w.steps.iter().enumerate() {
                 let label = if s.viewpoint == goal {
@@ -534,13 +546,17 @@ impl OnlineTrainer {
         };
         let bytes = serde_json::to_vec_pretty(&online)
             .map_err(|e| Error::Checkpoint { path: run_dir.to_path_buf(), message: e.to_string() })?;
+        let mut stages = vec![(ONLINE_STATE, bytes)];
+        if let Some(pretrain) = &self.pretrain {
+            stages.push(pretrain.to_stage_file()?);
+        }
         checkpoint::save_in_run(
             run_dir,
             self.step as i64,
             &self.vs,
             &self.optimizer,
             &state,
-            &[(ONLINE_STATE, bytes)],
+            &stages,
             Some(KEPT_CHECKPOINTS),
         )
     }

@@ -30,7 +30,7 @@ use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 use vlngpt_policy::observation::{collate, expert_trajectory, noisy_expert_trajectory, Trajectory, Window};
 use vlngpt_policy::rollout::{rollout, RolloutConfig, RolloutResult};
 
-use crate::checkpoint::{self, CheckpointState, RunIdentity, CHECKPOINT_VERSION};
+use crate::checkpoint::{self, CheckpointState, PretrainState, RunIdentity, CHECKPOINT_VERSION};
 use crate::error::{Error, Result};
 use crate::optim::{learning_rate, AdamW};
 
@@ -61,6 +61,8 @@ pub struct Pretrainer {
     pub config: PretrainConfig,
     /// Policy shape.
     pub policy: PolicyConfig,
+    /// Simulator settings of the teacher and the rollouts (recorded in the checkpoint).
+    pub sim: SimConfig,
     vs: VarStore,
     model: VlnGpt,
     optimizer: AdamW,
@@ -98,12 +100,14 @@ pub struct EvalRecord {
 }
 
 impl Pretrainer {
-    /// A fresh run. `texts` holds the instruction embedding of every episode used.
+    /// A fresh run. `texts` holds the instruction embedding of every episode used; `sim`
+    /// the simulator settings of its teacher and rollouts.
     pub fn new(
         data: &NavData,
         texts: HashMap<String, Vec<f32>>,
         encoder_identity: &str,
         config: PretrainConfig,
+        sim: SimConfig,
         device: Device,
     ) -> Result<Self> {
         let features = data.features.clone().ok_or_else(|| {
@@ -134,7 +138,7 @@ impl Pretrainer {
         }
         let optimizer = AdamW::new(&vs, config.weight_decay);
         let train_episodes = data.episodes("train")?;
-        let train = demos(&train_episodes, config.sim)?;
+        let train = demos(&train_episodes, sim)?;
         if train.is_empty() {
             return Err(Error::Config("the train split is empty".into()));
         }
@@ -147,7 +151,7 @@ impl Pretrainer {
             train_episodes
                 .iter()
                 .map(|e| {
-                    let trajectory = noisy_expert_trajectory(e, config.sim, config.perturb_noise, &mut rng)?;
+                    let trajectory = noisy_expert_trajectory(e, sim, config.perturb_noise, &mut rng)?;
                     let returns = trajectory.returns_to_go();
                     Ok(Demo { trajectory, returns })
                 })
@@ -159,7 +163,7 @@ impl Pretrainer {
         for split in ["val_seen", "val_unseen"] {
             if data.splits.contains_key(split) {
                 let episodes = data.episodes(split)?;
-                let d = demos(&episodes, config.sim)?;
+                let d = demos(&episodes, sim)?;
                 val.insert(split.to_string(), (episodes, d));
             }
         }
@@ -171,6 +175,7 @@ impl Pretrainer {
             rng: Pcg64Mcg::seed_from_u64(config.seed),
             config,
             policy,
+            sim,
             vs,
             model,
             optimizer,
@@ -194,7 +199,11 @@ impl Pretrainer {
         device: Device,
     ) -> Result<Self> {
         let state = checkpoint::read_state(dir)?;
-        let mut run = Self::new(data, texts, encoder_identity, state.train.clone(), device)?;
+        let pretrain = checkpoint::read_pretrain_state(dir)?.ok_or_else(|| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            message: format!("has no {} (not a pre-training checkpoint)", checkpoint::PRETRAIN_STATE),
+        })?;
+        let mut run = Self::new(data, texts, encoder_identity, pretrain.config, state.sim, device)?;
         checkpoint::check_identity(dir, &state.identity, &run.identity)?;
         if state.policy != run.policy {
             return Err(Error::Checkpoint {
@@ -205,7 +214,7 @@ impl Pretrainer {
         checkpoint::load_model(dir, &mut run.vs)?;
         checkpoint::load_optimizer(dir, &mut run.optimizer)?;
         run.optimizer.step = state.step;
-        run.rng = state.rng;
+        run.rng = pretrain.rng;
         Ok(run)
     }
 
@@ -235,15 +244,7 @@ impl Pretrainer {
             .texts
             .get(&episode.episode.instr_id)
             .ok_or_else(|| Error::Config(format!("no instruction embedding for {}", episode.episode.instr_id)))?;
-        let end = (start + len).min(demo.trajectory.steps.len());
-        Ok(Window {
-            text,
-            scene: &episode.scene,
-            scan: &episode.episode.scan,
-            steps: &demo.trajectory.steps[start..end],
-            returns: &demo.returns[start..end],
-            first_timestep: start as i64,
-        })
+        Ok(Window::cut(text, &episode.scene, &episode.episode.scan, &demo.trajectory.steps, &demo.returns, start, len))
     }
 
     /// Samples a training batch of K-step windows (advancing the run's generator).
@@ -323,13 +324,8 @@ impl Pretrainer {
     pub fn rollouts(&self, split: &str, limit: Option<usize>, zero_text: bool) -> Result<RolloutResult> {
         let Some((episodes, _)) = self.val.get(split) else { return Ok(RolloutResult::default()) };
         let episodes = &episodes[..limit.unwrap_or(episodes.len()).min(episodes.len())];
-        let config = RolloutConfig {
-            batch_size: 64,
-            target_return: self.target_return,
-            greedy: true,
-            sim: self.config.sim,
-            zero_text,
-        };
+        let config =
+            RolloutConfig { batch_size: 64, target_return: self.target_return, greedy: true, sim: self.sim, zero_text };
         Ok(rollout(&self.model, episodes, &self.texts, &self.features, &config, self.device)?)
     }
 
@@ -342,7 +338,7 @@ impl Pretrainer {
             &self.vs,
             &self.optimizer,
             &self.checkpoint_state(),
-            &[],
+            &[self.pretrain_state().to_stage_file()?],
             None,
         )
     }
@@ -352,16 +348,20 @@ impl Pretrainer {
             version: CHECKPOINT_VERSION,
             step: self.optimizer.step,
             policy: self.policy.clone(),
-            train: self.config.clone(),
+            sim: self.sim,
             identity: self.identity.clone(),
-            rng: self.rng.clone(),
             target_return: self.target_return,
         }
     }
 
+    fn pretrain_state(&self) -> PretrainState {
+        PretrainState { config: self.config.clone(), rng: self.rng.clone() }
+    }
+
     /// Writes a standalone checkpoint directory.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        checkpoint::save(dir, &self.vs, &self.optimizer, &self.checkpoint_state())
+        let stage = self.pretrain_state().to_stage_file()?;
+        checkpoint::save(dir, &self.vs, &self.optimizer, &self.checkpoint_state(), &[stage])
     }
 
     /// Trains to `config.iterations`, evaluating SAP accuracy every `eval_every` steps and

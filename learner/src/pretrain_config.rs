@@ -5,7 +5,6 @@
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
-use vlngpt_common::sim::SimConfig;
 use vlngpt_policy::config::Preset;
 
 /// Pre-training settings.
@@ -34,8 +33,6 @@ pub struct PretrainConfig {
     pub seed: u64,
     /// Context length K in steps.
     pub context_steps: i64,
-    /// Simulator settings for teacher and rollouts.
-    pub sim: SimConfig,
     /// Dropout override (the preset's when `None`).
     #[serde(default)]
     pub dropout: Option<f64>,
@@ -82,7 +79,6 @@ impl PretrainConfig {
             checkpoint_every: 0,
             seed: 0,
             context_steps: 16,
-            sim: SimConfig::default(),
             dropout: None,
             init_gpt2: None,
             windows: WindowStart::default(),

@@ -240,6 +240,30 @@ pub struct Window<'a> {
     pub first_timestep: i64,
 }
 
+impl<'a> Window<'a> {
+    /// The window of at most `len` steps from `start` of a trajectory's `steps` and their
+    /// `returns` (the one way pre-training and fine-tuning cut windows).
+    pub fn cut(
+        text: &'a [f32],
+        scene: &'a Scene,
+        scan: &'a str,
+        steps: &'a [StepRecord],
+        returns: &'a [f32],
+        start: usize,
+        len: usize,
+    ) -> Self {
+        let end = (start + len).min(steps.len());
+        Self {
+            text,
+            scene,
+            scan,
+            steps: &steps[start..end],
+            returns: &returns[start..end],
+            first_timestep: start as i64,
+        }
+    }
+}
+
 /// Collates windows into a left-padded batch on `device`.
 pub fn collate(
     windows: &[Window<'_>],

@@ -83,10 +83,72 @@ impl TrajectoryRecord {
         self.outcome.conditioning_return()
     }
 
+    /// What identifies and summarises it without its steps.
+    pub fn meta(&self) -> TrajectoryMeta {
+        TrajectoryMeta {
+            actor_id: self.actor_id.clone(),
+            sequence: self.sequence,
+            episode_id: self.episode_id,
+            policy_version: self.policy_version,
+            offline: self.offline,
+            length: self.steps.len() as u32,
+            total_return: self.outcome.total_return,
+            success: self.outcome.success,
+        }
+    }
+
+    /// Its id in replay (see [`TrajectoryMeta::key`]).
+    pub fn key(&self) -> String {
+        trajectory_key(&self.actor_id, self.sequence)
+    }
+
     /// Returns-to-go of every step: the outcome return, held fixed.
     pub fn returns_to_go(&self) -> Vec<f32> {
         crate::returns::conditioning_returns(self.steps.len(), self.conditioning_return())
     }
+}
+
+/// What identifies and summarises a trajectory without its steps: the fields a replay
+/// shard keeps beside every stored (compressed) payload, and what inspection filters and
+/// looks up by, so a live scan decodes only what it sends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryMeta {
+    /// Producer.
+    pub actor_id: String,
+    /// Its sequence number.
+    pub sequence: u64,
+    /// Episode id (routing key).
+    pub episode_id: u64,
+    /// Version of the policy that produced it.
+    pub policy_version: u64,
+    /// Demonstration, exempt from the lag bound.
+    pub offline: bool,
+    /// Steps.
+    pub length: u32,
+    /// Sum of rewards.
+    pub total_return: f32,
+    /// Success.
+    pub success: bool,
+}
+
+impl TrajectoryMeta {
+    /// Its id in replay: `<actor_id>:<sequence>`, unique per actor run.
+    pub fn key(&self) -> String {
+        trajectory_key(&self.actor_id, self.sequence)
+    }
+
+    /// Whether `id` names this trajectory: its key, or its episode id.
+    pub fn is_named(&self, id: &str) -> bool {
+        id.parse::<u64>().is_ok_and(|e| e == self.episode_id)
+            || id.rsplit_once(':').is_some_and(|(actor, seq)| {
+                actor == self.actor_id && seq.parse::<u64>().is_ok_and(|s| s == self.sequence)
+            })
+    }
+}
+
+/// A trajectory's id in replay: `<actor_id>:<sequence>`.
+pub fn trajectory_key(actor_id: &str, sequence: u64) -> String {
+    format!("{actor_id}:{sequence}")
 }
 
 /// The episode id of an actor's `sequence`-th trajectory (FNV-1a of both; stable across

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use vlngpt_proto::pb;
-use vlngpt_proto::trajectory::TrajectoryRecord;
+use vlngpt_proto::trajectory::{TrajectoryMeta, TrajectoryRecord};
 
 use crate::error::Result;
 
@@ -30,19 +30,19 @@ pub struct Filter {
     pub offline: Option<bool>,
     /// Most trajectories returned (`None`: all).
     pub limit: Option<usize>,
-    /// One trajectory, by [`trajectory_key`] or episode id.
+    /// One trajectory, by [`TrajectoryMeta::key`] or episode id.
     pub id: Option<String>,
 }
 
 impl Filter {
     /// Whether `r` passes every filter (the limit is the caller's).
     pub fn matches(&self, r: &TrajectoryRecord) -> bool {
-        self.admits(&Fields::from(r)) && self.matches_instruction(r)
+        self.admits(&r.meta()) && self.matches_instruction(r)
     }
 
     /// Whether a trajectory with these stored fields passes every filter but `instr_id`
     /// (which needs the decoded trajectory; see [`Filter::matches_instruction`]).
-    pub fn admits(&self, f: &Fields<'_>) -> bool {
+    pub fn admits(&self, f: &TrajectoryMeta) -> bool {
         self.min_policy_version.is_none_or(|v| f.policy_version >= v)
             && self.max_policy_version.is_none_or(|v| f.policy_version <= v)
             && self.success.is_none_or(|s| f.success == s)
@@ -122,70 +122,7 @@ impl Entry {
 
     /// The id `show` accepts: `<actor_id>:<sequence>`.
     pub fn key(&self) -> String {
-        trajectory_key(&self.record)
-    }
-}
-
-/// A trajectory's id in replay: `<actor_id>:<sequence>`, unique per actor run.
-pub fn trajectory_key(r: &TrajectoryRecord) -> String {
-    format!("{}:{}", r.actor_id, r.sequence)
-}
-
-/// What [`Filter::admits`] looks at: the fields a shard keeps of every stored trajectory
-/// beside its compressed payload, so a live scan decodes only what it may send.
-#[derive(Debug, Clone, Copy)]
-pub struct Fields<'a> {
-    /// Producer.
-    pub actor_id: &'a str,
-    /// Its sequence number.
-    pub sequence: u64,
-    /// Episode id.
-    pub episode_id: u64,
-    /// Version of the policy that produced it.
-    pub policy_version: u64,
-    /// Demonstration.
-    pub offline: bool,
-    /// Success.
-    pub success: bool,
-    /// Sum of rewards.
-    pub total_return: f32,
-}
-
-impl Fields<'_> {
-    /// Whether `id` names this trajectory: its key, or its episode id.
-    pub fn is_named(&self, id: &str) -> bool {
-        id.parse::<u64>().is_ok_and(|e| e == self.episode_id)
-            || id.rsplit_once(':').is_some_and(|(actor, seq)| {
-                actor == self.actor_id && seq.parse::<u64>().is_ok_and(|s| s == self.sequence)
-            })
-    }
-}
-
-impl<'a> From<&'a TrajectoryRecord> for Fields<'a> {
-    fn from(r: &'a TrajectoryRecord) -> Self {
-        Self {
-            actor_id: &r.actor_id,
-            sequence: r.sequence,
-            episode_id: r.episode_id,
-            policy_version: r.policy_version,
-            offline: r.offline,
-            success: r.outcome.success,
-            total_return: r.outcome.total_return,
-        }
-    }
-}
-
-impl<'a> From<&'a crate::store::Item> for Fields<'a> {
-    fn from(i: &'a crate::store::Item) -> Self {
-        Self {
-            actor_id: &i.actor_id,
-            sequence: i.sequence,
-            episode_id: i.episode_id,
-            policy_version: i.policy_version,
-            offline: i.offline,
-            success: i.success,
-            total_return: i.total_return,
-        }
+        self.record.key()
     }
 }
 

@@ -245,11 +245,11 @@ pub fn read_log_dir_with(dir: &Path, keep_records: bool) -> Result<LogRead> {
                     continue;
                 }
                 let item = &logged.item;
-                if marks.get(&item.actor_id).is_some_and(|&s| item.sequence <= s) {
+                if marks.get(&item.meta.actor_id).is_some_and(|&s| item.meta.sequence <= s) {
                     out.duplicates += 1;
                     continue;
                 }
-                marks.insert(item.actor_id.clone(), item.sequence);
+                marks.insert(item.meta.actor_id.clone(), item.meta.sequence);
                 out.items.push(logged);
             }
         }

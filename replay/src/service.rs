@@ -21,7 +21,7 @@ use vlngpt_proto::requests::SampleQuery;
 use vlngpt_proto::{check_schema, pb, SCHEMA_VERSION};
 
 use crate::client_limits::InsertRates;
-use crate::inspect::{Fields, Filter};
+use crate::inspect::Filter;
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
 use crate::store::{InsertOutcome, Item, SampleSpec, Store, RESPONSE_BUDGET};
@@ -107,9 +107,9 @@ async fn throttle(shard: &Shard, items: &[(Item, Bytes)]) -> Result<(), Status> 
         let now = Instant::now();
         let mut per_actor: Vec<(&str, u64)> = Vec::new();
         for (item, _) in items {
-            match per_actor.iter_mut().find(|(a, _)| *a == item.actor_id) {
+            match per_actor.iter_mut().find(|(a, _)| *a == item.meta.actor_id) {
                 Some((_, n)) => *n += 1,
-                None => per_actor.push((&item.actor_id, 1)),
+                None => per_actor.push((&item.meta.actor_id, 1)),
             }
         }
         per_actor.into_iter().map(|(a, n)| rates.acquire(a, n, now)).max().unwrap_or_default()
@@ -144,7 +144,7 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<V
             INSERT_WAIT.as_secs()
         )));
     }
-    let keys: Vec<(String, u64)> = items.iter().map(|(i, _)| (i.actor_id.clone(), i.sequence)).collect();
+    let keys: Vec<(String, u64)> = items.iter().map(|(i, _)| (i.meta.actor_id.clone(), i.meta.sequence)).collect();
     let worker = shard.clone();
     let (outcomes, size) = tokio::task::spawn_blocking(move || {
         let mut store = worker.store.lock().map_err(|_| Status::internal("replay store lock poisoned"))?;
@@ -330,7 +330,7 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
                 store
                     .find(id)
                     .into_iter()
-                    .filter(|i| filter.admits(&Fields::from(*i)))
+                    .filter(|i| filter.admits(&i.meta))
                     .map(|i| (i.payload.clone(), i.segment))
                     .collect()
             } else {
@@ -338,7 +338,7 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
                 let mut next = cursor.max(store.first_ordinal());
                 for (ordinal, item) in store.items_from(cursor, SCAN_CHUNK) {
                     next = ordinal + 1;
-                    if filter.admits(&Fields::from(item)) {
+                    if filter.admits(&item.meta) {
                         chunk.push((item.payload.clone(), item.segment));
                     }
                 }

@@ -11,7 +11,7 @@ use prost::Message;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use vlngpt_proto::pb;
-use vlngpt_proto::trajectory::TrajectoryRecord;
+use vlngpt_proto::trajectory::{TrajectoryMeta, TrajectoryRecord};
 
 use crate::config::ShardConfig;
 use crate::error::{Error, Result};
@@ -27,22 +27,8 @@ use crate::wal::{
 /// What the table knows of a stored trajectory without decompressing it.
 #[derive(Debug, Clone)]
 pub struct Item {
-    /// Producer.
-    pub actor_id: String,
-    /// Its sequence number.
-    pub sequence: u64,
-    /// Routing key.
-    pub episode_id: u64,
-    /// Version of the policy that produced it.
-    pub policy_version: u64,
-    /// Demonstration, exempt from the lag bound.
-    pub offline: bool,
-    /// Steps.
-    pub length: u32,
-    /// Sum of rewards.
-    pub total_return: f32,
-    /// Success.
-    pub success: bool,
+    /// What it is, without its steps.
+    pub meta: TrajectoryMeta,
     /// The compressed trajectory as received.
     pub payload: Bytes,
     /// Its uncompressed size.
@@ -91,14 +77,7 @@ impl Item {
             .into());
         }
         let item = Self {
-            actor_id: record.actor_id.clone(),
-            sequence: record.sequence,
-            episode_id: record.episode_id,
-            policy_version: record.policy_version,
-            offline: record.offline,
-            length: record.steps.len() as u32,
-            total_return: record.outcome.total_return,
-            success: record.outcome.success,
+            meta: record.meta(),
             payload: Bytes::copy_from_slice(&req.trajectory),
             raw_bytes: raw as u64,
             segment: 0,
@@ -294,16 +273,16 @@ impl IdIndex {
 
 /// The ids an item is found by: the hash of its key, and its episode id when that differs.
 fn item_ids(item: &Item) -> (u64, Option<u64>) {
-    let key = vlngpt_proto::trajectory::episode_id(&item.actor_id, item.sequence);
-    (key, (item.episode_id != key).then_some(item.episode_id))
+    let key = vlngpt_proto::trajectory::episode_id(&item.meta.actor_id, item.meta.sequence);
+    (key, (item.meta.episode_id != key).then_some(item.meta.episode_id))
 }
 
 /// The sampling index's rank of an item: demonstrations always pass the lag bound.
 fn rank(item: &Item) -> u64 {
-    if item.offline {
+    if item.meta.offline {
         u64::MAX
     } else {
-        item.policy_version
+        item.meta.policy_version
     }
 }
 
@@ -395,7 +374,7 @@ impl Store {
     }
 
     fn is_duplicate(&self, item: &Item) -> bool {
-        self.watermarks.get(&item.actor_id).is_some_and(|&hwm| item.sequence <= hwm)
+        self.watermarks.get(&item.meta.actor_id).is_some_and(|&hwm| item.meta.sequence <= hwm)
     }
 
     /// Raises `actor`'s watermark to `seq` and prunes the watermarks of the actors heard
@@ -478,14 +457,14 @@ impl Store {
 
     /// Adds an item in memory (already logged), evicting the oldest beyond capacity.
     fn admit(&mut self, item: Item) {
-        self.note_watermark(&item.actor_id, item.sequence);
+        self.note_watermark(&item.meta.actor_id, item.meta.sequence);
         self.stats.bytes += item.payload.len() as u64;
         self.stats.raw_bytes += item.raw_bytes;
         if let Some(entry) = self.book.live.get_mut(&item.segment) {
             entry.0 += 1;
         }
         let ordinal = self.head + self.items.len() as u64;
-        self.index.insert((rank(&item), ordinal), item.length, item.total_return);
+        self.index.insert((rank(&item), ordinal), item.meta.length, item.meta.total_return);
         self.ids.add_item(&item, ordinal);
         self.items.push_back(item);
         while self.items.len() as u64 > self.config.capacity || self.stats.bytes > self.config.capacity_bytes {
@@ -514,7 +493,9 @@ impl Store {
         let mut written = 0;
         for (mut item, record) in items {
             if self.is_duplicate(&item)
-                || fresh.iter().any(|f: &Item| f.actor_id == item.actor_id && f.sequence >= item.sequence)
+                || fresh
+                    .iter()
+                    .any(|f: &Item| f.meta.actor_id == item.meta.actor_id && f.meta.sequence >= item.meta.sequence)
             {
                 self.stats.duplicates += 1;
                 outcomes.push(InsertOutcome::Duplicate);
@@ -648,7 +629,11 @@ impl Store {
                 break;
             }
             bytes += cost;
-            out.push((item.payload.clone(), spec.current_version.saturating_sub(item.policy_version), item.offline));
+            out.push((
+                item.payload.clone(),
+                spec.current_version.saturating_sub(item.meta.policy_version),
+                item.meta.offline,
+            ));
         }
         self.stats.samples += out.len() as u64;
         out
@@ -685,11 +670,7 @@ impl Store {
         let mut ordinals: Vec<u64> = hash.map(|h| self.ids.get(h).collect()).unwrap_or_default();
         ordinals.sort_unstable();
         ordinals.dedup();
-        ordinals
-            .into_iter()
-            .map(|o| &self.items[(o - self.head) as usize])
-            .filter(|i| crate::inspect::Fields::from(*i).is_named(id))
-            .collect()
+        ordinals.into_iter().map(|o| &self.items[(o - self.head) as usize]).filter(|i| i.meta.is_named(id)).collect()
     }
 
     /// Sizes and counters.
@@ -769,7 +750,7 @@ mod tests {
         let stats = store.stats();
         assert_eq!((stats.size, stats.inserts, stats.duplicates, stats.evictions), (5, 8, 2, 3));
         assert_eq!(stats.versions, Some((4, 8)));
-        let seqs: Vec<u64> = store.items().map(|i| i.sequence).collect();
+        let seqs: Vec<u64> = store.items().map(|i| i.meta.sequence).collect();
         assert_eq!(seqs, vec![4, 5, 6, 7, 8]);
         // lag bound: current 10, max lag 3 → versions >= 7 only
         let spec =
@@ -783,7 +764,7 @@ mod tests {
 
         let (store, rec) = Store::open(config).expect("reopen");
         assert_eq!(rec.items, 8, "every logged insert replays (then FIFO-evicts to capacity)");
-        let seqs: Vec<u64> = store.items().map(|i| i.sequence).collect();
+        let seqs: Vec<u64> = store.items().map(|i| i.meta.sequence).collect();
         assert_eq!(seqs, vec![4, 5, 6, 7, 8]);
         let mut store = store;
         assert_eq!(put(&mut store, insert("a", 2, 2, 3)), InsertOutcome::Duplicate, "watermarks survive restarts");
@@ -800,7 +781,11 @@ mod tests {
         assert_eq!(store.stats().versions, Some((4, 7)));
         assert!(store.find("a:b:1").is_empty(), "evicted");
         let found = store.find("a:b:4");
-        assert_eq!(found.iter().map(|i| i.sequence).collect::<Vec<_>>(), vec![4], "a key with a colon in the actor id");
+        assert_eq!(
+            found.iter().map(|i| i.meta.sequence).collect::<Vec<_>>(),
+            vec![4],
+            "a key with a colon in the actor id"
+        );
         // episode ids here are not the key hash: found by episode id too
         assert_eq!(store.find(&(5 * 31 + 7).to_string()).len(), 1);
         assert!(store.find("nobody:4").is_empty());
@@ -836,7 +821,7 @@ mod tests {
         assert!(segments <= 4, "{segments} segments left for 4 live items");
         drop(store);
         let (store, _) = Store::open(config).expect("reopen");
-        let seqs: Vec<u64> = store.items().map(|i| i.sequence).collect();
+        let seqs: Vec<u64> = store.items().map(|i| i.meta.sequence).collect();
         assert_eq!(seqs, vec![57, 58, 59, 60]);
     }
 
@@ -869,7 +854,7 @@ mod tests {
     }
 
     fn sequences(store: &Store) -> Vec<u64> {
-        store.items().map(|i| i.sequence).collect()
+        store.items().map(|i| i.meta.sequence).collect()
     }
 
     /// Inserts `seqs` of actor "a" and returns the acknowledged ones.

@@ -48,7 +48,15 @@ fn python_reproduces_rust_logits_from_the_bundle() {
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 6;
     config.dropout = Some(0.1);
-    let mut trainer = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("trainer");
+    let mut trainer = Pretrainer::new(
+        &data,
+        texts,
+        &encoder.identity(),
+        config,
+        vlngpt_common::sim::SimConfig::default(),
+        Device::Cpu,
+    )
+    .expect("trainer");
     for _ in 0..5 {
         trainer.train_step().expect("step");
     }

@@ -219,15 +219,18 @@ proptest! {
         prop_assert_eq!(rec.damage.len(), log.segments.iter().map(|s| s.problems().len()).sum::<usize>());
     }
 
-    /// Checkpoint state files (`state.json`, `online.json`, `published.json`).
+    /// Checkpoint state files (`state.json`, `pretrain.json`, `online.json`, `published.json`).
     #[test]
     fn checkpoint_state_files(m in mutations()) {
         let dir = tempfile::tempdir().expect("tempdir");
-        let state = checkpoint_state();
-        let p = write(dir.path(), "state.json", &mutate(state.as_bytes(), &m));
-        let _ = p;
+        let (state, pretrain) = checkpoint_files();
+        write(dir.path(), "state.json", &mutate(state.as_bytes(), &m));
         if let Err(e) = vlngpt_learner::checkpoint::read_state(dir.path()) {
             prop_assert!(e.to_string().contains(&dir.path().display().to_string()), "{e}");
+        }
+        write(dir.path(), "pretrain.json", &mutate(pretrain.as_bytes(), &m));
+        if let Err(e) = vlngpt_learner::checkpoint::read_pretrain_state(dir.path()) {
+            prop_assert!(e.to_string().contains("pretrain.json"), "{e}");
         }
         let online = r#"{"step":12,"version":6,"log_temperature":-2.3,"temperature_m":0.0,"temperature_v":0.0,"config":{}}"#;
         write(dir.path(), "online.json", &mutate(online.as_bytes(), &m));
@@ -273,9 +276,9 @@ proptest! {
     }
 }
 
-/// A real `state.json` of a tiny checkpoint (made once).
-fn checkpoint_state() -> String {
-    static STATE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+/// A real `state.json` and `pretrain.json` of a tiny checkpoint (made once).
+fn checkpoint_files() -> (String, String) {
+    static STATE: std::sync::OnceLock<(String, String)> = std::sync::OnceLock::new();
     STATE
         .get_or_init(|| {
             use vlngpt_policy::text::TextEncoder;
@@ -287,11 +290,18 @@ fn checkpoint_state() -> String {
             let encoder = vlngpt_policy::text::hash::HashEncoder::new(16);
             let texts = vlngpt_tests::embed_all(&data, &encoder);
             let config = vlngpt_learner::pretrain::PretrainConfig::for_preset(vlngpt_policy::config::Preset::Tiny);
-            let pre =
-                vlngpt_learner::pretrain::Pretrainer::new(&data, texts, &encoder.identity(), config, tch::Device::Cpu)
-                    .expect("pretrainer");
+            let pre = vlngpt_learner::pretrain::Pretrainer::new(
+                &data,
+                texts,
+                &encoder.identity(),
+                config,
+                vlngpt_common::sim::SimConfig::default(),
+                tch::Device::Cpu,
+            )
+            .expect("pretrainer");
             pre.save(dir.path()).expect("save");
-            std::fs::read_to_string(dir.path().join("state.json")).expect("state.json")
+            let read = |name: &str| std::fs::read_to_string(dir.path().join(name)).expect(name);
+            (read("state.json"), read("pretrain.json"))
         })
         .clone()
 }

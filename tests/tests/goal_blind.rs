@@ -39,7 +39,15 @@ fn trajectories_do_not_depend_on_the_goal() {
     let mut config = PretrainConfig::for_preset(Preset::Tiny).with_iterations(150);
     config.batch_size = 32;
     config.eval_every = 0;
-    let mut run = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Device::Cpu).expect("run");
+    let mut run = Pretrainer::new(
+        &data,
+        texts.clone(),
+        &encoder.identity(),
+        config,
+        vlngpt_common::sim::SimConfig::default(),
+        Device::Cpu,
+    )
+    .expect("run");
     let dir = tempfile::tempdir().expect("tempdir");
     run.run(dir.path(), false).expect("trains");
 
@@ -58,7 +66,7 @@ fn trajectories_do_not_depend_on_the_goal() {
                 batch_size: 16,
                 target_return: run.target_return,
                 greedy,
-                sim: run.config.sim,
+                sim: run.sim,
                 zero_text: false,
             };
             // sampling draws from libtorch's global generator: the same seed for both

@@ -48,7 +48,15 @@ fn pretraining_learns_and_uses_language() {
     config.batch_size = 32;
     config.eval_every = 0;
     let config_iterations = config.iterations as usize;
-    let mut run = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("run");
+    let mut run = Pretrainer::new(
+        &data,
+        texts,
+        &encoder.identity(),
+        config,
+        vlngpt_common::sim::SimConfig::default(),
+        Device::Cpu,
+    )
+    .expect("run");
     let dir = tempfile::tempdir().expect("tempdir");
     let started = std::time::Instant::now();
     let record = run.run(dir.path(), false).expect("trains");

@@ -6,6 +6,7 @@ use std::collections::HashMap;
 
 use tch::Device;
 use vlngpt_common::dataset::NavData;
+use vlngpt_common::sim::SimConfig;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_policy::config::Preset;
 use vlngpt_policy::text::hash::HashEncoder;
@@ -30,11 +31,14 @@ fn resumed_run_continues_bit_identically_and_refuses_another_encoder() {
     config.batch_size = 8;
     config.dropout = Some(0.1);
     let mut straight =
-        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config.clone(), Device::Cpu).expect("run");
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config.clone(), SimConfig::default(), Device::Cpu)
+            .expect("run");
     for _ in 0..40 {
         straight.train_step().expect("step");
     }
-    let mut first = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Device::Cpu).expect("run");
+    let mut first =
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+            .expect("run");
     for _ in 0..20 {
         first.train_step().expect("step");
     }

@@ -9,6 +9,7 @@ use tch::Device;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use vlngpt_actor::runner::{ActorConfig, ActorInputs};
+use vlngpt_common::sim::SimConfig;
 use vlngpt_learner::online::OnlineConfig;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
@@ -32,7 +33,8 @@ fn pretrained(dir: &Path) -> std::path::PathBuf {
     let texts = embed_all(&data, &encoder);
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 8;
-    let mut t = Pretrainer::new(&data, texts, &encoder.identity(), config, Device::Cpu).expect("pretrainer");
+    let mut t = Pretrainer::new(&data, texts, &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+        .expect("pretrainer");
     for _ in 0..10 {
         t.train_step().expect("step");
     }

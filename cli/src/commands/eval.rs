@@ -75,7 +75,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         batch_size: 64,
         target_return: args.target_return.unwrap_or(state.target_return),
         greedy: true,
-        sim: state.train.sim,
+        sim: state.sim,
         zero_text: false,
     };
     let result = rollout(&model, &episodes, &texts, &features, &config, device)?;

@@ -112,7 +112,7 @@ fn pretrain_stage(
             config.seed = args.seed;
             args.windows.apply(&mut config);
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
-            Pretrainer::new(data, texts.clone(), identity, config, device)?
+            Pretrainer::new(data, texts.clone(), identity, config, vlngpt_common::sim::SimConfig::default(), device)?
         }
     };
     trainer.run_until(&dir, true, stop)?;

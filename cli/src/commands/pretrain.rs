@@ -140,13 +140,20 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
             config.seed = args.seed;
             config.checkpoint_every = args.checkpoint_every;
             config.init_gpt2 = args.init_gpt2.clone();
-            Pretrainer::new(&data, texts, &encoder.identity(), config, device)?
+            Pretrainer::new(
+                &data,
+                texts,
+                &encoder.identity(),
+                config,
+                vlngpt_common::sim::SimConfig::default(),
+                device,
+            )?
         }
     };
     write_json(
         &args.run_dir.join("config.json"),
         &serde_json::json!({
-            "train": run.config, "policy": run.policy, "identity": run.identity(), "device": format!("{device:?}"),
+            "train": run.config, "sim": run.sim, "policy": run.policy, "identity": run.identity(), "device": format!("{device:?}"),
             "train_paths": data.splits.get("train").map(Vec::len),
         }),
     )?;
