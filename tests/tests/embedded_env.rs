@@ -35,6 +35,24 @@ fn generation_is_deterministic_and_seed_dependent() {
 }
 
 #[test]
+fn fewer_train_instructions_leave_the_validation_splits_as_they_are() {
+    let small = EmbeddedConfig { train_houses: 3, unseen_houses: 1, ..EmbeddedConfig::default() };
+    let all = EmbeddedEnv::generate(&small).expect("all");
+    let one = EmbeddedEnv::generate(&EmbeddedConfig { train_instructions_per_path: 1, ..small.clone() }).expect("one");
+    assert_eq!(all.splits["val_seen"], one.splits["val_seen"]);
+    assert_eq!(all.splits["val_unseen"], one.splits["val_unseen"]);
+    assert_eq!(all.splits["train"].len(), one.splits["train"].len());
+    for (a, b) in all.splits["train"].iter().zip(&one.splits["train"]) {
+        assert_eq!((a.path_id, &a.path), (b.path_id, &b.path));
+        assert_eq!(a.instructions.len(), 3);
+        assert_eq!(b.instructions, a.instructions[..1]);
+    }
+    let too_many = EmbeddedEnv::generate(&EmbeddedConfig { train_instructions_per_path: 4, ..small });
+    let e = too_many.err().expect("more kept than generated is refused").to_string();
+    assert!(e.contains("train_instructions_per_path 4"), "{e}");
+}
+
+#[test]
 fn episodes_are_shaped_like_r2r() {
     let env = env();
     let world = env.world().expect("world");

@@ -117,7 +117,8 @@ fn generate(args: &GenArgs) -> anyhow::Result<ExitCode> {
     let viewpoints: usize = env.houses.iter().map(|h| h.viewpoints.len()).sum();
     println!("wrote {} houses ({viewpoints} viewpoints) to {}", env.houses.len(), args.out.display());
     for (split, paths) in &env.splits {
-        println!("  {split:<12} {} paths, {} episodes", paths.len(), paths.len() * config.instructions_per_path);
+        let episodes: usize = paths.iter().map(|p| p.instructions.len()).sum();
+        println!("  {split:<12} {} paths, {episodes} episodes", paths.len());
     }
     let stats = diversity(&env)?;
     print_diversity(&stats);

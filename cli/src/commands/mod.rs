@@ -128,6 +128,10 @@ pub struct DataArgs {
     /// the same houses).
     #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().train_houses)]
     pub env_train_houses: usize,
+    /// Instructions kept per train path of the embedded environment (of the 3 generated;
+    /// the validation splits are the same whatever it is).
+    #[arg(long, default_value_t = vlngpt_common::embedded::EmbeddedConfig::default().train_instructions_per_path)]
+    pub env_train_instructions: usize,
     /// View features `[36, D]` per viewpoint: HAMT HDF5 (`.h5`/`.hdf5`) or our safetensors
     /// (default: the data directory's `features/views.safetensors`, or the embedded ones).
     #[arg(long)]
@@ -146,6 +150,7 @@ impl DataArgs {
             None => DataSource::Embedded(vlngpt_common::embedded::EmbeddedConfig {
                 seed: self.env_seed,
                 train_houses: self.env_train_houses,
+                train_instructions_per_path: self.env_train_instructions,
                 ..vlngpt_common::embedded::EmbeddedConfig::default()
             }),
         };

@@ -58,6 +58,10 @@ pub struct EmbeddedConfig {
     pub val_unseen_paths_per_house: usize,
     /// Instructions per path.
     pub instructions_per_path: usize,
+    /// Instructions kept per train path (at most `instructions_per_path`; the others are
+    /// generated and dropped, so val_seen and val_unseen are the same whatever it is).
+    /// Fewer instructions cost less text-encoder time.
+    pub train_instructions_per_path: usize,
 }
 
 impl Default for EmbeddedConfig {
@@ -77,6 +81,7 @@ impl Default for EmbeddedConfig {
             val_seen_paths_per_house: 1,
             val_unseen_paths_per_house: 40,
             instructions_per_path: 3,
+            train_instructions_per_path: 3,
         }
     }
 }
@@ -137,10 +142,21 @@ impl EmbeddedEnv {
             || config.train_houses == 0
             || config.unseen_houses == 0
             || config.instructions_per_path == 0
+            || config.train_instructions_per_path == 0
         {
             return Err(Error::invalid(
                 source,
-                "feature_dim, train_houses, unseen_houses and instructions_per_path must be positive",
+                "feature_dim, train_houses, unseen_houses, instructions_per_path and train_instructions_per_path \
+                 must be positive",
+            ));
+        }
+        if config.train_instructions_per_path > config.instructions_per_path {
+            return Err(Error::invalid(
+                source,
+                format!(
+                    "train_instructions_per_path {} is more than instructions_per_path {}",
+                    config.train_instructions_per_path, config.instructions_per_path
+                ),
             ));
         }
         let total = config.train_houses + config.unseen_houses;
@@ -193,7 +209,8 @@ impl EmbeddedEnv {
                 for &start in &starts {
                     for goal in pick_goals(house, &scene, start, config.goals_per_start, &HashSet::new(), &mut rng) {
                         used.insert((start, goal));
-                        let p = make(start, goal, &mut rng);
+                        let mut p = make(start, goal, &mut rng);
+                        p.instructions.truncate(config.train_instructions_per_path);
                         splits.entry("train".into()).or_default().push(p);
                     }
                 }
