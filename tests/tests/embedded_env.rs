@@ -48,7 +48,7 @@ fn fewer_train_instructions_leave_the_validation_splits_as_they_are() {
         assert_eq!(b.instructions, a.instructions[..1]);
     }
     let too_many = EmbeddedEnv::generate(&EmbeddedConfig { train_instructions_per_path: 4, ..small });
-    let e = too_many.err().expect("more kept than generated is refused").to_string();
+    let e = too_many.expect_err("more kept than generated is refused").to_string();
     assert!(e.contains("train_instructions_per_path 4"), "{e}");
 }
 
