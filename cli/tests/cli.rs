@@ -354,6 +354,15 @@ fn local_mode_runs_every_stage_and_resumes() {
     // the latest online checkpoint, named by the pointer file, holds its online.json
     let latest = std::fs::read_to_string(run.join("online/checkpoints/latest")).expect("pointer");
     assert!(run.join("online/checkpoints").join(latest.trim()).join("online.json").is_file(), "{latest}");
+    // and the pre-training state it started from, carried forward unchanged
+    let pre_latest = std::fs::read_to_string(run.join("pretrain/checkpoints/latest")).expect("pointer");
+    let carried = |dir: std::path::PathBuf| {
+        vlngpt_learner::checkpoint::read_pretrain_state(&dir).expect("reads").expect("pretrain.json").config
+    };
+    assert_eq!(
+        carried(run.join("online/checkpoints").join(latest.trim())),
+        carried(run.join("pretrain/checkpoints").join(pre_latest.trim()))
+    );
     // the online curves start from the initial weights: an evaluation at step 0
     let evals = std::fs::read_to_string(run.join("online/eval.jsonl")).expect("eval.jsonl");
     let steps: Vec<u64> = evals

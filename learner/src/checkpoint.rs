@@ -644,6 +644,33 @@ mod tests {
         super::save(dir, vs, opt, &state(1), &[]).expect("standalone save");
     }
 
+    /// Layout-2 `state.json` files as earlier versions wrote them: a real one (pre-training
+    /// on the embedded default, 800 steps) and one without the keys that had defaults.
+    const V2_FIXTURES: [(&str, &str); 2] = [
+        ("state-v2.json", include_str!("../tests/fixtures/state-v2.json")),
+        ("state-v2-minimal.json", include_str!("../tests/fixtures/state-v2-minimal.json")),
+    ];
+
+    #[test]
+    fn layout_2_files_as_written_are_read() {
+        for (name, text) in V2_FIXTURES {
+            let tmp = tempfile::tempdir().expect("tempdir");
+            std::fs::write(tmp.path().join("state.json"), text).expect("write");
+            let state = read_state(tmp.path()).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!((state.version, state.step, state.target_return), (CHECKPOINT_VERSION, 800, 1.0), "{name}");
+            assert_eq!(state.sim, SimConfig::default(), "{name}");
+            assert_eq!(state.policy.n_embd, 256, "{name}");
+            assert_eq!(state.identity.encoder, "minilm-384", "{name}");
+            let pre = read_pretrain_state(tmp.path()).expect("reads").expect("layout 2 holds the pre-training state");
+            let expected = PretrainConfig { seed: 0, ..PretrainConfig::for_preset(Preset::Small).with_iterations(800) };
+            assert_eq!(pre.config, expected, "{name}");
+            // the generator's 128-bit state does not fit a JSON value: compared as text
+            let rng = serde_json::to_string(&pre.rng).expect("json");
+            let compact: String = text.chars().filter(|c| !c.is_whitespace()).collect();
+            assert!(compact.contains(&format!("\"rng\":{rng}")), "{name}: the generator is the file's ({rng})");
+        }
+    }
+
     #[test]
     fn a_layout_2_state_is_read_as_state_and_pretraining_state() {
         let tmp = tempfile::tempdir().expect("tempdir");

@@ -212,6 +212,8 @@ pub struct OnlineTrainer {
     /// The pre-training stage file, carried into every online checkpoint (`None` for a
     /// checkpoint written without pre-training).
     pretrain: Option<checkpoint::PretrainState>,
+    /// Where training windows start: as in pre-training.
+    windows: crate::pretrain_config::WindowStart,
     vs: VarStore,
     model: VlnGpt,
     optimizer: AdamW,
@@ -246,6 +248,14 @@ impl OnlineTrainer {
     ) -> Result<Self> {
         let state = checkpoint::read_state(dir)?;
         let pretrain = checkpoint::read_pretrain_state(dir)?;
+        let windows = match &pretrain {
+            Some(p) => p.config.windows,
+            None => {
+                let windows = crate::pretrain_config::WindowStart::default();
+                tracing::warn!(checkpoint = %dir.display(), ?windows, "no {}: training windows start by default", checkpoint::PRETRAIN_STATE);
+                windows
+            }
+        };
         let features =
             data.features.clone().ok_or_else(|| Error::Config("the data source has no view features".into()))?;
         let mut current = state.identity.clone();
@@ -285,6 +295,7 @@ impl OnlineTrainer {
             config,
             state,
             pretrain,
+            windows,
             vs,
             model,
             optimizer,
@@ -390,8 +401,7 @@ impl OnlineTrainer {
             }
             match r.step_records(scene) {
                 Ok(steps) => {
-                    let windows = self.pretrain.as_ref().map(|p| p.config.windows).unwrap_or_default();
-                    let start = windows.pick(steps.len(), k, &mut self.rng);
+                    let start = self.windows.pick(steps.len(), k, &mut self.rng);
                     resolved.push(Resolved {
                         record: r,
                         scene: scene.clone(),

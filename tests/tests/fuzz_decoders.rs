@@ -228,6 +228,16 @@ proptest! {
         if let Err(e) = vlngpt_learner::checkpoint::read_state(dir.path()) {
             prop_assert!(e.to_string().contains(&dir.path().display().to_string()), "{e}");
         }
+        // layout 2, read and converted
+        let v2 = include_str!("../../learner/tests/fixtures/state-v2.json");
+        let old = tempfile::tempdir().expect("tempdir");
+        write(old.path(), "state.json", &mutate(v2.as_bytes(), &m));
+        if let Err(e) = vlngpt_learner::checkpoint::read_state(old.path()) {
+            prop_assert!(e.to_string().contains("state.json"), "{e}");
+        }
+        if let Err(e) = vlngpt_learner::checkpoint::read_pretrain_state(old.path()) {
+            prop_assert!(e.to_string().contains("state.json"), "{e}");
+        }
         write(dir.path(), "pretrain.json", &mutate(pretrain.as_bytes(), &m));
         if let Err(e) = vlngpt_learner::checkpoint::read_pretrain_state(dir.path()) {
             prop_assert!(e.to_string().contains("pretrain.json"), "{e}");
