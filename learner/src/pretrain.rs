@@ -123,6 +123,9 @@ impl Pretrainer {
         if let Some(dropout) = config.dropout {
             policy.dropout = dropout;
         }
+        if let Some(p) = config.feature_dropout {
+            policy.feature_dropout = p;
+        }
         policy.validate()?;
         let identity = RunIdentity {
             data: data_identity(data),

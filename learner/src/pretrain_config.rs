@@ -36,6 +36,9 @@ pub struct PretrainConfig {
     /// Dropout override (the preset's when `None`).
     #[serde(default)]
     pub dropout: Option<f64>,
+    /// Environmental feature dropout (`PolicyConfig::feature_dropout`; 0 when `None`).
+    #[serde(default)]
+    pub feature_dropout: Option<f64>,
     /// Initialise the transformer blocks from an HF GPT-2 safetensors file (the paper's
     /// language-pretraining ablation; widths and depth must match the preset).
     #[serde(default)]
@@ -80,6 +83,7 @@ impl PretrainConfig {
             seed: 0,
             context_steps: 16,
             dropout: None,
+            feature_dropout: None,
             init_gpt2: None,
             windows: WindowStart::default(),
             perturbed_fraction: 0.0,

@@ -27,6 +27,11 @@ pub struct PolicyConfig {
     pub angle_repeat: i64,
     /// Returns are divided by this before embedding.
     pub return_scale: f64,
+    /// Training only: share of view-feature channels dropped per training window, the same
+    /// channels in every view and candidate of the window (EnvDrop's environmental dropout:
+    /// as if the window came from a house that looks different). 0 turns it off.
+    #[serde(default)]
+    pub feature_dropout: f64,
 }
 
 /// Named presets.
@@ -73,6 +78,7 @@ impl PolicyConfig {
             angle_repeat: 4,
             // conditioning returns are outcomes in [0, 1] (vlngpt_common::returns)
             return_scale: 1.0,
+            feature_dropout: 0.0,
         }
     }
 
@@ -95,8 +101,8 @@ impl PolicyConfig {
         if self.n_embd % self.n_head != 0 {
             return bad("n_embd must be a multiple of n_head");
         }
-        if !(0.0..1.0).contains(&self.dropout) {
-            return bad("dropout must be in [0, 1)");
+        if !(0.0..1.0).contains(&self.dropout) || !(0.0..1.0).contains(&self.feature_dropout) {
+            return bad("dropout and feature_dropout must be in [0, 1)");
         }
         if self.text_dim < 1 || self.view_dim < 1 || self.angle_repeat < 1 || self.return_scale <= 0.0 {
             return bad("text_dim, view_dim, angle_repeat and return_scale must be positive");

@@ -150,9 +150,23 @@ impl VlnGpt {
 
     /// Embeds steps `[B, T, ...]` (the action tokens of the batch's actions included).
     pub fn embed_steps(&self, batch: &SequenceBatch) -> StepEmbeddings {
+        self.embed_steps_with(batch, false)
+    }
+
+    /// [`VlnGpt::embed_steps`]; in training with [`PolicyConfig::feature_dropout`], the
+    /// instruction-gated features of each window lose the same channels in every view and
+    /// candidate.
+    fn embed_steps_with(&self, batch: &SequenceBatch, train: bool) -> StepEmbeddings {
         let size = batch.views.size();
         let (b, t) = (size[0], size[1]);
         let x = self.text_vector(&batch.text).view([b, 1, 1, -1]);
+        let p = self.config.feature_dropout;
+        let x = if train && p > 0.0 {
+            let keep = Tensor::empty(x.size(), (Kind::Float, x.device())).bernoulli_float_(1.0 - p) / (1.0 - p);
+            x * keep
+        } else {
+            x
+        };
         // panorama: x ⊙ o_i ⊕ angle_i, pooled by attention and mean
         let fused = Tensor::cat(&[&x * &batch.views, batch.view_angles.shallow_clone()], -1);
         let weights = self.view_pool.forward(&fused).softmax(2, Kind::Float);
@@ -214,7 +228,7 @@ impl VlnGpt {
 
     /// Full-sequence forward: candidate logits at every state token, `[B, T, C + 1]`.
     pub fn forward(&self, batch: &SequenceBatch, train: bool) -> Tensor {
-        let e = self.embed_steps(batch);
+        let e = self.embed_steps_with(batch, train);
         let tokens = self.interleave(&e, train);
         let size = e.states.size();
         let (b, t, h) = (size[0], size[1], size[2]);

@@ -207,3 +207,29 @@ fn transformer_blocks_initialise_from_an_hf_gpt2_file() {
     let e = vlngpt_policy::hf_init::load_gpt2_blocks(&vs, &path).expect_err("shape mismatch").to_string();
     assert!(e.contains("gpt2.safetensors") && e.contains("shape"), "{e}");
 }
+
+#[test]
+fn feature_dropout_acts_in_training_only_on_every_step_of_a_window() {
+    let plain = config(8);
+    let dropped = PolicyConfig { feature_dropout: 0.5, ..plain.clone() };
+    let vs = VarStore::new(Device::Cpu);
+    let model = VlnGpt::new(&vs.root(), &dropped);
+    // the same weights (copied: the global generator is shared with tests running beside)
+    let mut vs_plain = VarStore::new(Device::Cpu);
+    let reference = VlnGpt::new(&vs_plain.root(), &plain);
+    vs_plain.copy(&vs).expect("same variables");
+    let (text, steps) = random_episode(5, 2, &plain);
+    let b = batch(&[(&text, &steps)]);
+    let eval = tch::no_grad(|| model.forward(&b, false));
+    let eval_plain = tch::no_grad(|| reference.forward(&b, false));
+    assert!(eval.allclose(&eval_plain, 1e-6, 1e-6, false), "evaluation is untouched by feature dropout");
+    let train = tch::no_grad(|| model.forward(&b, true));
+    let train_plain = tch::no_grad(|| reference.forward(&b, true));
+    assert!(train_plain.allclose(&eval_plain, 1e-6, 1e-6, false), "no dropout at all without it (dropout 0)");
+    assert!(!train.allclose(&eval, 1e-3, 1e-3, false), "training sees dropped channels");
+    // the mask is drawn per window, so it reaches every step of it
+    let changed = (&train - &eval).abs().amax([-1].as_slice(), false);
+    let all: Vec<f64> = Vec::<f64>::try_from(changed.flatten(0, -1)).expect("values");
+    assert!(all.iter().all(|&d| d > 0.0), "every step of the window is affected: {all:?}");
+    assert!(PolicyConfig { feature_dropout: 1.0, ..plain }.validate().is_err());
+}

@@ -35,6 +35,10 @@ pub struct WindowArgs {
     /// Dropout of the transformer (default: the preset's).
     #[arg(long)]
     pub dropout: Option<f64>,
+    /// Environmental feature dropout in training: the share of view-feature channels
+    /// dropped per window, the same in every view and candidate (default 0: off).
+    #[arg(long)]
+    pub feature_dropout: Option<f64>,
 }
 
 impl WindowArgs {
@@ -45,6 +49,9 @@ impl WindowArgs {
         config.perturb_noise = self.perturb_noise;
         if self.dropout.is_some() {
             config.dropout = self.dropout;
+        }
+        if self.feature_dropout.is_some() {
+            config.feature_dropout = self.feature_dropout;
         }
     }
 }

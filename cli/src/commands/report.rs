@@ -82,7 +82,10 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     };
     let mut settings =
         pick(&config, &["preset", "train_paths", "pretrain_iterations", "windows", "perturbed_fraction", "encoder"]);
-    settings.extend(pick(&config["train"], &["iterations", "lr", "batch_size", "windows", "perturbed_fraction"]));
+    settings.extend(pick(
+        &config["train"],
+        &["iterations", "lr", "batch_size", "windows", "perturbed_fraction", "dropout", "feature_dropout"],
+    ));
     settings.extend(
         pick(&config["online"], &["iterations", "lr", "odt_weight", "teacher_weight"])
             .into_iter()
