@@ -37,6 +37,10 @@ HEAD
   # the wall times of these three include other work running beside them (2 cores)
   section "Pre-training levers at 216 houses (vlngpt pretrain --iterations 800, seed 0): base, --dropout 0, --env-train-houses 432" \
     runs/exp5/base runs/exp5/drop0 runs/exp5/h432 --against runs/exp5/base
+  section "More pre-training levers at 216 houses (vlngpt pretrain, seed 0): --lr 0.002; --env-train-instructions 1 --iterations 1200 (a third of the text-encoder time, 1.5x the steps); --feature-dropout 0.3" \
+    runs/exp5/base runs/exp6/lr2e3 runs/exp6/instr1-1200 runs/exp6/fd03 --against runs/exp5/base
+  section "Fine-tuning the seed-0 216-house checkpoint (runs/exp5/base): ODT + teacher term (lr 3e-5); teacher term alone (lr 3e-4)" \
+    runs/exp6/odt-teacher-300 runs/exp6/teacher-lr3e4
   # these metrics files predate per-split identities (their identity covers train too, which
   # differs), so they are not paired: their intervals are, on the same 648 episodes
   section "Pre-training levers (vlngpt pretrain, one seed; val_unseen is the same 648 episodes in every run; base400: 24 houses, lr 5e-4; h72: 72 houses; h216: 216 houses, lr 1e-3)" \

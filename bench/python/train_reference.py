@@ -16,47 +16,13 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "learner", "python"))
 from vlngpt_policy import VlnGptPolicy  # noqa: E402
+from reference_weights import random_weights  # noqa: E402
 
 config = json.loads(sys.argv[1])
 b, t, cands, threads, warmup, measured = (int(x) for x in sys.argv[2:8])
 torch.set_num_threads(threads)
 torch.manual_seed(0)
-h, layers = config["n_embd"], config["n_layer"]
-vin = config["view_dim"] + 4 * config["angle_repeat"]
-
-
-def linear(name, n_in, n_out, w):
-    w[name + ".weight"] = torch.randn(n_out, n_in) * (1.0 / n_in) ** 0.5
-    w[name + ".bias"] = torch.zeros(n_out)
-
-
-def norm(name, n, w):
-    w[name + ".weight"] = torch.ones(n)
-    w[name + ".bias"] = torch.zeros(n)
-
-
-w = {}
-if config["text_dim"] != config["view_dim"]:
-    linear("text_proj", config["text_dim"], config["view_dim"], w)
-linear("view_pool", vin, 1, w)
-linear("embed_state", 2 * vin, h, w)
-linear("embed_action", vin, h, w)
-linear("embed_return", 1, h, w)
-w["embed_timestep.weight"] = torch.randn(config["max_timestep"], h)
-norm("embed_ln", h, w)
-w["stop_feature"] = torch.randn(vin) * 0.02
-linear("cand_proj", vin, h, w)
-linear("sap_head.fc1", h, h, w)
-norm("sap_head.ln", h, w)
-linear("sap_head.fc2", h, 1, w)
-for i in range(layers):
-    p = f"transformer.h.{i}"
-    norm(p + ".ln_1", h, w)
-    norm(p + ".ln_2", h, w)
-    for name, n_in, n_out in [("attn.c_attn", h, 3 * h), ("attn.c_proj", h, h), ("mlp.c_fc", h, 4 * h), ("mlp.c_proj", 4 * h, h)]:
-        w[f"{p}.{name}.weight"] = torch.randn(n_in, n_out) * 0.02
-        w[f"{p}.{name}.bias"] = torch.zeros(n_out)
-norm("transformer.ln_f", h, w)
+w = random_weights(config)
 for v in w.values():
     v.requires_grad_(True)
 params = list(w.values())

@@ -280,12 +280,26 @@ fn policy(args: &Args) -> anyhow::Result<serde_json::Value> {
             full / incremental
         );
         let decisions = 64.0 * 15.0 / incremental;
-        println!("batched actor inference ({name}, 64 episodes): {decisions:.0} decisions/s");
+        // the same decoding in PyTorch, measured between two Rust rounds of the same run
+        let python = decoding::python_seconds(&args.torch_python, preset, 64, 15, threads, 2)?;
+        let (again, _) = decoding::measure(preset, 64, 15, 2);
+        let rust = incremental.min(again);
+        let ratio = python / rust;
+        println!(
+            "batched actor inference ({name}, 64 episodes): {:.0} decisions/s; PyTorch reference {:.0} decisions/s; ratio rust/pytorch {ratio:.2} (per core: {:.0} vs {:.0})",
+            64.0 * 15.0 / rust,
+            64.0 * 15.0 / python,
+            64.0 * 15.0 / rust / threads as f64,
+            64.0 * 15.0 / python / threads as f64,
+        );
         decoding_results.insert(
             name.to_string(),
             json!({
                 "kv_cache_seconds": incremental, "full_recompute_seconds": full, "speedup": full / incremental,
                 "target_speedup": 3.0, "actor_decisions_per_second": decisions,
+                "rust_seconds_best": rust, "pytorch_seconds_best": python,
+                "rust_decisions_per_second": 64.0 * 15.0 / rust, "pytorch_decisions_per_second": 64.0 * 15.0 / python,
+                "ratio_rust_over_pytorch": ratio, "target_ratio": 1.0, "threads": threads,
             }),
         );
     }

@@ -1,9 +1,11 @@
 """The VLN-GPT policy in plain PyTorch, reading a `vlngpt export` bundle.
 
-    from vlngpt_policy import VlnGptPolicy
+    from vlngpt_policy import VlnGptPolicy, IncrementalPolicy
     policy = VlnGptPolicy("bundle/")            # model.safetensors + config.json
     logits = policy.forward(batch)              # [B, T, C + 1]; index 0 is STOP
     logits = policy.logits(batch, train=True)   # with dropout and autograd, for training
+    actor = IncrementalPolicy(policy, rows=B)   # step by step with a key/value cache,
+    logits = actor.step(step_batch, prev)       # as vlngpt's actors run it: [B, C + 1]
 
 `batch` is a dict of tensors laid out as `config.json["inputs"]` describes (text, views,
 view_angles, cand_feats, cand_angles, cand_mask, actions, returns, timesteps, step_mask).
@@ -53,32 +55,41 @@ class VlnGptPolicy:
         n = x.shape[-1]
         return F.layer_norm(x, (n,), self.w[name + ".weight"], self.w[name + ".bias"], 1e-5)
 
-    def _block(self, i, x, bias, train):
+    def _block(self, i, x, bias, train, past=None):
+        """Block `i` on new tokens `x` `[B, N, H]` after cached `past` keys and values
+        (`[B, heads, L, head_dim]` each, or None); `bias` `[B, 1, N, L + N]`. Returns the
+        output and the keys and values extended with the new tokens'."""
         p = f"transformer.h.{i}"
         b, n, h = x.shape
         heads = self.config["n_head"]
         hd = h // heads
         q, k, v = self._conv1d(p + ".attn.c_attn", self._ln(p + ".ln_1", x)).split(h, dim=2)
         q, k, v = (t.view(b, n, heads, hd).transpose(1, 2) for t in (q, k, v))
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
         scores = q @ k.transpose(-1, -2) / math.sqrt(hd) + bias
         probs = self._dropout(scores.softmax(-1), train)
         y = (probs @ v).transpose(1, 2).contiguous().view(b, n, h)
         x = x + self._dropout(self._conv1d(p + ".attn.c_proj", y), train)
         m = F.gelu(self._conv1d(p + ".mlp.c_fc", self._ln(p + ".ln_2", x)), approximate="tanh")
-        return x + self._dropout(self._conv1d(p + ".mlp.c_proj", m), train)
+        return x + self._dropout(self._conv1d(p + ".mlp.c_proj", m), train), (k, v)
 
-    def transformer(self, tokens, bias=None, train=False):
+    def transformer(self, tokens, bias=None, train=False, past=None):
         """The GPT-2 stack on token embeddings `[B, N, n_embd]` (the blocks and `ln_f`);
-        `bias` is an additive attention mask `[B, 1, N, N]`, causal when omitted. The
-        bundle's `hf-gpt2/` folder holds the same weights for `transformers.GPT2Model`."""
+        `bias` is an additive attention mask `[B, 1, N, L + N]`, causal when omitted;
+        `past` the per-layer keys and values of L earlier tokens. Returns the states, and
+        with `past` given (a list, possibly empty) also the extended caches. The bundle's
+        `hf-gpt2/` folder holds the same weights for `transformers.GPT2Model`."""
         if bias is None:
             n = tokens.shape[1]
             causal = torch.ones(n, n, dtype=torch.bool, device=tokens.device).tril()
             bias = torch.zeros(n, n, device=tokens.device).masked_fill(~causal, MASKED).view(1, 1, n, n)
-        out = tokens
+        out, caches = tokens, []
         for i in range(self.config["n_layer"]):
-            out = self._block(i, out, bias, train)
-        return self._ln("transformer.ln_f", out)
+            out, cache = self._block(i, out, bias, train, past[i] if past else None)
+            caches.append(cache)
+        out = self._ln("transformer.ln_f", out)
+        return out if past is None else (out, caches)
 
     @torch.no_grad()
     def forward(self, batch):
@@ -87,6 +98,33 @@ class VlnGptPolicy:
 
     def logits(self, batch, train=False):
         """Logits `[B, T, C + 1]`; `train` applies dropout as in training."""
+        e = self.embed_steps(batch)
+        b, t, h = e["states"].shape
+        tokens = self._ln("embed_ln", torch.stack([e["returns"], e["states"], e["actions"]], 2).view(b, 3 * t, h))
+        tokens = self._dropout(tokens, train)
+        valid = batch["step_mask"].bool().unsqueeze(-1).expand(b, t, 3).reshape(b, 3 * t)
+        causal = torch.ones(3 * t, 3 * t, dtype=torch.bool, device=tokens.device).tril()
+        allowed = causal.unsqueeze(0) & valid.unsqueeze(1)
+        bias = torch.zeros(allowed.shape, device=tokens.device).masked_fill(~allowed, MASKED).unsqueeze(1)
+        out = self.transformer(tokens, bias, train)
+        state_out = out.view(b, t, 3, h)[:, :, 1]
+        return self.action_logits(state_out, e["candidates"], batch["cand_mask"], train)
+
+    def action_logits(self, state_out, candidates, cand_mask, train=False):
+        """f_SAP: logits `[.., C + 1]` of state outputs `[.., H]` over candidates `[.., C + 1, H]`."""
+        z = state_out.unsqueeze(-2) * candidates
+        z = self._dropout(self._ln("sap_head.ln", F.relu(self._linear("sap_head.fc1", z))), train)
+        scores = self._linear("sap_head.fc2", z).squeeze(-1)
+        return scores.masked_fill(~cand_mask.bool(), MASKED)
+
+    def embed_action_token(self, fused, timesteps):
+        """The action token of fused candidates `[B, V + A]` taken at `timesteps` `[B]`."""
+        c = self.config
+        time = F.embedding(timesteps.long().clamp(0, c["max_timestep"] - 1), self.w["embed_timestep.weight"])
+        return self._linear("embed_action", fused) + time
+
+    def embed_steps(self, batch):
+        """Per-step token embeddings (before LayerNorm) and candidates, as a dict."""
         c = self.config
         views = batch["views"].float()
         b, t = views.shape[0], views.shape[1]
@@ -108,16 +146,87 @@ class VlnGptPolicy:
         returns = self._linear("embed_return", batch["returns"].float().unsqueeze(-1) / c["return_scale"]) + time
         states = self._linear("embed_state", state_in) + time
         acts = self._linear("embed_action", chosen) + time
-        h = states.shape[-1]
-        tokens = self._ln("embed_ln", torch.stack([returns, states, acts], 2).view(b, 3 * t, h))
-        tokens = self._dropout(tokens, train)
-        valid = batch["step_mask"].bool().unsqueeze(-1).expand(b, t, 3).reshape(b, 3 * t)
-        causal = torch.ones(3 * t, 3 * t, dtype=torch.bool, device=views.device).tril()
-        allowed = causal.unsqueeze(0) & valid.unsqueeze(1)
-        bias = torch.zeros(allowed.shape, device=views.device).masked_fill(~allowed, MASKED).unsqueeze(1)
-        out = self.transformer(tokens, bias, train)
-        state_out = out.view(b, t, 3, h)[:, :, 1]
-        z = state_out.unsqueeze(-2) * candidates
-        z = self._dropout(self._ln("sap_head.ln", F.relu(self._linear("sap_head.fc1", z))), train)
-        scores = self._linear("sap_head.fc2", z).squeeze(-1)
-        return scores.masked_fill(~batch["cand_mask"].bool(), MASKED)
+        return {
+            "returns": returns,
+            "states": states,
+            "actions": acts,
+            "candidates": candidates,
+            "fused_candidates": fused_cands,
+        }
+
+
+class IncrementalPolicy:
+    """Batched step-by-step decoding with a key/value cache, exactly as vlngpt's actors
+    run the policy (`policy/src/inference.rs`): each step appends the previous action's
+    token, then this step's return and state tokens, and attends to the cached keys of the
+    row's current episode within the last 3K - 1 tokens (K = `context_steps`); when a row's
+    window slides, every cache is rebuilt from the stored token embeddings."""
+
+    def __init__(self, policy, rows):
+        self.p = policy
+        self.rows = rows
+        self.steps = [0] * rows
+        self.caches = []
+        self.tokens = None
+        self.valid = None
+        self.prev_fused = None
+        self.prev_times = None
+
+    def reset_rows(self, rows):
+        """Starts new episodes in `rows` (their history is masked out)."""
+        for r in rows:
+            self.steps[r] = 0
+            if self.valid is not None:
+                self.valid[r] = False
+
+    @torch.no_grad()
+    def step(self, batch, prev_actions):
+        """One step: `batch` holds this step's inputs (T = 1) for every row, `prev_actions`
+        `[B]` the actions chosen at the previous step (ignored at a row's first step).
+        Returns masked logits `[B, C + 1]`."""
+        p, c, b = self.p, self.p.config, self.rows
+        e = p.embed_steps(batch)
+        h = e["states"].shape[-1]
+        device = e["states"].device
+        has_prev = torch.tensor([s > 0 for s in self.steps], device=device)
+        if self.prev_fused is None:
+            action = torch.zeros(b, h, device=device)
+        else:
+            vin = self.prev_fused.shape[-1]
+            idx = prev_actions.long().clamp(0, self.prev_fused.shape[1] - 1).view(b, 1, 1).expand(b, 1, vin)
+            action = p.embed_action_token(self.prev_fused.gather(1, idx).squeeze(1), self.prev_times)
+        new = p._ln("embed_ln", torch.stack([action, e["returns"][:, 0], e["states"][:, 0]], 1))
+        ones = torch.ones(b, dtype=torch.bool, device=device)
+        new_valid = torch.stack([has_prev, ones, ones], 1)
+        past_len = 0 if self.tokens is None else self.tokens.shape[1]
+        tokens = new if self.tokens is None else torch.cat([self.tokens, new], 1)
+        valid = new_valid if self.valid is None else torch.cat([self.valid, new_valid], 1)
+        self.steps = [s + 1 for s in self.steps]
+        window = 3 * c["context_steps"] - 1
+        if any(s > c["context_steps"] for s in self.steps):
+            keep = min(window, tokens.shape[1])
+            tokens, valid = tokens[:, -keep:], valid[:, -keep:]
+            causal = torch.ones(keep, keep, dtype=torch.bool, device=device).tril()
+            allowed = causal.unsqueeze(0) & valid.unsqueeze(1)
+            bias = torch.zeros(allowed.shape, device=device).masked_fill(~allowed, MASKED).unsqueeze(1)
+            out, self.caches = p.transformer(tokens, bias, past=[])
+            self.tokens, self.valid = tokens, valid
+            out = out[:, -3:]
+        else:
+            past_allowed = (
+                torch.zeros(b, 3, 0, dtype=torch.bool, device=device)
+                if self.valid is None
+                else self.valid.unsqueeze(1).expand(b, 3, past_len)
+            )
+            causal = torch.ones(3, 3, dtype=torch.bool, device=device).tril().unsqueeze(0)
+            allowed = torch.cat([past_allowed, causal & new_valid.unsqueeze(1)], 2)
+            bias = torch.zeros(allowed.shape, device=device).masked_fill(~allowed, MASKED).unsqueeze(1)
+            out, caches = p.transformer(new, bias, past=self.caches)
+            if tokens.shape[1] > window:
+                cut = tokens.shape[1] - window
+                caches = [(k[:, :, cut:], v[:, :, cut:]) for k, v in caches]
+                tokens, valid = tokens[:, cut:], valid[:, cut:]
+            self.caches, self.tokens, self.valid = caches, tokens, valid
+        self.prev_fused = e["fused_candidates"][:, 0]
+        self.prev_times = batch["timesteps"][:, 0]
+        return p.action_logits(out[:, 2], e["candidates"][:, 0], batch["cand_mask"][:, 0])

@@ -30,6 +30,94 @@ fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {
     Tensor::write_safetensors(&named, path).expect("write io file");
 }
 
+/// Decodes random episodes step by step as an actor does, with the checkpoint's weights
+/// and a context of K = 3 steps (so windows slide), rows restarting episodes at different
+/// steps; writes the inputs, the per-step logits `[T, B, C + 1]`, K and the resets.
+fn write_incremental_io(path: &Path, ckpt: &Path, policy: &vlngpt_policy::config::PolicyConfig) {
+    use tch::Kind;
+    let (b, t, c) = (4i64, 8i64, 3i64);
+    let config = vlngpt_policy::config::PolicyConfig { context_steps: 3, dropout: 0.0, ..policy.clone() };
+    let mut vs = tch::nn::VarStore::new(Device::Cpu);
+    let model = vlngpt_policy::model::VlnGpt::new(&vs.root(), &config);
+    vs.load(ckpt.join("model.safetensors")).expect("checkpoint weights");
+    let f = (Kind::Float, Device::Cpu);
+    // rows restart at steps 0 (all), 3 (row 1), 5 (row 2); row 0 and row 3 slide past K
+    let mut reset = vec![0f32; (t * b) as usize];
+    let mut timesteps = vec![0i64; (t * b) as usize];
+    let mut clock = [0i64; 4];
+    for s in 0..t {
+        for r in 0..b {
+            if s == 0 || (r == 1 && s == 3) || (r == 2 && s == 5) {
+                reset[(s * b + r) as usize] = 1.0;
+                clock[r as usize] = 0;
+            }
+            timesteps[(r * t + s) as usize] = clock[r as usize];
+            clock[r as usize] += 1;
+        }
+    }
+    let cand_mask: Vec<bool> = (0..b * t * (c + 1)).map(|i| i % (c + 1) <= 1 + (i / (c + 1)) % c).collect();
+    let batch = SequenceBatch {
+        text: Tensor::randn([b, config.text_dim], f),
+        views: Tensor::randn([b, t, 36, config.view_dim], f),
+        view_angles: Tensor::randn([b, t, 36, config.angle_dim()], f),
+        cand_feats: Tensor::randn([b, t, c, config.view_dim], f),
+        cand_angles: Tensor::randn([b, t, c, config.angle_dim()], f),
+        cand_mask: Tensor::from_slice(&cand_mask).view([b, t, c + 1]),
+        actions: Tensor::from_slice(&(0..b * t).map(|i| i % 2).collect::<Vec<i64>>()).view([b, t]),
+        returns: Tensor::rand([b, t], f),
+        timesteps: Tensor::from_slice(&timesteps).view([b, t]),
+        step_mask: Tensor::ones([b, t], (Kind::Bool, Device::Cpu)),
+    };
+    let mut actor = vlngpt_policy::inference::IncrementalPolicy::new(&model, b as usize, Device::Cpu);
+    let mut logits = Vec::new();
+    for s in 0..t {
+        let rows: Vec<usize> = (0..b as usize).filter(|&r| reset[(s * b) as usize + r] > 0.0).collect();
+        actor.reset_rows(&rows);
+        let step = |x: &Tensor| x.narrow(1, s, 1);
+        let one = SequenceBatch {
+            text: batch.text.shallow_clone(),
+            views: step(&batch.views),
+            view_angles: step(&batch.view_angles),
+            cand_feats: step(&batch.cand_feats),
+            cand_angles: step(&batch.cand_angles),
+            cand_mask: step(&batch.cand_mask),
+            actions: step(&batch.actions),
+            returns: step(&batch.returns),
+            timesteps: step(&batch.timesteps),
+            step_mask: step(&batch.step_mask),
+        };
+        let prev = if s > 0 { batch.actions.select(1, s - 1) } else { Tensor::zeros([b], (Kind::Int64, Device::Cpu)) };
+        logits.push(actor.step(&one, &prev));
+    }
+    let logits = Tensor::stack(&logits, 0);
+    let k = Tensor::from_slice(&[config.context_steps]);
+    let reset = Tensor::from_slice(&reset).view([t, b]);
+    let named: Vec<(&str, &Tensor)> = vec![
+        ("text", &batch.text),
+        ("views", &batch.views),
+        ("view_angles", &batch.view_angles),
+        ("cand_feats", &batch.cand_feats),
+        ("cand_angles", &batch.cand_angles),
+        ("cand_mask", &batch.cand_mask),
+        ("actions", &batch.actions),
+        ("returns", &batch.returns),
+        ("timesteps", &batch.timesteps),
+        ("step_mask", &batch.step_mask),
+        ("logits", &logits),
+        ("context_steps", &k),
+        ("reset", &reset),
+    ];
+    Tensor::write_safetensors(&named, path).expect("write io file");
+}
+
+fn run_check(python: &Path, script: &str, args: &[&std::ffi::OsStr]) {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python").join(script);
+    let out = Command::new(python).arg(&script).args(args).output().expect("python runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{stdout}");
+    assert!(out.status.success(), "{} failed: {stdout}{}", script.display(), String::from_utf8_lossy(&out.stderr));
+}
+
 fn python_check(python: &Path, bundle: &Path, io: &Path, tolerance: f64) {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/check_export.py");
     let out =
@@ -100,8 +188,13 @@ fn python_reproduces_rust_logits_from_the_bundle() {
         }
     }
 
+    let steps_io = dir.path().join("incremental.safetensors");
+    write_incremental_io(&steps_io, &ckpt, &trainer.policy);
+
     let Some(python) = venv_python() else { return };
     python_check(&python, &bundle, &io, 1e-4);
+    // the bundle's step-by-step decoder reproduces the actors' (resets, a sliding window)
+    run_check(&python, "check_incremental.py", &[bundle.as_os_str(), steps_io.as_os_str(), "1e-4".as_ref()]);
     // f16 weights (computed in f32 by the script) stay close
     python_check(&python, &half, &io, 5e-2);
     // the hf-gpt2 folder loads into transformers.GPT2Model and computes the same states
