@@ -59,7 +59,7 @@ struct Args {
     /// libtorch threads for the policy benchmarks (default: all cores).
     #[arg(long)]
     threads: Option<i32>,
-    /// Alternating Rust / PyTorch rounds per training preset.
+    /// Alternating Rust / PyTorch rounds per training preset (0: skip the training comparison).
     #[arg(long, default_value_t = 3)]
     training_rounds: usize,
     /// Trajectories inserted by the replay benchmark.
@@ -304,6 +304,11 @@ fn policy(args: &Args) -> anyhow::Result<serde_json::Value> {
         );
     }
 
-    let training = training::run(&args.torch_python, threads, args.training_rounds)?;
+    // --training-rounds 0: decoding and actor inference only
+    let training = if args.training_rounds > 0 {
+        training::run(&args.torch_python, threads, args.training_rounds)?
+    } else {
+        serde_json::Value::Null
+    };
     Ok(json!({ "threads": threads, "decoding": decoding_results, "training": training }))
 }
