@@ -17,26 +17,14 @@ here = os.path.dirname(__file__)
 sys.path.insert(0, os.path.join(here, "..", "..", "learner", "python"))
 sys.path.insert(0, here)
 from vlngpt_policy import IncrementalPolicy, VlnGptPolicy  # noqa: E402
-from reference_weights import random_weights  # noqa: E402
+from reference_weights import random_batch, random_weights  # noqa: E402
 
 config = json.loads(sys.argv[1])
 b, t, cands, threads, repeats = (int(x) for x in sys.argv[2:7])
 torch.set_num_threads(threads)
 torch.manual_seed(0)
 policy = VlnGptPolicy.from_weights(config, random_weights(config))
-a = 4 * config["angle_repeat"]
-data = {
-    "text": torch.randn(b, config["text_dim"]),
-    "views": torch.randn(b, t, 36, config["view_dim"]),
-    "view_angles": torch.randn(b, t, 36, a),
-    "cand_feats": torch.randn(b, t, cands, config["view_dim"]),
-    "cand_angles": torch.randn(b, t, cands, a),
-    "cand_mask": torch.ones(b, t, cands + 1, dtype=torch.bool),
-    "actions": torch.zeros(b, t, dtype=torch.long),
-    "returns": torch.randn(b, t),
-    "timesteps": torch.arange(t).unsqueeze(0).expand(b, t).contiguous(),
-    "step_mask": torch.ones(b, t, dtype=torch.bool),
-}
+data = random_batch(config, b, t, cands)
 prev = torch.zeros(b, dtype=torch.long)
 best = float("inf")
 for _ in range(repeats):

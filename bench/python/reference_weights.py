@@ -1,5 +1,5 @@
 """Random weights under the Rust model's tensor names and shapes (HF GPT-2 Conv1D layout),
-for the PyTorch references of the benchmarks."""
+and random inputs, for the PyTorch references of the benchmarks."""
 
 import torch
 
@@ -45,3 +45,20 @@ def random_weights(config):
             w[f"{p}.{name}.bias"] = torch.zeros(n_out)
     norm("transformer.ln_f", h)
     return w
+
+
+def random_batch(config, b, t, cands):
+    """Random model inputs `[B, T, ...]` with every step and candidate valid."""
+    a = 4 * config["angle_repeat"]
+    return {
+        "text": torch.randn(b, config["text_dim"]),
+        "views": torch.randn(b, t, 36, config["view_dim"]),
+        "view_angles": torch.randn(b, t, 36, a),
+        "cand_feats": torch.randn(b, t, cands, config["view_dim"]),
+        "cand_angles": torch.randn(b, t, cands, a),
+        "cand_mask": torch.ones(b, t, cands + 1, dtype=torch.bool),
+        "actions": torch.randint(0, cands + 1, (b, t)),
+        "returns": torch.randn(b, t),
+        "timesteps": torch.arange(t).unsqueeze(0).expand(b, t).contiguous(),
+        "step_mask": torch.ones(b, t, dtype=torch.bool),
+    }

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "learner", "python"))
 from vlngpt_policy import VlnGptPolicy  # noqa: E402
-from reference_weights import random_weights  # noqa: E402
+from reference_weights import random_batch, random_weights  # noqa: E402
 
 config = json.loads(sys.argv[1])
 b, t, cands, threads, warmup, measured = (int(x) for x in sys.argv[2:8])
@@ -29,19 +29,7 @@ params = list(w.values())
 policy = VlnGptPolicy.from_weights(config, w)
 optimizer = torch.optim.AdamW(params, lr=1e-4, weight_decay=0.01)
 
-a = 4 * config["angle_repeat"]
-batch = {
-    "text": torch.randn(b, config["text_dim"]),
-    "views": torch.randn(b, t, 36, config["view_dim"]),
-    "view_angles": torch.randn(b, t, 36, a),
-    "cand_feats": torch.randn(b, t, cands, config["view_dim"]),
-    "cand_angles": torch.randn(b, t, cands, a),
-    "cand_mask": torch.ones(b, t, cands + 1, dtype=torch.bool),
-    "actions": torch.randint(0, cands + 1, (b, t)),
-    "returns": torch.randn(b, t),
-    "timesteps": torch.arange(t).unsqueeze(0).expand(b, t).contiguous(),
-    "step_mask": torch.ones(b, t, dtype=torch.bool),
-}
+batch = random_batch(config, b, t, cands)
 
 
 def step():

@@ -13,8 +13,9 @@ use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::{embed_all, small_embedded, venv_python};
 
-fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {
-    let named: Vec<(&str, &Tensor)> = vec![
+/// The model inputs of `batch` under the names `config.json["inputs"]` gives them.
+fn inputs(batch: &SequenceBatch) -> Vec<(&'static str, &Tensor)> {
+    vec![
         ("text", &batch.text),
         ("views", &batch.views),
         ("view_angles", &batch.view_angles),
@@ -25,8 +26,12 @@ fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {
         ("returns", &batch.returns),
         ("timesteps", &batch.timesteps),
         ("step_mask", &batch.step_mask),
-        ("logits", logits),
-    ];
+    ]
+}
+
+fn write_io(path: &Path, batch: &SequenceBatch, logits: &Tensor) {
+    let mut named = inputs(batch);
+    named.push(("logits", logits));
     Tensor::write_safetensors(&named, path).expect("write io file");
 }
 
@@ -92,21 +97,8 @@ fn write_incremental_io(path: &Path, ckpt: &Path, policy: &vlngpt_policy::config
     let logits = Tensor::stack(&logits, 0);
     let k = Tensor::from_slice(&[config.context_steps]);
     let reset = Tensor::from_slice(&reset).view([t, b]);
-    let named: Vec<(&str, &Tensor)> = vec![
-        ("text", &batch.text),
-        ("views", &batch.views),
-        ("view_angles", &batch.view_angles),
-        ("cand_feats", &batch.cand_feats),
-        ("cand_angles", &batch.cand_angles),
-        ("cand_mask", &batch.cand_mask),
-        ("actions", &batch.actions),
-        ("returns", &batch.returns),
-        ("timesteps", &batch.timesteps),
-        ("step_mask", &batch.step_mask),
-        ("logits", &logits),
-        ("context_steps", &k),
-        ("reset", &reset),
-    ];
+    let mut named = inputs(&batch);
+    named.extend([("logits", &logits), ("context_steps", &k), ("reset", &reset)]);
     Tensor::write_safetensors(&named, path).expect("write io file");
 }
 
