@@ -80,15 +80,16 @@ pub fn python_seconds(
     report["seconds"].as_f64().context("no seconds in the PyTorch reference's output")
 }
 
-/// Seconds for T steps of incremental decoding and of full recompute, best of `repeats`.
-pub fn measure(preset: Preset, batch: i64, steps: i64, repeats: usize) -> (f64, f64) {
+/// Seconds for T steps of incremental decoding and, with `full_recompute`, of a full
+/// forward over the history at every step (0 otherwise), best of `repeats`.
+pub fn measure(preset: Preset, batch: i64, steps: i64, repeats: usize, full_recompute: bool) -> (f64, f64) {
     let c = decoding_config(preset);
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), &c);
     let data = random_batch(batch, steps, &c, CANDIDATES);
     let prev = Tensor::zeros([batch], (Kind::Int64, Device::Cpu));
     let mut incremental = f64::MAX;
-    let mut full = f64::MAX;
+    let mut full = if full_recompute { f64::MAX } else { 0.0 };
     for _ in 0..repeats {
         let start = Instant::now();
         let mut policy = IncrementalPolicy::new(&model, batch as usize, Device::Cpu);
@@ -96,11 +97,13 @@ pub fn measure(preset: Preset, batch: i64, steps: i64, repeats: usize) -> (f64, 
             let _ = policy.step(&slice(&data, t, 1), &prev);
         }
         incremental = incremental.min(start.elapsed().as_secs_f64());
-        let start = Instant::now();
-        for t in 0..steps {
-            let _ = tch::no_grad(|| model.forward(&slice(&data, 0, t + 1), false));
+        if full_recompute {
+            let start = Instant::now();
+            for t in 0..steps {
+                let _ = tch::no_grad(|| model.forward(&slice(&data, 0, t + 1), false));
+            }
+            full = full.min(start.elapsed().as_secs_f64());
         }
-        full = full.min(start.elapsed().as_secs_f64());
     }
     (incremental, full)
 }

@@ -272,7 +272,7 @@ fn policy(args: &Args) -> anyhow::Result<serde_json::Value> {
     for (name, preset) in
         [("small", vlngpt_policy::config::Preset::Small), ("paper", vlngpt_policy::config::Preset::Paper)]
     {
-        let (incremental, full) = decoding::measure(preset, 64, 15, 2);
+        let (incremental, full) = decoding::measure(preset, 64, 15, 2, true);
         println!(
             "decoding 15 steps x 64 episodes ({name}): kv-cache {:.3} s, full recompute {:.3} s, speed-up {:.1}x",
             incremental,
@@ -282,7 +282,7 @@ fn policy(args: &Args) -> anyhow::Result<serde_json::Value> {
         let decisions = 64.0 * 15.0 / incremental;
         // the same decoding in PyTorch, measured between two Rust rounds of the same run
         let python = decoding::python_seconds(&args.torch_python, preset, 64, 15, threads, 2)?;
-        let (again, _) = decoding::measure(preset, 64, 15, 2);
+        let (again, _) = decoding::measure(preset, 64, 15, 2, false);
         let rust = incremental.min(again);
         let ratio = python / rust;
         println!(
