@@ -47,9 +47,9 @@ fn fewer_train_instructions_leave_the_validation_splits_as_they_are() {
         assert_eq!(a.instructions.len(), 3);
         assert_eq!(b.instructions, a.instructions[..1]);
     }
-    let too_many = EmbeddedEnv::generate(&EmbeddedConfig { train_instructions_per_path: 4, ..small });
-    let e = too_many.expect_err("more kept than generated is refused").to_string();
-    assert!(e.contains("train_instructions_per_path 4"), "{e}");
+    // a cap above what is generated keeps them all
+    let capped = EmbeddedEnv::generate(&EmbeddedConfig { train_instructions_per_path: 4, ..small }).expect("capped");
+    assert_eq!(capped.splits, all.splits);
 }
 
 #[test]

@@ -58,8 +58,8 @@ pub struct EmbeddedConfig {
     pub val_unseen_paths_per_house: usize,
     /// Instructions per path.
     pub instructions_per_path: usize,
-    /// Instructions kept per train path (at most `instructions_per_path`; the others are
-    /// generated and dropped, so val_seen and val_unseen are the same whatever it is).
+    /// Instructions kept per train path (a cap: all `instructions_per_path` are generated
+    /// and the rest dropped, so val_seen and val_unseen are the same whatever it is).
     /// Fewer instructions cost less text-encoder time.
     pub train_instructions_per_path: usize,
 }
@@ -148,15 +148,6 @@ impl EmbeddedEnv {
                 source,
                 "feature_dim, train_houses, unseen_houses, instructions_per_path and train_instructions_per_path \
                  must be positive",
-            ));
-        }
-        if config.train_instructions_per_path > config.instructions_per_path {
-            return Err(Error::invalid(
-                source,
-                format!(
-                    "train_instructions_per_path {} is more than instructions_per_path {}",
-                    config.train_instructions_per_path, config.instructions_per_path
-                ),
             ));
         }
         let total = config.train_houses + config.unseen_houses;
