@@ -28,21 +28,6 @@ fn random_batch(b: i64, t: i64, c: &PolicyConfig, cands: i64) -> SequenceBatch {
     }
 }
 
-fn slice(batch: &SequenceBatch, start: i64, len: i64) -> SequenceBatch {
-    SequenceBatch {
-        text: batch.text.shallow_clone(),
-        views: batch.views.narrow(1, start, len),
-        view_angles: batch.view_angles.narrow(1, start, len),
-        cand_feats: batch.cand_feats.narrow(1, start, len),
-        cand_angles: batch.cand_angles.narrow(1, start, len),
-        cand_mask: batch.cand_mask.narrow(1, start, len),
-        actions: batch.actions.narrow(1, start, len),
-        returns: batch.returns.narrow(1, start, len),
-        timesteps: batch.timesteps.narrow(1, start, len),
-        step_mask: batch.step_mask.narrow(1, start, len),
-    }
-}
-
 /// The policy shape the decoding benchmarks use for a preset (384-d instructions, 768-d
 /// views, no dropout).
 pub fn decoding_config(preset: Preset) -> PolicyConfig {
@@ -94,13 +79,13 @@ pub fn measure(preset: Preset, batch: i64, steps: i64, repeats: usize, full_reco
         let start = Instant::now();
         let mut policy = IncrementalPolicy::new(&model, batch as usize, Device::Cpu);
         for t in 0..steps {
-            let _ = policy.step(&slice(&data, t, 1), &prev);
+            let _ = policy.step(&data.steps(t, 1), &prev);
         }
         incremental = incremental.min(start.elapsed().as_secs_f64());
         if full_recompute {
             let start = Instant::now();
             for t in 0..steps {
-                let _ = tch::no_grad(|| model.forward(&slice(&data, 0, t + 1), false));
+                let _ = tch::no_grad(|| model.forward(&data.steps(0, t + 1), false));
             }
             full = full.min(start.elapsed().as_secs_f64());
         }

@@ -451,12 +451,26 @@ pub fn read_state(dir: &Path) -> Result<CheckpointState> {
 /// Reads the pre-training state of a checkpoint: its `pretrain.json` (layout 2: from
 /// `state.json`). `None` when the checkpoint has none (one written without pre-training).
 pub fn read_pretrain_state(dir: &Path) -> Result<Option<PretrainState>> {
+    match read_pretrain_file(dir)? {
+        Some(file) => Ok(Some(file)),
+        None => Ok(read_state_file(dir)?.1),
+    }
+}
+
+/// [`read_state`] and [`read_pretrain_state`] together, reading `state.json` once.
+pub fn read_states(dir: &Path) -> Result<(CheckpointState, Option<PretrainState>)> {
+    let (state, embedded) = read_state_file(dir)?;
+    Ok((state, read_pretrain_file(dir)?.or(embedded)))
+}
+
+/// `pretrain.json`, `None` when the checkpoint has no such file.
+fn read_pretrain_file(dir: &Path) -> Result<Option<PretrainState>> {
     let path = dir.join(PRETRAIN_STATE);
     match std::fs::read(&path) {
         Ok(bytes) => serde_json::from_slice(&bytes)
             .map(Some)
             .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("{PRETRAIN_STATE}: {e}") }),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(read_state_file(dir)?.1),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(Error::Io { path, source: e }),
     }
 }

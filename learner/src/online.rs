@@ -246,8 +246,7 @@ impl OnlineTrainer {
         config: OnlineConfig,
         device: Device,
     ) -> Result<Self> {
-        let state = checkpoint::read_state(dir)?;
-        let pretrain = checkpoint::read_pretrain_state(dir)?;
+        let (state, pretrain) = checkpoint::read_states(dir)?;
         let windows = match &pretrain {
             Some(p) => p.config.windows,
             None => {

@@ -201,8 +201,8 @@ impl Pretrainer {
         encoder_identity: &str,
         device: Device,
     ) -> Result<Self> {
-        let state = checkpoint::read_state(dir)?;
-        let pretrain = checkpoint::read_pretrain_state(dir)?.ok_or_else(|| Error::Checkpoint {
+        let (state, pretrain) = checkpoint::read_states(dir)?;
+        let pretrain = pretrain.ok_or_else(|| Error::Checkpoint {
             path: dir.to_path_buf(),
             message: format!("has no {} (not a pre-training checkpoint)", checkpoint::PRETRAIN_STATE),
         })?;

@@ -52,6 +52,26 @@ pub struct SequenceBatch {
     pub step_mask: Tensor,
 }
 
+impl SequenceBatch {
+    /// Steps `start..start + len` of every row (views of the same tensors), e.g. one step
+    /// for incremental decoding.
+    pub fn steps(&self, start: i64, len: i64) -> Self {
+        let cut = |x: &Tensor| x.narrow(1, start, len);
+        Self {
+            text: self.text.shallow_clone(),
+            views: cut(&self.views),
+            view_angles: cut(&self.view_angles),
+            cand_feats: cut(&self.cand_feats),
+            cand_angles: cut(&self.cand_angles),
+            cand_mask: cut(&self.cand_mask),
+            actions: cut(&self.actions),
+            returns: cut(&self.returns),
+            timesteps: cut(&self.timesteps),
+            step_mask: cut(&self.step_mask),
+        }
+    }
+}
+
 /// HAMT's action head.
 #[derive(Debug)]
 struct SapHead {

@@ -78,19 +78,7 @@ fn write_incremental_io(path: &Path, ckpt: &Path, policy: &vlngpt_policy::config
     for s in 0..t {
         let rows: Vec<usize> = (0..b as usize).filter(|&r| reset[(s * b) as usize + r] > 0.0).collect();
         actor.reset_rows(&rows);
-        let step = |x: &Tensor| x.narrow(1, s, 1);
-        let one = SequenceBatch {
-            text: batch.text.shallow_clone(),
-            views: step(&batch.views),
-            view_angles: step(&batch.view_angles),
-            cand_feats: step(&batch.cand_feats),
-            cand_angles: step(&batch.cand_angles),
-            cand_mask: step(&batch.cand_mask),
-            actions: step(&batch.actions),
-            returns: step(&batch.returns),
-            timesteps: step(&batch.timesteps),
-            step_mask: step(&batch.step_mask),
-        };
+        let one = batch.steps(s, 1);
         let prev = if s > 0 { batch.actions.select(1, s - 1) } else { Tensor::zeros([b], (Kind::Int64, Device::Cpu)) };
         logits.push(actor.step(&one, &prev));
     }
