@@ -33,30 +33,42 @@ batch = random_batch(config, b, t, cands)
 
 
 def step():
+    """One optimizer step; returns the perf_counter marks between the phases of the Rust
+    side's split (forward with loss | zero_grad + backward | clipping | AdamW)."""
+    marks = [time.perf_counter()]
     logits = policy.logits(batch, train=True)
     losses = F.cross_entropy(logits.reshape(-1, cands + 1), batch["actions"].reshape(-1), reduction="none")
     mask = batch["step_mask"].reshape(-1).float()
     loss = (losses * mask).sum() / mask.sum()
+    marks.append(time.perf_counter())
     optimizer.zero_grad(set_to_none=False)
     loss.backward()
+    marks.append(time.perf_counter())
     torch.nn.utils.clip_grad_norm_(params, 1.0)
+    marks.append(time.perf_counter())
     optimizer.step()
-    return loss.item()
+    loss.item()
+    marks.append(time.perf_counter())
+    return marks
+
+
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
 
 
 for _ in range(warmup):
     step()
-times = []
-for _ in range(measured):
-    start = time.perf_counter()
-    step()
-    times.append(time.perf_counter() - start)
-times.sort()
-median = times[len(times) // 2]
+runs = [step() for _ in range(measured)]
+times = sorted(m[4] - m[0] for m in runs)
+total = median(times)
+phases = {name: median([m[i + 1] - m[i] for m in runs]) for i, name in enumerate(["forward", "backward", "clip", "optimizer"])}
 print(json.dumps({
-    "seconds_per_step_median": median,
+    "seconds_per_step_median": total,
     "seconds_per_step_all": times,
-    "tokens_per_second": b * 3 * t / median,
+    "phase_seconds_median": phases,
+    "tokens_per_second": b * 3 * t / total,
     "torch_version": torch.__version__,
     "threads": torch.get_num_threads(),
+    "adamw_implementation": "foreach" if optimizer.defaults.get("foreach") is not False else "for-loop",
 }))

@@ -17,6 +17,8 @@ use vlngpt_learner::pretrain::masked_cross_entropy;
 use vlngpt_policy::config::{PolicyConfig, Preset};
 use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 
+use crate::median;
+
 /// Shapes of one measurement.
 #[derive(Debug, Clone, Copy)]
 pub struct Shape {
@@ -66,34 +68,48 @@ pub fn forward_flops(c: &PolicyConfig, s: Shape) -> f64 {
     2.0 * b * (per_sequence + t * per_step + transformer)
 }
 
-/// Seconds per training step (median of `measured` after `warmup`) in Rust.
-pub fn rust_step_seconds(c: &PolicyConfig, s: Shape, warmup: usize, measured: usize) -> f64 {
+/// The phases of one optimizer step, timed separately on both sides (the same split in
+/// `bench/python/train_reference.py`): the forward pass with the loss, clearing the
+/// gradients and the backward pass, gradient clipping, and the AdamW update.
+pub const PHASES: [&str; 4] = ["forward", "backward", "clip", "optimizer"];
+
+/// Median seconds of a training step and of each of its [`PHASES`].
+#[derive(Debug, Clone)]
+pub struct StepProfile {
+    /// Median of whole steps.
+    pub total: f64,
+    /// Median of each phase, in the order of [`PHASES`].
+    pub phases: [f64; 4],
+}
+
+/// Times training steps in Rust (medians of `measured` after `warmup`), phase by phase.
+pub fn rust_step_profile(c: &PolicyConfig, s: Shape, warmup: usize, measured: usize) -> StepProfile {
     tch::manual_seed(0);
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), c);
     let mut optimizer = AdamW::new(&vs, 0.01);
     let batch = random_batch(s, c);
     let mut step = || {
+        let mut marks = [Instant::now(); 5];
         let logits = model.forward(&batch, true);
         let loss = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
+        marks[1] = Instant::now();
         optimizer.zero_grad();
         loss.backward();
+        marks[2] = Instant::now();
         optimizer.clip_grad_norm(1.0);
+        marks[3] = Instant::now();
         optimizer.step(1e-4);
-        loss.double_value(&[])
+        let _ = loss.double_value(&[]);
+        marks[4] = Instant::now();
+        marks
     };
     for _ in 0..warmup {
         step();
     }
-    let mut times: Vec<f64> = (0..measured)
-        .map(|_| {
-            let start = Instant::now();
-            step();
-            start.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    let runs: Vec<[Instant; 5]> = (0..measured).map(|_| step()).collect();
+    let span = |from: usize, to: usize| median(runs.iter().map(|m| (m[to] - m[from]).as_secs_f64()).collect());
+    StepProfile { total: span(0, 4), phases: [span(0, 1), span(1, 2), span(2, 3), span(3, 4)] }
 }
 
 /// Runs the PyTorch reference; returns its JSON report.
@@ -148,16 +164,39 @@ pub fn run(python: &Path, threads: i32, rounds: usize) -> anyhow::Result<Value> 
         let tokens = (shape.batch * 3 * shape.steps) as f64;
         let mut rust = Vec::new();
         let mut torch = Vec::new();
+        let mut rust_phases: [Vec<f64>; 4] = Default::default();
+        let mut torch_phases: [Vec<f64>; 4] = Default::default();
         let mut reports = Vec::new();
         for _ in 0..rounds {
-            rust.push(rust_step_seconds(&c, shape, 2, measured));
+            let profile = rust_step_profile(&c, shape, 2, measured);
+            rust.push(profile.total);
             let report = python_step(python, &c, shape, threads, 2, measured)?;
             torch.push(report["seconds_per_step_median"].as_f64().context("python seconds")?);
+            for (i, phase) in PHASES.iter().enumerate() {
+                rust_phases[i].push(profile.phases[i]);
+                torch_phases[i]
+                    .push(report["phase_seconds_median"][phase].as_f64().with_context(|| format!("python {phase}"))?);
+            }
             reports.push(report);
         }
-        rust.sort_by(f64::total_cmp);
-        torch.sort_by(f64::total_cmp);
-        let (r, p) = (rust[rust.len() / 2], torch[torch.len() / 2]);
+        let (r, p) = (median(rust.clone()), median(torch.clone()));
+        let phases: serde_json::Map<String, Value> = PHASES
+            .iter()
+            .enumerate()
+            .map(|(i, phase)| {
+                let (rp, pp) = (median(rust_phases[i].clone()), median(torch_phases[i].clone()));
+                println!(
+                    "  {name} {phase:>9}: rust {:8.2} ms, pytorch {:8.2} ms, pytorch - rust {:+8.2} ms",
+                    rp * 1e3,
+                    pp * 1e3,
+                    (pp - rp) * 1e3
+                );
+                (
+                    phase.to_string(),
+                    json!({ "rust_seconds": rp, "pytorch_seconds": pp, "ratio_rust_over_pytorch": pp / rp }),
+                )
+            })
+            .collect();
         let flops = 3.0 * forward_flops(&c, shape);
         println!(
             "training {name} (batch {}, K {}): rust {:.0} tokens/s ({:.3} s/step), pytorch {:.0} tokens/s, ratio {:.2}, {:.1} GFLOP/s = {:.0}% of matmul peak",
@@ -177,6 +216,7 @@ pub fn run(python: &Path, threads: i32, rounds: usize) -> anyhow::Result<Value> 
                 "tokens_per_step": tokens,
                 "rust_seconds_per_step": r, "rust_seconds_rounds": rust,
                 "pytorch_seconds_per_step": p, "pytorch_seconds_rounds": torch, "pytorch_reports": reports,
+                "phases": phases,
                 "rust_tokens_per_second": tokens / r, "pytorch_tokens_per_second": tokens / p,
                 "ratio_rust_over_pytorch": p / r, "target_ratio": 1.0,
                 "training_flops_per_step": flops, "rust_flops_per_second": flops / r,

@@ -25,6 +25,9 @@ fn pretrain(run: &Path, cache: &Path, fault: Option<&str>) -> Output {
         "16",
         "--eval-episodes",
         "4",
+        // SAP accuracy only at the end (by default a fifth of the run: every step here)
+        "--eval-every",
+        "100",
         "--env-train-houses",
         "2",
         "--device",

@@ -19,6 +19,7 @@ data:
   VLNGPT_MAX_POLICY_LAG: "2"
   VLNGPT_SEED_TRAJECTORIES: "500"
   VLNGPT_CHECKPOINT_EVERY: "200"
+  # Steps between evaluations, in pre-training (SAP accuracy) and online (greedy rollouts).
   VLNGPT_EVAL_EVERY: "1000"
   VLNGPT_EVAL_EPISODES: "200"
   VLNGPT_DEVICE: "cpu"

@@ -64,6 +64,7 @@ spec:
             - --iterations=$(VLNGPT_PRETRAIN_ITERATIONS)
             - --encoder=$(VLNGPT_ENCODER)
             - --eval-episodes=$(VLNGPT_EVAL_EPISODES)
+            - --eval-every=$(VLNGPT_EVAL_EVERY)
             - --checkpoint-every=$(VLNGPT_CHECKPOINT_EVERY)
             - --device=$(VLNGPT_DEVICE)
           envFrom:

@@ -43,6 +43,9 @@ pub struct LocalArgs {
     /// Pre-training steps.
     #[arg(long, default_value_t = 800)]
     pub pretrain_iterations: i64,
+    /// Pre-training steps between SAP evaluations (default: a fifth of the run).
+    #[arg(long)]
+    pub pretrain_eval_every: Option<i64>,
     /// Replay shards.
     #[arg(long, default_value_t = 2)]
     pub shards: usize,
@@ -110,6 +113,9 @@ fn pretrain_stage(
         None => {
             let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
             config.seed = args.seed;
+            if let Some(e) = args.pretrain_eval_every {
+                config.eval_every = e;
+            }
             args.windows.apply(&mut config);
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
             Pretrainer::new(data, texts.clone(), identity, config, vlngpt_common::sim::SimConfig::default(), device)?
