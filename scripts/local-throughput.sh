@@ -10,7 +10,8 @@
 #   PRETRAINED_RUN_DIR  a `vlngpt local` run directory whose pretrain/ holds a finished
 #                       checkpoint and baseline.json (pre-training is reused, not rerun)
 #   ONLINE_ITERATIONS   learner steps per configuration (default 100)
-# VLNGPT: the binary (default target/release/vlngpt).
+# VLNGPT: the binary (default target/release/vlngpt). Run it from the repository root:
+# instruction embeddings are cached under ./runs/cache, as `vlngpt local` does by default.
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -28,8 +29,8 @@ mkdir -p "$out"
 for actors in 1 2; do
   for slots in 8 32; do
     run="$out/a$actors-s$slots"
-    if [ -e "$run/summary.json" ]; then
-      echo "[throughput] $run done, kept"
+    if [ -e "$run/summary.json" ] && python3 -c "import json, sys; sys.exit(json.load(open('$run/summary.json'))['online_steps'] != $iterations)"; then
+      echo "[throughput] $run done with $iterations learner steps, kept"
       continue
     fi
     rm -rf "$run"

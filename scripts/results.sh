@@ -53,6 +53,8 @@ HEAD
     runs/exp5/base runs/exp5/drop0 runs/exp5/h432 --against runs/exp5/base
   section "More pre-training levers at 216 houses (vlngpt pretrain, seed 0): --lr 0.002; --env-train-instructions 1 --iterations 1200 (a third of the text-encoder time, 1.5x the steps); --feature-dropout 0.3" \
     runs/exp5/base runs/exp6/lr2e3 runs/exp6/instr1-1200 runs/exp6/fd03 --against runs/exp5/base
+  section "Training budget at 216 houses: twice the default's steps (vlngpt pretrain --iterations 1600, seed 0)" \
+    runs/exp5/base runs/exp7/it1600 --against runs/exp5/base
   section "Fine-tuning the seed-0 216-house checkpoint (runs/exp5/base): ODT + teacher term (lr 3e-5); teacher term alone (lr 3e-4); pure ODT with --temperature-lr 0.05 (λ adapts: 0.01 → 0.0002)" \
     runs/exp6/odt-teacher-300 runs/exp6/teacher-lr3e4 runs/exp6/odt-tlr005
   section "Noisy-teacher pre-training data, then ODT fine-tuning (vlngpt local --perturbed-fraction 0.3, seed 0)" \

@@ -13,6 +13,7 @@ import time
 
 import torch
 import torch.nn.functional as F
+import torch.optim.optimizer as torch_optimizer
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "learner", "python"))
 from vlngpt_policy import VlnGptPolicy  # noqa: E402
@@ -70,5 +71,6 @@ print(json.dumps({
     "tokens_per_second": b * 3 * t / total,
     "torch_version": torch.__version__,
     "threads": torch.get_num_threads(),
-    "adamw_implementation": "foreach" if optimizer.defaults.get("foreach") is not False else "for-loop",
+    # what torch.optim picks when neither fused nor foreach is asked for (for-loop on CPU)
+    "adamw_implementation": "foreach" if torch_optimizer._default_to_fused_or_foreach(params, False, False)[1] else "for-loop",
 }))

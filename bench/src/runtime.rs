@@ -1,6 +1,6 @@
 //! Runtime benchmarks: replay insert and sample throughput per shard over loopback gRPC
 //! against the same store used in-process, and weight-broadcast time for the small and
-//! paper presets to 1, 4 and 8 subscribers.
+//! paper presets to 1–32 subscribers, for a first version and in steady state.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -132,12 +132,14 @@ async fn replay_bench(n: u64, sync: SyncPolicy, sample_batch: u32, sample_calls:
     }))
 }
 
-async fn broadcast_bench(preset: Preset, subscribers: usize, half: bool) -> anyhow::Result<(f64, usize)> {
+/// Seconds until every subscriber holds a newly published version: the first one after
+/// the subscribers' initial version (written into fresh memory) and the one after that
+/// (written into the buffer of the version two back, as in a long run), its bytes, and how
+/// many subscribers did write that second one into a recycled buffer.
+async fn broadcast_bench(preset: Preset, subscribers: usize, half: bool) -> anyhow::Result<([f64; 2], usize, usize)> {
     let config = PolicyConfig::preset(preset, 384, 768);
     let vs = VarStore::new(tch::Device::Cpu);
     let _model = VlnGpt::new(&vs.root(), &config);
-    let snap = snapshot(&vs, 2, 0, half, 1)?;
-    let bytes = snap.data.len();
     let cancel = CancellationToken::new();
     let shared = LearnerShared::new(LearnerMetrics::new(), cancel.clone());
     let first = snapshot(&vs, 1, 0, half, 1)?;
@@ -171,17 +173,24 @@ async fn broadcast_bench(preset: Preset, subscribers: usize, half: bool) -> anyh
             rx.changed().await?;
         }
     }
-    let start = Instant::now();
-    shared.publish(snap);
-    for rx in &mut receivers {
-        while rx.borrow().as_ref().is_none_or(|w| w.version < 2) {
-            rx.changed().await?;
+    let mut secs = [0.0; 2];
+    let mut bytes = 0;
+    for (i, version) in [2, 3].into_iter().enumerate() {
+        let snap = snapshot(&vs, version, 0, half, 1)?;
+        bytes = snap.data.len();
+        let start = Instant::now();
+        shared.publish(snap);
+        for rx in &mut receivers {
+            while rx.borrow().as_ref().is_none_or(|w| w.version < version) {
+                rx.changed().await?;
+            }
         }
+        secs[i] = start.elapsed().as_secs_f64();
     }
-    let secs = start.elapsed().as_secs_f64();
+    let recycled = receivers.iter().filter(|rx| rx.borrow().as_ref().is_some_and(|w| w.recycled)).count();
     cancel.cancel();
     let _ = server.await;
-    Ok((secs, bytes))
+    Ok((secs, bytes, recycled))
 }
 
 /// Runs the runtime benchmarks; prints and returns JSON.
@@ -217,20 +226,24 @@ pub fn run(trajectories: u64) -> anyhow::Result<Value> {
             let counts: &[usize] = if name == "paper" { &[1, 4, 8, 16] } else { &[1, 4, 8, 16, 32] };
             let mut one_stream = None;
             for &n in counts {
-                let (secs, bytes) = broadcast_bench(preset, n, half).await?;
+                let ([cold, steady], bytes, recycled) = broadcast_bench(preset, n, half).await?;
                 // the loopback limit: the bytes to deliver at the rate one large gRPC stream
-                // (one subscriber) reaches in this run
-                let single = *one_stream.get_or_insert(secs);
+                // (one subscriber, in steady state) reaches in this run
+                let single = *one_stream.get_or_insert(steady);
                 let limit = single * n as f64;
                 println!(
-                    "weight broadcast ({name}, {:.1} MB compressed) to {n} subscriber(s): {secs:.3} s ({:.2}x the loopback limit of {limit:.3} s, one stream at {:.0} MB/s)",
+                    "weight broadcast ({name}, {:.1} MB compressed) to {n} subscriber(s): {steady:.3} s in steady state ({:.2}x the loopback limit of {limit:.3} s, one stream at {:.0} MB/s); first version into fresh memory {cold:.3} s; {recycled} of {n} wrote the second into a recycled buffer",
                     bytes as f64 / 1e6,
-                    secs / limit,
+                    steady / limit,
                     bytes as f64 / single / 1e6
                 );
                 rows.insert(
                     n.to_string(),
-                    json!({ "seconds": secs, "compressed_bytes": bytes, "loopback_limit_seconds": limit, "over_limit": secs / limit }),
+                    json!({
+                        "steady_seconds": steady, "first_version_seconds": cold, "recycled_subscribers": recycled,
+                        "compressed_bytes": bytes,
+                        "loopback_limit_seconds": limit, "over_limit": steady / limit,
+                    }),
                 );
             }
             broadcast.insert(name.to_string(), Value::Object(rows));

@@ -221,9 +221,9 @@ fn pretrain_then_eval_a_checkpoint() {
         "30",
         "--batch-size",
         "16",
-        // SAP accuracy at the end only (by default every sixth step here)
+        // SAP accuracy mid-run and at the end (by default every sixth step here)
         "--eval-every",
-        "100",
+        "15",
         "--encoder",
         "hash",
         "--hash-dim",
@@ -249,7 +249,15 @@ fn pretrain_then_eval_a_checkpoint() {
     ] {
         assert!(run.join(f).exists(), "{f} missing");
     }
-    assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics").lines().count(), 30);
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics");
+    assert_eq!(metrics.lines().count(), 30);
+    let evaluated: Vec<u64> = metrics
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json"))
+        .filter(|v| v.get("sap_accuracy").is_some())
+        .map(|v| v["step"].as_u64().expect("step"))
+        .collect();
+    assert_eq!(evaluated, vec![15, 30], "SAP accuracy every --eval-every steps and at the end");
     let out = dir.path().join("eval");
     let text = ok(&[
         "eval",

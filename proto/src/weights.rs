@@ -88,6 +88,9 @@ pub struct ReceivedWeights {
     pub crc32: u32,
     /// `float32` or `float16`, as every chunk said.
     pub dtype: String,
+    /// Whether it was written into the recycled buffer of an earlier version (no fresh
+    /// memory taken).
+    pub recycled: bool,
 }
 
 /// The dtypes a snapshot may hold.
@@ -114,9 +117,39 @@ pub struct Assembly {
     dtype: String,
     /// CRC-32 of the chunks so far, computed as they arrive (while they are in cache).
     crc: crc32fast::Hasher,
+    /// A finished version's buffer that nothing references any more, written over by the
+    /// next version that fits in it: fresh pages cost a fault and a clearing each, which
+    /// for hundreds of megabytes per version is a large part of receiving it.
+    spare: Option<BytesMut>,
+    /// Whether the version being assembled is written into a recycled buffer.
+    recycled: bool,
 }
 
 impl Assembly {
+    /// Offers the buffer of a version nobody holds any more for the next version to be
+    /// written into (kept when `weights` is the only reference to its bytes).
+    pub fn recycle(&mut self, weights: ReceivedWeights) {
+        if let Ok(mut buffer) = weights.data.try_into_mut() {
+            buffer.clear();
+            self.spare = Some(buffer);
+        }
+    }
+
+    /// An empty buffer for a version of `total` bytes and whether it is recycled: the
+    /// spare, or the buffer of a version left unfinished, when it is large enough (the
+    /// other is dropped). Fresh buffers get 1/16 headroom, so that a later version a little
+    /// larger (compressed sizes vary) still fits.
+    fn buffer_for(&mut self, total: usize) -> (BytesMut, bool) {
+        let unfinished = std::mem::take(&mut self.buffer);
+        match [self.spare.take(), Some(unfinished)].into_iter().flatten().find(|b| b.capacity() >= total) {
+            Some(mut b) => {
+                b.clear();
+                (b, true)
+            }
+            None => (BytesMut::with_capacity(total + total / 16), false),
+        }
+    }
+
     /// Adds a chunk; returns a complete version when this was its last chunk, or says what
     /// is wrong with the chunk (naming `WeightChunk`).
     pub fn push(&mut self, c: pb::WeightChunk) -> std::result::Result<Option<ReceivedWeights>, String> {
@@ -136,12 +169,15 @@ impl Assembly {
             return Err(format!("WeightChunk: dtype {} after chunks of {}", c.dtype, self.dtype));
         }
         if c.index == 0 {
+            let (buffer, recycled) = self.buffer_for(c.total_bytes as usize);
             *self = Assembly {
                 version: c.version,
                 next: 0,
-                buffer: BytesMut::with_capacity(c.total_bytes as usize),
+                buffer,
                 dtype: c.dtype.clone(),
                 crc: crc32fast::Hasher::new(),
+                spare: None,
+                recycled,
             };
         }
         if c.version != self.version || c.index != self.next || c.count == 0 || c.index >= c.count {
@@ -164,7 +200,13 @@ impl Assembly {
         if data.len() as u64 != c.total_bytes || crc != c.crc32 {
             return Err(format!("WeightChunk: version {} failed its length or checksum check", c.version));
         }
-        Ok(Some(ReceivedWeights { version: c.version, data, crc32: c.crc32, dtype: std::mem::take(&mut self.dtype) }))
+        Ok(Some(ReceivedWeights {
+            version: c.version,
+            data,
+            crc32: c.crc32,
+            dtype: std::mem::take(&mut self.dtype),
+            recycled: self.recycled,
+        }))
     }
 }
 
@@ -178,6 +220,7 @@ pub async fn run_subscriber(
 ) -> Result<(), String> {
     let client = learner_client(&endpoint, Duration::from_secs(5), &security)?;
     let mut backoff = Duration::from_millis(100);
+    let mut spare = None;
     loop {
         let have = out.borrow().as_ref().map_or(0, |w| w.version);
         let mut c = client.clone();
@@ -190,7 +233,7 @@ pub async fn run_subscriber(
         match opened {
             Ok(stream) => {
                 let mut stream = stream.into_inner();
-                let mut assembly = Assembly::default();
+                let mut assembly = Assembly { spare: spare.take(), ..Assembly::default() };
                 loop {
                     let next = tokio::select! {
                         m = stream.message() => m,
@@ -205,7 +248,13 @@ pub async fn run_subscriber(
                                     bytes = weights.data.len(),
                                     "weights received"
                                 );
-                                out.send_replace(Some(Arc::new(weights)));
+                                // the version before is written over by the next one
+                                // once nobody (the actor loading it) holds it any more
+                                if let Some(previous) = out.send_replace(Some(Arc::new(weights))) {
+                                    if let Ok(previous) = Arc::try_unwrap(previous) {
+                                        assembly.recycle(previous);
+                                    }
+                                }
                             }
                             Ok(None) => {}
                             Err(reason) => {
@@ -220,6 +269,8 @@ pub async fn run_subscriber(
                         }
                     }
                 }
+                // the spare, or else the buffer of a version the stream left unfinished
+                spare = assembly.spare.take().or_else(|| Some(std::mem::take(&mut assembly.buffer)));
             }
             Err(status) => tracing::warn!(%endpoint, %status, "cannot subscribe to weights; retrying"),
         }
@@ -272,5 +323,39 @@ mod tests {
         let mut half = chunk(7, 1, 2, b"def", 6, crc);
         half.dtype = "float16".into();
         assert!(a.push(half).expect_err("mixed").contains("dtype"));
+    }
+
+    #[test]
+    fn a_recycled_buffer_is_written_over_by_the_next_version() {
+        let (first, second) = (crc32fast::hash(b"abcdef"), crc32fast::hash(b"uvwxyz"));
+        let mut a = Assembly::default();
+        a.push(chunk(1, 0, 2, b"abc", 6, first)).expect("first");
+        let w = a.push(chunk(1, 1, 2, b"def", 6, first)).expect("second").expect("complete");
+        let old = w.data.as_ptr();
+        a.recycle(w);
+        a.push(chunk(2, 0, 2, b"uvw", 6, second)).expect("first");
+        let w = a.push(chunk(2, 1, 2, b"xyz", 6, second)).expect("second").expect("complete");
+        assert_eq!((w.version, &w.data[..]), (2, &b"uvwxyz"[..]));
+        assert_eq!(w.data.as_ptr(), old, "the recycled buffer holds the new version");
+        assert!(w.recycled);
+        // a buffer still referenced elsewhere is not recycled
+        let held = w.data.clone();
+        a.recycle(w);
+        a.push(chunk(3, 0, 1, b"abcdef", 6, first)).expect("whole");
+        assert_eq!(&held[..], b"uvwxyz", "bytes someone holds are never written over");
+        // a spare too small for the next version is not used
+        let mut a = Assembly::default();
+        let w = a.push(chunk(4, 0, 1, b"ab", 2, crc32fast::hash(b"ab"))).expect("one").expect("complete");
+        a.recycle(w);
+        let w = a.push(chunk(5, 0, 1, b"abcdef", 6, first)).expect("one").expect("complete");
+        assert_eq!(&w.data[..], b"abcdef");
+        assert!(!w.recycled, "a spare too small is not used");
+        // a version that starts over mid-way reuses the unfinished buffer, none of it stale
+        let mut a = Assembly::default();
+        a.push(chunk(6, 0, 2, b"abc", 6, first)).expect("first half");
+        a.push(chunk(7, 0, 2, b"uvw", 6, second)).expect("a new version's first chunk");
+        let w = a.push(chunk(7, 1, 2, b"xyz", 6, second)).expect("second").expect("complete");
+        assert_eq!(&w.data[..], b"uvwxyz");
+        assert!(w.recycled);
     }
 }

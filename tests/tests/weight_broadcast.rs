@@ -98,19 +98,34 @@ async fn a_stalled_subscriber_does_not_hold_up_the_others() {
         tokio::spawn(run_subscriber(addr.clone(), format!("actor-{i}"), tx, Default::default(), cancel.clone()));
         receivers.push(rx);
     }
+    // the first subscriber's version-1 bytes stay held (as by an actor still loading them);
+    // the others let go of theirs, so their version 3 is written into version 1's buffer
+    let mut held = None;
     for version in 1..=3 {
+        let snap = snapshot(version, MIB);
+        let expected = snap.crc32;
         if version > 1 {
-            shared.publish(snapshot(version, MIB));
+            shared.publish(snap);
         }
-        for rx in &mut receivers {
+        for (i, rx) in receivers.iter_mut().enumerate() {
             tokio::time::timeout(Duration::from_secs(30), wait_for(rx, version))
                 .await
                 .expect("every reading subscriber gets the version despite the stalled one");
             let w = rx.borrow().clone().expect("weights");
             assert_eq!(w.data.len(), MIB << 20);
             assert_eq!(crc32fast::hash(&w.data), w.crc32, "complete and intact");
+            assert_eq!(w.crc32, expected, "the bytes of version {version}");
+            // from version 3 on, each is written into the buffer of the version two back
+            assert_eq!(w.recycled, version == 3 && i > 0, "receiver {i}, version {version}");
+            if i == 0 && version == 1 {
+                // the bytes only, as an actor would keep a slice of them: the version's
+                // record itself is let go
+                held = Some(w.data.clone());
+            }
         }
     }
+    let held = held.expect("held");
+    assert_eq!(crc32fast::hash(&held), snapshot(1, MIB).crc32, "bytes someone holds are never written over");
     // the stalled stream resumes: it finishes the version it was on, then gets the newest,
     // never the ones in between
     let (_client, mut stream) = stalled.pop().expect("a stalled stream");
