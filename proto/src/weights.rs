@@ -350,6 +350,18 @@ mod tests {
         let w = a.push(chunk(5, 0, 1, b"abcdef", 6, first)).expect("one").expect("complete");
         assert_eq!(&w.data[..], b"abcdef");
         assert!(!w.recycled, "a spare too small is not used");
+        // a later version a little larger still fits in a recycled buffer (the headroom
+        // survives freezing and thawing)
+        let (small, large) = (vec![1u8; 32], vec![2u8; 34]);
+        let mut a = Assembly::default();
+        let mut c = chunk(8, 0, 1, b"", 32, crc32fast::hash(&small));
+        c.data = Bytes::from(small);
+        let w = a.push(c).expect("one").expect("complete");
+        a.recycle(w);
+        let mut c = chunk(9, 0, 1, b"", 34, crc32fast::hash(&large));
+        c.data = Bytes::from(large.clone());
+        let w = a.push(c).expect("one").expect("complete");
+        assert_eq!((&w.data[..], w.recycled), (&large[..], true));
         // a version that starts over mid-way reuses the unfinished buffer, none of it stale
         let mut a = Assembly::default();
         a.push(chunk(6, 0, 2, b"abc", 6, first)).expect("first half");
