@@ -10,23 +10,9 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 use vlngpt_policy::config::{PolicyConfig, Preset};
 use vlngpt_policy::inference::IncrementalPolicy;
-use vlngpt_policy::model::{SequenceBatch, VlnGpt};
+use vlngpt_policy::model::VlnGpt;
 
-fn random_batch(b: i64, t: i64, c: &PolicyConfig, cands: i64) -> SequenceBatch {
-    let f = (Kind::Float, Device::Cpu);
-    SequenceBatch {
-        text: Tensor::randn([b, c.text_dim], f),
-        views: Tensor::randn([b, t, 36, c.view_dim], f),
-        view_angles: Tensor::randn([b, t, 36, c.angle_dim()], f),
-        cand_feats: Tensor::randn([b, t, cands, c.view_dim], f),
-        cand_angles: Tensor::randn([b, t, cands, c.angle_dim()], f),
-        cand_mask: Tensor::ones([b, t, cands + 1], (Kind::Bool, Device::Cpu)),
-        actions: Tensor::zeros([b, t], (Kind::Int64, Device::Cpu)),
-        returns: Tensor::randn([b, t], f),
-        timesteps: Tensor::arange(t, (Kind::Int64, Device::Cpu)).unsqueeze(0).expand([b, t], false).contiguous(),
-        step_mask: Tensor::ones([b, t], (Kind::Bool, Device::Cpu)),
-    }
-}
+use crate::training::{random_batch, Shape};
 
 /// The policy shape the decoding benchmarks use for a preset (384-d instructions, 768-d
 /// views, no dropout).
@@ -71,7 +57,7 @@ pub fn measure(preset: Preset, batch: i64, steps: i64, repeats: usize, full_reco
     let c = decoding_config(preset);
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), &c);
-    let data = random_batch(batch, steps, &c, CANDIDATES);
+    let data = random_batch(Shape { batch, steps, candidates: CANDIDATES }, &c);
     let prev = Tensor::zeros([batch], (Kind::Int64, Device::Cpu));
     let mut incremental = f64::MAX;
     let mut full = if full_recompute { f64::MAX } else { 0.0 };

@@ -39,7 +39,9 @@ pub fn bench_config(preset: Preset, steps: i64) -> PolicyConfig {
     c
 }
 
-fn random_batch(s: Shape, c: &PolicyConfig) -> SequenceBatch {
+/// Random model inputs of shape `s`, every step and candidate valid (the same inputs as
+/// `random_batch` in `bench/python/reference_weights.py`).
+pub fn random_batch(s: Shape, c: &PolicyConfig) -> SequenceBatch {
     let f = (Kind::Float, Device::Cpu);
     let (b, t) = (s.batch, s.steps);
     SequenceBatch {

@@ -135,6 +135,12 @@ impl Assembly {
         }
     }
 
+    /// What the next stream's assembly may write into: the spare, or else the buffer of a
+    /// version this one left unfinished.
+    pub fn into_spare(mut self) -> Option<BytesMut> {
+        self.spare.take().or_else(|| Some(self.buffer).filter(|b| b.capacity() > 0))
+    }
+
     /// An empty buffer for a version of `total` bytes and whether it is recycled: the
     /// spare, or the buffer of a version left unfinished, when it is large enough (the
     /// other is dropped). Fresh buffers get 1/16 headroom, so that a later version a little
@@ -269,8 +275,7 @@ pub async fn run_subscriber(
                         }
                     }
                 }
-                // the spare, or else the buffer of a version the stream left unfinished
-                spare = assembly.spare.take().or_else(|| Some(std::mem::take(&mut assembly.buffer)));
+                spare = assembly.into_spare();
             }
             Err(status) => tracing::warn!(%endpoint, %status, "cannot subscribe to weights; retrying"),
         }
