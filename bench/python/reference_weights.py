@@ -20,6 +20,8 @@ def random_weights(config):
 
     if config["text_dim"] != config["view_dim"]:
         linear("text_proj", config["text_dim"], config["view_dim"])
+    if config.get("observation_embedding", "feature") == "feature_angle":
+        linear("obs_embed", vin, config["view_dim"])
     linear("view_pool", vin, 1)
     linear("embed_state", 2 * vin, h)
     linear("embed_action", vin, h)

@@ -14,7 +14,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 use vlngpt_learner::optim::AdamW;
 use vlngpt_learner::pretrain::masked_cross_entropy;
-use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::config::{ObservationEmbedding, PolicyConfig, Preset};
 use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 
 use crate::median;
@@ -65,7 +65,12 @@ pub fn forward_flops(c: &PolicyConfig, s: Shape) -> f64 {
     let (h, vin) = (c.n_embd as f64, c.view_in() as f64);
     let n = 3.0 * t;
     let per_sequence = if c.text_dim != c.view_dim { (c.text_dim * c.view_dim) as f64 } else { 0.0 };
-    let per_step = 36.0 * vin + 2.0 * vin * h + vin * h + h + k * vin * h + k * h * h + k * h;
+    // the observation embedding of the 36 views and the candidates
+    let observe = match c.observation_embedding {
+        ObservationEmbedding::Feature => 0.0,
+        ObservationEmbedding::FeatureAngle => (36.0 + k - 1.0) * vin * c.view_dim as f64,
+    };
+    let per_step = observe + 36.0 * vin + 2.0 * vin * h + vin * h + h + k * vin * h + k * h * h + k * h;
     let transformer = c.n_layer as f64 * (n * 12.0 * h * h + 2.0 * n * n * h);
     2.0 * b * (per_sequence + t * per_step + transformer)
 }

@@ -123,6 +123,12 @@ class VlnGptPolicy:
         time = F.embedding(timesteps.long().clamp(0, c["max_timestep"] - 1), self.w["embed_timestep.weight"])
         return self._linear("embed_action", fused) + time
 
+    def observe(self, feats, angles):
+        """The observation embedding o^E of view features with their angle features."""
+        if "obs_embed.weight" in self.w:
+            return self._linear("obs_embed", torch.cat([feats, angles], -1))
+        return feats
+
     def embed_steps(self, batch):
         """Per-step token embeddings (before LayerNorm) and candidates, as a dict."""
         c = self.config
@@ -132,10 +138,11 @@ class VlnGptPolicy:
         if "text_proj.weight" in self.w:
             x = self._linear("text_proj", x)
         x = x.view(b, 1, 1, -1)
-        fused = torch.cat([x * views, batch["view_angles"].float()], -1)
+        fused = torch.cat([x * self.observe(views, batch["view_angles"].float()), batch["view_angles"].float()], -1)
         weights = self._linear("view_pool", fused).softmax(2)
         state_in = torch.cat([(fused * weights).sum(2), fused.mean(2)], -1)
-        cands = torch.cat([x * batch["cand_feats"].float(), batch["cand_angles"].float()], -1)
+        cand_angles = batch["cand_angles"].float()
+        cands = torch.cat([x * self.observe(batch["cand_feats"].float(), cand_angles), cand_angles], -1)
         vin = cands.shape[-1]
         stop = self.w["stop_feature"].view(1, 1, 1, vin).expand(b, t, 1, vin)
         fused_cands = torch.cat([stop, cands], 2)

@@ -126,6 +126,9 @@ impl Pretrainer {
         if let Some(p) = config.feature_dropout {
             policy.feature_dropout = p;
         }
+        if let Some(o) = config.observation_embedding {
+            policy.observation_embedding = o;
+        }
         policy.validate()?;
         let identity = RunIdentity {
             data: data_identity(data),

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
-use vlngpt_policy::config::Preset;
+use vlngpt_policy::config::{ObservationEmbedding, Preset};
 
 /// Pre-training settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -39,6 +39,9 @@ pub struct PretrainConfig {
     /// Environmental feature dropout (`PolicyConfig::feature_dropout`; 0 when `None`).
     #[serde(default)]
     pub feature_dropout: Option<f64>,
+    /// Observation embedding override (the preset's when `None`).
+    #[serde(default)]
+    pub observation_embedding: Option<ObservationEmbedding>,
     /// Initialise the transformer blocks from an HF GPT-2 safetensors file (the paper's
     /// language-pretraining ablation; widths and depth must match the preset).
     #[serde(default)]
@@ -84,6 +87,7 @@ impl PretrainConfig {
             context_steps: 16,
             dropout: None,
             feature_dropout: None,
+            observation_embedding: None,
             init_gpt2: None,
             windows: WindowStart::default(),
             perturbed_fraction: 0.0,

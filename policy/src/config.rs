@@ -32,6 +32,44 @@ pub struct PolicyConfig {
     /// as if the window came from a house that looks different). 0 turns it off.
     #[serde(default)]
     pub feature_dropout: f64,
+    /// What the instruction gates in `x ⊙ o^E` (the default for policies saved without the
+    /// field is [`ObservationEmbedding::Feature`], what they were trained with).
+    #[serde(default)]
+    pub observation_embedding: ObservationEmbedding,
+}
+
+/// The observation embedding `o^E` of a view (or candidate) that the instruction gates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObservationEmbedding {
+    /// The view feature itself; its direction enters only beside the gated product, so
+    /// the instruction cannot select a view by where it points ("turn left").
+    #[default]
+    Feature,
+    /// A learned linear embedding of the view feature and its angle features, as HAMT
+    /// embeds an observation (image and orientation together), so `x ⊙ o^E` can gate
+    /// direction as well as content.
+    FeatureAngle,
+}
+
+impl std::str::FromStr for ObservationEmbedding {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "feature" => Ok(Self::Feature),
+            "feature-angle" | "feature_angle" => Ok(Self::FeatureAngle),
+            other => Err(format!("unknown observation embedding '{other}' (expected feature or feature-angle)")),
+        }
+    }
+}
+
+impl std::fmt::Display for ObservationEmbedding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Feature => "feature",
+            Self::FeatureAngle => "feature-angle",
+        })
+    }
 }
 
 /// Named presets.
@@ -79,6 +117,7 @@ impl PolicyConfig {
             // conditioning returns are outcomes in [0, 1] (vlngpt_common::returns)
             return_scale: 1.0,
             feature_dropout: 0.0,
+            observation_embedding: ObservationEmbedding::FeatureAngle,
         }
     }
 
@@ -87,7 +126,8 @@ impl PolicyConfig {
         4 * self.angle_repeat
     }
 
-    /// Width of a fused view with its angles (`x ⊙ o` ⊕ angle).
+    /// Width of a fused view with its angles (`x ⊙ o^E` ⊕ angle; `o^E` has the view
+    /// feature's width, and `x` is projected to it when the widths differ).
     pub fn view_in(&self) -> i64 {
         self.view_dim + self.angle_dim()
     }

@@ -3,9 +3,12 @@
 //! LayerNorm on the stacked embeddings and no position embedding; the action is predicted
 //! at the state token by f_SAP over the navigable candidates plus STOP.
 //!
-//! State: each of the 36 views is fused with the instruction, `s_{t,i} = x ⊙ o_{t,i}`
+//! State: each of the 36 views is fused with the instruction, `s_{t,i} = x ⊙ o^E_{t,i}`
 //! (`x` linearly projected to the view width when the widths differ), and concatenated
-//! with its angle features relative to the agent. The 36 fused views are pooled into the
+//! with its angle features relative to the agent. The observation embedding `o^E` is by
+//! default a linear layer over the view feature and its angle features together, as HAMT
+//! embeds an observation, so the instruction can gate direction as well as content
+//! ([`ObservationEmbedding`]). The 36 fused views are pooled into the
 //! state token by concatenating an attention pool (softmax of a learned score per view) and
 //! the mean: the attention pool lets the instruction pick out the views that matter, the
 //! mean keeps the whole panorama's context; a single linear layer then maps them to the
@@ -14,13 +17,13 @@
 //! (Linear, ReLU, LayerNorm, Dropout, Linear) applied to `h_t ⊙ W c_i`.
 //!
 //! Tensor names (exported as they are): `transformer.*` (HF GPT-2), `text_proj`,
-//! `view_pool`, `embed_state`, `embed_action`, `embed_return`, `embed_timestep`, `embed_ln`,
+//! `obs_embed`, `view_pool`, `embed_state`, `embed_action`, `embed_return`, `embed_timestep`, `embed_ln`,
 //! `stop_feature`, `cand_proj`, `sap_head.{fc1,ln,fc2}`.
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-use super::config::PolicyConfig;
+use super::config::{ObservationEmbedding, PolicyConfig};
 use super::gpt2::{Gpt2, LayerCache};
 
 /// Additive mask value for disallowed attention and candidates (finite, so fully masked
@@ -101,6 +104,7 @@ impl SapHead {
 pub struct VlnGpt {
     config: PolicyConfig,
     text_proj: Option<nn::Linear>,
+    obs_embed: Option<nn::Linear>,
     view_pool: nn::Linear,
     embed_state: nn::Linear,
     embed_action: nn::Linear,
@@ -135,9 +139,12 @@ impl VlnGpt {
         let vin = config.view_in();
         let text_proj = (config.text_dim != config.view_dim)
             .then(|| nn::linear(p / "text_proj", config.text_dim, config.view_dim, Default::default()));
+        let obs_embed = (config.observation_embedding == ObservationEmbedding::FeatureAngle)
+            .then(|| nn::linear(p / "obs_embed", vin, config.view_dim, Default::default()));
         Self {
             config: config.clone(),
             text_proj,
+            obs_embed,
             view_pool: nn::linear(p / "view_pool", vin, 1, Default::default()),
             embed_state: nn::linear(p / "embed_state", 2 * vin, h, Default::default()),
             embed_action: nn::linear(p / "embed_action", vin, h, Default::default()),
@@ -168,6 +175,15 @@ impl VlnGpt {
         }
     }
 
+    /// The observation embedding `o^E` `[.., V]` of view features `[.., V]` with their
+    /// angle features `[.., A]`.
+    fn observe(&self, feats: &Tensor, angles: &Tensor) -> Tensor {
+        match &self.obs_embed {
+            Some(embed) => embed.forward(&Tensor::cat(&[feats, angles], -1)),
+            None => feats.shallow_clone(),
+        }
+    }
+
     /// Embeds steps `[B, T, ...]` (the action tokens of the batch's actions included).
     pub fn embed_steps(&self, batch: &SequenceBatch) -> StepEmbeddings {
         self.embed_steps_with(batch, false)
@@ -187,14 +203,16 @@ impl VlnGpt {
         } else {
             x
         };
-        // panorama: x ⊙ o_i ⊕ angle_i, pooled by attention and mean
-        let fused = Tensor::cat(&[&x * &batch.views, batch.view_angles.shallow_clone()], -1);
+        // panorama: x ⊙ o^E_i ⊕ angle_i, pooled by attention and mean
+        let views = self.observe(&batch.views, &batch.view_angles);
+        let fused = Tensor::cat(&[&x * views, batch.view_angles.shallow_clone()], -1);
         let weights = self.view_pool.forward(&fused).softmax(2, Kind::Float);
         let attended = (&fused * weights).sum_dim_intlist(2, false, Kind::Float);
         let mean = fused.mean_dim(2, false, Kind::Float);
         let state_in = Tensor::cat(&[attended, mean], -1);
         // candidates: STOP first
-        let cands = Tensor::cat(&[&x * &batch.cand_feats, batch.cand_angles.shallow_clone()], -1);
+        let cands = self.observe(&batch.cand_feats, &batch.cand_angles);
+        let cands = Tensor::cat(&[&x * cands, batch.cand_angles.shallow_clone()], -1);
         let vin = self.config.view_in();
         let stop = self.stop_feature.view([1, 1, 1, vin]).expand([b, t, 1, vin], false);
         let fused_candidates = Tensor::cat(&[stop, cands], 2);

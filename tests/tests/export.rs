@@ -7,7 +7,7 @@ use std::process::Command;
 use tch::{Device, Tensor};
 use vlngpt_learner::export::{describe, export_checkpoint, ExportDtype};
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
-use vlngpt_policy::config::Preset;
+use vlngpt_policy::config::{ObservationEmbedding, Preset};
 use vlngpt_policy::model::SequenceBatch;
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_policy::text::TextEncoder;
@@ -139,6 +139,8 @@ fn python_reproduces_rust_logits_from_the_bundle() {
     let bundle = dir.path().join("bundle");
     let summary = export_checkpoint(&ckpt, &bundle, ExportDtype::F32).expect("export");
     assert_eq!(summary.tensors, trainer.var_store().variables().len());
+    let names = trainer.var_store().variables();
+    assert!(names.contains_key("obs_embed.weight") && names.contains_key("text_proj.weight"));
     for file in ["model.safetensors", "config.json", "tensors.json", "vlngpt_policy.py"] {
         assert!(bundle.join(file).exists(), "{file} missing");
     }
@@ -182,6 +184,36 @@ fn python_reproduces_rust_logits_from_the_bundle() {
     hf_check(&python, &half, 1e-4);
 }
 
+#[test]
+fn python_reproduces_a_policy_that_gates_the_view_feature_itself() {
+    // as policies saved before the observation embedding
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(24);
+    let texts = embed_all(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.batch_size = 6;
+    config.observation_embedding = Some(ObservationEmbedding::Feature);
+    let mut trainer =
+        Pretrainer::new(&data, texts, &encoder.identity(), config, vlngpt_common::sim::SimConfig::default(), Device::Cpu)
+            .expect("trainer");
+    for _ in 0..2 {
+        trainer.train_step().expect("step");
+    }
+    let names = trainer.var_store().variables();
+    assert!(!names.contains_key("obs_embed.weight"));
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = dir.path().join("ckpt");
+    trainer.save(&ckpt).expect("save");
+    let batch = trainer.sample_batch().expect("batch");
+    let logits = tch::no_grad(|| trainer.model().forward(&batch, false));
+    let io = dir.path().join("io.safetensors");
+    write_io(&io, &batch, &logits);
+    let bundle = dir.path().join("bundle");
+    export_checkpoint(&ckpt, &bundle, ExportDtype::F32).expect("export");
+    let Some(python) = venv_python() else { return };
+    python_check(&python, &bundle, &io, 1e-4);
+}
+
 fn hf_check(python: &Path, bundle: &Path, tolerance: f64) {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/check_hf.py");
     let out = Command::new(python).arg(&script).arg(bundle).arg(tolerance.to_string()).output().expect("python runs");
@@ -197,6 +229,7 @@ fn every_tensor_name_has_a_specific_description() {
         "transformer.h.0.mlp.c_proj.bias",
         "transformer.ln_f.weight",
         "text_proj.weight",
+        "obs_embed.weight",
         "view_pool.bias",
         "embed_timestep.weight",
         "stop_feature",

@@ -4,7 +4,7 @@
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
-use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::config::{ObservationEmbedding, PolicyConfig, Preset};
 use vlngpt_policy::inference::{ActionDistribution, IncrementalPolicy};
 use vlngpt_policy::model::{SequenceBatch, VlnGpt};
 
@@ -232,4 +232,32 @@ fn feature_dropout_acts_in_training_only_on_every_step_of_a_window() {
     let all: Vec<f64> = Vec::<f64>::try_from(changed.flatten(0, -1)).expect("values");
     assert!(all.iter().all(|&d| d > 0.0), "every step of the window is affected: {all:?}");
     assert!(PolicyConfig { feature_dropout: 1.0, ..plain }.validate().is_err());
+}
+
+#[test]
+fn observation_embedding_is_angle_aware_by_default_and_older_policies_keep_theirs() {
+    let current = config(4);
+    assert_eq!(current.observation_embedding, ObservationEmbedding::FeatureAngle);
+    // a policy saved before the field existed was trained without the embedding
+    let mut json = serde_json::to_value(&current).expect("serialises");
+    json.as_object_mut().expect("an object").remove("observation_embedding").expect("the field is written");
+    let legacy: PolicyConfig = serde_json::from_value(json).expect("deserialises");
+    assert_eq!(legacy.observation_embedding, ObservationEmbedding::Feature);
+    for (c, embedded) in [(current, true), (legacy, false)] {
+        let vs = VarStore::new(Device::Cpu);
+        let model = VlnGpt::new(&vs.root(), &c);
+        let vars = vs.variables();
+        assert_eq!(vars.contains_key("obs_embed.weight"), embedded, "{:?}", c.observation_embedding);
+        if embedded {
+            assert_eq!(vars["obs_embed.weight"].size(), [c.view_dim, c.view_in()]);
+        }
+        let (text, steps) = random_episode(3, 4, &c);
+        let logits = tch::no_grad(|| model.forward(&batch(&[(&text, &steps)]), false));
+        assert_eq!(logits.size(), [1, 3, C + 1]);
+        assert!(bool::try_from(logits.isfinite().all()).expect("bool"));
+    }
+    assert_eq!("feature".parse::<ObservationEmbedding>(), Ok(ObservationEmbedding::Feature));
+    assert_eq!("feature-angle".parse::<ObservationEmbedding>(), Ok(ObservationEmbedding::FeatureAngle));
+    let e = "angles".parse::<ObservationEmbedding>().expect_err("unknown");
+    assert!(e.contains("'angles'") && e.contains("feature-angle"), "{e}");
 }

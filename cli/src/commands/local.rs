@@ -14,7 +14,7 @@ use vlngpt_actor::runner::{ActorConfig, ActorInputs};
 use vlngpt_common::metrics::{format_table, Summary};
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
-use vlngpt_policy::config::Preset;
+use vlngpt_policy::config::{PolicyConfig, Preset};
 use vlngpt_proto::pb;
 use vlngpt_replay::client::ShardSet;
 use vlngpt_replay::config::ShardConfig;
@@ -218,6 +218,8 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
             "windows": args.windows.windows, "perturbed_fraction": args.windows.perturbed_fraction,
             "perturb_noise": args.windows.perturb_noise,
+            "observation_embedding": args.windows.observation_embedding
+                .unwrap_or(PolicyConfig::preset(args.preset, 1, 1).observation_embedding),
         }),
     )?;
     let (rt, cancel) = runtime_with_shutdown()?;

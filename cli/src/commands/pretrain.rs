@@ -39,6 +39,11 @@ pub struct WindowArgs {
     /// dropped per window, the same in every view and candidate (default 0: off).
     #[arg(long)]
     pub feature_dropout: Option<f64>,
+    /// What the instruction gates in `x ⊙ o^E`: `feature-angle` (a learned embedding of
+    /// each view's feature with its angle features, the default) or `feature` (the view
+    /// feature alone, as policies before it).
+    #[arg(long)]
+    pub observation_embedding: Option<vlngpt_policy::config::ObservationEmbedding>,
 }
 
 impl WindowArgs {
@@ -52,6 +57,9 @@ impl WindowArgs {
         }
         if self.feature_dropout.is_some() {
             config.feature_dropout = self.feature_dropout;
+        }
+        if self.observation_embedding.is_some() {
+            config.observation_embedding = self.observation_embedding;
         }
     }
 }

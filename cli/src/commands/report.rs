@@ -80,8 +80,11 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     let pick = |v: &serde_json::Value, keys: &[&str]| -> Vec<String> {
         keys.iter().filter_map(|k| v.get(*k).filter(|x| !x.is_null()).map(|x| format!("{k} {x}"))).collect()
     };
-    let mut settings =
-        pick(&config, &["preset", "train_paths", "pretrain_iterations", "windows", "perturbed_fraction", "encoder"]);
+    let mut settings = pick(
+        &config,
+        &["preset", "train_paths", "pretrain_iterations", "windows", "perturbed_fraction", "encoder", "observation_embedding"],
+    );
+    settings.extend(pick(&config["policy"], &["observation_embedding"]));
     settings.extend(pick(
         &config["train"],
         &["iterations", "lr", "batch_size", "windows", "perturbed_fraction", "dropout", "feature_dropout"],
