@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates docs/results.md from run directories: every table in it is `vlngpt report`
 # output over the runs named below (missing runs are listed as missing, not invented).
-#   scripts/results.sh            # after scripts/seeds.sh 3 runs/seeds-h216 and scripts/variants.sh runs/seeds/seed-0
+#   scripts/results.sh            # after scripts/seeds.sh 3 runs/seeds-oe and scripts/variants.sh runs/seeds/seed-0
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bin=${VLNGPT:-target/debug/vlngpt}
@@ -31,6 +31,35 @@ section() { # title, report args...
   printf '\n'
   "$bin" report "$@" --title "$title"
 }
+# A table of scripts/order-control.sh outputs: val_unseen SR of one policy with its
+# instructions as generated, rejoined, and with their clauses shuffled.
+order_control() { # title, order-control dirs...
+  local title="$1"; shift
+  for d in "$@"; do
+    if [ ! -d "$d" ]; then
+      local old
+      old="$(kept "$title")"
+      if [ -n "$old" ]; then printf '%s\n' "$old"; else printf '\n## %s\n\nnot run: %s is missing\n' "$title" "$d"; fi
+      return
+    fi
+  done
+  printf '\n## %s\n\n' "$title"
+  python3 - "$@" <<'PY'
+import json, os, sys
+print("Generated from the `order-control` directories of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ": greedy, goal-blind, the same 648 val_unseen episodes each time; SR with 95 % Wilson intervals.")
+print()
+print("| policy | as generated | rejoined as sentences | clauses shuffled (stop clause last) | shuffled − as generated |")
+print("|---|---|---|---|---|")
+for d in sys.argv[1:]:
+    sr = {}
+    for v in ["eval", "eval-rejoined", "eval-shuffled"]:
+        s = json.load(open(os.path.join(d, v, "val_unseen_preds.metrics.json")))["summary"]
+        sr[v] = s
+    cell = lambda s: f"{s['sr']:.1f} [{s['sr_ci'][0]:.1f}, {s['sr_ci'][1]:.1f}]"
+    name = os.path.relpath(os.path.dirname(d))
+    print(f"| {name} | {cell(sr['eval'])} | {cell(sr['eval-rejoined'])} | {cell(sr['eval-shuffled'])} | {sr['eval-shuffled']['sr'] - sr['eval']['sr']:+.1f} |")
+PY
+}
 {
   cat <<'HEAD'
 # Results
@@ -42,7 +71,15 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
-  section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses)" \
+  section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses; o^E embeds each view's feature with its angles)" \
+    runs/seeds-oe/seed-0 runs/seeds-oe/seed-1 runs/seeds-oe/seed-2
+  section "Observation embedding, pre-training only (vlngpt pretrain --iterations 800, seed 0): the view feature alone (runs/exp5/base), o^E over feature and angles at the view width (oe-fa, the default), and at the instruction width, 384 (oe-fa384, a variant not kept)" \
+    runs/exp5/base runs/exp8/oe-fa runs/exp8/oe-fa384 --against runs/exp5/base
+  section "Beyond the paper, opt-in: the instruction as ordered clause vectors (vlngpt pretrain --instruction-clauses 8, seed 0) against the default whole-instruction vector" \
+    runs/exp8/oe-fa runs/exp8/clauses8 --against runs/exp8/oe-fa
+  order_control "Does the default policy use the order of the instruction's clauses? (scripts/order-control.sh on each seed's pre-trained policy)" \
+    runs/seeds-oe/seed-0/pretrain/order-control runs/seeds-oe/seed-1/pretrain/order-control runs/seeds-oe/seed-2/pretrain/order-control
+  section "The previous default, x gating the view feature alone (216 training houses), 3 seeds" \
     runs/seeds-h216/seed-0 runs/seeds-h216/seed-1 runs/seeds-h216/seed-2
   section "The previous default, 72 training houses and 3 val_seen paths per house, 3 seeds" \
     runs/seeds/seed-0 runs/seeds/seed-1 runs/seeds/seed-2

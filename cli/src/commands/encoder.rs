@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
+use vlngpt_policy::text::clauses::ClauseEncoder;
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder};
 use vlngpt_policy::text::precomputed::PrecomputedEncoder;
@@ -38,6 +39,11 @@ pub struct EncoderArgs {
     /// Vector file for `precomputed` (JSON or safetensors, keyed by instr_id).
     #[arg(long)]
     pub vectors: Option<PathBuf>,
+    /// Beyond the seed paper: embed each instruction clause by clause into this many
+    /// ordered slots (the clause vectors concatenated), instead of one vector of the whole
+    /// instruction (0: off, the paper's).
+    #[arg(long, default_value_t = 0)]
+    pub instruction_clauses: usize,
 }
 
 /// Device choice.
@@ -70,6 +76,17 @@ impl DeviceChoice {
 impl EncoderArgs {
     /// Builds the encoder (on the CPU: embeddings are computed once and cached).
     pub fn build(&self) -> anyhow::Result<Box<dyn TextEncoder>> {
+        if self.instruction_clauses > 0 && self.encoder == EncoderChoice::Precomputed {
+            bail!("--instruction-clauses needs an encoder of texts, not --encoder precomputed (vectors keyed by instr_id)");
+        }
+        let inner = self.build_inner()?;
+        Ok(match self.instruction_clauses {
+            0 => inner,
+            k => Box::new(ClauseEncoder::new(inner, k)),
+        })
+    }
+
+    fn build_inner(&self) -> anyhow::Result<Box<dyn TextEncoder>> {
         let minilm = |dir: PathBuf| -> anyhow::Result<Box<dyn TextEncoder>> {
             Ok(Box::new(
                 MiniLmEncoder::load(&dir, tch::Device::Cpu).with_context(|| format!("loading {}", dir.display()))?,
@@ -103,6 +120,9 @@ impl EncoderArgs {
         model_dir: Option<PathBuf>,
         vectors: Option<PathBuf>,
     ) -> anyhow::Result<Box<dyn TextEncoder>> {
+        if let Some((k, inner)) = ClauseEncoder::parse_identity(identity) {
+            return Ok(Box::new(ClauseEncoder::new(Self::from_identity(inner, model_dir, vectors)?, k)));
+        }
         let (kind, rest) = identity.split_once('-').unwrap_or((identity, ""));
         let args = match kind {
             "hash" => EncoderArgs {
@@ -110,9 +130,18 @@ impl EncoderArgs {
                 model_dir,
                 hash_dim: rest.parse().context("hash width")?,
                 vectors,
+                instruction_clauses: 0,
             },
-            "minilm" => EncoderArgs { encoder: EncoderChoice::Minilm, model_dir, hash_dim: 384, vectors },
-            "precomputed" => EncoderArgs { encoder: EncoderChoice::Precomputed, model_dir, hash_dim: 384, vectors },
+            "minilm" => {
+                EncoderArgs { encoder: EncoderChoice::Minilm, model_dir, hash_dim: 384, vectors, instruction_clauses: 0 }
+            }
+            "precomputed" => EncoderArgs {
+                encoder: EncoderChoice::Precomputed,
+                model_dir,
+                hash_dim: 384,
+                vectors,
+                instruction_clauses: 0,
+            },
             other => bail!("unknown encoder '{other}' in checkpoint identity '{identity}'"),
         };
         args.build()

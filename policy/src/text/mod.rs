@@ -6,9 +6,12 @@
 //!   sentence-transformers model directory;
 //! - [`hash`]: weight-free hashed bag of words and bigrams, for tests and for users without
 //!   the model;
-//! - [`precomputed`]: vectors looked up by instr_id from a file made elsewhere.
+//! - [`precomputed`]: vectors looked up by instr_id from a file made elsewhere;
+//! - [`clauses`]: any of them applied clause by clause, the clause vectors concatenated in
+//!   order (opt-in, beyond the seed paper's single sentence vector).
 
 pub mod cache;
+pub mod clauses;
 pub mod hash;
 pub mod minilm;
 pub mod precomputed;
