@@ -193,9 +193,15 @@ fn python_reproduces_a_policy_that_gates_the_view_feature_itself() {
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 6;
     config.observation_embedding = Some(ObservationEmbedding::Feature);
-    let mut trainer =
-        Pretrainer::new(&data, texts, &encoder.identity(), config, vlngpt_common::sim::SimConfig::default(), Device::Cpu)
-            .expect("trainer");
+    let mut trainer = Pretrainer::new(
+        &data,
+        texts,
+        &encoder.identity(),
+        config,
+        vlngpt_common::sim::SimConfig::default(),
+        Device::Cpu,
+    )
+    .expect("trainer");
     for _ in 0..2 {
         trainer.train_step().expect("step");
     }

@@ -132,9 +132,13 @@ impl EncoderArgs {
                 vectors,
                 instruction_clauses: 0,
             },
-            "minilm" => {
-                EncoderArgs { encoder: EncoderChoice::Minilm, model_dir, hash_dim: 384, vectors, instruction_clauses: 0 }
-            }
+            "minilm" => EncoderArgs {
+                encoder: EncoderChoice::Minilm,
+                model_dir,
+                hash_dim: 384,
+                vectors,
+                instruction_clauses: 0,
+            },
             "precomputed" => EncoderArgs {
                 encoder: EncoderChoice::Precomputed,
                 model_dir,

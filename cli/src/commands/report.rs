@@ -82,7 +82,15 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     };
     let mut settings = pick(
         &config,
-        &["preset", "train_paths", "pretrain_iterations", "windows", "perturbed_fraction", "encoder", "observation_embedding"],
+        &[
+            "preset",
+            "train_paths",
+            "pretrain_iterations",
+            "windows",
+            "perturbed_fraction",
+            "encoder",
+            "observation_embedding",
+        ],
     );
     settings.extend(pick(&config["policy"], &["observation_embedding"]));
     settings.extend(pick(

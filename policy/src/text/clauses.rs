@@ -6,7 +6,10 @@
 //! whole-instruction vector, shuffling an instruction's clauses (all but the last) costs
 //! the embedded policy about 3 points of SR (`docs/design.md`, "Text encoders").
 //!
-//! Clauses end at `.`, `!`, `?`, `;` and `,`, and before the words `then` and `and`.
+//! Clauses end at `.`, `!`, `?`, `;` and `,`, and before the words `then` and `and`. A
+//! clause shared by several instructions is embedded once.
+
+use std::collections::HashMap;
 
 use super::TextEncoder;
 use crate::error::Result;
@@ -80,16 +83,23 @@ impl TextEncoder for ClauseEncoder {
 
     fn embed(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
         let split: Vec<Vec<String>> = texts.iter().map(|t| clauses(t, self.slots)).collect();
-        let flat: Vec<&str> = split.iter().flatten().map(String::as_str).collect();
-        let vectors = self.inner.embed(&flat)?;
+        // instructions share most of their clauses ("turn left"): each is embedded once
+        let mut index: HashMap<&str, usize> = HashMap::new();
+        let mut unique: Vec<&str> = Vec::new();
+        for clause in split.iter().flatten() {
+            index.entry(clause.as_str()).or_insert_with(|| {
+                unique.push(clause.as_str());
+                unique.len() - 1
+            });
+        }
+        let vectors = self.inner.embed(&unique)?;
         let d = self.inner.dim();
-        let mut vectors = vectors.into_iter();
         Ok(split
             .iter()
             .map(|parts| {
                 let mut out = vec![0f32; self.slots * d];
-                for (slot, v) in out.chunks_mut(d).zip(vectors.by_ref().take(parts.len())) {
-                    slot.copy_from_slice(&v);
+                for (slot, clause) in out.chunks_mut(d).zip(parts) {
+                    slot.copy_from_slice(&vectors[index[clause.as_str()]]);
                 }
                 out
             })
