@@ -107,15 +107,20 @@ fn python_check(python: &Path, bundle: &Path, io: &Path, tolerance: f64) {
     assert!(out.status.success(), "python check failed: {stdout}{}", String::from_utf8_lossy(&out.stderr));
 }
 
-#[test]
-fn python_reproduces_rust_logits_from_the_bundle() {
+/// A tiny policy trained `steps` steps on a small embedded environment (instructions
+/// embedded by `encoder`), saved as a checkpoint, with one batch and its logits written
+/// for the Python checks: the trainer, the temporary directory, the checkpoint and the
+/// inputs/outputs file.
+fn trained_checkpoint(
+    encoder: &HashEncoder,
+    steps: usize,
+    edit: impl FnOnce(&mut PretrainConfig),
+) -> (Pretrainer, tempfile::TempDir, PathBuf, PathBuf) {
     let data = small_embedded(3, 1, 16);
-    // a text width different from the view width, so `text_proj` is exported too
-    let encoder = HashEncoder::new(24);
-    let texts = embed_all(&data, &encoder);
+    let texts = embed_all(&data, encoder);
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 6;
-    config.dropout = Some(0.1);
+    edit(&mut config);
     let mut trainer = Pretrainer::new(
         &data,
         texts,
@@ -125,7 +130,7 @@ fn python_reproduces_rust_logits_from_the_bundle() {
         Device::Cpu,
     )
     .expect("trainer");
-    for _ in 0..5 {
+    for _ in 0..steps {
         trainer.train_step().expect("step");
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -135,6 +140,14 @@ fn python_reproduces_rust_logits_from_the_bundle() {
     let logits = tch::no_grad(|| trainer.model().forward(&batch, false));
     let io = dir.path().join("io.safetensors");
     write_io(&io, &batch, &logits);
+    (trainer, dir, ckpt, io)
+}
+
+#[test]
+fn python_reproduces_rust_logits_from_the_bundle() {
+    // a text width (24) different from the view width (16), so `text_proj` is exported too
+    let encoder = HashEncoder::new(24);
+    let (trainer, dir, ckpt, io) = trained_checkpoint(&encoder, 5, |c| c.dropout = Some(0.1));
 
     let bundle = dir.path().join("bundle");
     let summary = export_checkpoint(&ckpt, &bundle, ExportDtype::F32).expect("export");
@@ -187,33 +200,10 @@ fn python_reproduces_rust_logits_from_the_bundle() {
 #[test]
 fn python_reproduces_a_policy_that_gates_the_view_feature_itself() {
     // as policies saved before the observation embedding
-    let data = small_embedded(3, 1, 16);
     let encoder = HashEncoder::new(24);
-    let texts = embed_all(&data, &encoder);
-    let mut config = PretrainConfig::for_preset(Preset::Tiny);
-    config.batch_size = 6;
-    config.observation_embedding = Some(ObservationEmbedding::Feature);
-    let mut trainer = Pretrainer::new(
-        &data,
-        texts,
-        &encoder.identity(),
-        config,
-        vlngpt_common::sim::SimConfig::default(),
-        Device::Cpu,
-    )
-    .expect("trainer");
-    for _ in 0..2 {
-        trainer.train_step().expect("step");
-    }
-    let names = trainer.var_store().variables();
-    assert!(!names.contains_key("obs_embed.weight"));
-    let dir = tempfile::tempdir().expect("tempdir");
-    let ckpt = dir.path().join("ckpt");
-    trainer.save(&ckpt).expect("save");
-    let batch = trainer.sample_batch().expect("batch");
-    let logits = tch::no_grad(|| trainer.model().forward(&batch, false));
-    let io = dir.path().join("io.safetensors");
-    write_io(&io, &batch, &logits);
+    let (trainer, dir, ckpt, io) =
+        trained_checkpoint(&encoder, 2, |c| c.observation_embedding = Some(ObservationEmbedding::Feature));
+    assert!(!trainer.var_store().variables().contains_key("obs_embed.weight"));
     let bundle = dir.path().join("bundle");
     export_checkpoint(&ckpt, &bundle, ExportDtype::F32).expect("export");
     let Some(python) = venv_python() else { return };

@@ -92,6 +92,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
             "observation_embedding",
         ],
     );
+    settings.extend(pick(&config["identity"], &["encoder"]));
     settings.extend(pick(&config["policy"], &["observation_embedding"]));
     settings.extend(pick(
         &config["train"],
