@@ -91,8 +91,8 @@ HEAD
     runs/seeds-oe/seed-0 runs/seeds-oe/seed-1 runs/seeds-oe/seed-2
   section "Observation embedding, pre-training only (vlngpt pretrain --iterations 800, seed 0): the view feature alone (runs/exp5/base), o^E over feature and angles at the view width (oe-fa, the default), and at the instruction width, 384 (oe-fa384, a variant not kept)" \
     runs/exp5/base runs/exp8/oe-fa runs/exp8/oe-fa384 --against runs/exp5/base
-  section "Beyond the paper, opt-in: the instruction as ordered clause vectors (vlngpt pretrain --instruction-clauses 8, seeds 0, 1, 2), against the default whole-instruction vector of seed 0" \
-    runs/exp8/oe-fa runs/exp8/clauses8 runs/exp8/clauses8-s1 runs/exp8/clauses8-s2 --against runs/exp8/oe-fa
+  section "Beyond the paper, opt-in: the instruction as ordered clause vectors (vlngpt pretrain --iterations 800 --instruction-clauses 8, seeds 0, 1, 2; paired against the default below)" \
+    runs/exp8/clauses8 runs/exp8/clauses8-s1 runs/exp8/clauses8-s2
   paired "Clause vectors against the default, seed by seed (vlngpt compare DEFAULT CLAUSES: the default's pre-trained policy of the same seed, the same episodes)" \
     runs/seeds-oe/seed-0/pretrain runs/exp8/clauses8 runs/seeds-oe/seed-1/pretrain runs/exp8/clauses8-s1 \
     runs/seeds-oe/seed-2/pretrain runs/exp8/clauses8-s2

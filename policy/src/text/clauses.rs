@@ -1,10 +1,11 @@
 //! The `clauses` encoder (opt-in, beyond the seed paper): an instruction is cut into its
 //! clauses and each is embedded by an inner encoder; the vector is the clause vectors
 //! concatenated in order, `K` slots (zeros for missing clauses; the clauses past the
-//! `K`th share the last slot, embedded together). So the vector says which instruction
-//! comes first, which a single sentence vector mostly does not: with the default
-//! whole-instruction vector, shuffling an instruction's clauses (all but the last) costs
-//! the embedded policy about 3 points of SR (`docs/design.md`, "Text encoders").
+//! `K`th share the last slot, embedded together). So the vector says which part of the
+//! instruction comes first, which a single sentence vector mostly does not: with the
+//! default whole-instruction vector, shuffling an instruction's clauses (all but the last)
+//! costs the embedded policy only 1.4 to 3.2 points of SR (`docs/design.md`, "Text
+//! encoders").
 //!
 //! Clauses end at `.`, `!`, `?`, `;` and `,`, and before the words `then` and `and`. A
 //! clause shared by several instructions is embedded once.
