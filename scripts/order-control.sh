@@ -29,7 +29,7 @@ for e in episodes:
         parts = [p.strip().rstrip(".") for p in re.split(r"(?<=\.)\s+|,\s*(?:then\s+)?|\s+then\s+|\s+and\s+", text)]
         parts = [p for p in parts if p]
         body, last = parts[:-1], parts[-1:]
-        if variant == "shuffled" and len(body) > 1:
+        if variant == "shuffled" and len(set(body)) > 1:
             shuffled = body[:]
             while shuffled == body:
                 rng.shuffle(shuffled)

@@ -209,7 +209,11 @@ impl Pretrainer {
             path: dir.to_path_buf(),
             message: format!("has no {} (not a pre-training checkpoint)", checkpoint::PRETRAIN_STATE),
         })?;
-        let mut run = Self::new(data, texts, encoder_identity, pretrain.config, state.sim, device)?;
+        let mut config = pretrain.config;
+        // a run saved before the setting existed (or left at the preset's) keeps the
+        // observation embedding it was trained with, whatever the preset's is now
+        config.observation_embedding = Some(state.policy.observation_embedding);
+        let mut run = Self::new(data, texts, encoder_identity, config, state.sim, device)?;
         checkpoint::check_identity(dir, &state.identity, &run.identity)?;
         if state.policy != run.policy {
             return Err(Error::Checkpoint {

@@ -1,12 +1,18 @@
 //! The VLN-GPT policy: shapes and masking of the full forward, HF GPT-2 tensor names, and
 //! batched incremental decoding with a key/value cache equal to the full-sequence forward
-//! (to 1e-5), including episode resets and a sliding context window.
+//! (to 1e-5), including episode resets and a sliding context window; the observation
+//! embedding's defaults, and policies saved before it.
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
+use vlngpt_common::sim::SimConfig;
+use vlngpt_learner::checkpoint::PretrainState;
+use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_policy::config::{ObservationEmbedding, PolicyConfig, Preset};
 use vlngpt_policy::inference::{ActionDistribution, IncrementalPolicy};
 use vlngpt_policy::model::{SequenceBatch, VlnGpt};
+use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::TextEncoder;
 
 const C: i64 = 3;
 
@@ -260,4 +266,34 @@ fn observation_embedding_is_angle_aware_by_default_and_older_policies_keep_their
     assert_eq!("feature-angle".parse::<ObservationEmbedding>(), Ok(ObservationEmbedding::FeatureAngle));
     let e = "angles".parse::<ObservationEmbedding>().expect_err("unknown");
     assert!(e.contains("'angles'") && e.contains("feature-angle"), "{e}");
+}
+
+#[test]
+fn a_checkpoint_from_before_the_observation_embedding_resumes_as_it_was_trained() {
+    let data = vlngpt_tests::small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = vlngpt_tests::embed_all(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.batch_size = 8;
+    config.observation_embedding = Some(ObservationEmbedding::Feature);
+    let mut first =
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+            .expect("run");
+    first.train_step().expect("step");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = dir.path().join("ckpt");
+    first.save(&ckpt).expect("saves");
+    // as written before the field existed: the policy without it, the settings with none
+    let state = ckpt.join("state.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&state).expect("read")).expect("json");
+    v["policy"].as_object_mut().expect("an object").remove("observation_embedding").expect("written");
+    std::fs::write(&state, v.to_string()).expect("write");
+    let pretrain = ckpt.join("pretrain.json");
+    let mut p: PretrainState = serde_json::from_slice(&std::fs::read(&pretrain).expect("read")).expect("json");
+    p.config.observation_embedding = None;
+    std::fs::write(&pretrain, serde_json::to_vec(&p).expect("json")).expect("write");
+    let resumed = Pretrainer::resume(&ckpt, &data, texts, &encoder.identity(), Device::Cpu).expect("resumes");
+    assert_eq!(resumed.policy.observation_embedding, ObservationEmbedding::Feature);
+    assert!(!resumed.var_store().variables().contains_key("obs_embed.weight"));
+    assert_eq!(resumed.step(), 1);
 }
