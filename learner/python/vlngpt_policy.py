@@ -138,7 +138,8 @@ class VlnGptPolicy:
         if "text_proj.weight" in self.w:
             x = self._linear("text_proj", x)
         x = x.view(b, 1, 1, -1)
-        fused = torch.cat([x * self.observe(views, batch["view_angles"].float()), batch["view_angles"].float()], -1)
+        view_angles = batch["view_angles"].float()
+        fused = torch.cat([x * self.observe(views, view_angles), view_angles], -1)
         weights = self._linear("view_pool", fused).softmax(2)
         state_in = torch.cat([(fused * weights).sum(2), fused.mean(2)], -1)
         cand_angles = batch["cand_angles"].float()

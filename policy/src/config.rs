@@ -63,15 +63,6 @@ impl std::str::FromStr for ObservationEmbedding {
     }
 }
 
-impl std::fmt::Display for ObservationEmbedding {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Feature => "feature",
-            Self::FeatureAngle => "feature-angle",
-        })
-    }
-}
-
 /// Named presets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

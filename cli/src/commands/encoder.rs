@@ -124,30 +124,13 @@ impl EncoderArgs {
             return Ok(Box::new(ClauseEncoder::new(Self::from_identity(inner, model_dir, vectors)?, k)));
         }
         let (kind, rest) = identity.split_once('-').unwrap_or((identity, ""));
-        let args = match kind {
-            "hash" => EncoderArgs {
-                encoder: EncoderChoice::Hash,
-                model_dir,
-                hash_dim: rest.parse().context("hash width")?,
-                vectors,
-                instruction_clauses: 0,
-            },
-            "minilm" => EncoderArgs {
-                encoder: EncoderChoice::Minilm,
-                model_dir,
-                hash_dim: 384,
-                vectors,
-                instruction_clauses: 0,
-            },
-            "precomputed" => EncoderArgs {
-                encoder: EncoderChoice::Precomputed,
-                model_dir,
-                hash_dim: 384,
-                vectors,
-                instruction_clauses: 0,
-            },
+        let (encoder, hash_dim) = match kind {
+            "hash" => (EncoderChoice::Hash, rest.parse().context("hash width")?),
+            "minilm" => (EncoderChoice::Minilm, 384),
+            "precomputed" => (EncoderChoice::Precomputed, 384),
             other => bail!("unknown encoder '{other}' in checkpoint identity '{identity}'"),
         };
+        let args = EncoderArgs { encoder, model_dir, hash_dim, vectors, instruction_clauses: 0 };
         args.build()
     }
 }
