@@ -8,7 +8,7 @@ bin=${VLNGPT:-target/debug/vlngpt}
 [ -x "$bin" ] || cargo build -p vlngpt
 out=docs/results.md
 previous="$(mktemp)"
-trap 'rm -f "$previous"' EXIT
+trap 'rm -f "$previous" "$out.partial"' EXIT
 [ -f "$out" ] && cp "$out" "$previous"
 # A section whose run directories are not on this machine is kept as it was last
 # generated (it was made from them); one never generated says so.
@@ -98,6 +98,10 @@ HEAD
     runs/seeds-oe/seed-2/pretrain runs/exp8/clauses8-s2
   order_control "Does the default policy use the order of the instruction's clauses? (scripts/order-control.sh on each seed's pre-trained policy)" \
     runs/seeds-oe/seed-0/pretrain/order-control runs/seeds-oe/seed-1/pretrain/order-control runs/seeds-oe/seed-2/pretrain/order-control
+  section "R2R, captions features (vlngpt features build --source captions; vlngpt pretrain --data-dir ../shared/data/r2r --iterations 1500, seed 0; the default policy)" \
+    runs/r2r/captions
+  section "Fine-tuning the default's seed-0 checkpoint (the same pre-trained policy each time): pure ODT at lr 3e-5 (the default, runs/seeds-oe/seed-0) and 1e-4 (spl-lr1e4); the teacher term alone at lr 3e-4 (teacher-lr3e4, beyond the paper)" \
+    runs/seeds-oe/seed-0 runs/exp9/spl-lr1e4 runs/exp9/teacher-lr3e4
   section "The previous default, x gating the view feature alone (216 training houses), 3 seeds" \
     runs/seeds-h216/seed-0 runs/seeds-h216/seed-1 runs/seeds-h216/seed-2
   section "The previous default, 72 training houses and 3 val_seen paths per house, 3 seeds" \
@@ -121,5 +125,7 @@ HEAD
     runs/exp3/base400 runs/exp3/h72-800 runs/exp3/h72-800-lr1e3 runs/exp4/h216
   section "Earlier pre-training levers on the previous val_unseen houses (684 episodes; 24 train houses)" \
     runs/exp/hash runs/exp/lr1e3 runs/exp/it800 --against runs/exp/base-s0/pretrain
-} > "$out"
+} > "$out.partial"
+# a report that fails leaves the previous file in place
+mv "$out.partial" "$out"
 echo "wrote $out"

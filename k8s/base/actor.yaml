@@ -42,6 +42,7 @@ spec:
             - --metrics-listen=0.0.0.0:9090
             - --slots=$(VLNGPT_ACTOR_SLOTS)
             - --encoder=$(VLNGPT_ENCODER)
+            - --instruction-clauses=$(VLNGPT_INSTRUCTION_CLAUSES)
             - --cache-dir=cache
           envFrom:
             - configMapRef:

@@ -10,6 +10,9 @@ data:
   VLNGPT_LEARNER_ENDPOINT: "learner:50061"
   # Text encoder: auto (MiniLM when the image has it, else hash), minilm or hash.
   VLNGPT_ENCODER: "auto"
+  # Beyond the seed paper: embed the instruction as this many ordered clause vectors
+  # (0: one vector of the whole instruction, the paper's). The same for every container.
+  VLNGPT_INSTRUCTION_CLAUSES: "0"
   # Policy size for pre-training: tiny, small or paper.
   VLNGPT_PRESET: "small"
   VLNGPT_PRETRAIN_ITERATIONS: "3000"

@@ -63,6 +63,7 @@ spec:
             - --preset=$(VLNGPT_PRESET)
             - --iterations=$(VLNGPT_PRETRAIN_ITERATIONS)
             - --encoder=$(VLNGPT_ENCODER)
+            - --instruction-clauses=$(VLNGPT_INSTRUCTION_CLAUSES)
             - --eval-episodes=$(VLNGPT_EVAL_EPISODES)
             - --eval-every=$(VLNGPT_EVAL_EVERY)
             - --checkpoint-every=$(VLNGPT_CHECKPOINT_EVERY)
@@ -102,6 +103,7 @@ spec:
             - --run-dir=state/online
             - --cache-dir=state/cache
             - --encoder=$(VLNGPT_ENCODER)
+            - --instruction-clauses=$(VLNGPT_INSTRUCTION_CLAUSES)
             - --online-iterations=$(VLNGPT_ONLINE_ITERATIONS)
             - --online-batch-size=$(VLNGPT_ONLINE_BATCH_SIZE)
             - --publish-every=$(VLNGPT_PUBLISH_EVERY)

@@ -14,7 +14,7 @@ use vlngpt_actor::runner::{ActorConfig, ActorInputs};
 use vlngpt_common::metrics::{format_table, Summary};
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
-use vlngpt_policy::config::{PolicyConfig, Preset};
+use vlngpt_policy::config::Preset;
 use vlngpt_proto::pb;
 use vlngpt_replay::client::ShardSet;
 use vlngpt_replay::config::ShardConfig;
@@ -209,19 +209,6 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     let encoder = args.encoder.build()?;
     let texts = embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating {}", args.run_dir.display()))?;
-    write_json(
-        &args.run_dir.join("config.json"),
-        &serde_json::json!({
-            "data": data.name, "encoder": encoder.identity(), "preset": args.preset,
-            "train_paths": data.splits.get("train").map(Vec::len),
-            "pretrain_iterations": args.pretrain_iterations, "online": args.online.config(),
-            "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
-            "windows": args.windows.windows, "perturbed_fraction": args.windows.perturbed_fraction,
-            "perturb_noise": args.windows.perturb_noise,
-            "observation_embedding": args.windows.observation_embedding
-                .unwrap_or(PolicyConfig::preset(args.preset, 1, 1).observation_embedding),
-        }),
-    )?;
     let (rt, cancel) = runtime_with_shutdown()?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
@@ -235,6 +222,26 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
         println!("interrupted during pre-training; its checkpoint is saved: run the same command to resume");
         return Ok(ExitCode::SUCCESS);
     };
+    // the pre-training settings as the stage was trained (a reused stage may predate this
+    // command's flags), the online ones as given
+    let (state, pretrain) = vlngpt_learner::checkpoint::read_states(&init)
+        .with_context(|| format!("reading the pre-training checkpoint {}", init.display()))?;
+    let pretrain = pretrain.map(|p| p.config);
+    write_json(
+        &args.run_dir.join("config.json"),
+        &serde_json::json!({
+            "data": data.name, "encoder": encoder.identity(),
+            "preset": pretrain.as_ref().map_or(args.preset, |p| p.preset),
+            "train_paths": data.splits.get("train").map(Vec::len),
+            "pretrain_iterations": pretrain.as_ref().map_or(args.pretrain_iterations, |p| p.iterations),
+            "online": args.online.config(),
+            "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
+            "windows": pretrain.as_ref().map_or(args.windows.windows, |p| p.windows),
+            "perturbed_fraction": pretrain.as_ref().map_or(args.windows.perturbed_fraction, |p| p.perturbed_fraction),
+            "perturb_noise": pretrain.as_ref().map_or(args.windows.perturb_noise, |p| p.perturb_noise),
+            "observation_embedding": state.policy.observation_embedding,
+        }),
+    )?;
     let features = data.features.clone().context("the data source has no view features (use --features)")?;
     let train = data.episodes("train")?;
     let run_dir = args.run_dir.clone();
