@@ -104,6 +104,8 @@ HEAD
     runs/seeds-oe/seed-0 runs/exp9/spl-lr1e4 runs/exp9/teacher-lr3e4
   section "Beyond the paper, opt-in: the teacher term alone at lr 3e-4 from each default seed's pre-trained policy (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1, pre-training reused from runs/seeds-oe/seed-S)" \
     runs/exp9/teacher-lr3e4 runs/exp9/teacher-lr3e4-s1 runs/exp9/teacher-lr3e4-s2
+  section "Beyond the paper, opt-in: a longer online phase with the teacher term (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 600, pre-training reused from runs/seeds-oe/seed-0), against 300 steps" \
+    runs/exp9/teacher-lr3e4 runs/exp9/teacher-lr3e4-600
   section "The previous default, x gating the view feature alone (216 training houses), 3 seeds" \
     runs/seeds-h216/seed-0 runs/seeds-h216/seed-1 runs/seeds-h216/seed-2
   section "The previous default, 72 training houses and 3 val_seen paths per house, 3 seeds" \
