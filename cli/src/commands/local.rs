@@ -226,19 +226,17 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     // command's flags), the online ones as given
     let (state, pretrain) = vlngpt_learner::checkpoint::read_states(&init)
         .with_context(|| format!("reading the pre-training checkpoint {}", init.display()))?;
-    let pretrain = pretrain.map(|p| p.config);
+    // every checkpoint the pre-training stage writes carries its settings
+    let pretrain = pretrain.with_context(|| format!("{} has no pre-training settings", init.display()))?.config;
     write_json(
         &args.run_dir.join("config.json"),
         &serde_json::json!({
-            "data": data.name, "encoder": encoder.identity(),
-            "preset": pretrain.as_ref().map_or(args.preset, |p| p.preset),
+            "data": data.name, "encoder": encoder.identity(), "preset": pretrain.preset,
             "train_paths": data.splits.get("train").map(Vec::len),
-            "pretrain_iterations": pretrain.as_ref().map_or(args.pretrain_iterations, |p| p.iterations),
-            "online": args.online.config(),
+            "pretrain_iterations": pretrain.iterations, "online": args.online.config(),
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
-            "windows": pretrain.as_ref().map_or(args.windows.windows, |p| p.windows),
-            "perturbed_fraction": pretrain.as_ref().map_or(args.windows.perturbed_fraction, |p| p.perturbed_fraction),
-            "perturb_noise": pretrain.as_ref().map_or(args.windows.perturb_noise, |p| p.perturb_noise),
+            "windows": pretrain.windows, "perturbed_fraction": pretrain.perturbed_fraction,
+            "perturb_noise": pretrain.perturb_noise,
             "observation_embedding": state.policy.observation_embedding,
         }),
     )?;
