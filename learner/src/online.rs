@@ -15,7 +15,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
@@ -89,6 +89,12 @@ pub struct OnlineConfig {
     /// with teacher actions"). Uses the goal, which only the trainer sees.
     #[serde(default)]
     pub teacher_weight: f64,
+    /// Share of each step's trajectories drawn from the train split's expert
+    /// demonstrations, which the learner holds (uniformly, with replacement); the rest is
+    /// sampled from replay. 0 leaves the mix to replay, where the seeded demonstrations
+    /// soon become a small minority of the actors' trajectories.
+    #[serde(default)]
+    pub demo_share: f64,
 }
 
 fn one() -> f64 {
@@ -100,6 +106,36 @@ impl OnlineConfig {
     /// behind the default and the command line.
     pub fn warmup_for(iterations: u64) -> i64 {
         (iterations as i64 / 15).clamp(1, 1000)
+    }
+
+    /// Demonstrations in each step's batch: `demo_share` of `batch_size`, rounded.
+    pub fn demonstrations_per_step(&self) -> usize {
+        (self.batch_size as f64 * self.demo_share).round() as usize
+    }
+
+    /// Trajectories each step samples from replay (the batch less its demonstrations).
+    pub fn replay_per_step(&self) -> usize {
+        self.batch_size - self.demonstrations_per_step()
+    }
+
+    /// Refuses settings no run can use, naming the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.batch_size == 0 {
+            return Err(Error::Config("online batch_size must be at least 1".into()));
+        }
+        if !(0.0..1.0).contains(&self.demo_share) {
+            return Err(Error::Config(format!(
+                "online demo_share must be in [0, 1) (the rest of a batch comes from replay), got {}",
+                self.demo_share
+            )));
+        }
+        if self.replay_per_step() == 0 {
+            return Err(Error::Config(format!(
+                "online demo_share {} leaves no replay trajectory in a batch of {}",
+                self.demo_share, self.batch_size
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -129,6 +165,7 @@ impl Default for OnlineConfig {
             seed: 0,
             odt_weight: 1.0,
             teacher_weight: 0.0,
+            demo_share: 0.0,
         }
     }
 }
@@ -154,6 +191,10 @@ pub struct StepReport {
     pub lr: f64,
     /// Trajectories skipped (unknown instruction or scene mismatch).
     pub skipped: usize,
+    /// Trajectories trained on, demonstrations included.
+    pub trajectories: usize,
+    /// Of them, demonstrations the learner added (`demo_share`).
+    pub demonstrations: usize,
 }
 
 /// The stage file of an online checkpoint.
@@ -230,6 +271,9 @@ pub struct OnlineTrainer {
     split_identities: BTreeMap<String, String>,
     /// Goal of every train instruction (for the teacher-relabelled term only).
     goals: HashMap<String, vlngpt_common::graph::NodeId>,
+    /// The train split's expert demonstrations mixed into every batch (`demo_share`;
+    /// empty when it is 0).
+    demos: Vec<TrajectoryRecord>,
     rng: Pcg64Mcg,
     device: Device,
 }
@@ -246,6 +290,7 @@ impl OnlineTrainer {
         config: OnlineConfig,
         device: Device,
     ) -> Result<Self> {
+        config.validate()?;
         let (state, pretrain) = checkpoint::read_states(dir)?;
         let windows = match &pretrain {
             Some(p) => p.config.windows,
@@ -289,6 +334,17 @@ impl OnlineTrainer {
         } else {
             HashMap::new()
         };
+        let demos = if config.demonstrations_per_step() > 0 {
+            seed_records(data, usize::MAX, state.sim, state.target_return)?
+        } else {
+            Vec::new()
+        };
+        if config.demonstrations_per_step() > 0 && demos.is_empty() {
+            return Err(Error::Config(format!(
+                "online demo_share {} needs demonstrations, and the data's train split has none",
+                config.demo_share
+            )));
+        }
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed ^ step),
             config,
@@ -308,6 +364,7 @@ impl OnlineTrainer {
             texts,
             val,
             goals,
+            demos,
             split_identities: ["val_seen", "val_unseen"]
                 .iter()
                 .map(|s| (s.to_string(), crate::pretrain::split_identity(data, s)))
@@ -383,13 +440,21 @@ impl OnlineTrainer {
         Ok(snap)
     }
 
-    /// One step on sampled trajectories; `None` (no step taken) when none of them can be
+    /// One step on trajectories sampled from replay, with `demonstrations_per_step`
+    /// demonstrations added; `None` (no step taken) when none of the sampled ones can be
     /// used (unknown scans or instructions, or candidates that differ from the scene's).
     pub fn train_step(&mut self, records: &[TrajectoryRecord]) -> Result<Option<StepReport>> {
         let k = self.state.policy.context_steps as usize;
         let mut resolved: Vec<Resolved<'_>> = Vec::new();
         let mut skipped = 0;
-        for r in records {
+        let demos: Vec<usize> = if self.demos.is_empty() {
+            Vec::new()
+        } else {
+            (0..self.config.demonstrations_per_step()).map(|_| self.rng.random_range(0..self.demos.len())).collect()
+        };
+        let mut usable_sampled = false;
+        let mut demonstrations = 0;
+        for (i, r) in records.iter().chain(demos.iter().map(|&d| &self.demos[d])).enumerate() {
             let Some(scene) = self.scenes.get(&r.scan) else {
                 skipped += 1;
                 continue;
@@ -400,6 +465,8 @@ impl OnlineTrainer {
             }
             match r.step_records(scene) {
                 Ok(steps) => {
+                    usable_sampled |= i < records.len();
+                    demonstrations += usize::from(i >= records.len());
                     let start = self.windows.pick(steps.len(), k, &mut self.rng);
                     resolved.push(Resolved {
                         record: r,
@@ -415,7 +482,8 @@ impl OnlineTrainer {
                 }
             }
         }
-        if resolved.is_empty() {
+        // demonstrations alone are no step: the batch it was sampled for did not fit
+        if !usable_sampled {
             return Ok(None);
         }
         let windows: Vec<Window<'_>> = resolved.iter().map(|r| r.window(&self.texts[&r.record.instr_id], k)).collect();
@@ -466,6 +534,8 @@ impl OnlineTrainer {
             temperature: self.temperature(),
             lr,
             skipped,
+            trajectories: resolved.len(),
+            demonstrations,
         }))
     }
 

@@ -271,7 +271,7 @@ pub async fn run(
         let cancel = cancel.clone();
         let stop = stop.clone();
         let (batch_size, sampler, lag, wait) =
-            (config.online.batch_size, config.sampler, config.online.max_policy_lag, config.sample_wait);
+            (config.online.replay_per_step(), config.sampler, config.online.max_policy_lag, config.sample_wait);
         let metrics = metrics.clone();
         tokio::spawn(async move {
             while !cancel.is_cancelled() && !stop.load(Ordering::Relaxed) {
@@ -382,6 +382,7 @@ pub async fn run(
                     "entropy": report.entropy,
                     "target_entropy": report.target_entropy, "temperature": report.temperature, "lr": report.lr,
                     "version": trainer.version(), "policy_lag_mean": mean_lag, "skipped": report.skipped,
+                    "trajectories": report.trajectories, "demonstrations": report.demonstrations,
                     "steps_per_second": per_s, "replay_size": m.replay_size.get(), "actors": m.actors.get(),
                     "wall_seconds": started.elapsed().as_secs_f64(),
                 }),

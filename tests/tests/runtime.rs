@@ -225,3 +225,32 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
     assert!(e.to_string().contains("other data"), "{e}");
     cancel.cancel();
 }
+
+#[test]
+fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() {
+    use vlngpt_learner::online::{seed_records, OnlineTrainer};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = pretrained(dir.path());
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let config = OnlineConfig { batch_size: 8, demo_share: 0.25, ..OnlineConfig::default() };
+    assert_eq!((config.demonstrations_per_step(), config.replay_per_step()), (2, 6));
+    let mut trainer =
+        OnlineTrainer::from_checkpoint(&ckpt, &data, texts.clone(), &encoder.identity(), config.clone(), Device::Cpu)
+            .expect("trainer");
+    let sampled = seed_records(&data, 6, SimConfig::default(), 1.0).expect("records");
+    let report = trainer.train_step(&sampled).expect("step").expect("a step on usable trajectories");
+    assert_eq!((report.trajectories, report.demonstrations), (8, 2), "{report:?}");
+    // trajectories of other data are skipped, and the demonstrations alone are no step
+    let foreign: Vec<_> = (1..=6).map(|seq| vlngpt_tests::synthetic_record("stranger", seq, 1, 3)).collect();
+    assert!(trainer.train_step(&foreign).expect("no error").is_none());
+    assert_eq!(trainer.step(), 1);
+    // a share that leaves no room for replay is refused, naming the setting
+    for share in [1.0, -0.1, 0.97] {
+        let bad = OnlineConfig { demo_share: share, ..config.clone() };
+        let e = OnlineTrainer::from_checkpoint(&ckpt, &data, texts.clone(), &encoder.identity(), bad, Device::Cpu)
+            .expect_err("refused");
+        assert!(e.to_string().contains("demo_share"), "{e}");
+    }
+}

@@ -97,6 +97,10 @@ pub struct OnlineArgs {
     /// Episodes per split of the periodic evaluations.
     #[arg(long, default_value_t = OnlineConfig::default().periodic_eval_episodes)]
     pub periodic_eval_episodes: usize,
+    /// Share of each batch drawn from the train split's expert demonstrations (held by the
+    /// learner); the rest is sampled from replay. In [0, 1).
+    #[arg(long, default_value_t = OnlineConfig::default().demo_share)]
+    pub demo_share: f64,
 }
 
 impl OnlineArgs {
@@ -120,6 +124,7 @@ impl OnlineArgs {
             periodic_eval_episodes: self.periodic_eval_episodes,
             odt_weight: self.odt_weight,
             teacher_weight: self.teacher_weight,
+            demo_share: self.demo_share,
             eval_episodes: self.eval_episodes,
             ..OnlineConfig::default()
         }

@@ -99,7 +99,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         &["iterations", "lr", "batch_size", "windows", "perturbed_fraction", "dropout", "feature_dropout"],
     ));
     settings.extend(
-        pick(&config["online"], &["iterations", "lr", "odt_weight", "teacher_weight", "temperature_lr"])
+        pick(&config["online"], &["iterations", "lr", "odt_weight", "teacher_weight", "demo_share", "temperature_lr"])
             .into_iter()
             .map(|s| format!("online {s}")),
     );
