@@ -86,9 +86,16 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses; o^E embeds each view's feature with its angles; online batches half demonstrations, --demo-share 0.5). Pre-training reused from runs/seeds-oe/seed-S, so the wall time is the online phase and its evaluations only" \
+    runs/exp10/demo50 runs/exp10/demo50-s1 runs/exp10/demo50-s2
   # seeds 0 and 1 ran beside a release build, seed 2 briefly beside evaluations: their wall times are high
-  section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses; o^E embeds each view's feature with its angles; wall times include other work beside them)" \
+  section "The same pre-trained policies fine-tuned with no demonstration share (--demo-share 0, the previous default: replay alone, seeded with 500 demonstrations); wall times include pre-training and other work beside them" \
     runs/seeds-oe/seed-0 runs/seeds-oe/seed-1 runs/seeds-oe/seed-2
+  paired "Demonstration share 0.5 against 0, seed by seed (vlngpt compare SHARE0 SHARE05: the same pre-trained policy, the same episodes, fine-tuned policies compared)" \
+    runs/seeds-oe/seed-0 runs/exp10/demo50 runs/seeds-oe/seed-1 runs/exp10/demo50-s1 \
+    runs/seeds-oe/seed-2 runs/exp10/demo50-s2
+  section "The replay mix, from the default's seed-0 pre-trained policy (vlngpt local --seed 0 --demo-share S, 300 steps at lr 3e-5): S = 0 (runs/seeds-oe/seed-0), 0.25, 0.5, 0.9 (nearly continued imitation: the control), and 0.5 at lr 1e-4" \
+    runs/seeds-oe/seed-0 runs/exp10/demo25 runs/exp10/demo50 runs/exp10/demo90 runs/exp10/demo50-lr1e4 --against runs/seeds-oe/seed-0
   section "Observation embedding, pre-training only (vlngpt pretrain --iterations 800, seed 0): the view feature alone (runs/exp5/base), o^E over feature and angles at the view width (oe-fa, the default), and at the instruction width, 384 (oe-fa384, a variant not kept)" \
     runs/exp5/base runs/exp8/oe-fa runs/exp8/oe-fa384 --against runs/exp5/base
   section "Beyond the paper, opt-in: the instruction as ordered clause vectors (vlngpt pretrain --iterations 800 --instruction-clauses 8, seeds 0, 1, 2; paired against the default below)" \
@@ -100,12 +107,19 @@ HEAD
     runs/seeds-oe/seed-0/pretrain/order-control runs/seeds-oe/seed-1/pretrain/order-control runs/seeds-oe/seed-2/pretrain/order-control
   section "R2R, captions features (vlngpt features build --source captions; vlngpt pretrain --data-dir ../shared/data/r2r --iterations 1500, seed 0; the default policy)" \
     runs/r2r/captions
-  section "Fine-tuning the default's seed-0 checkpoint (the same pre-trained policy each time): pure ODT at lr 3e-5 (the default, runs/seeds-oe/seed-0) and 1e-4 (spl-lr1e4); the teacher term alone at lr 3e-4 (teacher-lr3e4, beyond the paper)" \
+  section "Fine-tuning the default's seed-0 checkpoint with no demonstration share (--demo-share 0; the same pre-trained policy each time): pure ODT at lr 3e-5 (runs/seeds-oe/seed-0) and 1e-4 (spl-lr1e4); the teacher term alone at lr 3e-4 (teacher-lr3e4, beyond the paper)" \
     runs/seeds-oe/seed-0 runs/exp9/spl-lr1e4 runs/exp9/teacher-lr3e4
-  section "Beyond the paper, opt-in: the teacher term alone at lr 3e-4 from each default seed's pre-trained policy (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1, pre-training reused from runs/seeds-oe/seed-S)" \
+  section "Beyond the paper, opt-in: the teacher term alone at lr 3e-4 from each default seed's pre-trained policy (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --demo-share 0, pre-training reused from runs/seeds-oe/seed-S)" \
     runs/exp9/teacher-lr3e4 runs/exp9/teacher-lr3e4-s1 runs/exp9/teacher-lr3e4-s2
-  section "Beyond the paper, opt-in: a longer online phase with the teacher term (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 600, pre-training reused from runs/seeds-oe/seed-0), against 300 steps" \
+  section "Beyond the paper, opt-in: a longer online phase with the teacher term (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --demo-share 0 --online-iterations 600, pre-training reused from runs/seeds-oe/seed-0), against 300 steps" \
     runs/exp9/teacher-lr3e4 runs/exp9/teacher-lr3e4-600
+  section "Beyond the paper, opt-in: the teacher term alone with the default demonstration share (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1; --demo-share 0.5 by default), pre-training reused from runs/seeds-oe/seed-S" \
+    runs/exp10/teacher-demo50 runs/exp10/teacher-demo50-s1 runs/exp10/teacher-demo50-s2
+  paired "The teacher term with demonstrations (--demo-share 0.5) against without (--demo-share 0), seed by seed (vlngpt compare WITHOUT WITH: the same pre-trained policy, the same episodes)" \
+    runs/exp9/teacher-lr3e4 runs/exp10/teacher-demo50 runs/exp9/teacher-lr3e4-s1 runs/exp10/teacher-demo50-s1 \
+    runs/exp9/teacher-lr3e4-s2 runs/exp10/teacher-demo50-s2
+  section "R2R fine-tuning of the captions checkpoint (runs/r2r/captions; vlngpt local --data-dir ../shared/data/r2r --features captions.safetensors --encoder minilm --seed 0, 300 steps at the defaults): with the default demonstration share (r2r-demo50) and with none (r2r-demo0, --demo-share 0)" \
+    runs/exp10/r2r-demo50 runs/exp10/r2r-demo0 --against runs/exp10/r2r-demo0
   section "The previous default, x gating the view feature alone (216 training houses), 3 seeds" \
     runs/seeds-h216/seed-0 runs/seeds-h216/seed-1 runs/seeds-h216/seed-2
   section "The previous default, 72 training houses and 3 val_seen paths per house, 3 seeds" \

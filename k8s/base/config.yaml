@@ -21,6 +21,8 @@ data:
   VLNGPT_PUBLISH_EVERY: "5"
   VLNGPT_MAX_POLICY_LAG: "2"
   VLNGPT_SEED_TRAJECTORIES: "500"
+  # Share of each online batch drawn from the train split's demonstrations (the rest from replay).
+  VLNGPT_DEMO_SHARE: "0.5"
   VLNGPT_CHECKPOINT_EVERY: "200"
   # Steps between evaluations, in pre-training (SAP accuracy) and online (greedy rollouts).
   VLNGPT_EVAL_EVERY: "1000"

@@ -109,6 +109,7 @@ spec:
             - --publish-every=$(VLNGPT_PUBLISH_EVERY)
             - --max-policy-lag=$(VLNGPT_MAX_POLICY_LAG)
             - --seed-trajectories=$(VLNGPT_SEED_TRAJECTORIES)
+            - --demo-share=$(VLNGPT_DEMO_SHARE)
             - --online-checkpoint-every=$(VLNGPT_CHECKPOINT_EVERY)
             - --online-eval-every=$(VLNGPT_EVAL_EVERY)
             - --eval-episodes=$(VLNGPT_EVAL_EPISODES)

@@ -1,7 +1,8 @@
 //! Online fine-tuning in the Online Decision Transformer style, for a categorical policy.
 //!
-//! Each step trains on a batch of trajectories sampled from replay: one uniformly placed
-//! window of K steps per trajectory, returns-to-go recomputed from the stored rewards
+//! Each step trains on a batch of trajectories sampled from replay, with a share
+//! (`demo_share`) of the train split's expert demonstrations mixed in: one window of K
+//! steps per trajectory, returns-to-go recomputed from the stored rewards
 //! (hindsight relabelling). The loss is `−(log-likelihood + λ·entropy)` with λ held fixed,
 //! and λ = exp(log_temperature) is learned by minimising `λ·(entropy − target)` with the
 //! entropy held fixed, so λ rises when the policy's entropy falls below its target. The
@@ -92,7 +93,8 @@ pub struct OnlineConfig {
     /// Share of each step's trajectories drawn from the train split's expert
     /// demonstrations, which the learner holds (uniformly, with replacement); the rest is
     /// sampled from replay. 0 leaves the mix to replay, where the seeded demonstrations
-    /// soon become a small minority of the actors' trajectories.
+    /// soon become a small minority of the actors' trajectories. A file written before
+    /// this setting existed had none (0).
     #[serde(default)]
     pub demo_share: f64,
 }
@@ -108,9 +110,10 @@ impl OnlineConfig {
         (iterations as i64 / 15).clamp(1, 1000)
     }
 
-    /// Demonstrations in each step's batch: `demo_share` of `batch_size`, rounded.
+    /// Demonstrations in each step's batch: `demo_share` of `batch_size`, rounded, and
+    /// always leaving at least one trajectory to replay.
     pub fn demonstrations_per_step(&self) -> usize {
-        (self.batch_size as f64 * self.demo_share).round() as usize
+        ((self.batch_size as f64 * self.demo_share).round() as usize).min(self.batch_size.saturating_sub(1))
     }
 
     /// Trajectories each step samples from replay (the batch less its demonstrations).
@@ -127,12 +130,6 @@ impl OnlineConfig {
             return Err(Error::Config(format!(
                 "online demo_share must be in [0, 1) (the rest of a batch comes from replay), got {}",
                 self.demo_share
-            )));
-        }
-        if self.replay_per_step() == 0 {
-            return Err(Error::Config(format!(
-                "online demo_share {} leaves no replay trajectory in a batch of {}",
-                self.demo_share, self.batch_size
             )));
         }
         Ok(())
@@ -165,7 +162,9 @@ impl Default for OnlineConfig {
             seed: 0,
             odt_weight: 1.0,
             teacher_weight: 0.0,
-            demo_share: 0.0,
+            // measured: better than 0 on both validation splits for each of three seeds,
+            // and as good as 0.9 (docs/design.md, "The replay mix")
+            demo_share: 0.5,
         }
     }
 }
@@ -482,7 +481,7 @@ impl OnlineTrainer {
                 }
             }
         }
-        // demonstrations alone are no step: the batch it was sampled for did not fit
+        // a sampled batch that holds nothing usable is skipped: demonstrations alone are no step
         if !usable_sampled {
             return Ok(None);
         }

@@ -246,8 +246,13 @@ fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() 
     let foreign: Vec<_> = (1..=6).map(|seq| vlngpt_tests::synthetic_record("stranger", seq, 1, 3)).collect();
     assert!(trainer.train_step(&foreign).expect("no error").is_none());
     assert_eq!(trainer.step(), 1);
-    // a share that leaves no room for replay is refused, naming the setting
-    for share in [1.0, -0.1, 0.97] {
+    // replay always keeps at least one trajectory of a batch
+    let nearly_all = OnlineConfig { demo_share: 0.97, ..config.clone() };
+    assert_eq!((nearly_all.demonstrations_per_step(), nearly_all.replay_per_step()), (7, 1));
+    let one = OnlineConfig { batch_size: 1, demo_share: 0.5, ..config.clone() };
+    assert_eq!((one.demonstrations_per_step(), one.replay_per_step()), (0, 1));
+    // a share outside [0, 1) is refused, naming the setting
+    for share in [1.0, -0.1, f64::NAN] {
         let bad = OnlineConfig { demo_share: share, ..config.clone() };
         let e = OnlineTrainer::from_checkpoint(&ckpt, &data, texts.clone(), &encoder.identity(), bad, Device::Cpu)
             .expect_err("refused");
