@@ -107,6 +107,8 @@ HEAD
     runs/seeds-oe/seed-0/pretrain/order-control runs/seeds-oe/seed-1/pretrain/order-control runs/seeds-oe/seed-2/pretrain/order-control
   section "R2R, captions features (vlngpt features build --source captions; vlngpt pretrain --data-dir ../shared/data/r2r --iterations 1500, seed 0; the default policy)" \
     runs/r2r/captions
+  section "R2R, objects features against captions (vlngpt features build --source objects; the same pre-training: 1500 steps, seed 0; paired on the same episodes)" \
+    runs/r2r/objects runs/r2r/captions --against runs/r2r/captions
   section "Fine-tuning the default's seed-0 checkpoint with no demonstration share (--demo-share 0; the same pre-trained policy each time): pure ODT at lr 3e-5 (runs/seeds-oe/seed-0) and 1e-4 (spl-lr1e4); the teacher term alone at lr 3e-4 (teacher-lr3e4, beyond the paper)" \
     runs/seeds-oe/seed-0 runs/exp9/spl-lr1e4 runs/exp9/teacher-lr3e4
   section "Beyond the paper, opt-in: the teacher term alone at lr 3e-4 from each default seed's pre-trained policy (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --demo-share 0, pre-training reused from runs/seeds-oe/seed-S)" \
