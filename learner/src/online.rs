@@ -334,16 +334,17 @@ impl OnlineTrainer {
             HashMap::new()
         };
         let demos = if config.demonstrations_per_step() > 0 {
-            seed_records(data, usize::MAX, state.sim, state.target_return)?
+            let demos = seed_records(data, usize::MAX, state.sim, state.target_return)?;
+            if demos.is_empty() {
+                return Err(Error::Config(format!(
+                    "online demo_share {} needs demonstrations, and the data's train split has none",
+                    config.demo_share
+                )));
+            }
+            demos
         } else {
             Vec::new()
         };
-        if config.demonstrations_per_step() > 0 && demos.is_empty() {
-            return Err(Error::Config(format!(
-                "online demo_share {} needs demonstrations, and the data's train split has none",
-                config.demo_share
-            )));
-        }
         Ok(Self {
             rng: Pcg64Mcg::seed_from_u64(config.seed ^ step),
             config,
@@ -402,6 +403,12 @@ impl OnlineTrainer {
         self.state.sim
     }
 
+    /// The train split's demonstrations mixed into batches, best outcome first and numbered
+    /// as `seed_records` numbers them (empty when `demo_share` adds none).
+    pub fn demonstrations(&self) -> &[TrajectoryRecord] {
+        &self.demos
+    }
+
     /// Return-to-go evaluation rollouts condition on.
     pub fn eval_return(&self) -> f32 {
         self.state.target_return
@@ -446,11 +453,9 @@ impl OnlineTrainer {
         let k = self.state.policy.context_steps as usize;
         let mut resolved: Vec<Resolved<'_>> = Vec::new();
         let mut skipped = 0;
-        let demos: Vec<usize> = if self.demos.is_empty() {
-            Vec::new()
-        } else {
-            (0..self.config.demonstrations_per_step()).map(|_| self.rng.random_range(0..self.demos.len())).collect()
-        };
+        // `demos` is non-empty whenever a step has demonstrations (`from_checkpoint`)
+        let demos: Vec<usize> =
+            (0..self.config.demonstrations_per_step()).map(|_| self.rng.random_range(0..self.demos.len())).collect();
         let mut usable_sampled = false;
         let mut demonstrations = 0;
         for (i, r) in records.iter().chain(demos.iter().map(|&d| &self.demos[d])).enumerate() {

@@ -252,7 +252,11 @@ pub async fn run(
 
     // seed replay with demonstrations (idempotent: fixed actor id and sequences)
     if trainer.step() == 0 && config.online.seed_trajectories > 0 {
-        let records = seed_records(&data, config.online.seed_trajectories, trainer.sim(), trainer.eval_return())?;
+        // the trainer's demonstrations are `seed_records` of every train episode, in order
+        let records = match trainer.demonstrations() {
+            [] => seed_records(&data, config.online.seed_trajectories, trainer.sim(), trainer.eval_return())?,
+            all => all.iter().take(config.online.seed_trajectories).cloned().collect(),
+        };
         let writer =
             InsertWriter::start(&config.replay, 256, config.rpc_timeout, &client_security, cancel.child_token())?;
         for r in &records {
