@@ -492,10 +492,18 @@ impl OnlineTrainer {
         }
         let windows: Vec<Window<'_>> = resolved.iter().map(|r| r.window(&self.texts[&r.record.instr_id], k)).collect();
         let batch = collate(&windows, &self.features, &self.state.policy, self.device)?;
+        let labels = if self.config.teacher_weight > 0.0 { self.teacher_labels(&windows, &resolved) } else { None };
         tch::manual_seed((self.config.seed as i64).wrapping_mul(7_919).wrapping_add(self.step as i64));
-        let logits = self.model.forward(&batch, true);
+        // with the ODT objective off its forward pass only feeds the statistics (and λ), so
+        // it keeps no graph; the dropout draws stay in the same order either way
+        let odt = self.config.odt_weight > 0.0 || labels.is_none();
+        let logits =
+            if odt { self.model.forward(&batch, true) } else { tch::no_grad(|| self.model.forward(&batch, true)) };
         let nll = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
-        let teacher = if self.config.teacher_weight > 0.0 { self.teacher_loss(&windows, &resolved)? } else { None };
+        let teacher = labels.map(|(labels, mask)| {
+            let logits = self.model.forward(&batch.conditioned_on(self.eval_return()), true);
+            masked_cross_entropy(&logits, &labels, &mask)
+        });
         let log_probs = logits.log_softmax(-1, Kind::Float);
         let step_entropy = -(log_probs.exp() * &log_probs).sum_dim_intlist(-1, false, Kind::Float);
         let mask = batch.step_mask.to_kind(Kind::Float);
@@ -505,10 +513,11 @@ impl OnlineTrainer {
         let target =
             ((choices.log() * &mask).sum(Kind::Float) / &count).double_value(&[]) * self.config.target_entropy_fraction;
         let lambda = self.temperature();
-        let mut loss = (&nll - &entropy * lambda) * self.config.odt_weight;
-        if let Some(t) = &teacher {
-            loss += t * self.config.teacher_weight;
-        }
+        let loss = match &teacher {
+            Some(t) if !odt => t * self.config.teacher_weight,
+            Some(t) => (&nll - &entropy * lambda) * self.config.odt_weight + t * self.config.teacher_weight,
+            None => (&nll - &entropy * lambda) * self.config.odt_weight,
+        };
         self.optimizer.zero_grad();
         loss.backward();
         self.optimizer.clip_grad_norm(self.config.grad_clip);
@@ -543,15 +552,12 @@ impl OnlineTrainer {
         }))
     }
 
-    /// The teacher-relabelled imitation term: cross-entropy of the shortest-path action to
-    /// the goal at every visited state of `windows` (the actors' own actions stay in the
-    /// history), conditioned on the evaluation target; `None` when no step has a label.
-    fn teacher_loss(&self, windows: &[Window<'_>], resolved: &[Resolved<'_>]) -> Result<Option<Tensor>> {
+    /// Labels of the teacher-relabelled imitation term, `[B, T]` actions and their mask:
+    /// the shortest-path action to the goal at every visited state of `windows` (the
+    /// actors' own actions stay in the history; the term conditions on the evaluation
+    /// target); `None` when no step has a label.
+    fn teacher_labels(&self, windows: &[Window<'_>], resolved: &[Resolved<'_>]) -> Option<(Tensor, Tensor)> {
         let t = windows.iter().map(|w| w.steps.len()).max().unwrap_or(1).max(1);
-        let target = self.eval_return();
-        let fixed: Vec<Vec<f32>> = windows.iter().map(|w| vec![target; w.steps.len()]).collect();
-        let conditioned: Vec<Window<'_>> =
-            windows.iter().zip(&fixed).map(|(w, r)| Window { returns: r, ..*w }).collect();
         let mut labels = vec![0i64; windows.len() * t];
         let mut mask = vec![false; windows.len() * t];
         for (i, (w, r)) in windows.iter().zip(resolved).enumerate() {
@@ -571,14 +577,13 @@ impl OnlineTrainer {
             }
         }
         if !mask.iter().any(|&m| m) {
-            return Ok(None);
+            return None;
         }
-        let batch = collate(&conditioned, &self.features, &self.state.policy, self.device)?;
-        let logits = self.model.forward(&batch, true);
         let shape = [windows.len() as i64, t as i64];
-        let labels = Tensor::from_slice(&labels).view(shape).to_device(self.device);
-        let mask = Tensor::from_slice(&mask).view(shape).to_device(self.device);
-        Ok(Some(masked_cross_entropy(&logits, &labels, &mask)))
+        Some((
+            Tensor::from_slice(&labels).view(shape).to_device(self.device),
+            Tensor::from_slice(&mask).view(shape).to_device(self.device),
+        ))
     }
 
     /// Greedy evaluation on the first `limit` episodes of a validation split (all when

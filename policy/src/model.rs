@@ -73,6 +73,23 @@ impl SequenceBatch {
             step_mask: cut(&self.step_mask),
         }
     }
+
+    /// The same steps conditioned on `target` at every real step (0 at padding, as
+    /// [`crate::observation::collate`] leaves it): the batch a fixed target return sees.
+    pub fn conditioned_on(&self, target: f32) -> Self {
+        Self {
+            text: self.text.shallow_clone(),
+            views: self.views.shallow_clone(),
+            view_angles: self.view_angles.shallow_clone(),
+            cand_feats: self.cand_feats.shallow_clone(),
+            cand_angles: self.cand_angles.shallow_clone(),
+            cand_mask: self.cand_mask.shallow_clone(),
+            actions: self.actions.shallow_clone(),
+            returns: self.step_mask.to_kind(Kind::Float) * f64::from(target),
+            timesteps: self.timesteps.shallow_clone(),
+            step_mask: self.step_mask.shallow_clone(),
+        }
+    }
 }
 
 /// HAMT's action head.

@@ -259,3 +259,39 @@ fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() 
         assert!(e.to_string().contains("demo_share"), "{e}");
     }
 }
+
+#[test]
+fn the_teacher_term_alone_trains_on_the_teachers_actions() {
+    use vlngpt_learner::online::{seed_records, OnlineTrainer};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = pretrained(dir.path());
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let config = OnlineConfig {
+        batch_size: 8,
+        odt_weight: 0.0,
+        teacher_weight: 1.0,
+        lr: 1e-3,
+        warmup: 1,
+        demo_share: 0.0,
+        ..OnlineConfig::default()
+    };
+    let mut trainer =
+        OnlineTrainer::from_checkpoint(&ckpt, &data, texts, &encoder.identity(), config, Device::Cpu).expect("trainer");
+    // expert trajectories: there the teacher's actions are the ones taken
+    let records = seed_records(&data, 8, SimConfig::default(), 0.0).expect("records");
+    let mut first = None;
+    let mut last = None;
+    for _ in 0..12 {
+        let report = trainer.train_step(&records).expect("step").expect("a step");
+        let teacher = report.teacher_nll.expect("the teacher term is on");
+        // the loss is the teacher term alone; the ODT statistics are still reported
+        assert!((report.loss - teacher).abs() < 1e-9, "{report:?}");
+        assert!(report.nll.is_finite() && report.entropy > 0.0, "{report:?}");
+        first.get_or_insert(teacher);
+        last = Some(teacher);
+    }
+    let (first, last) = (first.unwrap(), last.unwrap());
+    assert!(last < first * 0.8, "the teacher's NLL falls as it trains on it: {first} -> {last}");
+}
