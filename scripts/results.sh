@@ -75,6 +75,78 @@ for d in sys.argv[1:]:
     print(f"| {name} | {cell(s['eval'])} | {cell(s['eval-rejoined'])} | {cell(s['eval-shuffled'])} | {mean:+.1f} [{boot[50]:+.1f}, {boot[1949]:+.1f}] |")
 PY
 }
+# The periodic greedy evaluations of online runs (`online/eval.jsonl`: the first
+# episodes of each split, the same at every step) as a table, with each run's drawn
+# curves copied to docs/figures/ (the file name is the run directory's, slashes as dashes).
+curves() { # title, run dirs...
+  local title="$1"; shift
+  present "$title" "$@" || return 0
+  printf '\n## %s\n\n' "$title"
+  mkdir -p docs/figures
+  for d in "$@"; do
+    local fig
+    fig="docs/figures/$(printf '%s' "${d#runs/}" | tr / -)-online.svg"
+    if [ -f "$d/online/online_curves.svg" ]; then cp "$d/online/online_curves.svg" "$fig"; fi
+  done
+  python3 - "$@" <<'PY'
+import json, os, sys
+print("Generated from the `online/eval.jsonl` of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ": greedy, goal-blind evaluations during fine-tuning on the first episodes of each split (the same episodes every time; step 0 is the pre-trained policy); SR with 95 % Wilson intervals over those episodes. The last row of each run is its final evaluation on every episode of the split.")
+for d in sys.argv[1:]:
+    rows = [json.loads(l) for l in open(os.path.join(d, "online", "eval.jsonl")) if l.strip()]
+    periodic = [r for r in rows if r.get("periodic")]
+    final = [r for r in rows if not r.get("periodic")]
+    splits = sorted({r["split"] for r in rows})
+    n = {s: max((r["episodes"] for r in periodic if r["split"] == s), default=0) for s in splits}
+    print()
+    print(f"`{d}` ({', '.join(f'{s}: {n[s]} episodes' for s in splits)})")
+    print()
+    print("| step | " + " | ".join(f"{s} SR | {s} SPL" for s in splits) + " |")
+    print("|---|" + "---|---|" * len(splits))
+    by = {}
+    for r in periodic:
+        by.setdefault(r["step"], {})[r["split"]] = r["summary"]
+    cell = lambda m: f"{m['sr']:.1f} [{m['sr_ci'][0]:.1f}, {m['sr_ci'][1]:.1f}] | {m['spl']:.1f}" if m else "– | –"
+    for step in sorted(by):
+        print(f"| {step} | " + " | ".join(cell(by[step].get(s)) for s in splits) + " |")
+    if final:
+        last = {r["split"]: r["summary"] for r in final}
+        step = max(r["step"] for r in final)
+        print(f"| {step}, all episodes | " + " | ".join(cell(last.get(s)) for s in splits) + " |")
+    fig = "figures/" + os.path.relpath(d, "runs").replace("/", "-") + "-online.svg"
+    if os.path.exists(os.path.join("docs", fig)):
+        print()
+        print(f"![online curves of {d}]({fig})")
+PY
+}
+# What the online phase did, from each run's `online/metrics.jsonl` and
+# `pretrain/metrics.jsonl`: the entropy temperature λ and the policy's entropy at the start
+# and end, the NLL of the first 50 online steps against the last 50 of pre-training, and
+# the learner's median steps/s.
+online_stats() { # title, run dirs...
+  local title="$1"; shift
+  present "$title" "$@" || return 0
+  printf '\n## %s\n\n' "$title"
+  python3 - "$@" <<'PY'
+import json, os, statistics, sys
+def rows(path):
+    return [json.loads(l) for l in open(path) if l.strip()]
+print("Generated from the `online/metrics.jsonl` and `pretrain/metrics.jsonl` of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ". λ is the entropy temperature; H the policy's mean entropy per step (nats) and H* its target; both over the first and the last 50 online steps. NLL ratio: the mean NLL of the sampled batches' own actions (the actors' and the demonstrations') over the first 50 online steps, over the mean pre-training loss of its last 50 steps (the same SAP cross-entropy). Steps/s: the learner's median.")
+print()
+print("| run | steps | λ first → last (min, max) | H first 50 → last 50 | H* | NLL first 50 / pre-training | steps/s |")
+print("|---|---|---|---|---|---|---|")
+for d in sys.argv[1:]:
+    on = rows(os.path.join(d, "online", "metrics.jsonl"))
+    pre = rows(os.path.join(d, "pretrain", "metrics.jsonl"))
+    pre = [r["loss"] for r in pre if "loss" in r][-50:]
+    lam = [r["temperature"] for r in on]
+    ent = [r["entropy"] for r in on]
+    nll = statistics.mean(r["nll"] for r in on[:50])
+    pre_loss = statistics.mean(pre)
+    target = statistics.mean(r["target_entropy"] for r in on)
+    sps = statistics.median(r["steps_per_second"] for r in on)
+    print(f"| `{d}` | {on[-1]['step']} | {lam[0]:.4f} → {lam[-1]:.4f} ({min(lam):.4f}, {max(lam):.4f}) | {statistics.mean(ent[:50]):.2f} → {statistics.mean(ent[-50:]):.2f} | {target:.2f} | {nll:.2f} / {pre_loss:.2f} = {nll / pre_loss:.1f}× | {sps:.2f} |")
+PY
+}
 {
   cat <<'HEAD'
 # Results
@@ -86,6 +158,14 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  section "What each online ingredient adds, from one pre-trained policy (vlngpt local --seed 0: the make run defaults, pure ODT at lr 3e-5 with --demo-share 0.5, runs/s24/demo50; the others reuse its pre-training): ODT + the teacher term (--online-lr 3e-4 --teacher-weight 1), the teacher term alone (--online-lr 3e-4 --odt-weight 0 --teacher-weight 1), and the teacher term alone for 900 steps (--online-iterations 900, the longer run). Teacher-relabelled imitation is beyond the paper" \
+    runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 --against runs/s24/demo50
+  curves "The longer run, evaluated while it trains (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, pre-training reused from runs/s24/demo50; greedy evaluation every 50 steps on the first 200 episodes of each split), against the default objective over 300 steps" \
+    runs/s24/teacher-demo50-900 runs/s24/demo50
+  section "The entropy temperature, from the same pre-trained policy (vlngpt local --seed 0 at the defaults but --temperature-lr 0.02, with the default target fraction 0.1 and with 0.3), against the default (--temperature-lr 1e-4)" \
+    runs/s24/demo50 runs/s24/tlr02-f01 runs/s24/tlr02-f03 --against runs/s24/demo50
+  online_stats "What the online phase did, run by run (the runs of the three sections above)" \
+    runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 runs/s24/tlr02-f01 runs/s24/tlr02-f03
   section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses; o^E embeds each view's feature with its angles; online batches half demonstrations, --demo-share 0.5). Pre-training reused from runs/seeds-oe/seed-S, so the wall time is the online phase and its evaluations only" \
     runs/exp10/demo50 runs/exp10/demo50-s1 runs/exp10/demo50-s2
   # seeds 0 and 1 ran beside a release build, seed 2 briefly beside evaluations: their wall times are high
