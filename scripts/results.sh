@@ -158,6 +158,7 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  # from step 450 on, teacher-demo50-900 (0.44 learner steps/s against 0.54 before) and both tlr02 runs ran beside a build at nice 19
   section "What each online ingredient adds, from one pre-trained policy (vlngpt local --seed 0: the make run defaults, pure ODT at lr 3e-5 with --demo-share 0.5, runs/s24/demo50; the others reuse its pre-training): ODT + the teacher term (--online-lr 3e-4 --teacher-weight 1), the teacher term alone (--online-lr 3e-4 --odt-weight 0 --teacher-weight 1), and the teacher term alone for 900 steps (--online-iterations 900, the longer run). Teacher-relabelled imitation is beyond the paper" \
     runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 --against runs/s24/demo50
   curves "The longer run, evaluated while it trains (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, pre-training reused from runs/s24/demo50; greedy evaluation every 50 steps on the first 200 episodes of each split), against the default objective over 300 steps" \
