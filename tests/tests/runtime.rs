@@ -281,17 +281,15 @@ fn the_teacher_term_alone_trains_on_the_teachers_actions() {
         OnlineTrainer::from_checkpoint(&ckpt, &data, texts, &encoder.identity(), config, Device::Cpu).expect("trainer");
     // expert trajectories: there the teacher's actions are the ones taken
     let records = seed_records(&data, 8, SimConfig::default(), 0.0).expect("records");
-    let mut first = None;
-    let mut last = None;
+    let mut nlls = Vec::new();
     for _ in 0..12 {
         let report = trainer.train_step(&records).expect("step").expect("a step");
         let teacher = report.teacher_nll.expect("the teacher term is on");
         // the loss is the teacher term alone; the ODT statistics are still reported
         assert!((report.loss - teacher).abs() < 1e-9, "{report:?}");
         assert!(report.nll.is_finite() && report.entropy > 0.0, "{report:?}");
-        first.get_or_insert(teacher);
-        last = Some(teacher);
+        nlls.push(teacher);
     }
-    let (first, last) = (first.unwrap(), last.unwrap());
+    let (&first, &last) = nlls.first().zip(nlls.last()).expect("twelve steps ran");
     assert!(last < first * 0.8, "the teacher's NLL falls as it trains on it: {first} -> {last}");
 }
