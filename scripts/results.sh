@@ -159,14 +159,14 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
   # from step 450 on, teacher-demo50-900 (0.44 learner steps/s against 0.54 before) and both tlr02 runs ran beside a build at nice 19
-  section "What each online ingredient adds, from one pre-trained policy (vlngpt local --seed 0: the make run defaults, pure ODT at lr 3e-5 with --demo-share 0.5, runs/s24/demo50; the others reuse its pre-training): ODT + the teacher term (--online-lr 3e-4 --teacher-weight 1), the teacher term alone (--online-lr 3e-4 --odt-weight 0 --teacher-weight 1), and the teacher term alone for 900 steps (--online-iterations 900, the longer run). Teacher-relabelled imitation is beyond the paper" \
-    runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 --against runs/s24/demo50
-  curves "The longer run, evaluated while it trains (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, pre-training reused from runs/s24/demo50; greedy evaluation every 50 steps on the first 200 episodes of each split), against the default objective over 300 steps" \
-    runs/s24/teacher-demo50-900 runs/s24/demo50
+  section "What each online ingredient adds, from one pre-trained policy (vlngpt local --seed 0: the make run defaults, pure ODT at lr 3e-5 with --demo-share 0.5, runs/s24/demo50; the others reuse its pre-training): ODT + the teacher term (--online-lr 3e-4 --teacher-weight 1), the teacher term alone (--online-lr 3e-4 --odt-weight 0 --teacher-weight 1), the teacher term alone for 900 steps (--online-iterations 900, the longer run), and the default objective for 900 steps (its control: more steps alone). Teacher-relabelled imitation is beyond the paper" \
+    runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 runs/s24/demo50-900 --against runs/s24/demo50
+  curves "The longer run, evaluated while it trains (vlngpt local --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, pre-training reused from runs/s24/demo50; greedy evaluation every 50 steps on the first 200 episodes of each split), against the default objective over the same 900 steps (vlngpt local --seed 0 --online-iterations 900)" \
+    runs/s24/teacher-demo50-900 runs/s24/demo50-900
   section "The entropy temperature, from the same pre-trained policy (vlngpt local --seed 0 at the defaults but --temperature-lr 0.02, with the default target fraction 0.1 and with 0.3), against the default (--temperature-lr 1e-4)" \
     runs/s24/demo50 runs/s24/tlr02-f01 runs/s24/tlr02-f03 --against runs/s24/demo50
   online_stats "What the online phase did, run by run (the runs of the three sections above)" \
-    runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 runs/s24/tlr02-f01 runs/s24/tlr02-f03
+    runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 runs/s24/demo50-900 runs/s24/tlr02-f01 runs/s24/tlr02-f03
   section "make run defaults, 3 seeds (vlngpt local --seed S; 216 training houses; o^E embeds each view's feature with its angles; online batches half demonstrations, --demo-share 0.5). Pre-training reused from runs/seeds-oe/seed-S, so the wall time is the online phase and its evaluations only" \
     runs/exp10/demo50 runs/exp10/demo50-s1 runs/exp10/demo50-s2
   # seeds 0 and 1 ran beside a release build, seed 2 briefly beside evaluations: their wall times are high
