@@ -82,14 +82,8 @@ curves() { # title, run dirs...
   local title="$1"; shift
   present "$title" "$@" || return 0
   printf '\n## %s\n\n' "$title"
-  mkdir -p docs/figures
-  for d in "$@"; do
-    local fig
-    fig="docs/figures/$(printf '%s' "${d#runs/}" | tr / -)-online.svg"
-    if [ -f "$d/online/online_curves.svg" ]; then cp "$d/online/online_curves.svg" "$fig"; fi
-  done
   python3 - "$@" <<'PY'
-import json, os, sys
+import json, os, shutil, sys
 print("Generated from the `online/eval.jsonl` of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ": greedy, goal-blind evaluations during fine-tuning on the first episodes of each split (the same episodes every time; step 0 is the pre-trained policy); SR with 95 % Wilson intervals over those episodes. The last row of each run is its final evaluation on every episode of the split.")
 for d in sys.argv[1:]:
     rows = [json.loads(l) for l in open(os.path.join(d, "online", "eval.jsonl")) if l.strip()]
@@ -113,6 +107,10 @@ for d in sys.argv[1:]:
         step = max(r["step"] for r in final)
         print(f"| {step}, all episodes | " + " | ".join(cell(last.get(s)) for s in splits) + " |")
     fig = "figures/" + os.path.relpath(d, "runs").replace("/", "-") + "-online.svg"
+    drawn = os.path.join(d, "online", "online_curves.svg")
+    if os.path.exists(drawn):
+        os.makedirs(os.path.join("docs", "figures"), exist_ok=True)
+        shutil.copyfile(drawn, os.path.join("docs", fig))
     if os.path.exists(os.path.join("docs", fig)):
         print()
         print(f"![online curves of {d}]({fig})")

@@ -513,10 +513,11 @@ impl OnlineTrainer {
         let target =
             ((choices.log() * &mask).sum(Kind::Float) / &count).double_value(&[]) * self.config.target_entropy_fraction;
         let lambda = self.temperature();
+        let odt_loss = || (&nll - &entropy * lambda) * self.config.odt_weight;
         let loss = match &teacher {
             Some(t) if !odt => t * self.config.teacher_weight,
-            Some(t) => (&nll - &entropy * lambda) * self.config.odt_weight + t * self.config.teacher_weight,
-            None => (&nll - &entropy * lambda) * self.config.odt_weight,
+            Some(t) => odt_loss() + t * self.config.teacher_weight,
+            None => odt_loss(),
         };
         self.optimizer.zero_grad();
         loss.backward();
