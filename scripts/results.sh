@@ -156,6 +156,20 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  section "R2R, captions features: the online objectives from one pre-trained policy (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --pretrain-iterations 1500 --seed 0, pre-trained once in runs/s25/r2r-teacher and reused by the others; 300 online steps each): pure ODT at the defaults (r2r-odt), the teacher term alone (r2r-teacher: --online-lr 3e-4 --odt-weight 0 --teacher-weight 1) and ODT + the teacher term (r2r-odt-teacher: --online-lr 3e-4 --teacher-weight 1). Teacher-relabelled imitation is beyond the paper" \
+    runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher --against runs/s25/r2r-odt
+  curves "R2R, captions features, evaluated while they train (the runs of the section above; greedy evaluation every 50 steps on the first 200 episodes of each split)" \
+    runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher
+  section "The longer run on a second seed (vlngpt local --seed 1): the default objective for 900 steps (s1-demo50-900, --online-iterations 900, pre-trained in this run) and the teacher term alone for 900 steps (s1-teacher-900, --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, its pre-training reused)" \
+    runs/s25/s1-demo50-900 runs/s25/s1-teacher-900 --against runs/s25/s1-demo50-900
+  curves "The second seed's longer runs, evaluated while they train (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
+    runs/s25/s1-teacher-900 runs/s25/s1-demo50-900
+  section "The longer teacher run over two seeds (seeds 0 and 1: runs/s24/teacher-demo50-900 and runs/s25/s1-teacher-900)" \
+    runs/s24/teacher-demo50-900 runs/s25/s1-teacher-900
+  section "Its control over the same two seeds, the default objective for 900 steps (runs/s24/demo50-900 and runs/s25/s1-demo50-900)" \
+    runs/s24/demo50-900 runs/s25/s1-demo50-900
+  online_stats "What the online phase did on R2R and on the second seed, run by run (the runs of the sections above)" \
+    runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher runs/s25/s1-demo50-900 runs/s25/s1-teacher-900
   # from step 450 on, teacher-demo50-900 (0.44 learner steps/s against 0.54 before) and both tlr02 runs ran beside a build at nice 19
   section "What each online ingredient adds, from one pre-trained policy (vlngpt local --seed 0: the make run defaults, pure ODT at lr 3e-5 with --demo-share 0.5, runs/s24/demo50; the others reuse its pre-training): ODT + the teacher term (--online-lr 3e-4 --teacher-weight 1), the teacher term alone (--online-lr 3e-4 --odt-weight 0 --teacher-weight 1), the teacher term alone for 900 steps (--online-iterations 900, the longer run), and the default objective for 900 steps (its control: more steps alone). Teacher-relabelled imitation is beyond the paper" \
     runs/s24/demo50 runs/s24/odt-teacher-demo50 runs/s24/teacher-demo50 runs/s24/teacher-demo50-900 runs/s24/demo50-900 --against runs/s24/demo50
