@@ -130,9 +130,12 @@ fn draw_one<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart
             )
             .map_err(|e| e.to_string())?;
         }
+        // A dense noisy series is drawn 1 px wide: the bitmap backend joins wide segments
+        // with unbounded miters, which at its sharp turns shoot spikes across the chart.
+        let width = if pts.len() <= MARKED_POINTS { 2 } else { 1 };
         ctx.draw_series(LineSeries::new(
             pts.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()),
-            color.stroke_width(2),
+            color.stroke_width(width),
         ))
         .map_err(|e| e.to_string())?
         .label(name.as_str())

@@ -100,8 +100,12 @@ pub fn plot_online_curves(run_dir: &Path) -> Result<()> {
         LineChart {
             title: "online loss".into(),
             x_label: "step".into(),
-            y_label: "-(log-lik + λ H)".into(),
-            series: vec![("loss".into(), series(&train, "loss")), ("nll".into(), series(&train, "nll"))],
+            // the loss is the weighted objective (ODT's -(log-lik + λ H), the teacher term or both)
+            y_label: "nats".into(),
+            series: vec![
+                ("loss (objective)".into(), series(&train, "loss")),
+                ("nll (sampled actions)".into(), series(&train, "nll")),
+            ],
             bands: Vec::new(),
         },
         LineChart {
