@@ -29,6 +29,12 @@ present() { # title, dirs...
     fi
   done
 }
+# The heading of a section that a script below draws; the kept section instead (status 1)
+# when one of its run directories is missing.
+heading() { # title, dirs...
+  present "$@" || return 1
+  printf '\n## %s\n\n' "$1"
+}
 section() { # title, report args...
   local title="$1"; shift
   present "$title" "$@" || return 0
@@ -50,9 +56,8 @@ paired() { # title, A B pairs...
 # A table of scripts/order-control.sh outputs: val_unseen SR of one policy with its
 # instructions as generated, rejoined, and with their clauses shuffled.
 order_control() { # title, order-control dirs...
-  local title="$1"; shift
-  present "$title" "$@" || return 0
-  printf '\n## %s\n\n' "$title"
+  heading "$@" || return 0
+  shift
   python3 - "$@" <<'PY'
 import json, os, sys
 print("Generated from the `order-control` directories of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ": greedy, goal-blind, the same 648 val_unseen episodes each time (starts, headings and goals unchanged); SR with 95 % Wilson intervals, the difference with a paired bootstrap over episodes. Rejoining the clauses as sentences in their order is the control for the rewording itself.")
@@ -79,9 +84,8 @@ PY
 # episodes of each split, the same at every step) as a table, with each run's drawn
 # curves copied to docs/figures/ (the file name is the run directory's, slashes as dashes).
 curves() { # title, run dirs...
-  local title="$1"; shift
-  present "$title" "$@" || return 0
-  printf '\n## %s\n\n' "$title"
+  heading "$@" || return 0
+  shift
   python3 - "$@" <<'PY'
 import json, os, shutil, sys
 print("Generated from the `online/eval.jsonl` of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ": greedy, goal-blind evaluations during fine-tuning on the first episodes of each split (the same episodes every time; step 0 is the pre-trained policy); SR with 95 % Wilson intervals over those episodes. The last row of each run is its final evaluation on every episode of the split.")
@@ -121,9 +125,8 @@ PY
 # and end, the NLL of the first 50 online steps against the last 50 of pre-training, and
 # the learner's median steps/s.
 online_stats() { # title, run dirs...
-  local title="$1"; shift
-  present "$title" "$@" || return 0
-  printf '\n## %s\n\n' "$title"
+  heading "$@" || return 0
+  shift
   python3 - "$@" <<'PY'
 import json, os, statistics, sys
 def rows(path):

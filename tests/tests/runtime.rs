@@ -2,13 +2,15 @@
 //! actor, all started for real; actors insert, the learner trains and publishes, actors
 //! pick up new versions, and the learner's lag bound holds.
 
-use std::path::Path;
+use std::collections::HashMap;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use tch::Device;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use vlngpt_actor::runner::{ActorConfig, ActorInputs};
+use vlngpt_common::dataset::NavData;
 use vlngpt_common::sim::SimConfig;
 use vlngpt_learner::online::OnlineConfig;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
@@ -27,29 +29,36 @@ async fn listener() -> (TcpListener, String) {
     (l, addr)
 }
 
-fn pretrained(dir: &Path) -> std::path::PathBuf {
+/// A policy pre-trained for a few steps in a fresh directory, with the data, encoder and
+/// instruction embeddings it was trained on.
+struct Pretrained {
+    dir: tempfile::TempDir,
+    ckpt: PathBuf,
+    data: NavData,
+    encoder: HashEncoder,
+    texts: HashMap<String, Vec<f32>>,
+}
+
+fn pretrained() -> Pretrained {
+    let dir = tempfile::tempdir().expect("tempdir");
     let data = small_embedded(3, 1, 16);
     let encoder = HashEncoder::new(16);
     let texts = embed_all(&data, &encoder);
     let mut config = PretrainConfig::for_preset(Preset::Tiny);
     config.batch_size = 8;
-    let mut t = Pretrainer::new(&data, texts, &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+    let mut t = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, SimConfig::default(), Device::Cpu)
         .expect("pretrainer");
     for _ in 0..10 {
         t.train_step().expect("step");
     }
-    let ckpt = dir.join("pretrain");
+    let ckpt = dir.path().join("pretrain");
     t.save(&ckpt).expect("save");
-    ckpt
+    Pretrained { dir, ckpt, data, encoder, texts }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn actor_replay_learner_round_trip() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let ckpt = pretrained(dir.path());
-    let data = small_embedded(3, 1, 16);
-    let encoder = HashEncoder::new(16);
-    let texts = embed_all(&data, &encoder);
+    let Pretrained { dir, ckpt, data, encoder, texts } = pretrained();
     let cancel = CancellationToken::new();
 
     let (replay_listener, replay_addr) = listener().await;
@@ -82,8 +91,7 @@ async fn actor_replay_learner_round_trip() {
         security: Default::default(),
         linger: false,
     };
-    let inputs =
-        LearnerInputs { data: small_embedded(3, 1, 16), texts: texts.clone(), encoder_identity: encoder.identity() };
+    let inputs = LearnerInputs { data: data.clone(), texts: texts.clone(), encoder_identity: encoder.identity() };
     let learner =
         tokio::spawn(vlngpt_learner::server::run(learner_config, inputs, learner_listener, None, cancel.clone()));
 
@@ -173,8 +181,7 @@ async fn sharded_inserts_spread_and_sampling_survives_a_dead_shard() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let ckpt = pretrained(dir.path());
+    let Pretrained { dir, ckpt, data, encoder, texts } = pretrained();
     let cancel = CancellationToken::new();
     let (l, replay_addr) = listener().await;
     tokio::spawn(vlngpt_replay::server::run(ShardConfig::default(), Default::default(), l, None, cancel.clone()));
@@ -191,9 +198,6 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
         writer.send(&vlngpt_tests::synthetic_record("stranger", seq, 1, 3)).await.expect("queue");
     }
     assert!(writer.drain(Duration::from_secs(10)).await);
-    let data = small_embedded(3, 1, 16);
-    let encoder = HashEncoder::new(16);
-    let texts = embed_all(&data, &encoder);
     let config = LearnerConfig {
         online: OnlineConfig {
             iterations: 5,
@@ -229,11 +233,7 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
 #[test]
 fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() {
     use vlngpt_learner::online::{seed_records, OnlineTrainer};
-    let dir = tempfile::tempdir().expect("tempdir");
-    let ckpt = pretrained(dir.path());
-    let data = small_embedded(3, 1, 16);
-    let encoder = HashEncoder::new(16);
-    let texts = embed_all(&data, &encoder);
+    let Pretrained { dir, ckpt, data, encoder, texts } = pretrained();
     let config = OnlineConfig { batch_size: 8, demo_share: 0.25, ..OnlineConfig::default() };
     assert_eq!((config.demonstrations_per_step(), config.replay_per_step()), (2, 6));
     let mut trainer =
@@ -263,11 +263,7 @@ fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() 
 #[test]
 fn the_teacher_term_alone_trains_on_the_teachers_actions() {
     use vlngpt_learner::online::{seed_records, OnlineTrainer};
-    let dir = tempfile::tempdir().expect("tempdir");
-    let ckpt = pretrained(dir.path());
-    let data = small_embedded(3, 1, 16);
-    let encoder = HashEncoder::new(16);
-    let texts = embed_all(&data, &encoder);
+    let Pretrained { dir, ckpt, data, encoder, texts } = pretrained();
     let config = OnlineConfig {
         batch_size: 8,
         odt_weight: 0.0,
