@@ -233,7 +233,7 @@ async fn a_learner_fed_other_data_skips_it_and_then_says_so() {
 #[test]
 fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() {
     use vlngpt_learner::online::{seed_records, OnlineTrainer};
-    let Pretrained { dir, ckpt, data, encoder, texts } = pretrained();
+    let Pretrained { dir: _dir, ckpt, data, encoder, texts } = pretrained();
     let config = OnlineConfig { batch_size: 8, demo_share: 0.25, ..OnlineConfig::default() };
     assert_eq!((config.demonstrations_per_step(), config.replay_per_step()), (2, 6));
     let mut trainer =
@@ -263,7 +263,7 @@ fn demonstrations_fill_their_share_of_every_batch_and_never_make_a_step_alone() 
 #[test]
 fn the_teacher_term_alone_trains_on_the_teachers_actions() {
     use vlngpt_learner::online::{seed_records, OnlineTrainer};
-    let Pretrained { dir, ckpt, data, encoder, texts } = pretrained();
+    let Pretrained { dir: _dir, ckpt, data, encoder, texts } = pretrained();
     let config = OnlineConfig {
         batch_size: 8,
         odt_weight: 0.0,
