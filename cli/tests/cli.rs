@@ -420,6 +420,12 @@ fn local_mode_runs_every_stage_and_resumes() {
     let md = ok(&["report", run.to_str().expect("utf-8"), "--out", report.to_str().expect("utf-8")]);
     assert!(md.contains("| val_unseen |") && md.contains("SR language-blind"), "{md}");
     assert_eq!(std::fs::read_to_string(&report).expect("report"), md);
+    // its pre-training alone: the run's settings and seed, none of the online phase's
+    let md = ok(&["report", pre.to_str().expect("utf-8")]);
+    let name = format!("{}/pretrain", run.file_name().expect("name").to_string_lossy());
+    assert!(md.contains("`: preset \"tiny\"") && md.contains("pretrain_iterations 20"), "{md}");
+    assert!(!md.contains("online iterations"), "{md}");
+    assert!(md.contains(&format!("| {name} (0) | val_unseen |")), "{md}");
     // the same command again reuses pre-training and resumes the finished learner
     let text = ok(&args);
     assert!(text.contains("reusing the pre-training checkpoint"), "{text}");

@@ -424,15 +424,8 @@ impl Pretrainer {
                     "step {step}: loss {smoothed:.3}, SAP accuracy {}",
                     record.sap_accuracy.iter().map(|(s, a)| format!("{s} {a:.1}%")).collect::<Vec<_>>().join(", ")
                 );
-                if bar.is_hidden() {
-                    tracing::info!("{text}");
-                } else {
-                    bar.println(text);
-                }
+                bar.println(text);
                 last = record;
-            }
-            if bar.is_hidden() && progress && step % (self.config.iterations / 10).max(1) == 0 {
-                tracing::info!(step, total = self.config.iterations, loss = smoothed, "pre-training");
             }
             writeln!(metrics, "{line}").map_err(|source| Error::Io { path: metrics_path.clone(), source })?;
             let mut scalars = line.clone();

@@ -54,7 +54,12 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     if !dir.is_dir() {
         anyhow::bail!("{}: no such run directory", dir.display());
     }
-    let config = read_json(dir.join("config.json")).unwrap_or_default();
+    // a local run's `pretrain/` has no config of its own: its settings are the run's
+    // (less the online phase's, which it does not have)
+    let nested = dir.file_name().is_some_and(|n| n == "pretrain") && !dir.join("config.json").exists();
+    let config = if nested { dir.parent().map(|p| p.join("config.json")) } else { Some(dir.join("config.json")) }
+        .and_then(read_json)
+        .unwrap_or_default();
     let summary = read_json(dir.join("summary.json"));
     // a local-mode run keeps its pre-training under pretrain/; a pre-training run is one
     let pretrain = if dir.join("pretrain").is_dir() { dir.join("pretrain") } else { dir.to_path_buf() };
@@ -99,9 +104,12 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         &["iterations", "lr", "batch_size", "windows", "perturbed_fraction", "dropout", "feature_dropout"],
     ));
     settings.extend(
-        pick(&config["online"], &["iterations", "lr", "odt_weight", "teacher_weight", "demo_share", "temperature_lr"])
-            .into_iter()
-            .map(|s| format!("online {s}")),
+        pick(
+            if nested { &serde_json::Value::Null } else { &config["online"] },
+            &["iterations", "lr", "odt_weight", "teacher_weight", "demo_share", "temperature_lr"],
+        )
+        .into_iter()
+        .map(|s| format!("online {s}")),
     );
     if let Some(n) =
         read_json(pretrain.join("val_unseen_preds.metrics.json")).and_then(|v| v["summary"]["episodes"].as_u64())
@@ -153,8 +161,15 @@ impl Run {
         self.fine(split).or_else(|| self.pre(split))
     }
 
+    /// The run directory's name; a local run's `pretrain/` is named with its run's.
     fn name(&self) -> String {
-        self.dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default()
+        let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        match self.dir.parent() {
+            Some(parent) if name(&self.dir) == "pretrain" && !name(parent).is_empty() => {
+                format!("{}/pretrain", name(parent))
+            }
+            _ => name(&self.dir),
+        }
     }
 }
 
