@@ -120,6 +120,28 @@ for d in sys.argv[1:]:
         print(f"![online curves of {d}]({fig})")
 PY
 }
+# Teacher-forced SAP accuracy over pre-training, from each run's `metrics.jsonl` (a
+# pre-training run directory, or a local run's `pretrain/`): train against val_unseen at
+# every evaluation step, and the gap between them.
+sap_curve() { # title, pre-training dirs...
+  heading "$@" || return 0
+  shift
+  python3 - "$@" <<'PY'
+import json, os, sys
+print("Generated from the `metrics.jsonl` of " + ", ".join(f"`{d}`" for d in sys.argv[1:]) + ": teacher-forced SAP accuracy (%) at each evaluation during pre-training, on a fixed part of train and on all of val_unseen; gap = train − val_unseen.")
+print()
+runs = {}
+for d in sys.argv[1:]:
+    rows = [json.loads(l) for l in open(os.path.join(d, "metrics.jsonl")) if l.strip()]
+    runs[d] = {r["step"]: r["sap_accuracy"] for r in rows if "sap_accuracy" in r}
+steps = sorted({s for r in runs.values() for s in r})
+print("| run | " + " | ".join(f"step {s}: train / val_unseen (gap)" for s in steps) + " |")
+print("|---|" + "---|" * len(steps))
+for d, r in runs.items():
+    cell = lambda a: f"{a['train']:.1f} / {a['val_unseen']:.1f} ({a['train'] - a['val_unseen']:+.1f})" if a else "–"
+    print(f"| `{d}` | " + " | ".join(cell(r.get(s)) for s in steps) + " |")
+PY
+}
 # What the online phase did, from each run's `online/metrics.jsonl` and
 # `pretrain/metrics.jsonl`: the entropy temperature λ and the policy's entropy at the start
 # and end, the NLL of the first 50 online steps against the last 50 of pre-training, and
@@ -159,6 +181,15 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  # r2r-clauses8-fd03 ran beside a test build and the test suite, r2r-clauses8-fd03-s1 briefly beside a features build: their wall times are high
+  section "R2R, captions features, beyond the paper (opt-in): the instruction as 8 ordered clause vectors (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --iterations 1500 --seed 0: r2r-clauses8), with --dropout 0.3 (r2r-clauses8-drop03) and with --feature-dropout 0.3 (r2r-clauses8-fd03); the paper's sentence vector with --feature-dropout 0.3 (r2r-fd03); all against the paper's sentence vector pre-trained with the same settings (runs/s25/r2r-teacher/pretrain)" \
+    runs/s25/r2r-teacher/pretrain runs/s26/r2r-clauses8 runs/s26/r2r-clauses8-drop03 runs/s26/r2r-clauses8-fd03 runs/s26/r2r-fd03 --against runs/s25/r2r-teacher/pretrain
+  section "R2R, captions features: clause vectors with feature dropout on two seeds (--instruction-clauses 8 --feature-dropout 0.3, seeds 0 and 1: r2r-clauses8-fd03 and r2r-clauses8-fd03-s1)" \
+    runs/s26/r2r-clauses8-fd03 runs/s26/r2r-clauses8-fd03-s1
+  section "R2R, objects features: clause vectors with feature dropout (vlngpt features build --source objects; vlngpt pretrain --features runs/r2r/objects.safetensors --instruction-clauses 8 --feature-dropout 0.3 --iterations 1500 --seed 0), against the captions run of the same settings" \
+    runs/s26/r2r-objects-clauses8-fd03 runs/s26/r2r-clauses8-fd03 --against runs/s26/r2r-clauses8-fd03
+  sap_curve "R2R pre-training: train against val_unseen SAP accuracy as it trains (the runs of the three sections above)" \
+    runs/s25/r2r-teacher/pretrain runs/s26/r2r-clauses8 runs/s26/r2r-clauses8-drop03 runs/s26/r2r-clauses8-fd03 runs/s26/r2r-clauses8-fd03-s1 runs/s26/r2r-fd03 runs/s26/r2r-objects-clauses8-fd03
   section "R2R, captions features: the online objectives from one pre-trained policy (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --pretrain-iterations 1500 --seed 0, pre-trained once in runs/s25/r2r-teacher and reused by the others; 300 online steps each): pure ODT at the defaults (r2r-odt), the teacher term alone (r2r-teacher: --online-lr 3e-4 --odt-weight 0 --teacher-weight 1) and ODT + the teacher term (r2r-odt-teacher: --online-lr 3e-4 --teacher-weight 1). Teacher-relabelled imitation is beyond the paper" \
     runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher --against runs/s25/r2r-odt
   curves "R2R, captions features, evaluated while they train (the runs of the section above; greedy evaluation every 50 steps on the first 200 episodes of each split)" \
