@@ -181,6 +181,10 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  section "R2R, the clause-vector, feature-dropout policy fine-tuned with the teacher term alone (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --pretrain-iterations 1500 --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1, 300 online steps; pre-training reused from runs/s26/r2r-clauses8-fd03). Teacher-relabelled imitation is beyond the paper" \
+    runs/s26/r2r-c8fd-teacher
+  curves "R2R, that fine-tuning evaluated while it trains (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
+    runs/s26/r2r-c8fd-teacher
   # r2r-clauses8-fd03 ran beside a test build and the test suite, r2r-clauses8-fd03-s1 briefly beside a features build: their wall times are high
   section "R2R, captions features, beyond the paper (opt-in): the instruction as 8 ordered clause vectors (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --iterations 1500 --seed 0: r2r-clauses8), with --dropout 0.3 (r2r-clauses8-drop03) and with --feature-dropout 0.3 (r2r-clauses8-fd03); the paper's sentence vector with --feature-dropout 0.3 (r2r-fd03); all against the paper's sentence vector pre-trained with the same settings (runs/s25/r2r-teacher/pretrain)" \
     runs/s25/r2r-teacher/pretrain runs/s26/r2r-clauses8 runs/s26/r2r-clauses8-drop03 runs/s26/r2r-clauses8-fd03 runs/s26/r2r-fd03 --against runs/s25/r2r-teacher/pretrain
