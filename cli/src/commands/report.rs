@@ -38,6 +38,8 @@ pub struct ReportArgs {
 
 struct Run {
     dir: PathBuf,
+    /// A local run's `pretrain/`, reported with its run's settings.
+    nested: bool,
     settings: String,
     seed: String,
     pre: Vec<(String, MetricsFile)>,
@@ -118,6 +120,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     }
     Ok(Run {
         dir: dir.to_path_buf(),
+        nested,
         settings: settings.join(", "),
         seed: config["seed"]
             .as_u64()
@@ -165,9 +168,7 @@ impl Run {
     fn name(&self) -> String {
         let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
         match self.dir.parent() {
-            Some(parent) if name(&self.dir) == "pretrain" && !name(parent).is_empty() => {
-                format!("{}/pretrain", name(parent))
-            }
+            Some(parent) if self.nested => format!("{}/pretrain", name(parent)),
             _ => name(&self.dir),
         }
     }
