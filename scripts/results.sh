@@ -181,6 +181,8 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  section "The paper's [CLS] vector against the mean: vlngpt pretrain --text-pooling cls --iterations 800 --seed 0 (runs/s27/cls-s0) against make run's seed-0 pre-training, MiniLM's own mean pooling (runs/s24/demo50/pretrain)" \
+    runs/s24/demo50/pretrain runs/s27/cls-s0 --against runs/s24/demo50/pretrain
   section "R2R, the clause-vector, feature-dropout policy fine-tuned with the teacher term alone (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --pretrain-iterations 1500 --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1, 300 online steps; pre-training reused from runs/s26/r2r-clauses8-fd03). Teacher-relabelled imitation is beyond the paper" \
     runs/s26/r2r-c8fd-teacher
   curves "R2R, that fine-tuning evaluated while it trains (greedy evaluation every 50 steps on the first 200 episodes of each split)" \

@@ -9,6 +9,20 @@ use std::time::Instant;
 
 use indicatif::{HumanDuration, ProgressBar, ProgressStyle};
 
+/// Prints a formatted line above a [`Progress`] bar or, where no bar is drawn, logs it at
+/// INFO from the calling module, so a per-module `--log-level` filter selects it.
+#[macro_export]
+macro_rules! progress_println {
+    ($bar:expr, $($arg:tt)+) => {{
+        let bar: &$crate::progress::Progress = &$bar;
+        if bar.shows_bar() {
+            bar.println(format!($($arg)+));
+        } else {
+            ::tracing::info!($($arg)+);
+        }
+    }};
+}
+
 /// A progress bar, or its log lines off a terminal. Hidden entirely when not wanted.
 pub struct Progress {
     bar: ProgressBar,
@@ -51,13 +65,15 @@ impl Progress {
         self.bar.set_message(message);
     }
 
-    /// Prints a line above the bar, or logs it where there is no bar.
+    /// Whether a bar is drawn (on a terminal); otherwise lines are logged.
+    pub fn shows_bar(&self) -> bool {
+        !self.bar.is_hidden()
+    }
+
+    /// Prints a line above the bar (nothing where there is no bar: [`progress_println!`]
+    /// logs it then, under the caller's module).
     pub fn println(&self, text: impl AsRef<str>) {
-        if self.bar.is_hidden() {
-            tracing::info!("{}", text.as_ref());
-        } else {
-            self.bar.println(text.as_ref());
-        }
+        self.bar.println(text.as_ref());
     }
 
     /// Removes the bar.
@@ -120,6 +136,35 @@ impl LogLines {
 mod tests {
     use super::*;
     use std::time::Duration;
+
+    /// A log sink the test can read back.
+    #[derive(Clone, Default)]
+    struct Sink(std::sync::Arc<Mutex<Vec<u8>>>);
+
+    impl std::io::Write for Sink {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap_or_else(PoisonError::into_inner).extend_from_slice(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_line_without_a_bar_is_logged_from_the_calling_module() {
+        let sink = Sink::default();
+        let writer = sink.clone();
+        let subscriber =
+            tracing_subscriber::fmt().with_writer(move || writer.clone()).with_ansi(false).without_time().finish();
+        tracing::subscriber::with_default(subscriber, || {
+            let bar = progress_bar(10, "pretrain", "", false);
+            assert!(!bar.shows_bar());
+            crate::progress_println!(bar, "step {}: loss {:.1}", 3, 0.25);
+        });
+        let out = String::from_utf8(sink.0.lock().unwrap_or_else(PoisonError::into_inner).clone()).unwrap_or_default();
+        assert!(out.contains("vlngpt_common::progress::tests: step 3: loss 0.2"), "{out}");
+    }
 
     #[test]
     fn off_a_terminal_each_tenth_is_logged_once() {

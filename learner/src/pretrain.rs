@@ -400,7 +400,7 @@ impl Pretrainer {
         let mut last = EvalRecord::default();
         while self.optimizer.step < self.config.iterations {
             if stop.load(std::sync::atomic::Ordering::Relaxed) {
-                bar.println(format!("pre-training stopped at step {}", self.optimizer.step));
+                vlngpt_common::progress_println!(bar, "pre-training stopped at step {}", self.optimizer.step);
                 break;
             }
             let loss = self.train_step()?;
@@ -424,7 +424,7 @@ impl Pretrainer {
                     "step {step}: loss {smoothed:.3}, SAP accuracy {}",
                     record.sap_accuracy.iter().map(|(s, a)| format!("{s} {a:.1}%")).collect::<Vec<_>>().join(", ")
                 );
-                bar.println(text);
+                vlngpt_common::progress_println!(bar, "{text}");
                 last = record;
             }
             writeln!(metrics, "{line}").map_err(|source| Error::Io { path: metrics_path.clone(), source })?;

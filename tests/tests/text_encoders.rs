@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use vlngpt_policy::text::hash::HashEncoder;
-use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder};
+use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder, Pooling};
 use vlngpt_policy::text::precomputed::PrecomputedEncoder;
 use vlngpt_policy::text::{cosine, TextEncoder};
 
@@ -13,6 +13,8 @@ use vlngpt_policy::text::{cosine, TextEncoder};
 struct Fixture {
     sentences: Vec<String>,
     embeddings: Vec<Vec<f32>>,
+    /// The [CLS] token's last hidden state, L2-normalised (Hugging Face transformers).
+    cls_embeddings: Vec<Vec<f32>>,
 }
 
 #[test]
@@ -41,6 +43,18 @@ fn minilm_matches_sentence_transformers() {
     assert!(cosine(&alone[0], &ours[0]) > 0.99999);
     // and different sentences differ
     assert!(cosine(&ours[0], &ours[2]) < 0.9);
+
+    // the seed paper's x_cls: the [CLS] token instead of the mean, under its own identity
+    assert_eq!(encoder.pooling(), Pooling::Mean, "all-MiniLM-L6-v2's config pools the mean");
+    assert_eq!(encoder.identity(), "minilm-384");
+    let cls = encoder.with_pooling(Pooling::Cls);
+    assert_eq!(cls.identity(), "minilm-cls-384");
+    let vectors = cls.embed(&texts).expect("embeds");
+    for (((text, a), b), mean) in texts.iter().zip(&vectors).zip(&fixture.cls_embeddings).zip(&ours) {
+        let c = cosine(a, b);
+        assert!(c >= 0.9999, "[CLS] cosine {c} for {text:?}");
+        assert!(cosine(a, mean) < 0.99, "[CLS] and mean pooling differ for {text:?}");
+    }
 }
 
 #[test]

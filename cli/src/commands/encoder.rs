@@ -7,7 +7,7 @@ use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use vlngpt_policy::text::clauses::ClauseEncoder;
 use vlngpt_policy::text::hash::HashEncoder;
-use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder};
+use vlngpt_policy::text::minilm::{find_model_dir, MiniLmEncoder, Pooling};
 use vlngpt_policy::text::precomputed::PrecomputedEncoder;
 use vlngpt_policy::text::TextEncoder;
 
@@ -22,6 +22,17 @@ pub enum EncoderChoice {
     Hash,
     /// Vectors from `--vectors`, keyed by instr_id.
     Precomputed,
+}
+
+/// How `minilm` pools its token states into one instruction vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PoolingChoice {
+    /// What the model directory's sentence-transformers config says (mean for all-MiniLM-L6-v2).
+    Model,
+    /// The mean over real tokens.
+    Mean,
+    /// The `[CLS]` token's last hidden state, as the seed paper describes `x_cls`.
+    Cls,
 }
 
 /// Text encoder arguments.
@@ -44,6 +55,9 @@ pub struct EncoderArgs {
     /// instruction (0: off, the paper's).
     #[arg(long, default_value_t = 0)]
     pub instruction_clauses: usize,
+    /// Pooling of the `minilm` encoder's token states.
+    #[arg(long, value_enum, default_value = "model")]
+    pub text_pooling: PoolingChoice,
 }
 
 /// Device choice.
@@ -88,10 +102,19 @@ impl EncoderArgs {
 
     fn build_inner(&self) -> anyhow::Result<Box<dyn TextEncoder>> {
         let minilm = |dir: PathBuf| -> anyhow::Result<Box<dyn TextEncoder>> {
-            Ok(Box::new(
-                MiniLmEncoder::load(&dir, tch::Device::Cpu).with_context(|| format!("loading {}", dir.display()))?,
-            ))
+            let encoder =
+                MiniLmEncoder::load(&dir, tch::Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
+            Ok(Box::new(match self.text_pooling {
+                PoolingChoice::Model => encoder,
+                PoolingChoice::Mean => encoder.with_pooling(Pooling::Mean),
+                PoolingChoice::Cls => encoder.with_pooling(Pooling::Cls),
+            }))
         };
+        if self.text_pooling != PoolingChoice::Model
+            && !matches!(self.encoder, EncoderChoice::Minilm | EncoderChoice::Auto)
+        {
+            bail!("--text-pooling applies to the minilm encoder only");
+        }
         match self.encoder {
             EncoderChoice::Hash => Ok(Box::new(HashEncoder::new(self.hash_dim))),
             EncoderChoice::Minilm => {
@@ -124,13 +147,47 @@ impl EncoderArgs {
             return Ok(Box::new(ClauseEncoder::new(Self::from_identity(inner, model_dir, vectors)?, k)));
         }
         let (kind, rest) = identity.split_once('-').unwrap_or((identity, ""));
+        let mut text_pooling = PoolingChoice::Model;
         let (encoder, hash_dim) = match kind {
             "hash" => (EncoderChoice::Hash, rest.parse().context("hash width")?),
-            "minilm" => (EncoderChoice::Minilm, 384),
+            "minilm" => {
+                text_pooling = if rest.starts_with("cls-") { PoolingChoice::Cls } else { PoolingChoice::Mean };
+                (EncoderChoice::Minilm, 384)
+            }
             "precomputed" => (EncoderChoice::Precomputed, 384),
             other => bail!("unknown encoder '{other}' in checkpoint identity '{identity}'"),
         };
-        let args = EncoderArgs { encoder, model_dir, hash_dim, vectors, instruction_clauses: 0 };
+        let args = EncoderArgs { encoder, model_dir, hash_dim, vectors, instruction_clauses: 0, text_pooling };
         args.build()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(encoder: EncoderChoice, text_pooling: PoolingChoice) -> EncoderArgs {
+        EncoderArgs { encoder, model_dir: None, hash_dim: 384, vectors: None, instruction_clauses: 0, text_pooling }
+    }
+
+    #[test]
+    fn pooling_is_refused_for_encoders_without_tokens() {
+        let e = args(EncoderChoice::Hash, PoolingChoice::Cls).build().err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--text-pooling"), "{e}");
+        assert!(args(EncoderChoice::Hash, PoolingChoice::Model).build().is_ok());
+    }
+
+    #[test]
+    fn a_checkpoint_identity_brings_back_its_pooling() {
+        if find_model_dir().is_none() {
+            assert!(std::env::var("CI").map_or(true, |v| v != "true"), "the MiniLM model is required when CI=true");
+            return;
+        }
+        for identity in ["minilm-384", "minilm-cls-384", "clauses8-minilm-cls-384"] {
+            let encoder = EncoderArgs::from_identity(identity, None, None).expect("builds");
+            assert_eq!(encoder.identity(), identity);
+        }
+        let cls = args(EncoderChoice::Minilm, PoolingChoice::Cls).build().expect("builds");
+        assert_eq!(cls.identity(), "minilm-cls-384");
     }
 }

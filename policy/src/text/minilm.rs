@@ -54,6 +54,15 @@ fn default_act() -> String {
     "gelu".into()
 }
 
+/// How token states become one sentence vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pooling {
+    /// The mean over real tokens (what all-MiniLM-L6-v2's sentence-transformers config says).
+    Mean,
+    /// The `[CLS]` token's last hidden state (the seed paper's `x_cls`).
+    Cls,
+}
+
 #[derive(Debug, Deserialize)]
 struct PoolingConfig {
     #[serde(default)]
@@ -203,7 +212,7 @@ pub struct MiniLmEncoder {
     _vs: nn::VarStore,
     dim: usize,
     max_seq_length: usize,
-    mean_pooling: bool,
+    pooling: Pooling,
     normalize: bool,
 }
 
@@ -246,14 +255,14 @@ impl MiniLmEncoder {
     /// Loads a sentence-transformers model directory onto `device`.
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
         let modules: Vec<ModuleEntry> = read_json(&dir.join("modules.json"))?;
-        let mut mean_pooling = true;
+        let mut pooling = Pooling::Mean;
         let mut normalize = false;
         for m in &modules {
             if m.kind.ends_with("Pooling") {
-                let pooling: PoolingConfig = read_json(&dir.join(&m.path).join("config.json"))?;
-                if pooling.pooling_mode_cls_token {
-                    mean_pooling = false;
-                } else if !pooling.pooling_mode_mean_tokens {
+                let config: PoolingConfig = read_json(&dir.join(&m.path).join("config.json"))?;
+                if config.pooling_mode_cls_token {
+                    pooling = Pooling::Cls;
+                } else if !config.pooling_mode_mean_tokens {
                     return Err(Error::invalid(
                         dir.join(&m.path).join("config.json"),
                         "only mean or CLS pooling is supported",
@@ -293,9 +302,20 @@ impl MiniLmEncoder {
             _vs: vs,
             dim: config.hidden_size as usize,
             max_seq_length: sbert.max_seq_length,
-            mean_pooling,
+            pooling,
             normalize,
         })
+    }
+
+    /// Pools with `pooling` instead of what the model directory says.
+    pub fn with_pooling(mut self, pooling: Pooling) -> Self {
+        self.pooling = pooling;
+        self
+    }
+
+    /// The pooling in use.
+    pub fn pooling(&self) -> Pooling {
+        self.pooling
     }
 
     /// Embeds tokenized texts in one forward pass, padded to the longest of them.
@@ -315,7 +335,7 @@ impl MiniLmEncoder {
         let mask = Tensor::from_slice(&mask).view([b as i64, t as i64]).to_device(device);
         let pooled = tch::no_grad(|| {
             let states = self.model.forward(&ids, &mask);
-            let pooled = if self.mean_pooling {
+            let pooled = if self.pooling == Pooling::Mean {
                 let m = mask.to_kind(Kind::Float).unsqueeze(-1);
                 (&states * &m).sum_dim_intlist(1, false, Kind::Float)
                     / m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1e-9)
@@ -340,8 +360,13 @@ impl MiniLmEncoder {
 }
 
 impl TextEncoder for MiniLmEncoder {
+    /// `minilm-384` with mean pooling (the identity caches and checkpoints have always
+    /// carried), `minilm-cls-384` with the `[CLS]` token.
     fn identity(&self) -> String {
-        format!("minilm-{}", self.dim)
+        match self.pooling {
+            Pooling::Mean => format!("minilm-{}", self.dim),
+            Pooling::Cls => format!("minilm-cls-{}", self.dim),
+        }
     }
 
     fn dim(&self) -> usize {
