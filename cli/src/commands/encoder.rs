@@ -125,6 +125,9 @@ impl EncoderArgs {
             }
             EncoderChoice::Auto => match self.model_dir.clone().or_else(find_model_dir) {
                 Some(dir) => minilm(dir),
+                None if self.text_pooling != PoolingChoice::Model => {
+                    bail!("--text-pooling needs the MiniLM model, which was not found: run scripts/setup.sh or pass --model-dir")
+                }
                 None => {
                     tracing::warn!("MiniLM model not found; using the hash encoder");
                     Ok(Box::new(HashEncoder::new(self.hash_dim)))
