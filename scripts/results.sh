@@ -183,10 +183,14 @@ cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless 
 HEAD
   section "The paper's [CLS] vector against the mean: vlngpt pretrain --text-pooling cls --iterations 800 --seed 0 (runs/s27/cls-s0) against make run's seed-0 pre-training, MiniLM's own mean pooling (runs/s24/demo50/pretrain)" \
     runs/s24/demo50/pretrain runs/s27/cls-s0 --against runs/s24/demo50/pretrain
-  section "R2R, the clause-vector, feature-dropout policy fine-tuned with the teacher term alone (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --pretrain-iterations 1500 --seed 0 --online-lr 3e-4 --odt-weight 0 --teacher-weight 1, 300 online steps; pre-training reused from runs/s26/r2r-clauses8-fd03). Teacher-relabelled imitation is beyond the paper" \
-    runs/s26/r2r-c8fd-teacher
-  curves "R2R, that fine-tuning evaluated while it trains (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
-    runs/s26/r2r-c8fd-teacher
+  section "R2R, captions features: clause vectors with feature dropout on three seeds (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --feature-dropout 0.3 --iterations 1500 --seed S, S = 0, 1, 2)" \
+    runs/s26/r2r-clauses8-fd03 runs/s26/r2r-clauses8-fd03-s1 runs/s27/r2r-clauses8-fd03-s2
+  section "R2R, the clause-vector, feature-dropout policy fine-tuned three ways from one pre-trained policy (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --pretrain-iterations 1500 --seed 0, pre-training reused from runs/s26/r2r-clauses8-fd03; 300 online steps each): pure ODT at the defaults (r2r-c8fd-odt), the teacher term alone (r2r-c8fd-teacher: --online-lr 3e-4 --odt-weight 0 --teacher-weight 1) and ODT + the teacher term (r2r-c8fd-odt-teacher: --online-lr 3e-4 --teacher-weight 1). Teacher-relabelled imitation is beyond the paper" \
+    runs/s27/r2r-c8fd-odt runs/s26/r2r-c8fd-teacher runs/s27/r2r-c8fd-odt-teacher --against runs/s27/r2r-c8fd-odt
+  curves "R2R, the clause-vector, feature-dropout policy's three fine-tunings evaluated while they train (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
+    runs/s27/r2r-c8fd-odt runs/s26/r2r-c8fd-teacher runs/s27/r2r-c8fd-odt-teacher
+  online_stats "What the online phase did from the clause-vector, feature-dropout R2R policy, run by run (the runs of the sections above)" \
+    runs/s27/r2r-c8fd-odt runs/s26/r2r-c8fd-teacher runs/s27/r2r-c8fd-odt-teacher
   # r2r-clauses8-fd03 ran beside a test build and the test suite, r2r-clauses8-fd03-s1 briefly beside a features build: their wall times are high
   section "R2R, captions features, beyond the paper (opt-in): the instruction as 8 ordered clause vectors (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --iterations 1500 --seed 0: r2r-clauses8), with --dropout 0.3 (r2r-clauses8-drop03) and with --feature-dropout 0.3 (r2r-clauses8-fd03); the paper's sentence vector with --feature-dropout 0.3 (r2r-fd03); all against the paper's sentence vector pre-trained with the same settings (runs/s25/r2r-teacher/pretrain)" \
     runs/s25/r2r-teacher/pretrain runs/s26/r2r-clauses8 runs/s26/r2r-clauses8-drop03 runs/s26/r2r-clauses8-fd03 runs/s26/r2r-fd03 --against runs/s25/r2r-teacher/pretrain
@@ -200,14 +204,23 @@ HEAD
     runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher --against runs/s25/r2r-odt
   curves "R2R, captions features, evaluated while they train (the runs of the section above; greedy evaluation every 50 steps on the first 200 episodes of each split)" \
     runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher
+  section "The longer run on a third seed (vlngpt local --seed 2): the default objective for 900 steps (s2-demo50-900, --online-iterations 900, pre-trained in this run) and the teacher term alone for 900 steps (s2-teacher-900, --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, its pre-training reused)" \
+    runs/s27/s2-demo50-900 runs/s27/s2-teacher-900 --against runs/s27/s2-demo50-900
+  curves "The third seed's longer runs, evaluated while they train (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
+    runs/s27/s2-teacher-900 runs/s27/s2-demo50-900
+  section "The longer teacher run over three seeds (seeds 0, 1 and 2: runs/s24/teacher-demo50-900, runs/s25/s1-teacher-900 and runs/s27/s2-teacher-900)" \
+    runs/s24/teacher-demo50-900 runs/s25/s1-teacher-900 runs/s27/s2-teacher-900
+  section "Its control over the same three seeds, the default objective for 900 steps (runs/s24/demo50-900, runs/s25/s1-demo50-900 and runs/s27/s2-demo50-900)" \
+    runs/s24/demo50-900 runs/s25/s1-demo50-900 runs/s27/s2-demo50-900
+  paired "The teacher term against the default objective at 900 steps, seed by seed (vlngpt compare DEFAULT TEACHER: the same pre-trained policy, the same episodes, fine-tuned policies compared)" \
+    runs/s24/demo50-900 runs/s24/teacher-demo50-900 runs/s25/s1-demo50-900 runs/s25/s1-teacher-900 \
+    runs/s27/s2-demo50-900 runs/s27/s2-teacher-900
+  online_stats "What the online phase did on the third seed, run by run (the runs of the sections above)" \
+    runs/s27/s2-demo50-900 runs/s27/s2-teacher-900
   section "The longer run on a second seed (vlngpt local --seed 1): the default objective for 900 steps (s1-demo50-900, --online-iterations 900, pre-trained in this run) and the teacher term alone for 900 steps (s1-teacher-900, --online-lr 3e-4 --odt-weight 0 --teacher-weight 1 --online-iterations 900, its pre-training reused)" \
     runs/s25/s1-demo50-900 runs/s25/s1-teacher-900 --against runs/s25/s1-demo50-900
   curves "The second seed's longer runs, evaluated while they train (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
     runs/s25/s1-teacher-900 runs/s25/s1-demo50-900
-  section "The longer teacher run over two seeds (seeds 0 and 1: runs/s24/teacher-demo50-900 and runs/s25/s1-teacher-900)" \
-    runs/s24/teacher-demo50-900 runs/s25/s1-teacher-900
-  section "Its control over the same two seeds, the default objective for 900 steps (runs/s24/demo50-900 and runs/s25/s1-demo50-900)" \
-    runs/s24/demo50-900 runs/s25/s1-demo50-900
   online_stats "What the online phase did on R2R and on the second seed, run by run (the runs of the sections above)" \
     runs/s25/r2r-odt runs/s25/r2r-teacher runs/s25/r2r-odt-teacher runs/s25/s1-demo50-900 runs/s25/s1-teacher-900
   # from step 450 on, teacher-demo50-900 (0.44 learner steps/s against 0.54 before) and both tlr02 runs ran beside a build at nice 19

@@ -1,7 +1,9 @@
 //! AdamW (decoupled weight decay) with a learning-rate schedule and gradient-norm clipping,
 //! written over libtorch tensors so its moment estimates can be checkpointed and a resumed
 //! run continues exactly. Following GPT-2 practice, biases, LayerNorm parameters and
-//! embeddings are not decayed.
+//! embeddings are not decayed. Optionally it keeps an exponential moving average of the
+//! weights (Polyak averaging), checkpointed with the moments, that can replace the weights
+//! at the end of training.
 
 use std::collections::BTreeMap;
 
@@ -23,6 +25,8 @@ pub struct AdamW {
     beta1: f64,
     beta2: f64,
     eps: f64,
+    /// Decay of the weights' moving average and the average itself (`None`: not kept).
+    average: Option<(f64, Vec<Tensor>)>,
 }
 
 fn decays(name: &str) -> bool {
@@ -44,7 +48,26 @@ impl AdamW {
         let m = params.iter().map(Tensor::zeros_like).collect();
         let v = params.iter().map(Tensor::zeros_like).collect();
         let decay = names.iter().map(|n| decays(n)).collect();
-        Self { names, params, decay, m, v, step: 0, weight_decay, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        Self { names, params, decay, m, v, step: 0, weight_decay, beta1: 0.9, beta2: 0.999, eps: 1e-8, average: None }
+    }
+
+    /// Also keeps a moving average of the weights, `a ← d·a + (1 − d)·p` after each step,
+    /// with `d = min(decay, (1 + t) / (10 + t))` at step `t` so that early weights, far from
+    /// the end, fade quickly (started from the current weights; `decay` 0 keeps none).
+    pub fn with_weight_average(mut self, decay: f64) -> Self {
+        self.average = (decay > 0.0).then(|| (decay, tch::no_grad(|| self.params.iter().map(Tensor::copy).collect())));
+        self
+    }
+
+    /// Copies the weights' moving average into the weights (nothing when none is kept).
+    pub fn use_weight_average(&mut self) {
+        if let Some((_, average)) = &self.average {
+            tch::no_grad(|| {
+                for (p, a) in self.params.iter_mut().zip(average) {
+                    p.copy_(a);
+                }
+            });
+        }
     }
 
     /// Clears gradients.
@@ -110,16 +133,26 @@ impl AdamW {
                     let _ = self.params[i].addcdiv_(&self.m[i], &denom);
                 }
             }
+            if let Some((decay, average)) = &mut self.average {
+                let d = decay.min((1.0 + t) / (10.0 + t));
+                for (a, p) in average.iter_mut().zip(&self.params) {
+                    let _ = a.lerp_(p, 1.0 - d);
+                }
+            }
         });
     }
 
-    /// Moment tensors by name (`m.<param>`, `v.<param>`), for checkpoints.
+    /// Moment tensors by name (`m.<param>`, `v.<param>`, and `avg.<param>` when the
+    /// weights' average is kept), for checkpoints.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         self.names
             .iter()
             .zip(&self.m)
             .map(|(n, t)| (format!("m.{n}"), t.shallow_clone()))
             .chain(self.names.iter().zip(&self.v).map(|(n, t)| (format!("v.{n}"), t.shallow_clone())))
+            .chain(self.average.iter().flat_map(|(_, average)| {
+                self.names.iter().zip(average).map(|(n, t)| (format!("avg.{n}"), t.shallow_clone()))
+            }))
             .collect()
     }
 
@@ -134,6 +167,12 @@ impl AdamW {
                         self.v[i].copy_(v);
                     }
                     _ => missing.push(name.clone()),
+                }
+                if let Some((_, average)) = &mut self.average {
+                    match tensors.get(&format!("avg.{name}")) {
+                        Some(a) if a.size() == average[i].size() => average[i].copy_(a),
+                        _ => missing.push(format!("avg.{name}")),
+                    }
                 }
             }
         });
@@ -154,6 +193,43 @@ pub fn learning_rate(step: i64, peak: f64, warmup: i64, total: i64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The weights' average follows `a ← d_t·a + (1 − d_t)·p` with the warm-up-limited
+    /// decay, replaces the weights on request, and survives a checkpoint round trip.
+    #[test]
+    fn the_weight_average_follows_its_formula_and_is_checkpointed() {
+        let vs = VarStore::new(tch::Device::Cpu);
+        let w = (&vs.root() / "layer").var("weight", &[2], tch::nn::Init::Const(1.0));
+        let mut opt = AdamW::new(&vs, 0.0).with_weight_average(0.5);
+        let mut average = vec![1.0f64; 2];
+        for step in 1..=4 {
+            opt.zero_grad();
+            (&w * Tensor::from_slice(&[1.0f32, -2.0])).sum(Kind::Float).backward();
+            opt.step(0.1);
+            let d = 0.5f64.min((1.0 + step as f64) / (10.0 + step as f64));
+            let now = Vec::<f64>::try_from(w.to_kind(Kind::Double)).expect("values");
+            for (a, p) in average.iter_mut().zip(&now) {
+                *a = d * *a + (1.0 - d) * p;
+            }
+        }
+        let last = Vec::<f64>::try_from(w.to_kind(Kind::Double)).expect("values");
+        let state: BTreeMap<String, Tensor> = opt.state().into_iter().collect();
+        assert!(state.contains_key("avg.layer.weight"), "{:?}", state.keys().collect::<Vec<_>>());
+        let mut resumed = AdamW::new(&vs, 0.0).with_weight_average(0.5);
+        assert!(resumed.load_state(&state).is_empty());
+        let without: BTreeMap<String, Tensor> =
+            state.iter().filter(|(k, _)| !k.starts_with("avg.")).map(|(k, t)| (k.clone(), t.shallow_clone())).collect();
+        assert_eq!(
+            AdamW::new(&vs, 0.0).with_weight_average(0.5).load_state(&without),
+            vec!["avg.layer.weight".to_string()]
+        );
+        resumed.use_weight_average();
+        let got = Vec::<f64>::try_from(w.to_kind(Kind::Double)).expect("values");
+        for ((g, e), l) in got.iter().zip(&average).zip(&last) {
+            assert!((g - e).abs() < 1e-6, "average {g} vs {e}");
+            assert!((g - l).abs() > 1e-3, "the average differs from the last weights");
+        }
+    }
 
     /// Three steps on `loss = Σ c_i · w_i` (constant gradients) against AdamW written out
     /// in f64; the decayed weight and the undecayed bias follow their own formulas.

@@ -142,7 +142,7 @@ impl Pretrainer {
             let copied = vlngpt_policy::hf_init::load_gpt2_blocks(&vs, path)?;
             tracing::info!(path = %path.display(), tensors = copied, "transformer initialised from GPT-2");
         }
-        let optimizer = AdamW::new(&vs, config.weight_decay);
+        let optimizer = AdamW::new(&vs, config.weight_decay).with_weight_average(config.weight_average);
         let train_episodes = data.episodes("train")?;
         let train = demos(&train_episodes, sim)?;
         if train.is_empty() {
@@ -150,6 +150,9 @@ impl Pretrainer {
         }
         if !(0.0..=1.0).contains(&config.perturbed_fraction) || !(0.0..=1.0).contains(&config.perturb_noise) {
             return Err(Error::Config("perturbed_fraction and perturb_noise must be in [0, 1]".into()));
+        }
+        if !(0.0..1.0).contains(&config.weight_average) {
+            return Err(Error::Config(format!("weight_average must be in [0, 1), not {}", config.weight_average)));
         }
         let perturbed = if config.perturbed_fraction > 0.0 {
             // one noisy-teacher rollout per train episode, from a generator of its own
@@ -286,6 +289,10 @@ impl Pretrainer {
         self.optimizer.clip_grad_norm(self.config.grad_clip);
         let lr = learning_rate(self.optimizer.step, self.config.lr, self.config.warmup, self.config.iterations);
         self.optimizer.step(lr);
+        if self.optimizer.step == self.config.iterations {
+            // the policy the run ends with (evaluated, saved, fine-tuned) is the average
+            self.optimizer.use_weight_average();
+        }
         Ok(loss.double_value(&[]))
     }
 

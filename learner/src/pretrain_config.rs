@@ -57,6 +57,10 @@ pub struct PretrainConfig {
     /// Probability of a random action at each step of a noisy-teacher rollout.
     #[serde(default = "default_perturb_noise")]
     pub perturb_noise: f64,
+    /// Decay of a moving average of the weights that replaces them after the last step
+    /// (Polyak averaging; 0: the last step's weights, as before this setting existed).
+    #[serde(default)]
+    pub weight_average: f64,
 }
 
 fn default_perturb_noise() -> f64 {
@@ -92,6 +96,7 @@ impl PretrainConfig {
             windows: WindowStart::default(),
             perturbed_fraction: 0.0,
             perturb_noise: default_perturb_noise(),
+            weight_average: 0.0,
         }
         .with_iterations(iterations)
     }

@@ -44,6 +44,10 @@ pub struct WindowArgs {
     /// feature alone, as policies before it).
     #[arg(long)]
     pub observation_embedding: Option<vlngpt_policy::config::ObservationEmbedding>,
+    /// Decay of a moving average of the weights that replaces them after the last step
+    /// (Polyak averaging; 0: the last step's weights).
+    #[arg(long)]
+    pub weight_average: Option<f64>,
 }
 
 impl WindowArgs {
@@ -60,6 +64,9 @@ impl WindowArgs {
         }
         if self.observation_embedding.is_some() {
             config.observation_embedding = self.observation_embedding;
+        }
+        if let Some(decay) = self.weight_average {
+            config.weight_average = decay;
         }
     }
 }
