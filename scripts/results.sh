@@ -183,6 +183,10 @@ cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless 
 HEAD
   section "The paper's [CLS] vector against the mean: vlngpt pretrain --text-pooling cls --iterations 800 --seed 0 (runs/s27/cls-s0) against make run's seed-0 pre-training, MiniLM's own mean pooling (runs/s24/demo50/pretrain)" \
     runs/s24/demo50/pretrain runs/s27/cls-s0 --against runs/s24/demo50/pretrain
+  section "Pre-training that ends on a moving average of its weights (vlngpt pretrain --iterations 800 --weight-average 0.99 --seed S, S = 0, 1: runs/s27/ema099-s0, runs/s27/ema099-s1), beside make run's pre-training of the same seeds (runs/s24/demo50/pretrain, runs/s25/s1-demo50-900/pretrain), whose training steps they repeat exactly" \
+    runs/s24/demo50/pretrain runs/s27/ema099-s0 runs/s25/s1-demo50-900/pretrain runs/s27/ema099-s1
+  paired "The weights' average against the last step's weights, seed by seed (vlngpt compare DEFAULT AVERAGE: the same training steps, the same episodes)" \
+    runs/s24/demo50/pretrain runs/s27/ema099-s0 runs/s25/s1-demo50-900/pretrain runs/s27/ema099-s1
   section "R2R, captions features: clause vectors with feature dropout on three seeds (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --feature-dropout 0.3 --iterations 1500 --seed S, S = 0, 1, 2)" \
     runs/s26/r2r-clauses8-fd03 runs/s26/r2r-clauses8-fd03-s1 runs/s27/r2r-clauses8-fd03-s2
   section "R2R, the clause-vector, feature-dropout policy fine-tuned three ways from one pre-trained policy (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --pretrain-iterations 1500 --seed 0, pre-training reused from runs/s26/r2r-clauses8-fd03; 300 online steps each): pure ODT at the defaults (r2r-c8fd-odt), the teacher term alone (r2r-c8fd-teacher: --online-lr 3e-4 --odt-weight 0 --teacher-weight 1) and ODT + the teacher term (r2r-c8fd-odt-teacher: --online-lr 3e-4 --teacher-weight 1). Teacher-relabelled imitation is beyond the paper" \
@@ -194,8 +198,6 @@ HEAD
   # r2r-clauses8-fd03 ran beside a test build and the test suite, r2r-clauses8-fd03-s1 briefly beside a features build: their wall times are high
   section "R2R, captions features, beyond the paper (opt-in): the instruction as 8 ordered clause vectors (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --iterations 1500 --seed 0: r2r-clauses8), with --dropout 0.3 (r2r-clauses8-drop03) and with --feature-dropout 0.3 (r2r-clauses8-fd03); the paper's sentence vector with --feature-dropout 0.3 (r2r-fd03); all against the paper's sentence vector pre-trained with the same settings (runs/s25/r2r-teacher/pretrain)" \
     runs/s25/r2r-teacher/pretrain runs/s26/r2r-clauses8 runs/s26/r2r-clauses8-drop03 runs/s26/r2r-clauses8-fd03 runs/s26/r2r-fd03 --against runs/s25/r2r-teacher/pretrain
-  section "R2R, captions features: clause vectors with feature dropout on two seeds (--instruction-clauses 8 --feature-dropout 0.3, seeds 0 and 1: r2r-clauses8-fd03 and r2r-clauses8-fd03-s1)" \
-    runs/s26/r2r-clauses8-fd03 runs/s26/r2r-clauses8-fd03-s1
   section "R2R, objects features: clause vectors with feature dropout (vlngpt features build --source objects; vlngpt pretrain --features runs/r2r/objects.safetensors --instruction-clauses 8 --feature-dropout 0.3 --iterations 1500 --seed 0), against the captions run of the same settings" \
     runs/s26/r2r-objects-clauses8-fd03 runs/s26/r2r-clauses8-fd03 --against runs/s26/r2r-clauses8-fd03
   sap_curve "R2R pre-training: train against val_unseen SAP accuracy as it trains (the runs of the three sections above)" \
