@@ -181,12 +181,15 @@ it was generated from them). Every evaluation is goal-blind (the policy's inputs
 95 % intervals (Wilson for SR, bootstrap over episodes for differences). Machine: 2 CPU
 cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless stated.
 HEAD
+  section "make run as a new user runs it: the defaults (vlngpt local, seed 0), the instruction cache empty, alone on 2 cores (runs/s27/makerun); the wall time is the whole run, embedding included" \
+    runs/s27/makerun
   section "The paper's [CLS] vector against the mean: vlngpt pretrain --text-pooling cls --iterations 800 --seed 0 (runs/s27/cls-s0) against make run's seed-0 pre-training, MiniLM's own mean pooling (runs/s24/demo50/pretrain)" \
     runs/s24/demo50/pretrain runs/s27/cls-s0 --against runs/s24/demo50/pretrain
   section "Pre-training that ends on a moving average of its weights (vlngpt pretrain --iterations 800 --weight-average 0.99 --seed S, S = 0, 1: runs/s27/ema099-s0, runs/s27/ema099-s1), beside make run's pre-training of the same seeds (runs/s24/demo50/pretrain, runs/s25/s1-demo50-900/pretrain), whose training steps they repeat exactly" \
     runs/s24/demo50/pretrain runs/s27/ema099-s0 runs/s25/s1-demo50-900/pretrain runs/s27/ema099-s1
   paired "The weights' average against the last step's weights, seed by seed (vlngpt compare DEFAULT AVERAGE: the same training steps, the same episodes)" \
     runs/s24/demo50/pretrain runs/s27/ema099-s0 runs/s25/s1-demo50-900/pretrain runs/s27/ema099-s1
+  # r2r-clauses8-fd03-s2 ran beside the test suite for its first 25 minutes: its wall time is high
   section "R2R, captions features: clause vectors with feature dropout on three seeds (vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --feature-dropout 0.3 --iterations 1500 --seed S, S = 0, 1, 2)" \
     runs/s26/r2r-clauses8-fd03 runs/s26/r2r-clauses8-fd03-s1 runs/s27/r2r-clauses8-fd03-s2
   section "R2R, the clause-vector, feature-dropout policy fine-tuned three ways from one pre-trained policy (vlngpt local --data-dir ../shared/data/r2r --features runs/r2r/captions.safetensors --encoder minilm --instruction-clauses 8 --pretrain-iterations 1500 --seed 0, pre-training reused from runs/s26/r2r-clauses8-fd03; 300 online steps each): pure ODT at the defaults (r2r-c8fd-odt), the teacher term alone (r2r-c8fd-teacher: --online-lr 3e-4 --odt-weight 0 --teacher-weight 1) and ODT + the teacher term (r2r-c8fd-odt-teacher: --online-lr 3e-4 --teacher-weight 1). Teacher-relabelled imitation is beyond the paper" \
