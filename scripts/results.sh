@@ -183,6 +183,10 @@ cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless 
 HEAD
   section "make run as a new user runs it: the defaults (vlngpt local, seed 0), the instruction cache empty, alone on 2 cores (runs/s27/makerun); the wall time is the whole run, embedding included" \
     runs/s27/makerun
+  section "make run's defaults on three seeds (vlngpt local --seed S: runs/s27/makerun, makerun-s1, makerun-s2; seeds 1 and 2 reuse the pre-training of their 900-step runs, so their wall time is the online phase and its evaluations)" \
+    runs/s27/makerun runs/s27/makerun-s1 runs/s27/makerun-s2
+  section "The teacher term alone for 300 steps from the same three pre-trained policies (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1: runs/s27/teacher300-sS). Teacher-relabelled imitation is beyond the paper" \
+    runs/s27/teacher300-s0 runs/s27/teacher300-s1 runs/s27/teacher300-s2
   section "The paper's [CLS] vector against the mean: vlngpt pretrain --text-pooling cls --iterations 800 --seed 0 (runs/s27/cls-s0) against make run's seed-0 pre-training, MiniLM's own mean pooling (runs/s24/demo50/pretrain)" \
     runs/s24/demo50/pretrain runs/s27/cls-s0 --against runs/s24/demo50/pretrain
   section "Pre-training that ends on a moving average of its weights (vlngpt pretrain --iterations 800 --weight-average 0.99 --seed S, S = 0, 1: runs/s27/ema099-s0, runs/s27/ema099-s1), beside make run's pre-training of the same seeds (runs/s24/demo50/pretrain, runs/s25/s1-demo50-900/pretrain), whose training steps they repeat exactly" \
