@@ -30,5 +30,8 @@ pub mod sim;
 pub mod stats;
 
 pub use error::{Error, Result};
+/// For [`progress_println!`], so its callers need no `tracing` dependency of their own.
+#[doc(hidden)]
+pub use tracing as __tracing;
 /// The plain trajectory model and its return formula live in the wire crate.
 pub use vlngpt_proto::{fingerprint, returns};

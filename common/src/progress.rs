@@ -18,7 +18,7 @@ macro_rules! progress_println {
         if bar.shows_bar() {
             bar.println(format!($($arg)+));
         } else {
-            ::tracing::info!($($arg)+);
+            $crate::__tracing::info!($($arg)+);
         }
     }};
 }
