@@ -25,6 +25,7 @@ use vlngpt_common::dataset::NavData;
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::r2r::NavEpisode;
+use vlngpt_common::returns::Relabel;
 use vlngpt_common::scene::Scene;
 use vlngpt_policy::model::VlnGpt;
 use vlngpt_policy::observation::{collate, expert_trajectory, StepRecord, Window};
@@ -97,6 +98,20 @@ pub struct OnlineConfig {
     /// this setting existed had none (0).
     #[serde(default)]
     pub demo_share: f64,
+    /// What the actors' trajectories are relabelled with in hindsight (see
+    /// [`Relabel`]): their SPL (the default), or 1 for any success. A file written before
+    /// this setting existed relabelled with the SPL.
+    #[serde(default, serialize_with = "relabel_name", deserialize_with = "relabel_from_name")]
+    pub relabel: Relabel,
+}
+
+fn relabel_name<S: serde::Serializer>(r: &Relabel, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(r.name())
+}
+
+fn relabel_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Relabel, D::Error> {
+    let name = String::deserialize(d)?;
+    name.parse().map_err(serde::de::Error::custom)
 }
 
 fn one() -> f64 {
@@ -165,6 +180,7 @@ impl Default for OnlineConfig {
             // measured: better than 0 on both validation splits for each of three seeds,
             // and as good as 0.9 (docs/design.md, "The replay mix")
             demo_share: 0.5,
+            relabel: Relabel::Spl,
         }
     }
 }
@@ -476,7 +492,7 @@ impl OnlineTrainer {
                         record: r,
                         scene: scene.clone(),
                         steps,
-                        returns: r.returns_to_go(),
+                        returns: r.relabelled_returns(self.config.relabel),
                         start,
                     });
                 }

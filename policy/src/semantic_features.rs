@@ -2,6 +2,10 @@
 //! panoramas are licence-gated (see the R2R data README):
 //! - `objects`: per view, the text embeddings of the REVERIE object names visible in it,
 //!   each weighted by its box area over the 640x480 image area, summed;
+//! - `objects-ahead`: `objects`, plus in the view of each navigable neighbour what that
+//!   neighbour's `objects` show in the same direction (REVERIE keeps only objects within
+//!   3 m of a viewpoint, so 71 % of the views hold none: the farther part of what a view
+//!   sees is approximated from the viewpoint it leads to);
 //! - `captions`: per view, the text embedding of its BLIP-2 caption — the caption of the
 //!   45-degree heading sector that contains the view's heading, at the view's elevation
 //!   level (down / middle / top);
@@ -28,6 +32,9 @@ use vlngpt_common::scene::World;
 pub enum FeatureSource {
     /// REVERIE object boxes.
     Objects,
+    /// REVERIE object boxes, with the objects near each navigable neighbour added to the
+    /// view it is seen in.
+    ObjectsAhead,
     /// BLIP-2 captions.
     Captions,
     /// Navigable-candidate geometry.
@@ -39,15 +46,22 @@ impl std::str::FromStr for FeatureSource {
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
         match s {
             "objects" => Ok(Self::Objects),
+            "objects-ahead" => Ok(Self::ObjectsAhead),
             "captions" => Ok(Self::Captions),
             "geometry" => Ok(Self::Geometry),
-            other => Err(format!("unknown feature source '{other}' (expected objects, captions or geometry)")),
+            other => {
+                Err(format!("unknown feature source '{other}' (expected objects, objects-ahead, captions or geometry)"))
+            }
         }
     }
 }
 
 /// Image area of a REVERIE box's view.
 const IMAGE_AREA: f64 = 640.0 * 480.0;
+/// Weight of a neighbour's objects in the view that sees it (`objects-ahead`), per view of
+/// the neighbour's that looks the same way (three headings, three elevations, averaged
+/// over the elevations).
+pub const AHEAD_WEIGHT: f32 = 0.5;
 /// Width of geometry features.
 pub const GEOMETRY_DIM: usize = 4;
 
@@ -128,7 +142,7 @@ pub fn build_features(
     let wanted = |scan: &str| scans.is_none_or(|s| s.contains(scan)) && world.scene(scan).is_ok();
     let need_encoder = || encoder.ok_or_else(|| Error::invalid(data_dir, "this feature source needs a text encoder"));
     match source {
-        FeatureSource::Objects => {
+        FeatureSource::Objects | FeatureSource::ObjectsAhead => {
             let path = data_dir.join("semantics").join("reverie_bbox.jsonl.zst");
             let lines: Vec<ObjectLine> = read_lines(&path, |l: &ObjectLine| wanted(&l.scan))?;
             let encoder = need_encoder()?;
@@ -137,8 +151,10 @@ pub fn build_features(
             let vectors = embed_unique(encoder, names, progress)?;
             let d = encoder.dim();
             let mut store = FeatureStore::new(d);
-            store.set_metadata("source", &format!("reverie-objects {}", encoder.identity()));
+            let name = if source == FeatureSource::ObjectsAhead { "reverie-objects-ahead" } else { "reverie-objects" };
+            store.set_metadata("source", &format!("{name} {}", encoder.identity()));
             let b = progress_bar(lines.len() as u64, "objects", "", progress);
+            let mut own: Vec<Vec<f32>> = Vec::with_capacity(lines.len());
             for l in &lines {
                 let mut f = vec![0f32; NUM_VIEWS * d];
                 for (id, o) in &l.objects {
@@ -168,10 +184,19 @@ pub fn build_features(
                         }
                     }
                 }
-                store.insert(&l.scan, &l.viewpoint, &f)?;
+                own.push(f);
                 b.inc(1);
             }
             b.finish_and_clear();
+            let features = if source == FeatureSource::ObjectsAhead {
+                let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
+                add_ahead(world, &keys, &own, d)?
+            } else {
+                own
+            };
+            for (l, f) in lines.iter().zip(&features) {
+                store.insert(&l.scan, &l.viewpoint, f)?;
+            }
             Ok(store)
         }
         FeatureSource::Captions => {
@@ -225,6 +250,36 @@ pub fn build_features(
             Ok(store)
         }
     }
+}
+
+/// `objects-ahead`: adds to each view of `own[i]` (viewpoint `keys[i]`) that sees a
+/// navigable neighbour [`AHEAD_WEIGHT`] times the neighbour's own features in the views
+/// that look the same way (the candidate view's heading and the two beside it, at the
+/// three elevations, summed and divided by 3). Neighbours without annotations add nothing.
+fn add_ahead(world: &World, keys: &[(&str, &str)], own: &[Vec<f32>], d: usize) -> Result<Vec<Vec<f32>>> {
+    let index: HashMap<(&str, &str), usize> = keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
+    let mut out = own.to_vec();
+    for (i, &(scan, viewpoint)) in keys.iter().enumerate() {
+        let scene = world.scene(scan)?;
+        let Some(node) = scene.graph.try_node(viewpoint) else { continue };
+        for c in scene.candidates_at(node) {
+            let Some(&j) = index.get(&(scan, scene.graph.id(c.viewpoint))) else { continue };
+            let view = c.view_index as usize;
+            let row = &mut out[i][view * d..(view + 1) * d];
+            for view_b in ahead_views(view) {
+                for (x, y) in row.iter_mut().zip(&own[j][view_b * d..(view_b + 1) * d]) {
+                    *x += AHEAD_WEIGHT / 3.0 * y;
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The 9 views whose heading is `view`'s or one of the two beside it, at every elevation.
+pub fn ahead_views(view: usize) -> impl Iterator<Item = usize> {
+    let heading = view % 12;
+    (0..3).flat_map(move |level| [11, 0, 1].map(|shift| level * 12 + (heading + shift) % 12))
 }
 
 /// The caption sector (0..8, 45 degrees each) containing view `view`'s heading.

@@ -33,6 +33,56 @@ pub fn episode_return(success: bool, spl: f64) -> f32 {
     }
 }
 
+/// What a stored trajectory is relabelled with in hindsight before the learner trains on it.
+///
+/// Expert demonstrations are shortest-path successes, so both give them 1: the choice only
+/// matters for the actors' (and noisy teachers') trajectories.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Relabel {
+    /// The episode's SPL ([`episode_return`]): a success by a detour is conditioned below 1.
+    #[default]
+    Spl,
+    /// 1 for any success, 0 for a failure: a success by a detour (a recovery from a wrong
+    /// move) is conditioned on the same target as the expert's.
+    Success,
+}
+
+impl Relabel {
+    /// The conditioning return of an episode with this outcome.
+    pub fn episode_return(self, success: bool, spl: f64) -> f32 {
+        match self {
+            Self::Spl => episode_return(success, spl),
+            Self::Success => f32::from(u8::from(success)),
+        }
+    }
+
+    /// Its name on the command line and in configuration files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Spl => "spl",
+            Self::Success => "success",
+        }
+    }
+}
+
+impl std::fmt::Display for Relabel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Relabel {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "spl" => Ok(Self::Spl),
+            "success" => Ok(Self::Success),
+            other => Err(format!("unknown relabelling '{other}' (expected spl or success)")),
+        }
+    }
+}
+
 /// Returns-to-go of the `len` steps of an episode whose outcome return is `value`: the same
 /// value at every step (hindsight relabelling with the achieved outcome).
 pub fn conditioning_returns(len: usize, value: f32) -> Vec<f32> {
@@ -64,6 +114,17 @@ mod tests {
         assert_eq!(episode_return(true, 0.8), 0.8);
         assert_eq!(episode_return(true, 1.5), 1.0);
         assert_eq!(episode_return(true, f64::NAN), 0.0);
+    }
+
+    #[test]
+    fn success_relabelling_ignores_the_path_length() {
+        assert_eq!(Relabel::Success.episode_return(true, 0.4), 1.0);
+        assert_eq!(Relabel::Success.episode_return(false, 0.0), 0.0);
+        assert_eq!(Relabel::Spl.episode_return(true, 0.4), 0.4);
+        for r in [Relabel::Spl, Relabel::Success] {
+            assert_eq!(r.name().parse::<Relabel>(), Ok(r));
+        }
+        assert!("best".parse::<Relabel>().is_err());
     }
 
     #[test]

@@ -104,7 +104,13 @@ impl TrajectoryRecord {
 
     /// Returns-to-go of every step: the outcome return, held fixed.
     pub fn returns_to_go(&self) -> Vec<f32> {
-        crate::returns::conditioning_returns(self.steps.len(), self.conditioning_return())
+        self.relabelled_returns(crate::returns::Relabel::Spl)
+    }
+
+    /// Returns-to-go of every step under a relabelling choice, held fixed.
+    pub fn relabelled_returns(&self, relabel: crate::returns::Relabel) -> Vec<f32> {
+        let value = relabel.episode_return(self.outcome.success, self.outcome.spl);
+        crate::returns::conditioning_returns(self.steps.len(), value)
     }
 }
 

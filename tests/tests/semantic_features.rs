@@ -6,7 +6,9 @@ use std::io::BufRead;
 
 use vlngpt_common::geometry::NUM_VIEWS;
 use vlngpt_common::scene::World;
-use vlngpt_policy::semantic_features::{build_features, caption_sector, FeatureSource, GEOMETRY_DIM};
+use vlngpt_policy::semantic_features::{
+    ahead_views, build_features, caption_sector, FeatureSource, AHEAD_WEIGHT, GEOMETRY_DIM,
+};
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_tests::r2r_dir;
 
@@ -74,4 +76,46 @@ fn objects_captions_and_geometry_features() {
         let seen: f32 = (0..NUM_VIEWS).map(|v| f[v * GEOMETRY_DIM + 1]).sum();
         assert_eq!(seen as usize, scene.candidates_at(node).len());
     }
+}
+
+#[test]
+fn objects_ahead_adds_each_neighbours_objects_to_the_view_that_sees_it() {
+    let Some(dir) = r2r_dir() else { return };
+    let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
+    let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
+    let encoder = HashEncoder::new(16);
+    let d = 16;
+    let own =
+        build_features(&dir, &world, FeatureSource::Objects, Some(&encoder), Some(&scans), false).expect("objects");
+    let ahead =
+        build_features(&dir, &world, FeatureSource::ObjectsAhead, Some(&encoder), Some(&scans), false).expect("ahead");
+    assert_eq!((ahead.len(), ahead.dim()), (own.len(), d));
+    let scene = world.scene(SCAN).expect("scene");
+    let mut changed = 0;
+    for node in 0..scene.graph.len() as u32 {
+        let a = own.get(SCAN, scene.graph.id(node)).expect("read").expect("present").into_owned();
+        let mut expected = a.clone();
+        for c in scene.candidates_at(node) {
+            let b = own.get(SCAN, scene.graph.id(c.viewpoint)).expect("read").expect("neighbour present").into_owned();
+            let view = c.view_index as usize;
+            for vb in ahead_views(view) {
+                for k in 0..d {
+                    expected[view * d + k] += AHEAD_WEIGHT / 3.0 * b[vb * d + k];
+                }
+            }
+        }
+        let got = ahead.get(SCAN, scene.graph.id(node)).expect("read").expect("present").into_owned();
+        let worst = got.iter().zip(&expected).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        assert!(worst < 1e-5, "node {node}: objects-ahead differs by {worst}");
+        // views that see no neighbour keep their own objects exactly
+        for view in 0..NUM_VIEWS {
+            if scene.candidates_at(node).iter().all(|c| c.view_index as usize != view) {
+                assert_eq!(&got[view * d..(view + 1) * d], &a[view * d..(view + 1) * d]);
+            }
+        }
+        changed += usize::from(got != a);
+    }
+    assert!(changed > scene.graph.len() / 2, "only {changed} viewpoints gained anything from their neighbours");
+    assert_eq!(ahead_views(13).collect::<Vec<_>>(), vec![0, 1, 2, 12, 13, 14, 24, 25, 26]);
+    assert_eq!(ahead_views(0).collect::<Vec<_>>(), vec![11, 0, 1, 23, 12, 13, 35, 24, 25]);
 }

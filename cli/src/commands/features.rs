@@ -26,7 +26,8 @@ pub struct BuildArgs {
     /// R2R data directory (with `connectivity/` and `semantics/`).
     #[arg(long, env = "VLNGPT_DATA_DIR")]
     pub data_dir: PathBuf,
-    /// objects, captions or geometry.
+    /// objects, objects-ahead (objects plus what each navigable neighbour holds, in the
+    /// view that sees it), captions or geometry.
     #[arg(long)]
     pub source: FeatureSource,
     /// Output file (`.safetensors`).

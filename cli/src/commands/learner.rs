@@ -7,6 +7,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Args;
 use vlngpt_common::metrics::format_table;
+use vlngpt_common::returns::Relabel;
 use vlngpt_learner::online::OnlineConfig;
 use vlngpt_learner::server::{LearnerConfig, LearnerInputs};
 use vlngpt_proto::pb;
@@ -101,6 +102,10 @@ pub struct OnlineArgs {
     /// learner); the rest is sampled from replay. In [0, 1).
     #[arg(long, default_value_t = OnlineConfig::default().demo_share)]
     pub demo_share: f64,
+    /// What the actors' trajectories are relabelled with before training: `spl` (their
+    /// SPL, 0 for a failure) or `success` (1 for any success, however long its path).
+    #[arg(long, default_value_t = OnlineConfig::default().relabel)]
+    pub relabel: Relabel,
 }
 
 impl OnlineArgs {
@@ -126,6 +131,7 @@ impl OnlineArgs {
             teacher_weight: self.teacher_weight,
             demo_share: self.demo_share,
             eval_episodes: self.eval_episodes,
+            relabel: self.relabel,
             ..OnlineConfig::default()
         }
     }

@@ -108,7 +108,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     settings.extend(
         pick(
             if nested { &serde_json::Value::Null } else { &config["online"] },
-            &["iterations", "lr", "odt_weight", "teacher_weight", "demo_share", "temperature_lr"],
+            &["iterations", "lr", "odt_weight", "teacher_weight", "demo_share", "temperature_lr", "relabel"],
         )
         .into_iter()
         .map(|s| format!("online {s}")),
