@@ -713,3 +713,24 @@ pub fn seed_records(
         })
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relabelling_is_named_in_configuration_files_and_defaults_to_spl() {
+        let config = OnlineConfig { relabel: Relabel::Success, ..OnlineConfig::default() };
+        let mut json = serde_json::to_value(&config).expect("serialises");
+        assert_eq!(json["relabel"], "success");
+        let back: OnlineConfig = serde_json::from_value(json.clone()).expect("reads back");
+        assert_eq!(back.relabel, Relabel::Success);
+        // a file written before the setting existed relabelled with the SPL
+        json.as_object_mut().expect("object").remove("relabel");
+        let old: OnlineConfig = serde_json::from_value(json.clone()).expect("reads an older file");
+        assert_eq!(old.relabel, Relabel::Spl);
+        json["relabel"] = "best".into();
+        let err = serde_json::from_value::<OnlineConfig>(json).expect_err("unknown relabelling");
+        assert!(err.to_string().contains("unknown relabelling 'best'"), "{err}");
+    }
+}
