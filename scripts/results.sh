@@ -183,6 +183,12 @@ cores. Embedded environment, seed 7, `small` preset, MiniLM instructions unless 
 HEAD
   section "make run as a new user runs it: the defaults (vlngpt local, seed 0), the instruction cache empty, alone on 2 cores (runs/s27/makerun); the wall time is the whole run, embedding included" \
     runs/s27/makerun
+  section "The paper's objective at a tenfold learning rate, relabelled by SPL and by success (vlngpt local --seed 0 --online-lr 3e-4, and with --relabel success; pre-training reused from runs/s27/makerun, whose 300 steps at the default 3e-5 are the reference)" \
+    runs/s27/makerun runs/s28/odt-lr3e4-s0 runs/s28/succ-lr3e4-s0 --against runs/s28/odt-lr3e4-s0
+  curves "The two relabellings evaluated while they train (greedy evaluation every 50 steps on the first 200 episodes of each split)" \
+    runs/s28/odt-lr3e4-s0 runs/s28/succ-lr3e4-s0
+  section "Transformer dropout 0.2 against the preset's 0.1 (vlngpt pretrain --iterations 800 --dropout 0.2 --seed 0: runs/s28/drop02-s0), against make run's seed-0 pre-training (runs/s27/makerun/pretrain)" \
+    runs/s27/makerun/pretrain runs/s28/drop02-s0 --against runs/s27/makerun/pretrain
   section "make run's defaults on three seeds (vlngpt local --seed S: runs/s27/makerun, makerun-s1, makerun-s2; seeds 1 and 2 reuse the pre-training of their 900-step runs, so their wall time is the online phase and its evaluations)" \
     runs/s27/makerun runs/s27/makerun-s1 runs/s27/makerun-s2
   section "The teacher term alone for 300 steps from the same three pre-trained policies (vlngpt local --seed S --online-lr 3e-4 --odt-weight 0 --teacher-weight 1: runs/s27/teacher300-sS). Teacher-relabelled imitation is beyond the paper" \

@@ -6,6 +6,9 @@
 //!   neighbour's `objects` show in the same direction (REVERIE keeps only objects within
 //!   3 m of a viewpoint, so 71 % of the views hold none: the farther part of what a view
 //!   sees is approximated from the viewpoint it leads to);
+//! - `objects-visible`: the same with every viewpoint in line of sight within
+//!   [`VISIBLE_RANGE`] (the connectivity files' `visible`), navigable or not, averaged per
+//!   view;
 //! - `captions`: per view, the text embedding of its BLIP-2 caption — the caption of the
 //!   45-degree heading sector that contains the view's heading, at the view's elevation
 //!   level (down / middle / top);
@@ -23,7 +26,7 @@ use serde::Deserialize;
 use crate::error::{Error, Result};
 use crate::text::TextEncoder;
 use vlngpt_common::features::FeatureStore;
-use vlngpt_common::geometry::{view_heading, NUM_VIEWS};
+use vlngpt_common::geometry::{closest_view, elevation_between, euclidean, heading_between, view_heading, NUM_VIEWS};
 use vlngpt_common::progress::progress_bar;
 use vlngpt_common::scene::World;
 
@@ -35,6 +38,9 @@ pub enum FeatureSource {
     /// REVERIE object boxes, with the objects near each navigable neighbour added to the
     /// view it is seen in.
     ObjectsAhead,
+    /// REVERIE object boxes, with the objects near each viewpoint in line of sight added
+    /// to the view it is seen in.
+    ObjectsVisible,
     /// BLIP-2 captions.
     Captions,
     /// Navigable-candidate geometry.
@@ -47,10 +53,11 @@ impl std::str::FromStr for FeatureSource {
         match s {
             "objects" => Ok(Self::Objects),
             "objects-ahead" => Ok(Self::ObjectsAhead),
+            "objects-visible" => Ok(Self::ObjectsVisible),
             "captions" => Ok(Self::Captions),
             "geometry" => Ok(Self::Geometry),
             other => {
-                Err(format!("unknown feature source '{other}' (expected objects, objects-ahead, captions or geometry)"))
+                Err(format!("unknown feature source '{other}' (expected objects, objects-ahead, objects-visible, captions or geometry)"))
             }
         }
     }
@@ -62,6 +69,8 @@ const IMAGE_AREA: f64 = 640.0 * 480.0;
 /// the neighbour's that looks the same way (three headings, three elevations, averaged
 /// over the elevations).
 pub const AHEAD_WEIGHT: f32 = 0.5;
+/// Farthest viewpoint in line of sight whose objects `objects-visible` adds (metres).
+pub const VISIBLE_RANGE: f64 = 10.0;
 /// Width of geometry features.
 pub const GEOMETRY_DIM: usize = 4;
 
@@ -142,7 +151,7 @@ pub fn build_features(
     let wanted = |scan: &str| scans.is_none_or(|s| s.contains(scan)) && world.scene(scan).is_ok();
     let need_encoder = || encoder.ok_or_else(|| Error::invalid(data_dir, "this feature source needs a text encoder"));
     match source {
-        FeatureSource::Objects | FeatureSource::ObjectsAhead => {
+        FeatureSource::Objects | FeatureSource::ObjectsAhead | FeatureSource::ObjectsVisible => {
             let path = data_dir.join("semantics").join("reverie_bbox.jsonl.zst");
             let lines: Vec<ObjectLine> = read_lines(&path, |l: &ObjectLine| wanted(&l.scan))?;
             let encoder = need_encoder()?;
@@ -151,7 +160,11 @@ pub fn build_features(
             let vectors = embed_unique(encoder, names, progress)?;
             let d = encoder.dim();
             let mut store = FeatureStore::new(d);
-            let name = if source == FeatureSource::ObjectsAhead { "reverie-objects-ahead" } else { "reverie-objects" };
+            let name = match source {
+                FeatureSource::ObjectsAhead => "reverie-objects-ahead",
+                FeatureSource::ObjectsVisible => "reverie-objects-visible",
+                _ => "reverie-objects",
+            };
             store.set_metadata("source", &format!("{name} {}", encoder.identity()));
             let b = progress_bar(lines.len() as u64, "objects", "", progress);
             let mut own: Vec<Vec<f32>> = Vec::with_capacity(lines.len());
@@ -188,11 +201,11 @@ pub fn build_features(
                 b.inc(1);
             }
             b.finish_and_clear();
-            let features = if source == FeatureSource::ObjectsAhead {
-                let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
-                add_ahead(world, &keys, &own, d)?
-            } else {
-                own
+            let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
+            let features = match source {
+                FeatureSource::ObjectsAhead => add_ahead(world, &keys, &own, d)?,
+                FeatureSource::ObjectsVisible => add_visible(data_dir, world, &keys, &own, d)?,
+                _ => own,
             };
             for (l, f) in lines.iter().zip(&features) {
                 store.insert(&l.scan, &l.viewpoint, f)?;
@@ -269,6 +282,63 @@ fn add_ahead(world: &World, keys: &[(&str, &str)], own: &[Vec<f32>], d: usize) -
             for view_b in ahead_views(view) {
                 for (x, y) in row.iter_mut().zip(&own[j][view_b * d..(view_b + 1) * d]) {
                     *x += AHEAD_WEIGHT / 3.0 * y;
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// `objects-visible`: adds to each view `v` of `own[i]` [`AHEAD_WEIGHT`] times the mean,
+/// over the viewpoints in line of sight within [`VISIBLE_RANGE`] whose direction falls in
+/// `v`, of what they hold in that direction (as [`add_ahead`]: the 9 views of
+/// [`ahead_views`], summed and divided by 3).
+fn add_visible(
+    data_dir: &Path,
+    world: &World,
+    keys: &[(&str, &str)],
+    own: &[Vec<f32>],
+    d: usize,
+) -> Result<Vec<Vec<f32>>> {
+    let index: HashMap<(&str, &str), usize> = keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
+    let mut out = own.to_vec();
+    let scans: std::collections::BTreeSet<&str> = keys.iter().map(|&(scan, _)| scan).collect();
+    for scan in scans {
+        let scene = world.scene(scan)?;
+        let path = vlngpt_common::connectivity::connectivity_path(data_dir, scan);
+        let records = vlngpt_common::connectivity::read_records(&path)?;
+        for a in records.iter().filter(|r| r.included) {
+            let (Some(node_a), Some(&i)) = (scene.graph.try_node(&a.image_id), index.get(&(scan, a.image_id.as_str())))
+            else {
+                continue;
+            };
+            let from = scene.graph.position(node_a);
+            let mut sums = vec![0f32; NUM_VIEWS * d];
+            let mut counts = [0u32; NUM_VIEWS];
+            for (b, _) in
+                records.iter().zip(&a.visible).filter(|(b, &seen)| seen && b.included && b.image_id != a.image_id)
+            {
+                let (Some(node_b), Some(&j)) =
+                    (scene.graph.try_node(&b.image_id), index.get(&(scan, b.image_id.as_str())))
+                else {
+                    continue;
+                };
+                let to = scene.graph.position(node_b);
+                if euclidean(from, to) > VISIBLE_RANGE {
+                    continue;
+                }
+                let view = closest_view(heading_between(from, to), elevation_between(from, to));
+                counts[view] += 1;
+                let row = &mut sums[view * d..(view + 1) * d];
+                for view_b in ahead_views(view) {
+                    for (x, y) in row.iter_mut().zip(&own[j][view_b * d..(view_b + 1) * d]) {
+                        *x += y / 3.0;
+                    }
+                }
+            }
+            for (view, &n) in counts.iter().enumerate().filter(|(_, &n)| n > 0) {
+                for (x, y) in out[i][view * d..(view + 1) * d].iter_mut().zip(&sums[view * d..(view + 1) * d]) {
+                    *x += AHEAD_WEIGHT * y / n as f32;
                 }
             }
         }

@@ -7,7 +7,7 @@ use std::io::BufRead;
 use vlngpt_common::geometry::NUM_VIEWS;
 use vlngpt_common::scene::World;
 use vlngpt_policy::semantic_features::{
-    ahead_views, build_features, caption_sector, FeatureSource, AHEAD_WEIGHT, GEOMETRY_DIM,
+    ahead_views, build_features, caption_sector, FeatureSource, AHEAD_WEIGHT, GEOMETRY_DIM, VISIBLE_RANGE,
 };
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_tests::r2r_dir;
@@ -118,4 +118,70 @@ fn objects_ahead_adds_each_neighbours_objects_to_the_view_that_sees_it() {
     assert!(changed > scene.graph.len() / 2, "only {changed} viewpoints gained anything from their neighbours");
     assert_eq!(ahead_views(13).collect::<Vec<_>>(), vec![0, 1, 2, 12, 13, 14, 24, 25, 26]);
     assert_eq!(ahead_views(0).collect::<Vec<_>>(), vec![11, 0, 1, 23, 12, 13, 35, 24, 25]);
+}
+
+#[test]
+fn objects_visible_averages_what_each_viewpoint_in_line_of_sight_holds() {
+    let Some(dir) = r2r_dir() else { return };
+    let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
+    let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
+    let encoder = HashEncoder::new(16);
+    let d = 16;
+    let own =
+        build_features(&dir, &world, FeatureSource::Objects, Some(&encoder), Some(&scans), false).expect("objects");
+    let visible = build_features(&dir, &world, FeatureSource::ObjectsVisible, Some(&encoder), Some(&scans), false)
+        .expect("visible");
+    // the raw connectivity file: positions from the poses, line of sight from `visible`
+    let raw: Vec<serde_json::Value> = serde_json::from_slice(
+        &std::fs::read(dir.join(format!("connectivity/{SCAN}_connectivity.json"))).expect("connectivity"),
+    )
+    .expect("json");
+    let position = |r: &serde_json::Value| {
+        let p = |k: usize| r["pose"][k].as_f64().expect("pose");
+        [p(3), p(7), p(11)]
+    };
+    let mut changed = 0;
+    let mut checked = 0;
+    for a in raw.iter().filter(|r| r["included"] == true) {
+        let id_a = a["image_id"].as_str().expect("id");
+        let from = position(a);
+        let mut expected = own.get(SCAN, id_a).expect("read").expect("present").into_owned();
+        let before = expected.clone();
+        let mut sums = vec![0f32; NUM_VIEWS * d];
+        let mut counts = [0u32; NUM_VIEWS];
+        for (b, seen) in raw.iter().zip(a["visible"].as_array().expect("visible")) {
+            let id_b = b["image_id"].as_str().expect("id");
+            if seen != true || b["included"] != true || id_b == id_a {
+                continue;
+            }
+            let to = position(b);
+            let (dx, dy, dz) = (to[0] - from[0], to[1] - from[1], to[2] - from[2]);
+            if (dx * dx + dy * dy + dz * dz).sqrt() > VISIBLE_RANGE {
+                continue;
+            }
+            let heading = dx.atan2(dy).rem_euclid(std::f64::consts::TAU);
+            let elevation = dz.atan2((dx * dx + dy * dy).sqrt());
+            let view = vlngpt_common::geometry::closest_view(heading, elevation);
+            let b_own = own.get(SCAN, id_b).expect("read").expect("present").into_owned();
+            counts[view] += 1;
+            for vb in ahead_views(view) {
+                for k in 0..d {
+                    sums[view * d + k] += b_own[vb * d + k] / 3.0;
+                }
+            }
+        }
+        for view in 0..NUM_VIEWS {
+            if counts[view] > 0 {
+                for k in 0..d {
+                    expected[view * d + k] += AHEAD_WEIGHT * sums[view * d + k] / counts[view] as f32;
+                }
+            }
+        }
+        let got = visible.get(SCAN, id_a).expect("read").expect("present").into_owned();
+        let worst = got.iter().zip(&expected).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{id_a}: objects-visible differs by {worst}");
+        changed += usize::from(got != before);
+        checked += 1;
+    }
+    assert!(checked > 10 && changed > checked / 2, "{changed} of {checked} viewpoints gained anything");
 }

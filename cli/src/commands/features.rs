@@ -27,7 +27,8 @@ pub struct BuildArgs {
     #[arg(long, env = "VLNGPT_DATA_DIR")]
     pub data_dir: PathBuf,
     /// objects, objects-ahead (objects plus what each navigable neighbour holds, in the
-    /// view that sees it), captions or geometry.
+    /// view that sees it), objects-visible (the same from every viewpoint in line of sight
+    /// within 10 m), captions or geometry.
     #[arg(long)]
     pub source: FeatureSource,
     /// Output file (`.safetensors`).
