@@ -101,8 +101,17 @@ pub struct OnlineConfig {
     /// What the actors' trajectories are relabelled with in hindsight (see
     /// [`Relabel`]): their SPL (the default), or 1 for any success. A file written before
     /// this setting existed relabelled with the SPL.
-    #[serde(default, serialize_with = "relabel_name", deserialize_with = "relabel_from_name")]
+    #[serde(
+        default = "relabel_before_the_setting",
+        serialize_with = "relabel_name",
+        deserialize_with = "relabel_from_name"
+    )]
     pub relabel: Relabel,
+}
+
+/// What a file written before `relabel` existed relabelled with, whatever the default is.
+fn relabel_before_the_setting() -> Relabel {
+    Relabel::Spl
 }
 
 fn relabel_name<S: serde::Serializer>(r: &Relabel, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -180,7 +189,8 @@ impl Default for OnlineConfig {
             // measured: better than 0 on both validation splits for each of three seeds,
             // and as good as 0.9 (docs/design.md, "The replay mix")
             demo_share: 0.5,
-            relabel: Relabel::Spl,
+            // measured: success relabelling does no better (docs/design.md)
+            relabel: Relabel::default(),
         }
     }
 }

@@ -65,9 +65,9 @@ impl std::str::FromStr for FeatureSource {
 
 /// Image area of a REVERIE box's view.
 const IMAGE_AREA: f64 = 640.0 * 480.0;
-/// Weight of a neighbour's objects in the view that sees it (`objects-ahead`), per view of
-/// the neighbour's that looks the same way (three headings, three elevations, averaged
-/// over the elevations).
+/// Weight of a neighbour's objects in the view that sees it (`objects-ahead`): of the sum
+/// of the neighbour's 9 views that look the same way (three headings, three elevations),
+/// averaged over the elevations.
 pub const AHEAD_WEIGHT: f32 = 0.5;
 /// Farthest viewpoint in line of sight whose objects `objects-visible` adds (metres).
 pub const VISIBLE_RANGE: f64 = 10.0;
@@ -161,9 +161,10 @@ pub fn build_features(
             let d = encoder.dim();
             let mut store = FeatureStore::new(d);
             let name = match source {
+                FeatureSource::Objects => "reverie-objects",
                 FeatureSource::ObjectsAhead => "reverie-objects-ahead",
                 FeatureSource::ObjectsVisible => "reverie-objects-visible",
-                _ => "reverie-objects",
+                FeatureSource::Captions | FeatureSource::Geometry => unreachable!("an objects source"),
             };
             store.set_metadata("source", &format!("{name} {}", encoder.identity()));
             let b = progress_bar(lines.len() as u64, "objects", "", progress);
@@ -202,13 +203,32 @@ pub fn build_features(
             }
             b.finish_and_clear();
             let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
-            let features = match source {
-                FeatureSource::ObjectsAhead => add_ahead(world, &keys, &own, d)?,
-                FeatureSource::ObjectsVisible => add_visible(data_dir, world, &keys, &own, d)?,
-                _ => own,
-            };
-            for (l, f) in lines.iter().zip(&features) {
-                store.insert(&l.scan, &l.viewpoint, f)?;
+            match source {
+                FeatureSource::Objects => {
+                    for (l, f) in lines.iter().zip(own) {
+                        store.insert(&l.scan, &l.viewpoint, &f)?;
+                    }
+                }
+                FeatureSource::ObjectsAhead => {
+                    let around = Around::new(&keys, &own, d);
+                    for (i, l) in lines.iter().enumerate() {
+                        store.insert(&l.scan, &l.viewpoint, &around.ahead(world, i)?)?;
+                    }
+                }
+                FeatureSource::ObjectsVisible => {
+                    let around = Around::new(&keys, &own, d);
+                    let mut records = HashMap::new();
+                    for (i, l) in lines.iter().enumerate() {
+                        if !records.contains_key(l.scan.as_str()) {
+                            let path = vlngpt_common::connectivity::connectivity_path(data_dir, &l.scan);
+                            let scan = vlngpt_common::connectivity::read_records(&path)?;
+                            records.insert(l.scan.as_str(), (path, scan));
+                        }
+                        let (path, scan) = &records[l.scan.as_str()];
+                        store.insert(&l.scan, &l.viewpoint, &around.visible(world, path, scan, i)?)?;
+                    }
+                }
+                FeatureSource::Captions | FeatureSource::Geometry => unreachable!("an objects source"),
             }
             Ok(store)
         }
@@ -265,85 +285,105 @@ pub fn build_features(
     }
 }
 
-/// `objects-ahead`: adds to each view of `own[i]` (viewpoint `keys[i]`) that sees a
-/// navigable neighbour [`AHEAD_WEIGHT`] times the neighbour's own features in the views
-/// that look the same way (the candidate view's heading and the two beside it, at the
-/// three elevations, summed and divided by 3). Neighbours without annotations add nothing.
-fn add_ahead(world: &World, keys: &[(&str, &str)], own: &[Vec<f32>], d: usize) -> Result<Vec<Vec<f32>>> {
-    let index: HashMap<(&str, &str), usize> = keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
-    let mut out = own.to_vec();
-    for (i, &(scan, viewpoint)) in keys.iter().enumerate() {
+/// The `objects` rows of every annotated viewpoint (`own[i]` of `keys[i]`), which the
+/// `objects-ahead` and `objects-visible` rows are made from.
+struct Around<'a> {
+    keys: &'a [(&'a str, &'a str)],
+    index: HashMap<(&'a str, &'a str), usize>,
+    own: &'a [Vec<f32>],
+    d: usize,
+}
+
+impl<'a> Around<'a> {
+    fn new(keys: &'a [(&'a str, &'a str)], own: &'a [Vec<f32>], d: usize) -> Self {
+        Self { keys, index: keys.iter().enumerate().map(|(i, &k)| (k, i)).collect(), own, d }
+    }
+
+    /// `objects-ahead`: row `i`, plus, in the view of each navigable neighbour,
+    /// [`AHEAD_WEIGHT`] times the neighbour's own features in the views that look the same
+    /// way ([`ahead_views`]: the candidate view's heading and the two beside it, at the
+    /// three elevations, summed and divided by 3). Two neighbours in one view add both (a
+    /// sum). Neighbours without annotations add nothing.
+    fn ahead(&self, world: &World, i: usize) -> Result<Vec<f32>> {
+        let (scan, viewpoint) = self.keys[i];
+        let d = self.d;
+        let mut out = self.own[i].clone();
         let scene = world.scene(scan)?;
-        let Some(node) = scene.graph.try_node(viewpoint) else { continue };
+        let Some(node) = scene.graph.try_node(viewpoint) else { return Ok(out) };
         for c in scene.candidates_at(node) {
-            let Some(&j) = index.get(&(scan, scene.graph.id(c.viewpoint))) else { continue };
+            let Some(&j) = self.index.get(&(scan, scene.graph.id(c.viewpoint))) else { continue };
             let view = c.view_index as usize;
-            let row = &mut out[i][view * d..(view + 1) * d];
+            let row = &mut out[view * d..(view + 1) * d];
             for view_b in ahead_views(view) {
-                for (x, y) in row.iter_mut().zip(&own[j][view_b * d..(view_b + 1) * d]) {
+                for (x, y) in row.iter_mut().zip(&self.own[j][view_b * d..(view_b + 1) * d]) {
                     *x += AHEAD_WEIGHT / 3.0 * y;
                 }
             }
         }
+        Ok(out)
     }
-    Ok(out)
-}
 
-/// `objects-visible`: adds to each view `v` of `own[i]` [`AHEAD_WEIGHT`] times the mean,
-/// over the viewpoints in line of sight within [`VISIBLE_RANGE`] whose direction falls in
-/// `v`, of what they hold in that direction (as [`add_ahead`]: the 9 views of
-/// [`ahead_views`], summed and divided by 3).
-fn add_visible(
-    data_dir: &Path,
-    world: &World,
-    keys: &[(&str, &str)],
-    own: &[Vec<f32>],
-    d: usize,
-) -> Result<Vec<Vec<f32>>> {
-    let index: HashMap<(&str, &str), usize> = keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
-    let mut out = own.to_vec();
-    let scans: std::collections::BTreeSet<&str> = keys.iter().map(|&(scan, _)| scan).collect();
-    for scan in scans {
+    /// `objects-visible`: row `i`, plus, in each view `v`, [`AHEAD_WEIGHT`] times the mean,
+    /// over the viewpoints in line of sight within [`VISIBLE_RANGE`] whose direction falls
+    /// in `v`, of what they hold in that direction (as [`Self::ahead`]). `records` are the
+    /// scan's connectivity records (from `path`); a record whose `visible` list does not
+    /// have one entry per record is an error naming the file.
+    fn visible(
+        &self,
+        world: &World,
+        path: &Path,
+        records: &[vlngpt_common::connectivity::ConnectivityRecord],
+        i: usize,
+    ) -> Result<Vec<f32>> {
+        let (scan, viewpoint) = self.keys[i];
+        let d = self.d;
+        let mut out = self.own[i].clone();
         let scene = world.scene(scan)?;
-        let path = vlngpt_common::connectivity::connectivity_path(data_dir, scan);
-        let records = vlngpt_common::connectivity::read_records(&path)?;
-        for a in records.iter().filter(|r| r.included) {
-            let (Some(node_a), Some(&i)) = (scene.graph.try_node(&a.image_id), index.get(&(scan, a.image_id.as_str())))
+        let (Some(node_a), Some((k, a))) =
+            (scene.graph.try_node(viewpoint), records.iter().enumerate().find(|(_, r)| r.image_id == viewpoint))
+        else {
+            return Ok(out);
+        };
+        if a.visible.len() != records.len() {
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "record {k} ({viewpoint}): objects-visible needs 'visible' with one entry per record, found {} for {}",
+                    a.visible.len(),
+                    records.len()
+                ),
+            ));
+        }
+        let from = scene.graph.position(node_a);
+        let mut sums = vec![0f32; NUM_VIEWS * d];
+        let mut counts = [0u32; NUM_VIEWS];
+        for (b, _) in records.iter().zip(&a.visible).filter(|(b, &seen)| seen && b.included && b.image_id != viewpoint)
+        {
+            let (Some(node_b), Some(&j)) =
+                (scene.graph.try_node(&b.image_id), self.index.get(&(scan, b.image_id.as_str())))
             else {
                 continue;
             };
-            let from = scene.graph.position(node_a);
-            let mut sums = vec![0f32; NUM_VIEWS * d];
-            let mut counts = [0u32; NUM_VIEWS];
-            for (b, _) in
-                records.iter().zip(&a.visible).filter(|(b, &seen)| seen && b.included && b.image_id != a.image_id)
-            {
-                let (Some(node_b), Some(&j)) =
-                    (scene.graph.try_node(&b.image_id), index.get(&(scan, b.image_id.as_str())))
-                else {
-                    continue;
-                };
-                let to = scene.graph.position(node_b);
-                if euclidean(from, to) > VISIBLE_RANGE {
-                    continue;
-                }
-                let view = closest_view(heading_between(from, to), elevation_between(from, to));
-                counts[view] += 1;
-                let row = &mut sums[view * d..(view + 1) * d];
-                for view_b in ahead_views(view) {
-                    for (x, y) in row.iter_mut().zip(&own[j][view_b * d..(view_b + 1) * d]) {
-                        *x += y / 3.0;
-                    }
-                }
+            let to = scene.graph.position(node_b);
+            if euclidean(from, to) > VISIBLE_RANGE {
+                continue;
             }
-            for (view, &n) in counts.iter().enumerate().filter(|(_, &n)| n > 0) {
-                for (x, y) in out[i][view * d..(view + 1) * d].iter_mut().zip(&sums[view * d..(view + 1) * d]) {
-                    *x += AHEAD_WEIGHT * y / n as f32;
+            let view = closest_view(heading_between(from, to), elevation_between(from, to));
+            counts[view] += 1;
+            let row = &mut sums[view * d..(view + 1) * d];
+            for view_b in ahead_views(view) {
+                for (x, y) in row.iter_mut().zip(&self.own[j][view_b * d..(view_b + 1) * d]) {
+                    *x += y / 3.0;
                 }
             }
         }
+        for (view, &n) in counts.iter().enumerate().filter(|(_, &n)| n > 0) {
+            for (x, y) in out[view * d..(view + 1) * d].iter_mut().zip(&sums[view * d..(view + 1) * d]) {
+                *x += AHEAD_WEIGHT * y / n as f32;
+            }
+        }
+        Ok(out)
     }
-    Ok(out)
 }
 
 /// The 9 views whose heading is `view`'s or one of the two beside it, at every elevation.

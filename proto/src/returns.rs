@@ -21,6 +21,9 @@
 //!   demonstrations), exploration on the same target unless configured otherwise: an SPL
 //!   cannot exceed 1, so ODT's "twice the evaluation target" has no meaning here.
 //!
+//! The online learner can relabel the actors' trajectories with success alone instead
+//! ([`Relabel`]); the SPL is the default.
+//!
 //! The per-step rewards of [`crate::reward`] are still recorded with every trajectory for
 //! statistics and training-side analysis; they never reach the policy's inputs.
 
