@@ -78,17 +78,19 @@ fn objects_captions_and_geometry_features() {
     }
 }
 
+/// `source` built over the test scan, with 16-wide hash vectors of the names.
+fn scan_features(dir: &std::path::Path, world: &World, source: FeatureSource) -> vlngpt_common::features::FeatureStore {
+    let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
+    build_features(dir, world, source, Some(&HashEncoder::new(16)), Some(&scans), false).expect("features build")
+}
+
 #[test]
 fn objects_ahead_adds_each_neighbours_objects_to_the_view_that_sees_it() {
     let Some(dir) = r2r_dir() else { return };
     let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
-    let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
-    let encoder = HashEncoder::new(16);
     let d = 16;
-    let own =
-        build_features(&dir, &world, FeatureSource::Objects, Some(&encoder), Some(&scans), false).expect("objects");
-    let ahead =
-        build_features(&dir, &world, FeatureSource::ObjectsAhead, Some(&encoder), Some(&scans), false).expect("ahead");
+    let own = scan_features(&dir, &world, FeatureSource::Objects);
+    let ahead = scan_features(&dir, &world, FeatureSource::ObjectsAhead);
     assert_eq!((ahead.len(), ahead.dim()), (own.len(), d));
     let scene = world.scene(SCAN).expect("scene");
     let mut changed = 0;
@@ -124,13 +126,9 @@ fn objects_ahead_adds_each_neighbours_objects_to_the_view_that_sees_it() {
 fn objects_visible_averages_what_each_viewpoint_in_line_of_sight_holds() {
     let Some(dir) = r2r_dir() else { return };
     let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
-    let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
-    let encoder = HashEncoder::new(16);
     let d = 16;
-    let own =
-        build_features(&dir, &world, FeatureSource::Objects, Some(&encoder), Some(&scans), false).expect("objects");
-    let visible = build_features(&dir, &world, FeatureSource::ObjectsVisible, Some(&encoder), Some(&scans), false)
-        .expect("visible");
+    let own = scan_features(&dir, &world, FeatureSource::Objects);
+    let visible = scan_features(&dir, &world, FeatureSource::ObjectsVisible);
     // the raw connectivity file: positions from the poses, line of sight from `visible`
     let raw: Vec<serde_json::Value> = serde_json::from_slice(
         &std::fs::read(dir.join(format!("connectivity/{SCAN}_connectivity.json"))).expect("connectivity"),
