@@ -185,7 +185,7 @@ HEAD
     runs/s27/makerun
   section "R2R, objects features with what the neighbours hold (vlngpt features build --source objects-ahead; vlngpt pretrain --data-dir ../shared/data/r2r --features runs/r2r/objects-ahead.safetensors --encoder minilm --instruction-clauses 8 --feature-dropout 0.3 --iterations 1500 --seed S, S = 0, 1, 2)" \
     runs/s28/r2r-objahead-c8fd runs/s28/r2r-objahead-c8fd-s1 runs/s28/r2r-objahead-c8fd-s2
-  section "R2R, objects features: plain, with the navigable neighbours' objects (objects-ahead) and with those of every viewpoint in line of sight within 10 m (objects-visible), the same settings (clause vectors, feature dropout 0.3, 1500 steps), seed 0 (and seed 1 where run), against plain objects of the same seed" \
+  section "R2R, objects features: plain, with the navigable neighbours' objects (objects-ahead) and with those of every viewpoint in line of sight within 10 m (objects-visible), the same settings (clause vectors, feature dropout 0.3, 1500 steps), seed 0, against plain objects of the same seed" \
     runs/s26/r2r-objects-clauses8-fd03 runs/s28/r2r-objahead-c8fd runs/s28/r2r-objvis-c8fd --against runs/s26/r2r-objects-clauses8-fd03
   paired "R2R objects-ahead against plain objects, seed by seed (vlngpt compare OBJECTS OBJECTS-AHEAD: the same settings and seed, the same episodes)" \
     runs/s26/r2r-objects-clauses8-fd03 runs/s28/r2r-objahead-c8fd runs/s28/r2r-objects-c8fd-s1 runs/s28/r2r-objahead-c8fd-s1
