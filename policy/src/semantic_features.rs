@@ -202,7 +202,6 @@ pub fn build_features(
                 b.inc(1);
             }
             b.finish_and_clear();
-            let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
             match source {
                 FeatureSource::Objects => {
                     for (l, f) in lines.iter().zip(own) {
@@ -210,22 +209,19 @@ pub fn build_features(
                     }
                 }
                 FeatureSource::ObjectsAhead => {
-                    let around = Around::new(&keys, &own, d);
+                    let around = Around::new(&lines, &own, d);
                     for (i, l) in lines.iter().enumerate() {
                         store.insert(&l.scan, &l.viewpoint, &around.ahead(world, i)?)?;
                     }
                 }
                 FeatureSource::ObjectsVisible => {
-                    let around = Around::new(&keys, &own, d);
-                    let mut records = HashMap::new();
+                    let around = Around::new(&lines, &own, d);
+                    let mut sight: HashMap<&str, SightLines> = HashMap::new();
                     for (i, l) in lines.iter().enumerate() {
-                        if !records.contains_key(l.scan.as_str()) {
-                            let path = vlngpt_common::connectivity::connectivity_path(data_dir, &l.scan);
-                            let scan = vlngpt_common::connectivity::read_records(&path)?;
-                            records.insert(l.scan.as_str(), (path, scan));
+                        if !sight.contains_key(l.scan.as_str()) {
+                            sight.insert(l.scan.as_str(), SightLines::load(data_dir, &l.scan)?);
                         }
-                        let (path, scan) = &records[l.scan.as_str()];
-                        store.insert(&l.scan, &l.viewpoint, &around.visible(world, path, scan, i)?)?;
+                        store.insert(&l.scan, &l.viewpoint, &around.visible(world, &sight[l.scan.as_str()], i)?)?;
                     }
                 }
                 FeatureSource::Captions | FeatureSource::Geometry => unreachable!("an objects source"),
@@ -285,18 +281,30 @@ pub fn build_features(
     }
 }
 
-/// The `objects` rows of every annotated viewpoint (`own[i]` of `keys[i]`), which the
+/// The `objects` rows of every annotated viewpoint (`own[i]` of `lines[i]`), which the
 /// `objects-ahead` and `objects-visible` rows are made from.
 struct Around<'a> {
-    keys: &'a [(&'a str, &'a str)],
+    keys: Vec<(&'a str, &'a str)>,
     index: HashMap<(&'a str, &'a str), usize>,
     own: &'a [Vec<f32>],
     d: usize,
 }
 
 impl<'a> Around<'a> {
-    fn new(keys: &'a [(&'a str, &'a str)], own: &'a [Vec<f32>], d: usize) -> Self {
-        Self { keys, index: keys.iter().enumerate().map(|(i, &k)| (k, i)).collect(), own, d }
+    fn new(lines: &'a [ObjectLine], own: &'a [Vec<f32>], d: usize) -> Self {
+        let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
+        Self { index: keys.iter().enumerate().map(|(i, &k)| (k, i)).collect(), keys, own, d }
+    }
+
+    /// Adds `scale` times the features of row `j` in the [`ahead_views`] of `view` to `row`
+    /// (one view's `d` values).
+    fn add_looking_the_same_way(&self, row: &mut [f32], j: usize, view: usize, scale: f32) {
+        let d = self.d;
+        for view_b in ahead_views(view) {
+            for (x, y) in row.iter_mut().zip(&self.own[j][view_b * d..(view_b + 1) * d]) {
+                *x += scale * y;
+            }
+        }
     }
 
     /// `objects-ahead`: row `i`, plus, in the view of each navigable neighbour,
@@ -313,51 +321,28 @@ impl<'a> Around<'a> {
         for c in scene.candidates_at(node) {
             let Some(&j) = self.index.get(&(scan, scene.graph.id(c.viewpoint))) else { continue };
             let view = c.view_index as usize;
-            let row = &mut out[view * d..(view + 1) * d];
-            for view_b in ahead_views(view) {
-                for (x, y) in row.iter_mut().zip(&self.own[j][view_b * d..(view_b + 1) * d]) {
-                    *x += AHEAD_WEIGHT / 3.0 * y;
-                }
-            }
+            self.add_looking_the_same_way(&mut out[view * d..(view + 1) * d], j, view, AHEAD_WEIGHT / 3.0);
         }
         Ok(out)
     }
 
     /// `objects-visible`: row `i`, plus, in each view `v`, [`AHEAD_WEIGHT`] times the mean,
     /// over the viewpoints in line of sight within [`VISIBLE_RANGE`] whose direction falls
-    /// in `v`, of what they hold in that direction (as [`Self::ahead`]). `records` are the
-    /// scan's connectivity records (from `path`); a record whose `visible` list does not
-    /// have one entry per record is an error naming the file.
-    fn visible(
-        &self,
-        world: &World,
-        path: &Path,
-        records: &[vlngpt_common::connectivity::ConnectivityRecord],
-        i: usize,
-    ) -> Result<Vec<f32>> {
+    /// in `v`, of what they hold in that direction (as [`Self::ahead`]).
+    fn visible(&self, world: &World, sight: &SightLines, i: usize) -> Result<Vec<f32>> {
         let (scan, viewpoint) = self.keys[i];
         let d = self.d;
         let mut out = self.own[i].clone();
         let scene = world.scene(scan)?;
-        let (Some(node_a), Some((k, a))) =
-            (scene.graph.try_node(viewpoint), records.iter().enumerate().find(|(_, r)| r.image_id == viewpoint))
-        else {
+        let (Some(node_a), Some(&k)) = (scene.graph.try_node(viewpoint), sight.index.get(viewpoint)) else {
             return Ok(out);
         };
-        if a.visible.len() != records.len() {
-            return Err(Error::invalid(
-                path,
-                format!(
-                    "record {k} ({viewpoint}): objects-visible needs 'visible' with one entry per record, found {} for {}",
-                    a.visible.len(),
-                    records.len()
-                ),
-            ));
-        }
+        let a = &sight.records[k];
         let from = scene.graph.position(node_a);
         let mut sums = vec![0f32; NUM_VIEWS * d];
         let mut counts = [0u32; NUM_VIEWS];
-        for (b, _) in records.iter().zip(&a.visible).filter(|(b, &seen)| seen && b.included && b.image_id != viewpoint)
+        for (b, _) in
+            sight.records.iter().zip(&a.visible).filter(|(b, &seen)| seen && b.included && b.image_id != viewpoint)
         {
             let (Some(node_b), Some(&j)) =
                 (scene.graph.try_node(&b.image_id), self.index.get(&(scan, b.image_id.as_str())))
@@ -370,12 +355,7 @@ impl<'a> Around<'a> {
             }
             let view = closest_view(heading_between(from, to), elevation_between(from, to));
             counts[view] += 1;
-            let row = &mut sums[view * d..(view + 1) * d];
-            for view_b in ahead_views(view) {
-                for (x, y) in row.iter_mut().zip(&self.own[j][view_b * d..(view_b + 1) * d]) {
-                    *x += y / 3.0;
-                }
-            }
+            self.add_looking_the_same_way(&mut sums[view * d..(view + 1) * d], j, view, 1.0 / 3.0);
         }
         for (view, &n) in counts.iter().enumerate().filter(|(_, &n)| n > 0) {
             for (x, y) in out[view * d..(view + 1) * d].iter_mut().zip(&sums[view * d..(view + 1) * d]) {
@@ -383,6 +363,39 @@ impl<'a> Around<'a> {
             }
         }
         Ok(out)
+    }
+}
+
+/// One scan's connectivity records with their line-of-sight lists (`objects-visible`),
+/// read once per scan.
+struct SightLines {
+    records: Vec<vlngpt_common::connectivity::ConnectivityRecord>,
+    /// Record index of each viewpoint id.
+    index: HashMap<String, usize>,
+}
+
+impl SightLines {
+    /// Reads `scan`'s connectivity file; an included record whose `visible` list does not
+    /// have one entry per record is an error naming the file (the navigation graph accepts
+    /// an empty list, which would silently add nothing here).
+    fn load(data_dir: &Path, scan: &str) -> Result<Self> {
+        let path = vlngpt_common::connectivity::connectivity_path(data_dir, scan);
+        let records = vlngpt_common::connectivity::read_records(&path)?;
+        for (k, a) in records.iter().enumerate().filter(|(_, r)| r.included) {
+            if a.visible.len() != records.len() {
+                return Err(Error::invalid(
+                    &path,
+                    format!(
+                        "record {k} ({}): objects-visible needs 'visible' with one entry per record, found {} for {}",
+                        a.image_id,
+                        a.visible.len(),
+                        records.len()
+                    ),
+                ));
+            }
+        }
+        let index = records.iter().enumerate().map(|(k, r)| (r.image_id.clone(), k)).collect();
+        Ok(Self { records, index })
     }
 }
 
