@@ -154,6 +154,15 @@ impl Pretrainer {
         if !(0.0..1.0).contains(&config.weight_average) {
             return Err(Error::Config(format!("weight_average must be in [0, 1), not {}", config.weight_average)));
         }
+        if !(0.0..1.0).contains(&config.label_smoothing) {
+            return Err(Error::Config(format!("label_smoothing must be in [0, 1), not {}", config.label_smoothing)));
+        }
+        if !(config.weight_decay >= 0.0 && config.weight_decay.is_finite()) {
+            return Err(Error::Config(format!(
+                "weight_decay must be finite and at least 0, not {}",
+                config.weight_decay
+            )));
+        }
         let perturbed = if config.perturbed_fraction > 0.0 {
             // one noisy-teacher rollout per train episode, from a generator of its own
             let mut rng = Pcg64Mcg::seed_from_u64(config.seed ^ 0x05EE_D0FD_07ED);
@@ -283,7 +292,13 @@ impl Pretrainer {
         let batch = self.sample_batch()?;
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
         let logits = self.model.forward(&batch, true);
-        let loss = masked_cross_entropy(&logits, &batch.actions, &batch.step_mask);
+        let loss = smoothed_cross_entropy(
+            &logits,
+            &batch.actions,
+            &batch.cand_mask,
+            &batch.step_mask,
+            self.config.label_smoothing,
+        );
         self.optimizer.zero_grad();
         loss.backward();
         self.optimizer.clip_grad_norm(self.config.grad_clip);
@@ -508,6 +523,30 @@ pub fn masked_cross_entropy(logits: &Tensor, actions: &Tensor, step_mask: &Tenso
     let nll = -log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
     let mask = step_mask.to_kind(Kind::Float);
     (nll * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
+}
+
+/// [`masked_cross_entropy`] with label smoothing `epsilon`: the target puts `1 − ε` on the
+/// action taken and spreads `ε` evenly over the step's valid choices `cand_mask`
+/// `[.., C + 1]` (masked choices get nothing). `ε = 0` is the plain cross-entropy.
+pub fn smoothed_cross_entropy(
+    logits: &Tensor,
+    actions: &Tensor,
+    cand_mask: &Tensor,
+    step_mask: &Tensor,
+    epsilon: f64,
+) -> Tensor {
+    if epsilon == 0.0 {
+        return masked_cross_entropy(logits, actions, step_mask);
+    }
+    let log_probs = logits.log_softmax(-1, Kind::Float);
+    let nll = -log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
+    let valid = cand_mask.to_kind(Kind::Float);
+    // masked log-probabilities are about −1e9: zeroed, so only valid choices count
+    let spread = -log_probs.masked_fill(&cand_mask.logical_not(), 0.0).sum_dim_intlist(-1, false, Kind::Float)
+        / valid.sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
+    let per_step = nll * (1.0 - epsilon) + spread * epsilon;
+    let mask = step_mask.to_kind(Kind::Float);
+    (per_step * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
 pub use crate::checkpoint::latest_checkpoint;

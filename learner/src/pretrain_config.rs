@@ -61,6 +61,11 @@ pub struct PretrainConfig {
     /// (Polyak averaging; 0: the last step's weights, as before this setting existed).
     #[serde(default)]
     pub weight_average: f64,
+    /// Label smoothing of the SAP cross-entropy: this share of each step's target is spread
+    /// evenly over the step's valid choices (0: the paper's plain cross-entropy, as before
+    /// this setting existed).
+    #[serde(default)]
+    pub label_smoothing: f64,
 }
 
 fn default_perturb_noise() -> f64 {
@@ -97,6 +102,7 @@ impl PretrainConfig {
             perturbed_fraction: 0.0,
             perturb_noise: default_perturb_noise(),
             weight_average: 0.0,
+            label_smoothing: 0.0,
         }
         .with_iterations(iterations)
     }

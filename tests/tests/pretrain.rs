@@ -107,3 +107,32 @@ print(len(acc.Scalars('pretrain/loss')), acc.Scalars('pretrain/sap_accuracy/val_
         .join("model.safetensors")
         .exists());
 }
+
+/// Label smoothing spreads its share over the step's valid choices only, checked against
+/// values computed by hand; ε = 0 is the plain cross-entropy; padding steps count for nothing.
+#[test]
+fn label_smoothing_spreads_over_valid_choices() {
+    use tch::{Kind, Tensor};
+    use vlngpt_learner::pretrain::{masked_cross_entropy, smoothed_cross_entropy};
+    // one row, two steps; step 0 has choices {0, 1, 2} (3 masked), step 1 is padding
+    let logits = Tensor::from_slice(&[1.0f32, 2.0, 0.5, -1e9, 0.3, 0.1, 0.2, 0.4]).view([1, 2, 4]);
+    let cand_mask = Tensor::from_slice(&[true, true, true, false, true, true, true, true]).view([1, 2, 4]);
+    let actions = Tensor::from_slice(&[1i64, 0]).view([1, 2]);
+    let step_mask = Tensor::from_slice(&[true, false]).view([1, 2]);
+    let z = [1.0f64, 2.0, 0.5].iter().map(|v| v.exp()).sum::<f64>().ln();
+    let log_p = [1.0 - z, 2.0 - z, 0.5 - z];
+    let eps = 0.2;
+    let expected = -(1.0 - eps) * log_p[1] - eps * log_p.iter().sum::<f64>() / 3.0;
+    let got = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, eps).double_value(&[]);
+    assert!((got - expected).abs() < 1e-5, "smoothed loss {got}, expected {expected}");
+    let plain = masked_cross_entropy(&logits, &actions, &step_mask).double_value(&[]);
+    let zero = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, 0.0).double_value(&[]);
+    assert!((plain + log_p[1]).abs() < 1e-5 && (zero - plain).abs() < 1e-12, "plain {plain}, ε = 0 {zero}");
+    assert!(got.is_finite() && got > plain, "smoothing a confident choice costs more: {got} vs {plain}");
+    // no gradient reaches the masked choice
+    let leaf = logits.detach().set_requires_grad(true);
+    smoothed_cross_entropy(&leaf, &actions, &cand_mask, &step_mask, eps).backward();
+    let grad = leaf.grad().to_kind(Kind::Double);
+    assert_eq!(grad.double_value(&[0, 0, 3]), 0.0, "masked choice got a gradient");
+    assert!(grad.narrow(1, 1, 1).abs().sum(Kind::Double).double_value(&[]) == 0.0, "padding step got a gradient");
+}

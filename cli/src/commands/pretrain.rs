@@ -48,6 +48,13 @@ pub struct WindowArgs {
     /// (Polyak averaging; 0: the last step's weights).
     #[arg(long)]
     pub weight_average: Option<f64>,
+    /// Label smoothing of the SAP cross-entropy: the share of each step's target spread
+    /// over its valid choices (0: plain cross-entropy, the paper's).
+    #[arg(long)]
+    pub label_smoothing: Option<f64>,
+    /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
+    #[arg(long)]
+    pub weight_decay: Option<f64>,
 }
 
 impl WindowArgs {
@@ -67,6 +74,12 @@ impl WindowArgs {
         }
         if let Some(decay) = self.weight_average {
             config.weight_average = decay;
+        }
+        if let Some(epsilon) = self.label_smoothing {
+            config.label_smoothing = epsilon;
+        }
+        if let Some(decay) = self.weight_decay {
+            config.weight_decay = decay;
         }
     }
 }

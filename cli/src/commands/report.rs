@@ -13,6 +13,8 @@ use anyhow::Context;
 use clap::Args;
 use vlngpt_common::metrics::{MetricsFile, Summary};
 use vlngpt_common::stats::paired_bootstrap;
+use vlngpt_learner::pretrain::PretrainConfig;
+use vlngpt_policy::config::Preset;
 
 use super::compare::metrics_file;
 use super::local::LANGUAGE_BLIND;
@@ -105,6 +107,14 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         &config["train"],
         &["iterations", "lr", "batch_size", "windows", "perturbed_fraction", "dropout", "feature_dropout"],
     ));
+    // settings added later, shown where a run departs from their default
+    let default_train = serde_json::to_value(PretrainConfig::for_preset(Preset::Small)).unwrap_or_default();
+    settings.extend(
+        ["label_smoothing", "weight_decay"]
+            .into_iter()
+            .filter(|k| config["train"].get(*k).is_some_and(|x| *x != default_train[*k]))
+            .flat_map(|k| pick(&config["train"], &[k])),
+    );
     settings.extend(
         pick(
             if nested { &serde_json::Value::Null } else { &config["online"] },
