@@ -407,6 +407,16 @@ fn local_mode_runs_every_stage_and_resumes() {
         sr["difference"].as_f64().expect("number"),
     );
     assert!(lo <= d && d <= hi, "{sr}");
+    // pairs pooled (one per seed): the same pair twice has the same mean difference
+    let (pre_s, fine_s) = (pre.to_str().expect("utf-8"), fine.to_str().expect("utf-8"));
+    let pooled = ok(&["compare", pre_s, fine_s, pre_s, fine_s]);
+    assert!(pooled.contains("2 pairs pooled"), "{pooled}");
+    let sr_row = |out: &str| out.lines().find(|l| l.starts_with("SR ")).map(str::to_string).unwrap_or_default();
+    let single = ok(&["compare", pre_s, fine_s]);
+    assert_eq!(sr_row(&pooled).split_whitespace().nth(3), sr_row(&single).split_whitespace().nth(3), "{pooled}");
+    let odd = vlngpt(&["compare", pre_s, fine_s, pre_s]);
+    let err = String::from_utf8_lossy(&odd.stderr);
+    assert!(!odd.status.success() && err.contains("has no partner"), "{err}");
     // different splits are refused, naming the difference
     let bad = vlngpt(&[
         "compare",

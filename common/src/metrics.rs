@@ -325,6 +325,54 @@ pub fn paired_comparison(
     a: &MetricsFile,
     b: &MetricsFile,
 ) -> std::result::Result<Vec<(&'static str, crate::stats::PairedDifference)>, String> {
+    pooled_comparison(&[(a, b)])
+}
+
+/// Paired differences B − A per metric pooled over several pairs of evaluations of the
+/// same episodes (one pair per seed, say): per episode, each side's figure is averaged
+/// over the pairs, then one paired bootstrap resamples episodes, so the interval is that
+/// of the mean difference over the pairs. Every file must evaluate the episodes of the
+/// first; a pair that does not is refused, naming it (1-based) and the difference.
+pub fn pooled_comparison(
+    pairs: &[(&MetricsFile, &MetricsFile)],
+) -> std::result::Result<Vec<(&'static str, crate::stats::PairedDifference)>, String> {
+    let Some(&(first, _)) = pairs.first() else { return Err("no evaluations to compare".into()) };
+    let named = |k: usize, why: String| if pairs.len() > 1 { format!("pair {}: {why}", k + 1) } else { why };
+    let mut aligned = Vec::with_capacity(pairs.len());
+    for (k, &(a, b)) in pairs.iter().enumerate() {
+        if k > 0 {
+            aligned_episodes(first, a).map_err(|why| named(k, format!("its A against the first pair's A: {why}")))?;
+        }
+        let by_id: std::collections::HashMap<&str, (&EpisodeMetrics, &EpisodeMetrics)> = aligned_episodes(a, b)
+            .map_err(|why| named(k, why))?
+            .into_iter()
+            .map(|p| (p.0.instr_id.as_str(), p))
+            .collect();
+        aligned.push(by_id);
+    }
+    let n = pairs.len() as f64;
+    Ok(COMPARED
+        .iter()
+        .map(|(name, f)| {
+            // each episode's figure on one side (A or B), averaged over the pairs
+            let side = |of_b: bool| -> Vec<f64> {
+                let value = |by_id: &std::collections::HashMap<&str, (&EpisodeMetrics, &EpisodeMetrics)>, id: &str| {
+                    let (x, y) = by_id[id];
+                    f(if of_b { y } else { x })
+                };
+                first.episodes.iter().map(|m| aligned.iter().map(|b| value(b, &m.instr_id)).sum::<f64>() / n).collect()
+            };
+            (*name, crate::stats::paired_bootstrap(&side(false), &side(true)))
+        })
+        .collect())
+}
+
+/// The episodes of `a` paired with the same episodes of `b`, in `a`'s order; refuses files
+/// of different splits, data or episode sets with a message naming the difference.
+fn aligned_episodes<'a>(
+    a: &'a MetricsFile,
+    b: &'a MetricsFile,
+) -> std::result::Result<Vec<(&'a EpisodeMetrics, &'a EpisodeMetrics)>, String> {
     if a.split != b.split {
         return Err(format!("different splits: '{}' vs '{}'", a.split, b.split));
     }
@@ -353,14 +401,5 @@ pub fn paired_comparison(
     }
     let by_id: std::collections::HashMap<&str, &EpisodeMetrics> =
         b.episodes.iter().map(|m| (m.instr_id.as_str(), m)).collect();
-    let pairs: Vec<(&EpisodeMetrics, &EpisodeMetrics)> =
-        a.episodes.iter().map(|m| (m, by_id[m.instr_id.as_str()])).collect();
-    Ok(COMPARED
-        .iter()
-        .map(|(name, f)| {
-            let xa: Vec<f64> = pairs.iter().map(|(x, _)| f(x)).collect();
-            let xb: Vec<f64> = pairs.iter().map(|(_, y)| f(y)).collect();
-            (*name, crate::stats::paired_bootstrap(&xa, &xb))
-        })
-        .collect())
+    Ok(a.episodes.iter().map(|m| (m, by_id[m.instr_id.as_str()])).collect())
 }

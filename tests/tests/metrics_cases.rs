@@ -114,3 +114,46 @@ fn summary_averages_and_scales_rates() {
     assert_close(summary.ne, 2.0, 1e-12);
     assert_close(summary.ndtw, 100.0 * (1.0 + (-6.0f64 / 9.0).exp()) / 2.0, 1e-9);
 }
+
+/// An evaluation in which episode `id_i` succeeds where `successes[i]`.
+fn evaluation(ids: &[&str], successes: &[bool]) -> vlngpt_common::metrics::MetricsFile {
+    let s = line();
+    let episodes: Vec<_> = ids
+        .iter()
+        .zip(successes)
+        .map(|(id, &ok)| {
+            score_episode(&s.paths, id, if ok { &[0, 1, 2] } else { &[0] }, &REFERENCE, SplLength::Shortest)
+        })
+        .collect();
+    vlngpt_common::metrics::MetricsFile::new("val_unseen", "line", &episodes)
+}
+
+/// Pooling pairs (one per seed) averages each episode over the pairs before the bootstrap:
+/// its difference is the mean of the pairs' differences, episodes are matched by id whatever
+/// their order, and a pair over other episodes is refused, naming it.
+#[test]
+fn pooled_comparison_is_the_mean_of_the_pairs() {
+    use vlngpt_common::metrics::{paired_comparison, pooled_comparison};
+    let ids = ["a", "b", "c", "d"];
+    let a1 = evaluation(&ids, &[false, false, true, false]);
+    let b1 = evaluation(&ids, &[true, true, true, false]);
+    let a2 = evaluation(&ids, &[true, false, true, true]);
+    // the same episodes listed in another order
+    let b2 = evaluation(&["d", "c", "b", "a"], &[false, true, false, true]);
+    let sr = |rows: Vec<(&str, vlngpt_common::stats::PairedDifference)>| {
+        rows.into_iter().find(|(n, _)| *n == "SR").map(|(_, d)| d).expect("SR")
+    };
+    let one = sr(paired_comparison(&a1, &b1).expect("pair 1"));
+    let two = sr(paired_comparison(&a2, &b2).expect("pair 2"));
+    assert_close(one.difference, 50.0, 1e-9);
+    assert_close(two.difference, -25.0, 1e-9);
+    let pooled = sr(pooled_comparison(&[(&a1, &b1), (&a2, &b2)]).expect("pooled"));
+    assert_close(pooled.difference, 12.5, 1e-9);
+    assert_close(pooled.mean_a, 50.0, 1e-9);
+    assert_eq!(pooled.episodes, 4);
+    assert!(pooled.ci[0] <= pooled.difference && pooled.difference <= pooled.ci[1], "{pooled:?}");
+    let other = evaluation(&["a", "b", "c", "e"], &[true, true, true, true]);
+    let err = pooled_comparison(&[(&a1, &b1), (&other, &other)]).expect_err("other episodes");
+    assert!(err.starts_with("pair 2:") && err.contains("different episode sets"), "{err}");
+    assert!(pooled_comparison(&[]).is_err());
+}

@@ -12,7 +12,6 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use vlngpt_common::metrics::{MetricsFile, Summary};
-use vlngpt_common::stats::paired_bootstrap;
 use vlngpt_learner::pretrain::PretrainConfig;
 use vlngpt_policy::config::Preset;
 
@@ -275,29 +274,18 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
         };
         // per episode, the success of each policy averaged over the runs that evaluated it
         // (runs share episodes, so the episode is the unit the bootstrap resamples)
-        let mut per_episode: std::collections::BTreeMap<&str, (f64, f64, u32)> = std::collections::BTreeMap::new();
-        for r in runs {
-            let (Some(p), Some(f)) = (r.pre(split), r.fine(split)) else {
-                continue;
-            };
-            let by_id: std::collections::HashMap<&str, f64> =
-                f.episodes.iter().map(|m| (m.instr_id.as_str(), m.success)).collect();
-            for m in &p.episodes {
-                if let Some(&b) = by_id.get(m.instr_id.as_str()) {
-                    let e = per_episode.entry(m.instr_id.as_str()).or_insert((0.0, 0.0, 0));
-                    e.0 += 100.0 * m.success;
-                    e.1 += 100.0 * b;
-                    e.2 += 1;
-                }
-            }
-        }
-        let xa: Vec<f64> = per_episode.values().map(|&(a, _, n)| a / f64::from(n)).collect();
-        let xb: Vec<f64> = per_episode.values().map(|&(_, b, n)| b / f64::from(n)).collect();
-        let pooled = if xa.is_empty() {
+        let pairs: Vec<(&MetricsFile, &MetricsFile)> =
+            runs.iter().filter_map(|r| Some((r.pre(split)?, r.fine(split)?))).collect();
+        let pooled = if pairs.is_empty() {
             "–".into()
         } else {
-            let d = paired_bootstrap(&xa, &xb);
-            format!("{:+.1} [{:+.1}, {:+.1}], p = {:.3}", d.difference, d.ci[0], d.ci[1], d.p_value)
+            match vlngpt_common::metrics::pooled_comparison(&pairs) {
+                Ok(rows) => {
+                    let d = rows.iter().find(|(n, _)| *n == "SR").map(|(_, d)| *d).context("SR compared")?;
+                    format!("{:+.1} [{:+.1}, {:+.1}], p = {:.3}", d.difference, d.ci[0], d.ci[1], d.p_value)
+                }
+                Err(why) => format!("not comparable: {why}"),
+            }
         };
         writeln!(
             md,
