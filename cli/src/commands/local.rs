@@ -43,6 +43,10 @@ pub struct LocalArgs {
     /// Pre-training steps.
     #[arg(long, default_value_t = 800)]
     pub pretrain_iterations: i64,
+    /// Windows per pre-training batch (the presets' is the paper's 64; 128 measured better
+    /// at this budget on three seeds, docs/design.md).
+    #[arg(long, default_value_t = 128)]
+    pub pretrain_batch_size: usize,
     /// Pre-training steps between SAP evaluations (default: a fifth of the run).
     #[arg(long)]
     pub pretrain_eval_every: Option<i64>,
@@ -113,6 +117,7 @@ fn pretrain_stage(
         None => {
             let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
             config.seed = args.seed;
+            config.batch_size = args.pretrain_batch_size;
             if let Some(e) = args.pretrain_eval_every {
                 config.eval_every = e;
             }
@@ -233,7 +238,8 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
         &serde_json::json!({
             "data": data.name, "encoder": encoder.identity(), "preset": pretrain.preset,
             "train_paths": data.splits.get("train").map(Vec::len),
-            "pretrain_iterations": pretrain.iterations, "online": args.online.config(),
+            "pretrain_iterations": pretrain.iterations, "pretrain_batch_size": pretrain.batch_size,
+            "online": args.online.config(),
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
             "windows": pretrain.windows, "perturbed_fraction": pretrain.perturbed_fraction,
             "perturb_noise": pretrain.perturb_noise,

@@ -94,6 +94,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
             "preset",
             "train_paths",
             "pretrain_iterations",
+            "pretrain_batch_size",
             "windows",
             "perturbed_fraction",
             "encoder",
