@@ -21,7 +21,7 @@ use super::write_json;
 pub struct CompareArgs {
     /// A B: the reference evaluation and the one compared with it (files or directories);
     /// further pairs A2 B2 … (one per seed, say), all of the same episodes, are pooled.
-    #[arg(num_args = 2.., required = true, value_names = ["A", "B"])]
+    #[arg(num_args = 1.., required = true, value_names = ["A", "B"])]
     pub runs: Vec<PathBuf>,
     /// Split: finds the metrics file in a directory (default val_unseen) and, when given,
     /// must be the split of a file named directly.

@@ -242,7 +242,8 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "online": args.online.config(),
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
             "windows": pretrain.windows, "perturbed_fraction": pretrain.perturbed_fraction,
-            "perturb_noise": pretrain.perturb_noise,
+            "perturb_noise": pretrain.perturb_noise, "label_smoothing": pretrain.label_smoothing,
+            "weight_decay": pretrain.weight_decay,
             "observation_embedding": state.policy.observation_embedding,
         }),
     )?;

@@ -49,7 +49,8 @@ pub struct WindowArgs {
     #[arg(long)]
     pub weight_average: Option<f64>,
     /// Label smoothing of the SAP cross-entropy: the share of each step's target spread
-    /// over its valid choices (0: plain cross-entropy, the paper's).
+    /// over its valid choices (0: plain cross-entropy, the paper's; the logged loss then
+    /// includes the smoothing term).
     #[arg(long)]
     pub label_smoothing: Option<f64>,
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
@@ -100,7 +101,7 @@ pub struct PretrainArgs {
     #[arg(long)]
     pub iterations: Option<i64>,
     /// Windows per batch.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).batch_size)]
     pub batch_size: usize,
     /// Peak learning rate (default: the preset's).
     #[arg(long)]

@@ -109,12 +109,14 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     ));
     // settings added later, shown where a run departs from their default
     let default_train = serde_json::to_value(PretrainConfig::for_preset(Preset::Small)).unwrap_or_default();
-    settings.extend(
-        ["label_smoothing", "weight_decay"]
-            .into_iter()
-            .filter(|k| config["train"].get(*k).is_some_and(|x| *x != default_train[*k]))
-            .flat_map(|k| pick(&config["train"], &[k])),
-    );
+    // (top level in a local run's configuration, under "train" in a pre-training run's)
+    for k in ["label_smoothing", "weight_decay"] {
+        for v in [&config, &config["train"]] {
+            if v.get(k).is_some_and(|x| *x != default_train[k]) {
+                settings.extend(pick(v, &[k]));
+            }
+        }
+    }
     settings.extend(
         pick(
             if nested { &serde_json::Value::Null } else { &config["online"] },
@@ -273,10 +275,12 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
         } else {
             Vec::new()
         };
-        // per episode, the success of each policy averaged over the runs that evaluated it
-        // (runs share episodes, so the episode is the unit the bootstrap resamples)
+        // per episode, the success of each policy averaged over the runs that have both
+        // (they must share episodes: the episode is the unit the bootstrap resamples)
+        let paired_runs: Vec<&Run> =
+            runs.iter().filter(|r| r.pre(split).is_some() && r.fine(split).is_some()).collect();
         let pairs: Vec<(&MetricsFile, &MetricsFile)> =
-            runs.iter().filter_map(|r| Some((r.pre(split)?, r.fine(split)?))).collect();
+            paired_runs.iter().filter_map(|r| Some((r.pre(split)?, r.fine(split)?))).collect();
         let pooled = if pairs.is_empty() {
             "–".into()
         } else {
@@ -285,7 +289,10 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
                     let d = rows.iter().find(|(n, _)| *n == "SR").map(|(_, d)| *d).context("SR compared")?;
                     format!("{:+.1} [{:+.1}, {:+.1}], p = {:.3}", d.difference, d.ci[0], d.ci[1], d.p_value)
                 }
-                Err(why) => format!("not comparable: {why}"),
+                Err(why) => format!(
+                    "not comparable: {why} (pairs in the order {})",
+                    paired_runs.iter().map(|r| r.name()).collect::<Vec<_>>().join(", ")
+                ),
             }
         };
         writeln!(
