@@ -43,10 +43,11 @@ pub struct LocalArgs {
     /// Pre-training steps.
     #[arg(long, default_value_t = 800)]
     pub pretrain_iterations: i64,
-    /// Windows per pre-training batch (the presets' is the paper's 64; 128 measured better
-    /// at this budget on three seeds, docs/design.md).
-    #[arg(long, default_value_t = 128)]
-    pub pretrain_batch_size: usize,
+    /// Windows per pre-training batch (default: 128 for the `small` preset, which measured
+    /// better than the paper's 64 at this budget on three seeds, docs/design.md; the other
+    /// presets' own, 64).
+    #[arg(long)]
+    pub pretrain_batch_size: Option<usize>,
     /// Pre-training steps between SAP evaluations (default: a fifth of the run).
     #[arg(long)]
     pub pretrain_eval_every: Option<i64>,
@@ -91,6 +92,10 @@ pub const LANGUAGE_BLIND: &str = "language_blind";
 /// The pre-training checkpoint and its evaluation per split.
 type PretrainOutcome = (PathBuf, Vec<(String, Summary)>);
 
+/// `make run`'s pre-training batch with the `small` preset (windows): twice the preset's,
+/// measured 2.1 points of val_unseen SR better on three seeds at 800 steps.
+pub const SMALL_PRETRAIN_BATCH: usize = 128;
+
 /// Pre-training, resumable: reuses a finished stage, resumes an interrupted one. Returns
 /// `None` when stopped by `stop`.
 fn pretrain_stage(
@@ -117,7 +122,10 @@ fn pretrain_stage(
         None => {
             let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
             config.seed = args.seed;
-            config.batch_size = args.pretrain_batch_size;
+            config.batch_size = args.pretrain_batch_size.unwrap_or(match args.preset {
+                Preset::Small => SMALL_PRETRAIN_BATCH,
+                Preset::Paper | Preset::Tiny => config.batch_size,
+            });
             if let Some(e) = args.pretrain_eval_every {
                 config.eval_every = e;
             }
