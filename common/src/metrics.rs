@@ -338,32 +338,29 @@ pub fn pooled_comparison(
 ) -> std::result::Result<Vec<(&'static str, crate::stats::PairedDifference)>, String> {
     let Some(&(first, _)) = pairs.first() else { return Err("no evaluations to compare".into()) };
     let named = |k: usize, why: String| if pairs.len() > 1 { format!("pair {}: {why}", k + 1) } else { why };
-    let mut aligned = Vec::with_capacity(pairs.len());
+    // every file's episodes in the order of the first pair's A
+    let (mut a_sides, mut b_sides): (Vec<Vec<&EpisodeMetrics>>, Vec<Vec<&EpisodeMetrics>>) = (Vec::new(), Vec::new());
     for (k, &(a, b)) in pairs.iter().enumerate() {
-        if k > 0 {
-            aligned_episodes(first, a).map_err(|why| named(k, format!("its A against the first pair's A: {why}")))?;
-        }
-        let by_id: std::collections::HashMap<&str, (&EpisodeMetrics, &EpisodeMetrics)> = aligned_episodes(a, b)
-            .map_err(|why| named(k, why))?
-            .into_iter()
-            .map(|p| (p.0.instr_id.as_str(), p))
-            .collect();
-        aligned.push(by_id);
+        let in_order = |file, side: &str| -> std::result::Result<Vec<&EpisodeMetrics>, String> {
+            let aligned = if k == 0 {
+                aligned_episodes(a, file).map_err(|why| named(k, why))?
+            } else {
+                aligned_episodes(first, file)
+                    .map_err(|why| named(k, format!("its {side} against the first pair's A: {why}")))?
+            };
+            Ok(aligned.into_iter().map(|(_, y)| y).collect())
+        };
+        a_sides.push(in_order(a, "A")?);
+        b_sides.push(in_order(b, "B")?);
     }
     let n = pairs.len() as f64;
+    // each episode's figure on one side, averaged over the pairs
+    let mean = |f: fn(&EpisodeMetrics) -> f64, sides: &[Vec<&EpisodeMetrics>]| -> Vec<f64> {
+        (0..first.episodes.len()).map(|i| sides.iter().map(|s| f(s[i])).sum::<f64>() / n).collect()
+    };
     Ok(COMPARED
         .iter()
-        .map(|(name, f)| {
-            // each episode's figure on one side (A or B), averaged over the pairs
-            let side = |of_b: bool| -> Vec<f64> {
-                let value = |by_id: &std::collections::HashMap<&str, (&EpisodeMetrics, &EpisodeMetrics)>, id: &str| {
-                    let (x, y) = by_id[id];
-                    f(if of_b { y } else { x })
-                };
-                first.episodes.iter().map(|m| aligned.iter().map(|b| value(b, &m.instr_id)).sum::<f64>() / n).collect()
-            };
-            (*name, crate::stats::paired_bootstrap(&side(false), &side(true)))
-        })
+        .map(|(name, f)| (*name, crate::stats::paired_bootstrap(&mean(*f, &a_sides), &mean(*f, &b_sides))))
         .collect())
 }
 

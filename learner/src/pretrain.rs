@@ -520,9 +520,7 @@ impl SapCounts {
 /// Mean cross-entropy of `actions` under `logits` over real steps.
 pub fn masked_cross_entropy(logits: &Tensor, actions: &Tensor, step_mask: &Tensor) -> Tensor {
     let log_probs = logits.log_softmax(-1, Kind::Float);
-    let nll = -log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
-    let mask = step_mask.to_kind(Kind::Float);
-    (nll * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
+    mean_over_steps(&taken_nll(&log_probs, actions), step_mask)
 }
 
 /// [`masked_cross_entropy`] with label smoothing `epsilon`: the target puts `1 − ε` on the
@@ -539,12 +537,19 @@ pub fn smoothed_cross_entropy(
         return masked_cross_entropy(logits, actions, step_mask);
     }
     let log_probs = logits.log_softmax(-1, Kind::Float);
-    let nll = -log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
-    let valid = cand_mask.to_kind(Kind::Float);
     // masked log-probabilities are about −1e9: zeroed, so only valid choices count
     let spread = -log_probs.masked_fill(&cand_mask.logical_not(), 0.0).sum_dim_intlist(-1, false, Kind::Float)
-        / valid.sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
-    let per_step = nll * (1.0 - epsilon) + spread * epsilon;
+        / cand_mask.to_kind(Kind::Float).sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
+    mean_over_steps(&(taken_nll(&log_probs, actions) * (1.0 - epsilon) + spread * epsilon), step_mask)
+}
+
+/// −log p of the actions taken, per step.
+fn taken_nll(log_probs: &Tensor, actions: &Tensor) -> Tensor {
+    -log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1)
+}
+
+/// Mean of a per-step value over the real steps of `step_mask`.
+fn mean_over_steps(per_step: &Tensor, step_mask: &Tensor) -> Tensor {
     let mask = step_mask.to_kind(Kind::Float);
     (per_step * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }

@@ -277,10 +277,9 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
         };
         // per episode, the success of each policy averaged over the runs that have both
         // (they must share episodes: the episode is the unit the bootstrap resamples)
-        let paired_runs: Vec<&Run> =
-            runs.iter().filter(|r| r.pre(split).is_some() && r.fine(split).is_some()).collect();
-        let pairs: Vec<(&MetricsFile, &MetricsFile)> =
-            paired_runs.iter().filter_map(|r| Some((r.pre(split)?, r.fine(split)?))).collect();
+        let paired: Vec<(&Run, (&MetricsFile, &MetricsFile))> =
+            runs.iter().filter_map(|r| Some((r, (r.pre(split)?, r.fine(split)?)))).collect();
+        let pairs: Vec<(&MetricsFile, &MetricsFile)> = paired.iter().map(|&(_, p)| p).collect();
         let pooled = if pairs.is_empty() {
             "–".into()
         } else {
@@ -291,7 +290,7 @@ fn render(title: &str, runs: &[Run]) -> anyhow::Result<String> {
                 }
                 Err(why) => format!(
                     "not comparable: {why} (pairs in the order {})",
-                    paired_runs.iter().map(|r| r.name()).collect::<Vec<_>>().join(", ")
+                    paired.iter().map(|(r, _)| r.name()).collect::<Vec<_>>().join(", ")
                 ),
             }
         };
