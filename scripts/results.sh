@@ -200,6 +200,8 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
+  section "The replay sampler of the online phase, seed 0 (vlngpt local --seed 0 at make run's defaults: --sampler length, the default, runs/s29/makerun; --sampler return, each trajectory weighted by exp(total reward / 1), runs/s30/ret-s0; --sampler uniform, runs/s30/uni-s0; pre-training reused from runs/s29/makerun)" \
+    runs/s29/makerun runs/s30/ret-s0 runs/s30/uni-s0 --against runs/s29/makerun
   section "R2R objects-ahead, pre-training levers on seed 0 (the settings of the next section: clause vectors, feature dropout 0.3, 1500 steps of 64 windows: r2r-oa-s0; and --batch-size 128; --batch-size 128 --iterations 600; --feature-dropout 0.5; --dropout 0.2, the preset's 0.1), against the same seed at those settings. The batch-128 run had the 2 cores alone; the others ran two at a time with one libtorch thread each (OMP_NUM_THREADS=1), so wall times are not comparable across them" \
     runs/s30/r2r-oa-s0 runs/s30/r2r-oa-b128-s0 runs/s30/r2r-oa-b128i600-s0 runs/s30/r2r-oa-fd05-s0 runs/s30/r2r-oa-drop02-s0 --against runs/s30/r2r-oa-s0
   sap_curve "R2R objects-ahead pre-training levers: train against val_unseen SAP accuracy as they train (the runs of the section above)" \

@@ -333,6 +333,8 @@ fn local_mode_runs_every_stage_and_resumes() {
         "2",
         "--slots",
         "4",
+        "--sampler",
+        "uniform",
         "--encoder",
         "hash",
         "--hash-dim",
@@ -345,6 +347,8 @@ fn local_mode_runs_every_stage_and_resumes() {
         cache.to_str().expect("utf-8"),
     ];
     let text = ok(&args);
+    // the replay sampler, not part of the learner's own settings, is recorded beside them
+    assert_eq!(json(&run.join("config.json"))["sampler"], "uniform");
     assert!(text.contains("val_seen pre-trained") && text.contains("val_unseen fine-tuned"), "{text}");
     let summary = json(&run.join("summary.json"));
     assert_eq!(summary["online_steps"], 12);
@@ -429,6 +433,8 @@ fn local_mode_runs_every_stage_and_resumes() {
     let report = dir.path().join("report.md");
     let md = ok(&["report", run.to_str().expect("utf-8"), "--out", report.to_str().expect("utf-8")]);
     assert!(md.contains("| val_unseen |") && md.contains("SR language-blind"), "{md}");
+    // a sampler other than the default is named with the run's settings
+    assert!(md.contains("online sampler \"uniform\""), "{md}");
     assert_eq!(std::fs::read_to_string(&report).expect("report"), md);
     // its pre-training alone: the run's settings and seed, none of the online phase's
     let md = ok(&["report", pre.to_str().expect("utf-8")]);

@@ -16,12 +16,14 @@ use super::encoder::{DeviceChoice, EncoderArgs};
 use super::security::SecurityArgs;
 use super::{bind, embed_data, runtime_with_shutdown, DataArgs};
 
-/// How the learner samples replay.
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+/// How the learner samples replay (recorded by name in a local run's `config.json`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum SamplerChoice {
     /// Every trajectory equally likely.
     Uniform,
     /// Proportional to length (ODT).
+    #[default]
     Length,
     /// Proportional to exp(return / temperature) (the shard's `priority_temperature`).
     Return,
@@ -64,7 +66,7 @@ pub struct OnlineArgs {
     #[arg(long, default_value_t = OnlineConfig::default().exploration_multiplier)]
     pub exploration_multiplier: f32,
     /// How to sample replay.
-    #[arg(long, value_enum, default_value = "length")]
+    #[arg(long, value_enum, default_value_t)]
     pub sampler: SamplerChoice,
     /// Initial entropy temperature λ.
     #[arg(long, default_value_t = OnlineConfig::default().init_temperature)]

@@ -247,7 +247,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "data": data.name, "encoder": encoder.identity(), "preset": pretrain.preset,
             "train_paths": data.splits.get("train").map(Vec::len),
             "pretrain_iterations": pretrain.iterations, "pretrain_batch_size": pretrain.batch_size,
-            "online": args.online.config(),
+            "online": args.online.config(), "sampler": args.online.sampler,
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
             "windows": pretrain.windows, "perturbed_fraction": pretrain.perturbed_fraction,
             "perturb_noise": pretrain.perturb_noise, "label_smoothing": pretrain.label_smoothing,

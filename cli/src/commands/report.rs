@@ -16,6 +16,7 @@ use vlngpt_learner::pretrain::PretrainConfig;
 use vlngpt_policy::config::Preset;
 
 use super::compare::metrics_file;
+use super::learner::SamplerChoice;
 use super::local::LANGUAGE_BLIND;
 
 /// Arguments of `vlngpt report`.
@@ -125,6 +126,11 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         .into_iter()
         .map(|s| format!("online {s}")),
     );
+    // a local run's replay sampler, where it departs from the default (runs written before
+    // it was recorded show none)
+    if config.get("sampler").is_some_and(|v| *v != serde_json::to_value(SamplerChoice::default()).unwrap_or_default()) {
+        settings.extend(pick(&config, &["sampler"]).into_iter().map(|s| format!("online {s}")));
+    }
     if let Some(n) =
         read_json(pretrain.join("val_unseen_preds.metrics.json")).and_then(|v| v["summary"]["episodes"].as_u64())
     {
