@@ -440,7 +440,7 @@ fn local_mode_runs_every_stage_and_resumes() {
     let md = ok(&["report", pre.to_str().expect("utf-8")]);
     let name = format!("{}/pretrain", run.file_name().expect("name").to_string_lossy());
     assert!(md.contains("`: preset \"tiny\"") && md.contains("pretrain_iterations 20"), "{md}");
-    assert!(!md.contains("online iterations"), "{md}");
+    assert!(!md.contains("online iterations") && !md.contains("online sampler"), "{md}");
     assert!(md.contains(&format!("| {name} (0) | val_unseen |")), "{md}");
     // the same command again reuses pre-training and resumes the finished learner
     let text = ok(&args);

@@ -127,8 +127,12 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         .map(|s| format!("online {s}")),
     );
     // a local run's replay sampler, where it departs from the default (runs written before
-    // it was recorded show none)
-    if config.get("sampler").is_some_and(|v| *v != serde_json::to_value(SamplerChoice::default()).unwrap_or_default()) {
+    // it was recorded show none; its pre-training alone has none)
+    if !nested
+        && config
+            .get("sampler")
+            .is_some_and(|v| *v != serde_json::to_value(SamplerChoice::default()).unwrap_or_default())
+    {
         settings.extend(pick(&config, &["sampler"]).into_iter().map(|s| format!("online {s}")));
     }
     if let Some(n) =
