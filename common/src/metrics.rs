@@ -341,13 +341,11 @@ pub fn pooled_comparison(
     // every file's episodes in the order of the first pair's A
     let (mut a_sides, mut b_sides): (Vec<Vec<&EpisodeMetrics>>, Vec<Vec<&EpisodeMetrics>>) = (Vec::new(), Vec::new());
     for (k, &(a, b)) in pairs.iter().enumerate() {
+        // (the first pair's A is `first`: its own errors need no "against the first pair")
         let in_order = |file, side: &str| -> std::result::Result<Vec<&EpisodeMetrics>, String> {
-            let aligned = if k == 0 {
-                aligned_episodes(a, file).map_err(|why| named(k, why))?
-            } else {
-                aligned_episodes(first, file)
-                    .map_err(|why| named(k, format!("its {side} against the first pair's A: {why}")))?
-            };
+            let aligned = aligned_episodes(first, file).map_err(|why| {
+                named(k, if k == 0 { why } else { format!("its {side} against the first pair's A: {why}") })
+            })?;
             Ok(aligned.into_iter().map(|(_, y)| y).collect())
         };
         a_sides.push(in_order(a, "A")?);
