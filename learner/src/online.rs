@@ -99,8 +99,9 @@ pub struct OnlineConfig {
     #[serde(default)]
     pub demo_share: f64,
     /// What the actors' trajectories are relabelled with in hindsight (see
-    /// [`Relabel`]): their SPL (the default), or 1 for any success. A file written before
-    /// this setting existed relabelled with the SPL.
+    /// [`Relabel`]): their SPL (the default), 1 for any success, or at every step the SPL
+    /// of what remains of the episode (`spl-to-go`). A file written before this setting
+    /// existed relabelled with the SPL.
     #[serde(
         default = "relabel_before_the_setting",
         serialize_with = "relabel_name",
@@ -294,7 +295,8 @@ pub struct OnlineTrainer {
     val: BTreeMap<String, Vec<Arc<NavEpisode>>>,
     /// Identity of each validation split's task data (`pretrain::split_identity`).
     split_identities: BTreeMap<String, String>,
-    /// Goal of every train instruction (for the teacher-relabelled term only).
+    /// Goal of every train instruction (for the teacher-relabelled term and the
+    /// `spl-to-go` relabelling only).
     goals: HashMap<String, vlngpt_common::graph::NodeId>,
     /// The train split's expert demonstrations mixed into every batch (`demo_share`;
     /// empty when it is 0).
@@ -354,7 +356,7 @@ impl OnlineTrainer {
             }
         }
         let scenes = data.world.scenes().map(|s| (s.scan().to_string(), s.clone())).collect();
-        let goals = if config.teacher_weight > 0.0 {
+        let goals = if config.teacher_weight > 0.0 || !config.relabel.held_fixed() {
             data.episodes("train")?.iter().filter_map(|e| Some((e.episode.instr_id.clone(), e.goal()?))).collect()
         } else {
             HashMap::new()
@@ -497,14 +499,13 @@ impl OnlineTrainer {
                 Ok(steps) => {
                     usable_sampled |= i < records.len();
                     demonstrations += usize::from(i >= records.len());
+                    let Some(returns) = self.hindsight_returns(r, scene, &steps) else {
+                        tracing::warn!(actor = %r.actor_id, sequence = r.sequence, instr_id = %r.instr_id, "no goal known for the trajectory's instruction; skipped");
+                        skipped += 1;
+                        continue;
+                    };
                     let start = self.windows.pick(steps.len(), k, &mut self.rng);
-                    resolved.push(Resolved {
-                        record: r,
-                        scene: scene.clone(),
-                        steps,
-                        returns: r.relabelled_returns(self.config.relabel),
-                        start,
-                    });
+                    resolved.push(Resolved { record: r, scene: scene.clone(), steps, returns, start });
                 }
                 Err(reason) => {
                     tracing::warn!(actor = %r.actor_id, sequence = r.sequence, %reason, "trajectory does not match the scene; skipped");
@@ -577,6 +578,16 @@ impl OnlineTrainer {
             trajectories: resolved.len(),
             demonstrations,
         }))
+    }
+
+    /// The returns-to-go a trajectory is trained with (`relabel`); `None` when the
+    /// relabelling needs the goal and the instruction is not one of the train split's.
+    fn hindsight_returns(&self, r: &TrajectoryRecord, scene: &Scene, steps: &[StepRecord]) -> Option<Vec<f32>> {
+        if let Some(fixed) = r.relabelled_returns(self.config.relabel) {
+            return Some(fixed);
+        }
+        let goal = *self.goals.get(&r.instr_id)?;
+        Some(spl_to_go_returns(scene, steps, goal, r.outcome.success))
     }
 
     /// Labels of the teacher-relabelled imitation term, `[B, T]` actions and their mask:
@@ -687,6 +698,24 @@ impl OnlineConfig {
 
 fn default_periodic_eval_episodes() -> usize {
     200
+}
+
+/// Returns-to-go of an episode's `steps` in `scene` under the `spl-to-go` relabelling
+/// ([`vlngpt_common::returns::spl_to_go`]): at every step the SPL of the rest of the
+/// episode towards `goal`, from the scene's shortest distances and the moves the agent made.
+pub fn spl_to_go_returns(
+    scene: &Scene,
+    steps: &[StepRecord],
+    goal: vlngpt_common::graph::NodeId,
+    success: bool,
+) -> Vec<f32> {
+    let to_goal: Vec<f64> = steps.iter().map(|s| scene.paths.distance(s.viewpoint, goal)).collect();
+    let moved: Vec<f64> = steps
+        .iter()
+        .zip(steps.iter().skip(1).map(Some).chain([None]))
+        .map(|(a, b)| b.map_or(0.0, |b| scene.paths.distance(a.viewpoint, b.viewpoint)))
+        .collect();
+    vlngpt_common::returns::spl_to_go(success, &to_goal, &moved)
 }
 
 /// The `n` expert trajectories of the train split with the highest returns, as offline

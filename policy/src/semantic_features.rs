@@ -1,7 +1,8 @@
 //! Observation features for R2R built from real annotations, since the Matterport
 //! panoramas are licence-gated (see the R2R data README):
 //! - `objects`: per view, the text embeddings of the REVERIE object names visible in it,
-//!   each weighted by its box area over the 640x480 image area, summed;
+//!   each weighted by its box area over the 640x480 image area (or by 1, [`BoxWeight`]),
+//!   summed;
 //! - `objects-ahead`: `objects`, plus in the view of each navigable neighbour what that
 //!   neighbour's `objects` show in the same direction (REVERIE keeps only objects within
 //!   3 m of a viewpoint, so 71 % of the views hold none: the farther part of what a view
@@ -47,18 +48,35 @@ pub enum FeatureSource {
     Geometry,
 }
 
+impl FeatureSource {
+    const ALL: [Self; 5] = [Self::Objects, Self::ObjectsAhead, Self::ObjectsVisible, Self::Captions, Self::Geometry];
+
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Objects => "objects",
+            Self::ObjectsAhead => "objects-ahead",
+            Self::ObjectsVisible => "objects-visible",
+            Self::Captions => "captions",
+            Self::Geometry => "geometry",
+        }
+    }
+}
+
+impl std::fmt::Display for FeatureSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl std::str::FromStr for FeatureSource {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
-        match s {
-            "objects" => Ok(Self::Objects),
-            "objects-ahead" => Ok(Self::ObjectsAhead),
-            "objects-visible" => Ok(Self::ObjectsVisible),
-            "captions" => Ok(Self::Captions),
-            "geometry" => Ok(Self::Geometry),
-            other => {
-                Err(format!("unknown feature source '{other}' (expected objects, objects-ahead, objects-visible, captions or geometry)"))
-            }
+        match Self::ALL.into_iter().find(|f| f.name() == s) {
+            Some(f) => Ok(f),
+            None => Err(format!(
+                "unknown feature source '{s}' (expected objects, objects-ahead, objects-visible, captions or geometry)"
+            )),
         }
     }
 }
@@ -69,6 +87,69 @@ const IMAGE_AREA: f64 = 640.0 * 480.0;
 /// of the neighbour's 9 views that look the same way (three headings, three elevations),
 /// averaged over the elevations.
 pub const AHEAD_WEIGHT: f32 = 0.5;
+
+/// What each object box of a view weighs in its sum (`objects` sources).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BoxWeight {
+    /// Its area over the image's: large objects dominate a view.
+    #[default]
+    Area,
+    /// 1: every object seen counts the same, however small its box.
+    Presence,
+}
+
+impl std::str::FromStr for BoxWeight {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "area" => Ok(Self::Area),
+            "presence" => Ok(Self::Presence),
+            other => Err(format!("unknown box weight '{other}' (expected area or presence)")),
+        }
+    }
+}
+
+impl std::fmt::Display for BoxWeight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Area => "area",
+            Self::Presence => "presence",
+        })
+    }
+}
+
+/// How the `objects` sources weigh what they sum.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObjectWeights {
+    /// Each box of a view.
+    pub boxes: BoxWeight,
+    /// What the neighbours hold (`objects-ahead`, `objects-visible`; [`AHEAD_WEIGHT`] by
+    /// default).
+    pub ahead: f32,
+}
+
+impl Default for ObjectWeights {
+    fn default() -> Self {
+        Self { boxes: BoxWeight::default(), ahead: AHEAD_WEIGHT }
+    }
+}
+
+impl ObjectWeights {
+    /// What the feature file's identity adds for settings other than the defaults (nothing
+    /// for the defaults, so files built before these settings existed keep theirs).
+    fn identity_suffix(&self) -> String {
+        let default = Self::default();
+        let mut out = String::new();
+        if self.boxes != default.boxes {
+            out.push_str(&format!(" boxes={}", self.boxes));
+        }
+        if self.ahead != default.ahead {
+            out.push_str(&format!(" ahead={}", self.ahead));
+        }
+        out
+    }
+}
+
 /// Farthest viewpoint in line of sight whose objects `objects-visible` adds (metres).
 pub const VISIBLE_RANGE: f64 = 10.0;
 /// Width of geometry features.
@@ -139,11 +220,13 @@ fn embed_unique(
 }
 
 /// Builds a feature store for the viewpoints of `world` (restricted to `scans` if given)
-/// from the R2R data directory's `semantics/` annotations.
+/// from the R2R data directory's `semantics/` annotations; `weights` applies to the
+/// `objects` sources (the neighbours' weight only to those that add them).
 pub fn build_features(
     data_dir: &Path,
     world: &World,
     source: FeatureSource,
+    weights: ObjectWeights,
     encoder: Option<&dyn TextEncoder>,
     scans: Option<&HashSet<String>>,
     progress: bool,
@@ -166,7 +249,11 @@ pub fn build_features(
                 FeatureSource::ObjectsVisible => "reverie-objects-visible",
                 FeatureSource::Captions | FeatureSource::Geometry => unreachable!("an objects source"),
             };
-            store.set_metadata("source", &format!("{name} {}", encoder.identity()));
+            let weights = match source {
+                FeatureSource::Objects => ObjectWeights { ahead: AHEAD_WEIGHT, ..weights },
+                _ => weights,
+            };
+            store.set_metadata("source", &format!("{name} {}{}", encoder.identity(), weights.identity_suffix()));
             let b = progress_bar(lines.len() as u64, "objects", "", progress);
             let mut own: Vec<Vec<f32>> = Vec::with_capacity(lines.len());
             for l in &lines {
@@ -192,7 +279,10 @@ pub fn build_features(
                                 format!("{}_{} object {id}: view {view} out of range", l.scan, l.viewpoint),
                             ));
                         }
-                        let w = (bbox[2] * bbox[3] / IMAGE_AREA) as f32;
+                        let w = match weights.boxes {
+                            BoxWeight::Area => (bbox[2] * bbox[3] / IMAGE_AREA) as f32,
+                            BoxWeight::Presence => 1.0,
+                        };
                         for (x, y) in f[view * d..(view + 1) * d].iter_mut().zip(v) {
                             *x += w * y;
                         }
@@ -209,13 +299,13 @@ pub fn build_features(
                     }
                 }
                 FeatureSource::ObjectsAhead => {
-                    let around = Around::new(&lines, &own, d);
+                    let around = Around::new(&lines, &own, d, weights.ahead);
                     for (i, l) in lines.iter().enumerate() {
                         store.insert(&l.scan, &l.viewpoint, &around.ahead(world, i)?)?;
                     }
                 }
                 FeatureSource::ObjectsVisible => {
-                    let around = Around::new(&lines, &own, d);
+                    let around = Around::new(&lines, &own, d, weights.ahead);
                     let mut sight: HashMap<&str, SightLines> = HashMap::new();
                     for (i, l) in lines.iter().enumerate() {
                         if !sight.contains_key(l.scan.as_str()) {
@@ -288,12 +378,14 @@ struct Around<'a> {
     index: HashMap<(&'a str, &'a str), usize>,
     own: &'a [Vec<f32>],
     d: usize,
+    /// Weight of what the neighbours hold ([`ObjectWeights::ahead`]).
+    ahead: f32,
 }
 
 impl<'a> Around<'a> {
-    fn new(lines: &'a [ObjectLine], own: &'a [Vec<f32>], d: usize) -> Self {
+    fn new(lines: &'a [ObjectLine], own: &'a [Vec<f32>], d: usize, ahead: f32) -> Self {
         let keys: Vec<(&str, &str)> = lines.iter().map(|l| (l.scan.as_str(), l.viewpoint.as_str())).collect();
-        Self { index: keys.iter().enumerate().map(|(i, &k)| (k, i)).collect(), keys, own, d }
+        Self { index: keys.iter().enumerate().map(|(i, &k)| (k, i)).collect(), keys, own, d, ahead }
     }
 
     /// Adds `scale` times the features of row `j` in the [`ahead_views`] of `view` to `row`
@@ -308,7 +400,7 @@ impl<'a> Around<'a> {
     }
 
     /// `objects-ahead`: row `i`, plus, in the view of each navigable neighbour,
-    /// [`AHEAD_WEIGHT`] times the neighbour's own features in the views that look the same
+    /// the neighbours' weight ([`AHEAD_WEIGHT`] by default) times the neighbour's own features in the views that look the same
     /// way ([`ahead_views`]: the candidate view's heading and the two beside it, at the
     /// three elevations, summed and divided by 3). Two neighbours in one view add both (a
     /// sum). Neighbours without annotations add nothing.
@@ -321,12 +413,12 @@ impl<'a> Around<'a> {
         for c in scene.candidates_at(node) {
             let Some(&j) = self.index.get(&(scan, scene.graph.id(c.viewpoint))) else { continue };
             let view = c.view_index as usize;
-            self.add_looking_the_same_way(&mut out[view * d..(view + 1) * d], j, view, AHEAD_WEIGHT / 3.0);
+            self.add_looking_the_same_way(&mut out[view * d..(view + 1) * d], j, view, self.ahead / 3.0);
         }
         Ok(out)
     }
 
-    /// `objects-visible`: row `i`, plus, in each view `v`, [`AHEAD_WEIGHT`] times the mean,
+    /// `objects-visible`: row `i`, plus, in each view `v`, the neighbours' weight times the mean,
     /// over the viewpoints in line of sight within [`VISIBLE_RANGE`] whose direction falls
     /// in `v`, of what they hold in that direction (as [`Self::ahead`]).
     fn visible(&self, world: &World, sight: &SightLines, i: usize) -> Result<Vec<f32>> {
@@ -359,7 +451,7 @@ impl<'a> Around<'a> {
         }
         for (view, &n) in counts.iter().enumerate().filter(|(_, &n)| n > 0) {
             for (x, y) in out[view * d..(view + 1) * d].iter_mut().zip(&sums[view * d..(view + 1) * d]) {
-                *x += AHEAD_WEIGHT * y / n as f32;
+                *x += self.ahead * y / n as f32;
             }
         }
         Ok(out)

@@ -21,8 +21,9 @@
 //!   demonstrations), exploration on the same target unless configured otherwise: an SPL
 //!   cannot exceed 1, so ODT's "twice the evaluation target" has no meaning here.
 //!
-//! The online learner can relabel the actors' trajectories with success alone instead
-//! ([`Relabel`]); the SPL is the default.
+//! The online learner can relabel the actors' trajectories with success alone instead, or
+//! with the SPL of what remains of the episode from each step ([`Relabel`]); the episode's
+//! SPL is the default. Every choice conditions evaluation on a constant target.
 //!
 //! The per-step rewards of [`crate::reward`] are still recorded with every trajectory for
 //! statistics and training-side analysis; they never reach the policy's inputs.
@@ -48,15 +49,27 @@ pub enum Relabel {
     /// 1 for any success, 0 for a failure: a success by a detour (a recovery from a wrong
     /// move) is conditioned on the same target as the expert's.
     Success,
+    /// At every step, the SPL of the rest of the episode from where the agent stood
+    /// ([`spl_to_go`]): the moves of a detour are conditioned below 1, and the shortest
+    /// way to the goal it took afterwards at 1, the expert's target. It needs the goal's
+    /// distance from every visited viewpoint, which only the trainer knows.
+    SplToGo,
 }
 
 impl Relabel {
-    /// The conditioning return of an episode with this outcome.
+    /// The conditioning return of an episode with this outcome (for [`Self::SplToGo`],
+    /// that of its first step: the episode's SPL).
     pub fn episode_return(self, success: bool, spl: f64) -> f32 {
         match self {
-            Self::Spl => episode_return(success, spl),
+            Self::Spl | Self::SplToGo => episode_return(success, spl),
             Self::Success => f32::from(u8::from(success)),
         }
+    }
+
+    /// Whether every step of an episode is conditioned on the same value (false only for
+    /// [`Self::SplToGo`]).
+    pub fn held_fixed(self) -> bool {
+        !matches!(self, Self::SplToGo)
     }
 
     /// Its name on the command line and in configuration files.
@@ -64,6 +77,7 @@ impl Relabel {
         match self {
             Self::Spl => "spl",
             Self::Success => "success",
+            Self::SplToGo => "spl-to-go",
         }
     }
 }
@@ -81,7 +95,8 @@ impl std::str::FromStr for Relabel {
         match s {
             "spl" => Ok(Self::Spl),
             "success" => Ok(Self::Success),
-            other => Err(format!("unknown relabelling '{other}' (expected spl or success)")),
+            "spl-to-go" => Ok(Self::SplToGo),
+            other => Err(format!("unknown relabelling '{other}' (expected spl, success or spl-to-go)")),
         }
     }
 }
@@ -90,6 +105,35 @@ impl std::str::FromStr for Relabel {
 /// value at every step (hindsight relabelling with the achieved outcome).
 pub fn conditioning_returns(len: usize, value: f32) -> Vec<f32> {
     vec![value; len]
+}
+
+/// Returns-to-go under [`Relabel::SplToGo`]: at step `t`, the SPL of the rest of the
+/// episode, `d_t / max(L_t, d_t)` for a success and 0 for a failure, where `d_t =
+/// to_goal[t]` is the shortest distance from step `t`'s viewpoint to the goal and `L_t` the
+/// length the agent walked from there to where it stopped (`moved[u]`: the length of step
+/// `u`'s move, 0 for its stop). At the first step it is the episode's SPL; along a shortest
+/// path to the goal it is 1 at every step; a step with nowhere left to go (`L_t = d_t = 0`)
+/// is 1. Non-finite or negative distances give 0; the two slices must have one entry per
+/// step (the shorter one's length is used).
+pub fn spl_to_go(success: bool, to_goal: &[f64], moved: &[f64]) -> Vec<f32> {
+    let len = to_goal.len().min(moved.len());
+    let mut out = vec![0f32; len];
+    if !success {
+        return out;
+    }
+    let mut walked = 0.0;
+    for t in (0..len).rev() {
+        walked += moved[t];
+        let d = to_goal[t];
+        out[t] = if !(d.is_finite() && walked.is_finite()) || d < 0.0 || walked < 0.0 {
+            0.0
+        } else if walked.max(d) <= 0.0 {
+            1.0
+        } else {
+            (d / walked.max(d)).clamp(0.0, 1.0) as f32
+        };
+    }
+    out
 }
 
 /// The evaluation target chosen from data: the `q`-quantile (0..=1) of the returns of the
@@ -124,10 +168,32 @@ mod tests {
         assert_eq!(Relabel::Success.episode_return(true, 0.4), 1.0);
         assert_eq!(Relabel::Success.episode_return(false, 0.0), 0.0);
         assert_eq!(Relabel::Spl.episode_return(true, 0.4), 0.4);
-        for r in [Relabel::Spl, Relabel::Success] {
+        for r in [Relabel::Spl, Relabel::Success, Relabel::SplToGo] {
             assert_eq!(r.name().parse::<Relabel>(), Ok(r));
+            assert_eq!(r.held_fixed(), r != Relabel::SplToGo);
         }
         assert!("best".parse::<Relabel>().is_err());
+    }
+
+    #[test]
+    fn spl_to_go_is_the_spl_of_what_remains() {
+        // start 4 m from the goal: one wrong 2 m move, back (2 m), then 4 m along the
+        // shortest path, then stop at the goal
+        let to_goal = [4.0, 6.0, 4.0, 0.0];
+        let moved = [2.0, 2.0, 4.0, 0.0];
+        let r = spl_to_go(true, &to_goal, &moved);
+        assert_eq!(r, vec![0.5, 1.0, 1.0, 1.0]);
+        // the first step's value is the episode's SPL
+        assert_eq!(r[0], episode_return(true, 4.0 / 8.0));
+        // a failure is 0 everywhere, a shortest path 1 everywhere
+        assert_eq!(spl_to_go(false, &to_goal, &moved), vec![0.0; 4]);
+        assert_eq!(spl_to_go(true, &[3.0, 1.0, 0.0], &[2.0, 1.0, 0.0]), vec![1.0; 3]);
+        // stopping within the success radius but off the goal is 1 at the stop
+        assert_eq!(spl_to_go(true, &[2.5], &[0.0]), vec![1.0]);
+        // passing the goal and coming back: the move away from it is 0
+        assert_eq!(spl_to_go(true, &[0.0, 1.0, 0.0], &[1.0, 1.0, 0.0]), vec![0.0, 1.0, 1.0]);
+        assert_eq!(spl_to_go(true, &[f64::NAN, 1.0], &[1.0, 0.0]), vec![0.0, 1.0]);
+        assert!(spl_to_go(true, &[], &[]).is_empty());
     }
 
     #[test]

@@ -104,13 +104,17 @@ impl TrajectoryRecord {
 
     /// Returns-to-go of every step: the outcome return, held fixed.
     pub fn returns_to_go(&self) -> Vec<f32> {
-        self.relabelled_returns(crate::returns::Relabel::Spl)
+        crate::returns::conditioning_returns(self.steps.len(), self.conditioning_return())
     }
 
-    /// Returns-to-go of every step under a relabelling choice, held fixed.
-    pub fn relabelled_returns(&self, relabel: crate::returns::Relabel) -> Vec<f32> {
-        let value = relabel.episode_return(self.outcome.success, self.outcome.spl);
-        crate::returns::conditioning_returns(self.steps.len(), value)
+    /// Returns-to-go of every step under a relabelling choice held fixed over the episode;
+    /// `None` for one that is not ([`crate::returns::Relabel::held_fixed`]), which needs the
+    /// goal ([`crate::returns::spl_to_go`]).
+    pub fn relabelled_returns(&self, relabel: crate::returns::Relabel) -> Option<Vec<f32>> {
+        relabel.held_fixed().then(|| {
+            let value = relabel.episode_return(self.outcome.success, self.outcome.spl);
+            crate::returns::conditioning_returns(self.steps.len(), value)
+        })
     }
 }
 

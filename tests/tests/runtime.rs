@@ -289,3 +289,48 @@ fn the_teacher_term_alone_trains_on_the_teachers_actions() {
     let (&first, &last) = nlls.first().zip(nlls.last()).expect("twelve steps ran");
     assert!(last < first * 0.8, "the teacher's NLL falls as it trains on it: {first} -> {last}");
 }
+
+#[test]
+fn spl_to_go_conditions_a_detour_below_the_target_and_the_way_back_at_it() {
+    use vlngpt_common::returns::Relabel;
+    use vlngpt_learner::online::{seed_records, spl_to_go_returns, OnlineTrainer};
+    use vlngpt_policy::observation::StepRecord;
+    let Pretrained { dir: _dir, ckpt, data, encoder, texts } = pretrained();
+    let episodes = data.episodes("train").expect("train");
+    // an episode whose start has a neighbour off the shortest path to the goal, from which
+    // the shortest way to the goal goes back through the start
+    let (e, goal, wrong) = episodes
+        .iter()
+        .find_map(|e| {
+            let goal = e.goal()?;
+            let paths = &e.scene.paths;
+            let wrong = e.scene.graph.neighbours(e.start()).iter().copied().find(|&n| {
+                let back = paths.distance(n, e.start()) + paths.distance(e.start(), goal);
+                n != goal && paths.next_hop(e.start(), goal) != n && (paths.distance(n, goal) - back).abs() < 1e-9
+            })?;
+            Some((e, goal, wrong))
+        })
+        .expect("an episode with a wrong first move");
+    let scene = &e.scene;
+    let step = |viewpoint| StepRecord { viewpoint, heading: 0.0, elevation: 0.0, action: 1, reward: 0.0 };
+    // the wrong move, back to the start, then the shortest path to the goal and a stop
+    let way = scene.paths.path(e.start(), goal).expect("the goal is reachable");
+    let mut steps = vec![step(e.start()), step(wrong)];
+    steps.extend(way.iter().map(|&v| step(v)));
+    let returns = spl_to_go_returns(scene, &steps, goal, true);
+    let d = scene.paths.distance(e.start(), goal);
+    let detour = 2.0 * scene.paths.distance(e.start(), wrong);
+    // the first move is conditioned on the episode's SPL, everything after it on 1
+    assert!((f64::from(returns[0]) - d / (d + detour)).abs() < 1e-5, "{returns:?}");
+    assert!(returns[0] < 0.99, "{returns:?}");
+    assert!(returns[1..].iter().all(|&r| (r - 1.0).abs() < 1e-5), "{returns:?}");
+    // a failure is conditioned on 0 everywhere
+    assert!(spl_to_go_returns(scene, &steps, goal, false).iter().all(|&r| r == 0.0));
+    // the learner trains with it: expert demonstrations are 1 at every step
+    let config = OnlineConfig { batch_size: 4, demo_share: 0.0, relabel: Relabel::SplToGo, ..OnlineConfig::default() };
+    let mut trainer =
+        OnlineTrainer::from_checkpoint(&ckpt, &data, texts, &encoder.identity(), config, Device::Cpu).expect("trainer");
+    let records = seed_records(&data, 4, SimConfig::default(), 1.0).expect("records");
+    let report = trainer.train_step(&records).expect("step").expect("a step on expert trajectories");
+    assert_eq!((report.trajectories, report.skipped), (4, 0), "{report:?}");
+}

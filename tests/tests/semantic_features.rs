@@ -7,9 +7,11 @@ use std::io::BufRead;
 use vlngpt_common::geometry::NUM_VIEWS;
 use vlngpt_common::scene::World;
 use vlngpt_policy::semantic_features::{
-    ahead_views, build_features, caption_sector, FeatureSource, AHEAD_WEIGHT, GEOMETRY_DIM, VISIBLE_RANGE,
+    ahead_views, build_features, caption_sector, BoxWeight, FeatureSource, ObjectWeights, AHEAD_WEIGHT, GEOMETRY_DIM,
+    VISIBLE_RANGE,
 };
 use vlngpt_policy::text::hash::HashEncoder;
+use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::r2r_dir;
 
 const SCAN: &str = "17DRP5sb8fy";
@@ -34,8 +36,16 @@ fn objects_captions_and_geometry_features() {
     let encoder = HashEncoder::new(16);
     let n = world.scene(SCAN).expect("scene").graph.len();
 
-    let objects =
-        build_features(&dir, &world, FeatureSource::Objects, Some(&encoder), Some(&scans), false).expect("objects");
+    let objects = build_features(
+        &dir,
+        &world,
+        FeatureSource::Objects,
+        ObjectWeights::default(),
+        Some(&encoder),
+        Some(&scans),
+        false,
+    )
+    .expect("objects");
     assert_eq!((objects.len(), objects.dim()), (n, 16));
     let line = first_line(&dir.join("semantics/reverie_bbox.jsonl.zst"));
     let vp = line["viewpoint"].as_str().expect("viewpoint");
@@ -56,8 +66,16 @@ fn objects_captions_and_geometry_features() {
     assert!(worst < 1e-5, "objects feature differs by {worst}");
     assert!(expected.iter().any(|&x| x != 0.0));
 
-    let captions =
-        build_features(&dir, &world, FeatureSource::Captions, Some(&encoder), Some(&scans), false).expect("captions");
+    let captions = build_features(
+        &dir,
+        &world,
+        FeatureSource::Captions,
+        ObjectWeights::default(),
+        Some(&encoder),
+        Some(&scans),
+        false,
+    )
+    .expect("captions");
     let line = first_line(&dir.join("semantics/navgpt_captions.jsonl.zst"));
     let vp = line["viewpoint"].as_str().expect("viewpoint");
     let got = captions.get(SCAN, vp).expect("read").expect("present");
@@ -68,7 +86,9 @@ fn objects_captions_and_geometry_features() {
     }
     assert_eq!((caption_sector(13), caption_sector(35), caption_sector(2)), (0, 7, 1));
 
-    let geometry = build_features(&dir, &world, FeatureSource::Geometry, None, Some(&scans), false).expect("geometry");
+    let geometry =
+        build_features(&dir, &world, FeatureSource::Geometry, ObjectWeights::default(), None, Some(&scans), false)
+            .expect("geometry");
     assert_eq!(geometry.dim(), GEOMETRY_DIM);
     let scene = world.scene(SCAN).expect("scene");
     for node in 0..scene.graph.len() as u32 {
@@ -80,8 +100,67 @@ fn objects_captions_and_geometry_features() {
 
 /// `source` built over the test scan, with 16-wide hash vectors of the names.
 fn scan_features(dir: &std::path::Path, world: &World, source: FeatureSource) -> vlngpt_common::features::FeatureStore {
+    weighted_scan_features(dir, world, source, ObjectWeights::default())
+}
+
+fn weighted_scan_features(
+    dir: &std::path::Path,
+    world: &World,
+    source: FeatureSource,
+    weights: ObjectWeights,
+) -> vlngpt_common::features::FeatureStore {
     let scans: HashSet<String> = [SCAN.to_string()].into_iter().collect();
-    build_features(dir, world, source, Some(&HashEncoder::new(16)), Some(&scans), false).expect("features build")
+    build_features(dir, world, source, weights, Some(&HashEncoder::new(16)), Some(&scans), false)
+        .expect("features build")
+}
+
+#[test]
+fn object_weights_change_the_sums_and_the_files_identity() {
+    let Some(dir) = r2r_dir() else { return };
+    let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
+    let d = 16;
+    let encoder = HashEncoder::new(d);
+    let presence = ObjectWeights { boxes: BoxWeight::Presence, ..ObjectWeights::default() };
+    let objects = weighted_scan_features(&dir, &world, FeatureSource::Objects, presence);
+    // every box counts 1: the view's sum of the names seen in it
+    let line = first_line(&dir.join("semantics/reverie_bbox.jsonl.zst"));
+    let mut expected = vec![0f32; NUM_VIEWS * d];
+    for o in line["objects"].as_object().expect("objects").values() {
+        let v = encoder.embed_one(&o["name"].as_str().expect("name").replace('#', " "));
+        for view in o["visible_pos"].as_array().expect("views") {
+            let view = view.as_u64().expect("view") as usize;
+            for k in 0..d {
+                expected[view * d + k] += v[k];
+            }
+        }
+    }
+    let got = objects.get(SCAN, line["viewpoint"].as_str().expect("viewpoint")).expect("read").expect("present");
+    let worst = got.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(worst < 1e-5, "presence-weighted objects differ by {worst}");
+    // the neighbours' weight scales what they add: own + w·(what the default adds)/AHEAD_WEIGHT
+    let own = scan_features(&dir, &world, FeatureSource::Objects);
+    let default = scan_features(&dir, &world, FeatureSource::ObjectsAhead);
+    let double = ObjectWeights { ahead: 2.0 * AHEAD_WEIGHT, ..ObjectWeights::default() };
+    let heavier = weighted_scan_features(&dir, &world, FeatureSource::ObjectsAhead, double);
+    let scene = world.scene(SCAN).expect("scene");
+    for node in 0..scene.graph.len() as u32 {
+        let id = scene.graph.id(node);
+        let (a, b, c) = (
+            own.get(SCAN, id).expect("read").expect("present").into_owned(),
+            default.get(SCAN, id).expect("read").expect("present").into_owned(),
+            heavier.get(SCAN, id).expect("read").expect("present").into_owned(),
+        );
+        for k in 0..a.len() {
+            assert!((c[k] - (a[k] + 2.0 * (b[k] - a[k]))).abs() < 1e-4, "node {node} value {k}");
+        }
+    }
+    // the defaults keep the identity files had before the settings existed; others name them
+    let source = |s: &vlngpt_common::features::FeatureStore| s.metadata()["source"].clone();
+    assert_eq!(source(&default), format!("reverie-objects-ahead {}", encoder.identity()));
+    assert_eq!(source(&heavier), format!("reverie-objects-ahead {} ahead=1", encoder.identity()));
+    assert_eq!(source(&objects), format!("reverie-objects {} boxes=presence", encoder.identity()));
+    assert_eq!("presence".parse::<BoxWeight>(), Ok(BoxWeight::Presence));
+    assert!("count".parse::<BoxWeight>().is_err());
 }
 
 #[test]

@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use vlngpt_common::scene::World;
-use vlngpt_policy::semantic_features::{build_features, FeatureSource};
+use vlngpt_policy::semantic_features::{build_features, BoxWeight, FeatureSource, ObjectWeights};
 
 use super::encoder::EncoderArgs;
 
@@ -34,6 +34,13 @@ pub struct BuildArgs {
     /// Output file (`.safetensors`).
     #[arg(long)]
     pub out: PathBuf,
+    /// What each object box weighs in its view's sum (objects sources): `area` (its area
+    /// over the image's) or `presence` (1 for every object seen).
+    #[arg(long, default_value_t = ObjectWeights::default().boxes)]
+    pub box_weight: BoxWeight,
+    /// Weight of what the neighbours hold (objects-ahead, objects-visible).
+    #[arg(long, default_value_t = ObjectWeights::default().ahead)]
+    pub ahead_weight: f32,
     /// Only these scans (comma separated).
     #[arg(long, value_delimiter = ',')]
     pub scans: Vec<String>,
@@ -51,7 +58,18 @@ pub fn run(command: FeaturesCommand) -> anyhow::Result<ExitCode> {
         _ => Some(args.encoder.build()?),
     };
     let scans: Option<HashSet<String>> = (!args.scans.is_empty()).then(|| args.scans.iter().cloned().collect());
-    let store = build_features(&args.data_dir, &world, args.source, encoder.as_deref(), scans.as_ref(), true)?;
+    if !(args.ahead_weight.is_finite() && args.ahead_weight >= 0.0) {
+        anyhow::bail!("--ahead-weight must be a finite number >= 0, got {}", args.ahead_weight);
+    }
+    let weights = ObjectWeights { boxes: args.box_weight, ahead: args.ahead_weight };
+    let adds_neighbours = matches!(args.source, FeatureSource::ObjectsAhead | FeatureSource::ObjectsVisible);
+    if weights.boxes != ObjectWeights::default().boxes && !(adds_neighbours || args.source == FeatureSource::Objects) {
+        anyhow::bail!("--box-weight applies to the objects sources only, not to {}", args.source);
+    }
+    if weights.ahead != ObjectWeights::default().ahead && !adds_neighbours {
+        anyhow::bail!("--ahead-weight applies to objects-ahead and objects-visible only, not to {}", args.source);
+    }
+    let store = build_features(&args.data_dir, &world, args.source, weights, encoder.as_deref(), scans.as_ref(), true)?;
     store.save_safetensors(&args.out)?;
     println!("wrote {} viewpoints x [36, {}] to {}", store.len(), store.dim(), args.out.display());
     Ok(ExitCode::SUCCESS)

@@ -105,7 +105,8 @@ pub struct OnlineArgs {
     #[arg(long, default_value_t = OnlineConfig::default().demo_share)]
     pub demo_share: f64,
     /// What the actors' trajectories are relabelled with before training: `spl` (their
-    /// SPL, 0 for a failure) or `success` (1 for any success, however long its path).
+    /// SPL, 0 for a failure), `success` (1 for any success, however long its path) or
+    /// `spl-to-go` (at every step the SPL of the rest of the episode from there).
     #[arg(long, default_value_t = OnlineConfig::default().relabel)]
     pub relabel: Relabel,
 }
