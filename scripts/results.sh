@@ -200,6 +200,12 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
+  section "Noisy-teacher pre-training data relabelled by what remains of each rollout, seed 0 (vlngpt local --seed 0 --perturbed-fraction 0.3 --perturbed-relabel spl-to-go: runs/s31/dart-s0), against make run's defaults on the same seed (runs/s31/pre-s0). Part of dart-s0's pre-training and its online phase ran beside an R2R pre-training (2 cores)" \
+    runs/s31/pre-s0 runs/s31/dart-s0 --against runs/s31/pre-s0
+  section "Relabelling what remains of each trajectory in fine-tuning, seed 0 (vlngpt local --seed 0 at make run's defaults: runs/s31/pre-s0; --relabel spl-to-go: togo-s0; both at --online-lr 3e-4: spl-lr3e4-s0, whose online phase ran beside a build, and togo-lr3e4-s0; pre-training reused from runs/s31/pre-s0)" \
+    runs/s31/pre-s0 runs/s31/togo-s0 runs/s31/spl-lr3e4-s0 runs/s31/togo-lr3e4-s0 --against runs/s31/pre-s0
+  paired "spl-to-go against SPL relabelling at the same learning rate, seed 0 (vlngpt compare SPL SPL-TO-GO: the same pre-trained policy, the same episodes, fine-tuned policies compared)" \
+    runs/s31/pre-s0 runs/s31/togo-s0 runs/s31/spl-lr3e4-s0 runs/s31/togo-lr3e4-s0
   section "The replay sampler of the online phase, seed 0 (vlngpt local --seed 0 at make run's defaults: --sampler length, the default, runs/s29/makerun; --sampler return, each trajectory weighted by exp(total reward / 1), runs/s30/ret-s0; --sampler uniform, runs/s30/uni-s0; pre-training reused from runs/s29/makerun)" \
     runs/s29/makerun runs/s30/ret-s0 runs/s30/uni-s0 --against runs/s29/makerun
   section "R2R objects-ahead, pre-training levers on seed 0 (the settings of the next section: clause vectors, feature dropout 0.3, 1500 steps of 64 windows: r2r-oa-s0; and --batch-size 128; --batch-size 128 --iterations 600; --feature-dropout 0.5; --dropout 0.2, the preset's 0.1; --lr 5e-4, default 1e-3; --weight-decay 0.1, default 0.01), against the same seed at those settings. The batch-128 run had the 2 cores alone; the others ran two at a time with one libtorch thread each (OMP_NUM_THREADS=1), so wall times are not comparable across them" \

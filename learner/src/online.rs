@@ -28,7 +28,7 @@ use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::returns::Relabel;
 use vlngpt_common::scene::Scene;
 use vlngpt_policy::model::VlnGpt;
-use vlngpt_policy::observation::{collate, expert_trajectory, StepRecord, Window};
+use vlngpt_policy::observation::{collate, expert_trajectory, spl_to_go_returns, StepRecord, Window};
 use vlngpt_policy::rollout::{rollout, RolloutConfig};
 use vlngpt_policy::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
 
@@ -111,15 +111,15 @@ pub struct OnlineConfig {
 }
 
 /// What a file written before `relabel` existed relabelled with, whatever the default is.
-fn relabel_before_the_setting() -> Relabel {
+pub(crate) fn relabel_before_the_setting() -> Relabel {
     Relabel::Spl
 }
 
-fn relabel_name<S: serde::Serializer>(r: &Relabel, s: S) -> std::result::Result<S::Ok, S::Error> {
+pub(crate) fn relabel_name<S: serde::Serializer>(r: &Relabel, s: S) -> std::result::Result<S::Ok, S::Error> {
     s.serialize_str(r.name())
 }
 
-fn relabel_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Relabel, D::Error> {
+pub(crate) fn relabel_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Relabel, D::Error> {
     let name = String::deserialize(d)?;
     name.parse().map_err(serde::de::Error::custom)
 }
@@ -698,24 +698,6 @@ impl OnlineConfig {
 
 fn default_periodic_eval_episodes() -> usize {
     200
-}
-
-/// Returns-to-go of an episode's `steps` in `scene` under the `spl-to-go` relabelling
-/// ([`vlngpt_common::returns::spl_to_go`]): at every step the SPL of the rest of the
-/// episode towards `goal`, from the scene's shortest distances and the moves the agent made.
-pub fn spl_to_go_returns(
-    scene: &Scene,
-    steps: &[StepRecord],
-    goal: vlngpt_common::graph::NodeId,
-    success: bool,
-) -> Vec<f32> {
-    let to_goal: Vec<f64> = steps.iter().map(|s| scene.paths.distance(s.viewpoint, goal)).collect();
-    let moved: Vec<f64> = steps
-        .iter()
-        .zip(steps.iter().skip(1).map(Some).chain([None]))
-        .map(|(a, b)| b.map_or(0.0, |b| scene.paths.distance(a.viewpoint, b.viewpoint)))
-        .collect();
-    vlngpt_common::returns::spl_to_go(success, &to_goal, &moved)
 }
 
 /// The `n` expert trajectories of the train split with the highest returns, as offline

@@ -170,7 +170,7 @@ impl Pretrainer {
                 .iter()
                 .map(|e| {
                     let trajectory = noisy_expert_trajectory(e, sim, config.perturb_noise, &mut rng)?;
-                    let returns = trajectory.returns_to_go();
+                    let returns = trajectory.relabelled_returns(config.perturbed_relabel);
                     Ok(Demo { trajectory, returns })
                 })
                 .collect::<Result<Vec<_>>>()?

@@ -57,6 +57,16 @@ pub struct PretrainConfig {
     /// Probability of a random action at each step of a noisy-teacher rollout.
     #[serde(default = "default_perturb_noise")]
     pub perturb_noise: f64,
+    /// What the noisy-teacher rollouts are relabelled with in hindsight: their SPL held
+    /// fixed (the default, as before this setting existed), or at every step the SPL of
+    /// the rest of the rollout (`spl-to-go`), so the teacher's way back after a random
+    /// action is conditioned on the expert's target. Expert trajectories are 1 either way.
+    #[serde(
+        default = "crate::online::relabel_before_the_setting",
+        serialize_with = "crate::online::relabel_name",
+        deserialize_with = "crate::online::relabel_from_name"
+    )]
+    pub perturbed_relabel: vlngpt_common::returns::Relabel,
     /// Decay of a moving average of the weights that replaces them after the last step
     /// (Polyak averaging; 0: the last step's weights, as before this setting existed).
     #[serde(default)]
@@ -101,6 +111,7 @@ impl PretrainConfig {
             windows: WindowStart::default(),
             perturbed_fraction: 0.0,
             perturb_noise: default_perturb_noise(),
+            perturbed_relabel: vlngpt_common::returns::Relabel::Spl,
             weight_average: 0.0,
             label_smoothing: 0.0,
         }

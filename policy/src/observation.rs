@@ -19,7 +19,7 @@ use vlngpt_common::geometry::{view_angle_features, write_angle_feature, NUM_VIEW
 use vlngpt_common::graph::NodeId;
 use vlngpt_common::metrics::{score_episode, SplLength};
 use vlngpt_common::r2r::NavEpisode;
-use vlngpt_common::returns::conditioning_returns;
+use vlngpt_common::returns::{conditioning_returns, Relabel};
 use vlngpt_common::scene::Scene;
 use vlngpt_common::sim::{Action, EpisodeSim, SimConfig};
 
@@ -126,10 +126,40 @@ impl Trajectory {
         conditioning_returns(self.steps.len(), self.conditioning_return())
     }
 
+    /// Returns-to-go of every step in hindsight under `relabel`, from the outcome measured
+    /// against the episode's goal ([`Relabel::SplToGo`]: per step, [`spl_to_go_returns`]; 0
+    /// everywhere for an episode without a goal).
+    pub fn relabelled_returns(&self, relabel: Relabel) -> Vec<f32> {
+        let outcome = self.outcome();
+        match (relabel.held_fixed(), self.episode.goal()) {
+            (true, _) => conditioning_returns(self.steps.len(), relabel.episode_return(outcome.success, outcome.spl)),
+            (false, Some(goal)) => spl_to_go_returns(&self.episode.scene, &self.steps, goal, outcome.success),
+            (false, None) => vec![0.0; self.steps.len()],
+        }
+    }
+
     /// Sum of rewards.
     pub fn total_return(&self) -> f32 {
         self.steps.iter().map(|s| s.reward).sum()
     }
+}
+
+/// Returns-to-go of an episode's `steps` in `scene` under the `spl-to-go` relabelling
+/// ([`vlngpt_common::returns::spl_to_go`]): at every step the SPL of the rest of the
+/// episode towards `goal`, from the scene's shortest distances and the moves the agent made
+/// (a last step that moves, at the step limit, is taken to its candidate).
+pub fn spl_to_go_returns(scene: &Scene, steps: &[StepRecord], goal: NodeId, success: bool) -> Vec<f32> {
+    let to_goal: Vec<f64> = steps.iter().map(|s| scene.paths.distance(s.viewpoint, goal)).collect();
+    let last_move = |s: &StepRecord| match action_of_index(s.action) {
+        Action::Move(i) => scene.candidates_at(s.viewpoint).get(i).map(|c| c.viewpoint),
+        Action::Stop => None,
+    };
+    let moved: Vec<f64> = steps
+        .iter()
+        .zip(steps.iter().skip(1).map(|b| Some(b.viewpoint)).chain([None]))
+        .map(|(a, b)| b.or_else(|| last_move(a)).map_or(0.0, |b| scene.paths.distance(a.viewpoint, b)))
+        .collect();
+    vlngpt_common::returns::spl_to_go(success, &to_goal, &moved)
 }
 
 /// Rolls the shortest-path teacher through an episode.

@@ -116,3 +116,53 @@ fn noisy_teacher_rollouts_carry_their_own_outcomes() {
     }
     assert!(failures > 20, "half-random teachers fail sometimes ({failures} of 200)");
 }
+
+/// `spl-to-go` relabelling of noisy-teacher rollouts: the expert's trajectory is 1 at every
+/// step, a rollout's first step carries its SPL, and every step from the last random move
+/// on (where the teacher alone leads to the goal) is conditioned on 1, the evaluation target.
+#[test]
+fn spl_to_go_puts_the_teachers_way_back_at_the_target() {
+    use rand::SeedableRng;
+    use vlngpt_common::returns::Relabel;
+    use vlngpt_common::sim::SimConfig;
+    use vlngpt_policy::observation::{action_of_index, expert_trajectory, noisy_expert_trajectory};
+    let data = small_embedded(4, 1, 16);
+    let episodes = data.episodes("train").expect("train");
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+    let (mut recovered, mut checked) = (0, 0);
+    for e in episodes.iter().take(200) {
+        let expert = expert_trajectory(e, SimConfig::default()).expect("expert");
+        assert!(expert.relabelled_returns(Relabel::SplToGo).iter().all(|&r| (r - 1.0).abs() < 1e-5));
+        let noisy = noisy_expert_trajectory(e, SimConfig::default(), 0.3, &mut rng).expect("rollout");
+        let to_go = noisy.relabelled_returns(Relabel::SplToGo);
+        let fixed = noisy.relabelled_returns(Relabel::Spl);
+        assert_eq!(to_go.len(), noisy.steps.len());
+        assert!((to_go[0] - fixed[0]).abs() < 1e-5, "the first step carries the episode's SPL");
+        let outcome = noisy.outcome();
+        if !outcome.success {
+            assert!(to_go.iter().all(|&r| r == 0.0));
+            continue;
+        }
+        // a teacher's action: a move along a shortest path to the goal (any of them, when
+        // several are as short), or the stop that ended this successful episode
+        let goal = e.goal().expect("goal");
+        let paths = &e.scene.paths;
+        let teacher = |s: &vlngpt_policy::observation::StepRecord| match action_of_index(s.action) {
+            vlngpt_common::sim::Action::Stop => true,
+            vlngpt_common::sim::Action::Move(i) => {
+                let next = e.scene.candidates_at(s.viewpoint)[i].viewpoint;
+                let via = paths.distance(s.viewpoint, next) + paths.distance(next, goal);
+                s.viewpoint != goal && (via - paths.distance(s.viewpoint, goal)).abs() < 1e-9
+            }
+        };
+        let last_random = noisy.steps.iter().rposition(|s| !teacher(s));
+        let from = last_random.map_or(0, |t| t + 1);
+        assert!(to_go[from..].iter().all(|&r| (r - 1.0).abs() < 1e-5), "{to_go:?}");
+        checked += 1;
+        if let Some(t) = last_random {
+            recovered += 1;
+            assert!(to_go[t] < 1.0 - 1e-5, "the random move is conditioned below the target: {to_go:?}");
+        }
+    }
+    assert!(recovered > 10 && checked > 20, "{recovered} recoveries among {checked} successes");
+}

@@ -293,8 +293,8 @@ fn the_teacher_term_alone_trains_on_the_teachers_actions() {
 #[test]
 fn spl_to_go_conditions_a_detour_below_the_target_and_the_way_back_at_it() {
     use vlngpt_common::returns::Relabel;
-    use vlngpt_learner::online::{seed_records, spl_to_go_returns, OnlineTrainer};
-    use vlngpt_policy::observation::StepRecord;
+    use vlngpt_learner::online::{seed_records, OnlineTrainer};
+    use vlngpt_policy::observation::{spl_to_go_returns, StepRecord};
     let Pretrained { dir: _dir, ckpt, data, encoder, texts } = pretrained();
     let episodes = data.episodes("train").expect("train");
     // an episode whose start has a neighbour off the shortest path to the goal, from which
@@ -317,6 +317,9 @@ fn spl_to_go_conditions_a_detour_below_the_target_and_the_way_back_at_it() {
     let way = scene.paths.path(e.start(), goal).expect("the goal is reachable");
     let mut steps = vec![step(e.start()), step(wrong)];
     steps.extend(way.iter().map(|&v| step(v)));
+    if let Some(stop) = steps.last_mut() {
+        stop.action = 0;
+    }
     let returns = spl_to_go_returns(scene, &steps, goal, true);
     let d = scene.paths.distance(e.start(), goal);
     let detour = 2.0 * scene.paths.distance(e.start(), wrong);

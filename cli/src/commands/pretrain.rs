@@ -32,6 +32,10 @@ pub struct WindowArgs {
     /// Probability of a random action at each step of a noisy-teacher rollout.
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturb_noise)]
     pub perturb_noise: f64,
+    /// What the noisy-teacher rollouts are relabelled with: `spl` (their SPL at every
+    /// step), `success` or `spl-to-go` (at every step the SPL of the rest of the rollout).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_relabel)]
+    pub perturbed_relabel: vlngpt_common::returns::Relabel,
     /// Dropout of the transformer (default: the preset's).
     #[arg(long)]
     pub dropout: Option<f64>,
@@ -64,6 +68,7 @@ impl WindowArgs {
         config.windows = self.windows;
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
+        config.perturbed_relabel = self.perturbed_relabel;
         if self.dropout.is_some() {
             config.dropout = self.dropout;
         }
