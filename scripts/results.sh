@@ -200,7 +200,7 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
-  section "Noisy-teacher pre-training data relabelled by what remains of each rollout, seed 0 (vlngpt local --seed 0 --perturbed-fraction 0.3 --perturbed-relabel spl-to-go: runs/s31/dart-s0), against make run's defaults on the same seed (runs/s31/pre-s0). Part of dart-s0's pre-training and its online phase ran beside an R2R pre-training (2 cores)" \
+  section "Noisy-teacher pre-training data relabelled by what remains of each rollout, seed 0 (vlngpt local --seed 0 --perturbed-fraction 0.3 --perturbed-relabel spl-to-go: runs/s31/dart-s0), against make run's defaults on the same seed (runs/s31/pre-s0). dart-s0's pre-training ran beside R2R pre-trainings and was paused for a while, so its wall time is not comparable; its online phase ran alone" \
     runs/s31/pre-s0 runs/s31/dart-s0 --against runs/s31/pre-s0
   section "Relabelling what remains of each trajectory in fine-tuning, seed 0 (vlngpt local --seed 0 at make run's defaults: runs/s31/pre-s0; --relabel spl-to-go: togo-s0; both at --online-lr 3e-4: spl-lr3e4-s0, whose online phase ran beside a build, and togo-lr3e4-s0; pre-training reused from runs/s31/pre-s0)" \
     runs/s31/pre-s0 runs/s31/togo-s0 runs/s31/spl-lr3e4-s0 runs/s31/togo-lr3e4-s0 --against runs/s31/pre-s0
