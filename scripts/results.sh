@@ -206,6 +206,10 @@ HEAD
     runs/s31/pre-s0 runs/s31/togo-s0 runs/s31/spl-lr3e4-s0 runs/s31/togo-lr3e4-s0 --against runs/s31/pre-s0
   paired "spl-to-go against SPL relabelling at the same learning rate, seed 0 (vlngpt compare SPL SPL-TO-GO: the same pre-trained policy, the same episodes, fine-tuned policies compared)" \
     runs/s31/pre-s0 runs/s31/togo-s0 runs/s31/spl-lr3e4-s0 runs/s31/togo-lr3e4-s0
+  section "R2R objects-ahead with presence box weights (vlngpt features build --source objects-ahead --box-weight presence), seed 0, against the same settings with area weights rerun beside it (clause vectors, feature dropout 0.3, 1500 steps of 64 windows; both one libtorch thread, side by side)" \
+    runs/s31/r2r-oa-s0 runs/s31/r2r-oa-pres-s0 --against runs/s31/r2r-oa-s0
+  sap_curve "R2R objects-ahead, presence against area box weights: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
+    runs/s31/r2r-oa-s0 runs/s31/r2r-oa-pres-s0
   section "The replay sampler of the online phase, seed 0 (vlngpt local --seed 0 at make run's defaults: --sampler length, the default, runs/s29/makerun; --sampler return, each trajectory weighted by exp(total reward / 1), runs/s30/ret-s0; --sampler uniform, runs/s30/uni-s0; pre-training reused from runs/s29/makerun)" \
     runs/s29/makerun runs/s30/ret-s0 runs/s30/uni-s0 --against runs/s29/makerun
   section "R2R objects-ahead, pre-training levers on seed 0 (the settings of the next section: clause vectors, feature dropout 0.3, 1500 steps of 64 windows: r2r-oa-s0; and --batch-size 128; --batch-size 128 --iterations 600; --feature-dropout 0.5; --dropout 0.2, the preset's 0.1; --lr 5e-4, default 1e-3; --weight-decay 0.1, default 0.01), against the same seed at those settings. The batch-128 run had the 2 cores alone; the others ran two at a time with one libtorch thread each (OMP_NUM_THREADS=1), so wall times are not comparable across them" \
