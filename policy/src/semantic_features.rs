@@ -98,23 +98,29 @@ pub enum BoxWeight {
     Presence,
 }
 
+impl BoxWeight {
+    /// Its name on the command line and in a feature file's identity.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Area => "area",
+            Self::Presence => "presence",
+        }
+    }
+}
+
 impl std::str::FromStr for BoxWeight {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
-        match s {
-            "area" => Ok(Self::Area),
-            "presence" => Ok(Self::Presence),
-            other => Err(format!("unknown box weight '{other}' (expected area or presence)")),
-        }
+        [Self::Area, Self::Presence]
+            .into_iter()
+            .find(|w| w.name() == s)
+            .ok_or_else(|| format!("unknown box weight '{s}' (expected area or presence)"))
     }
 }
 
 impl std::fmt::Display for BoxWeight {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Area => "area",
-            Self::Presence => "presence",
-        })
+        f.write_str(self.name())
     }
 }
 
