@@ -27,7 +27,7 @@ use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::SimConfig;
 use vlngpt_policy::config::PolicyConfig;
 use vlngpt_policy::model::{SequenceBatch, VlnGpt};
-use vlngpt_policy::observation::{collate, expert_trajectory, noisy_expert_trajectory, Trajectory, Window};
+use vlngpt_policy::observation::{collate, expert_trajectory, noisy_expert_rollout, Trajectory, Window};
 use vlngpt_policy::rollout::{rollout, RolloutConfig, RolloutResult};
 
 use crate::checkpoint::{self, CheckpointState, PretrainState, RunIdentity, CHECKPOINT_VERSION};
@@ -35,13 +35,16 @@ use crate::error::{Error, Result};
 use crate::optim::{learning_rate, AdamW};
 
 pub use crate::identity::{data_identity, feature_identity, features_match, split_identity};
-pub use crate::pretrain_config::{PretrainConfig, WindowStart};
+pub use crate::pretrain_config::{PerturbedLabels, PretrainConfig, WindowStart};
 
 /// An expert trajectory with its returns-to-go.
 #[derive(Debug, Clone)]
 struct Demo {
     trajectory: Trajectory,
     returns: Vec<f32>,
+    /// What each step is trained to predict when it is not the action taken (the teacher's
+    /// action on a noisy rollout, [`PerturbedLabels::Teacher`]).
+    labels: Option<Vec<i64>>,
 }
 
 fn demos(episodes: &[Arc<NavEpisode>], sim: SimConfig) -> Result<Vec<Demo>> {
@@ -50,7 +53,7 @@ fn demos(episodes: &[Arc<NavEpisode>], sim: SimConfig) -> Result<Vec<Demo>> {
         .map(|e| {
             let trajectory = expert_trajectory(e, sim)?;
             let returns = trajectory.returns_to_go();
-            Ok(Demo { trajectory, returns })
+            Ok(Demo { trajectory, returns, labels: None })
         })
         .collect()
 }
@@ -163,15 +166,37 @@ impl Pretrainer {
                 config.weight_decay
             )));
         }
+        if config.perturbed_labels == PerturbedLabels::Teacher
+            && config.perturbed_relabel != PretrainConfig::for_preset(config.preset).perturbed_relabel
+        {
+            return Err(Error::Config(format!(
+                "perturbed_relabel {} applies to the taken actions; with perturbed_labels teacher every step is \
+                 conditioned on the expert's return",
+                config.perturbed_relabel
+            )));
+        }
         let perturbed = if config.perturbed_fraction > 0.0 {
             // one noisy-teacher rollout per train episode, from a generator of its own
             let mut rng = Pcg64Mcg::seed_from_u64(config.seed ^ 0x05EE_D0FD_07ED);
             train_episodes
                 .iter()
-                .map(|e| {
-                    let trajectory = noisy_expert_trajectory(e, sim, config.perturb_noise, &mut rng)?;
-                    let returns = trajectory.relabelled_returns(config.perturbed_relabel);
-                    Ok(Demo { trajectory, returns })
+                .zip(&train)
+                .map(|(e, expert)| {
+                    let (trajectory, teacher) = noisy_expert_rollout(e, sim, config.perturb_noise, &mut rng)?;
+                    Ok(match config.perturbed_labels {
+                        PerturbedLabels::Taken => {
+                            let returns = trajectory.relabelled_returns(config.perturbed_relabel);
+                            Demo { trajectory, returns, labels: None }
+                        }
+                        // the teacher's action leads the shortest way to the goal from
+                        // wherever the noise took the rollout: what the expert's own
+                        // trajectory achieves, so its return
+                        PerturbedLabels::Teacher => {
+                            let expert_return = expert.returns.first().copied().unwrap_or(0.0);
+                            let returns = vec![expert_return; trajectory.steps.len()];
+                            Demo { trajectory, returns, labels: Some(teacher) }
+                        }
+                    })
                 })
                 .collect::<Result<Vec<_>>>()?
         } else {
@@ -271,6 +296,13 @@ impl Pretrainer {
 
     /// Samples a training batch of K-step windows (advancing the run's generator).
     pub fn sample_batch(&mut self) -> Result<SequenceBatch> {
+        Ok(self.sample_labelled_batch()?.0)
+    }
+
+    /// [`Pretrainer::sample_batch`] with what each step is trained to predict: the actions
+    /// taken, except on noisy rollouts labelled by the teacher (`[B, T]`, laid out as the
+    /// batch's actions).
+    pub fn sample_labelled_batch(&mut self) -> Result<(SequenceBatch, Tensor)> {
         let k = self.config.context_steps as usize;
         let mut picks = Vec::with_capacity(self.config.batch_size);
         for _ in 0..self.config.batch_size {
@@ -280,25 +312,33 @@ impl Pretrainer {
             let start = self.config.windows.pick(pool[d].trajectory.steps.len(), k, &mut self.rng);
             picks.push((noisy, d, start));
         }
-        let windows = picks
-            .iter()
-            .map(|&(noisy, d, s)| self.window(if noisy { &self.perturbed[d] } else { &self.train[d] }, s, k))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(collate(&windows, &self.features, &self.policy, self.device)?)
+        let demo = |noisy: bool, d: usize| if noisy { &self.perturbed[d] } else { &self.train[d] };
+        let windows =
+            picks.iter().map(|&(noisy, d, s)| self.window(demo(noisy, d), s, k)).collect::<Result<Vec<_>>>()?;
+        let batch = collate(&windows, &self.features, &self.policy, self.device)?;
+        if picks.iter().all(|&(noisy, d, _)| demo(noisy, d).labels.is_none()) {
+            let labels = batch.actions.shallow_clone();
+            return Ok((batch, labels));
+        }
+        let t = batch.actions.size()[1] as usize;
+        let mut labels = Vec::<i64>::try_from(batch.actions.to_device(Device::Cpu).flatten(0, -1))?;
+        for (row, (&(noisy, d, start), w)) in picks.iter().zip(&windows).enumerate() {
+            if let Some(teacher) = &demo(noisy, d).labels {
+                let pad = t - w.steps.len();
+                labels[row * t + pad..(row + 1) * t].copy_from_slice(&teacher[start..start + w.steps.len()]);
+            }
+        }
+        let labels = Tensor::from_slice(&labels).view(batch.actions.size().as_slice()).to_device(self.device);
+        Ok((batch, labels))
     }
 
     /// One optimizer step on a sampled batch; returns the loss.
     pub fn train_step(&mut self) -> Result<f64> {
-        let batch = self.sample_batch()?;
+        let (batch, labels) = self.sample_labelled_batch()?;
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
         let logits = self.model.forward(&batch, true);
-        let loss = smoothed_cross_entropy(
-            &logits,
-            &batch.actions,
-            &batch.cand_mask,
-            &batch.step_mask,
-            self.config.label_smoothing,
-        );
+        let loss =
+            smoothed_cross_entropy(&logits, &labels, &batch.cand_mask, &batch.step_mask, self.config.label_smoothing);
         self.optimizer.zero_grad();
         loss.backward();
         self.optimizer.clip_grad_norm(self.config.grad_clip);

@@ -67,6 +67,12 @@ pub struct PretrainConfig {
         deserialize_with = "crate::online::relabel_from_name"
     )]
     pub perturbed_relabel: vlngpt_common::returns::Relabel,
+    /// What the noisy-teacher rollouts teach: the actions they took, conditioned on what
+    /// those achieved (the default, as before this setting existed), or at every state
+    /// they visited the shortest-path teacher's action, conditioned on the expert's return
+    /// (`teacher`, DART-style: the noise only chooses the states).
+    #[serde(default)]
+    pub perturbed_labels: PerturbedLabels,
     /// Decay of a moving average of the weights that replaces them after the last step
     /// (Polyak averaging; 0: the last step's weights, as before this setting existed).
     #[serde(default)]
@@ -76,6 +82,49 @@ pub struct PretrainConfig {
     /// this setting existed).
     #[serde(default)]
     pub label_smoothing: f64,
+}
+
+/// What the noisy-teacher rollouts of pre-training are trained to predict
+/// ([`PretrainConfig::perturbed_labels`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PerturbedLabels {
+    /// The actions taken, random ones included, each conditioned on its hindsight return.
+    #[default]
+    Taken,
+    /// The shortest-path teacher's action at every visited state (the taken actions stay in
+    /// the history), conditioned on the expert's return: imitation on the states a
+    /// noisy teacher reaches (DART), which a greedy rollout off the expert's path also
+    /// reaches.
+    Teacher,
+}
+
+impl PerturbedLabels {
+    const ALL: [Self; 2] = [Self::Taken, Self::Teacher];
+
+    /// Its name on the command line and in configuration files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Taken => "taken",
+            Self::Teacher => "teacher",
+        }
+    }
+}
+
+impl std::str::FromStr for PerturbedLabels {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|l| l.name() == s)
+            .ok_or_else(|| format!("unknown perturbed labels '{s}' (expected taken or teacher)"))
+    }
+}
+
+impl std::fmt::Display for PerturbedLabels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 fn default_perturb_noise() -> f64 {
@@ -112,6 +161,7 @@ impl PretrainConfig {
             perturbed_fraction: 0.0,
             perturb_noise: default_perturb_noise(),
             perturbed_relabel: vlngpt_common::returns::Relabel::Spl,
+            perturbed_labels: PerturbedLabels::Taken,
             weight_average: 0.0,
             label_smoothing: 0.0,
         }

@@ -164,18 +164,20 @@ pub fn spl_to_go_returns(scene: &Scene, steps: &[StepRecord], goal: NodeId, succ
 
 /// Rolls the shortest-path teacher through an episode.
 pub fn expert_trajectory(episode: &Arc<NavEpisode>, sim: SimConfig) -> Result<Trajectory> {
-    teacher_rollout(episode, sim, |expert, _| expert)
+    Ok(teacher_rollout(episode, sim, |expert, _| expert)?.0)
 }
 
 /// Rolls the teacher through an episode, taking at each step the action `choose` makes of
-/// the teacher's action and the number of candidates.
+/// the teacher's action and the number of candidates; also returns the teacher's action
+/// (as an index) at every step.
 fn teacher_rollout(
     episode: &Arc<NavEpisode>,
     sim: SimConfig,
     mut choose: impl FnMut(Action, usize) -> Action,
-) -> Result<Trajectory> {
+) -> Result<(Trajectory, Vec<i64>)> {
     let mut env = EpisodeSim::new(episode.clone(), sim);
     let mut steps = Vec::new();
+    let mut teacher = Vec::new();
     while !env.is_done() {
         let state = env.state();
         let expert = env.expert_action().ok_or_else(|| {
@@ -185,6 +187,7 @@ fn teacher_rollout(
             ))
         })?;
         let action = choose(expert, env.candidates().len());
+        teacher.push(action_index(expert));
         let outcome = env.step(action)?;
         steps.push(StepRecord {
             viewpoint: state.viewpoint,
@@ -194,7 +197,7 @@ fn teacher_rollout(
             reward: outcome.reward,
         });
     }
-    Ok(Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() })
+    Ok((Trajectory { episode: episode.clone(), steps, behaviour: Vec::new() }, teacher))
 }
 
 /// Rolls a noisy teacher through an episode: at each step the shortest-path teacher's
@@ -208,6 +211,18 @@ pub fn noisy_expert_trajectory(
     noise: f64,
     rng: &mut impl rand::Rng,
 ) -> Result<Trajectory> {
+    Ok(noisy_expert_rollout(episode, sim, noise, rng)?.0)
+}
+
+/// [`noisy_expert_trajectory`], with the shortest-path teacher's action (as an index) at
+/// every state it visited: the labels of DART-style imitation (Laskey et al. 2017), where the
+/// noise only chooses which states are seen and the teacher says what to do in each.
+pub fn noisy_expert_rollout(
+    episode: &Arc<NavEpisode>,
+    sim: SimConfig,
+    noise: f64,
+    rng: &mut impl rand::Rng,
+) -> Result<(Trajectory, Vec<i64>)> {
     teacher_rollout(episode, sim, |expert, candidates| {
         if rng.random_bool(noise.clamp(0.0, 1.0)) {
             action_of_index(rng.random_range(0..=candidates) as i64)

@@ -166,3 +166,89 @@ fn spl_to_go_puts_the_teachers_way_back_at_the_target() {
     }
     assert!(recovered > 10 && checked > 20, "{recovered} recoveries among {checked} successes");
 }
+
+/// DART-style labels of noisy-teacher rollouts: at every visited state the label is the
+/// shortest-path teacher's action there (STOP on the goal, else a move along a shortest
+/// path), whatever the rollout then did; the rollout itself is the noisy one.
+#[test]
+fn noisy_rollouts_carry_the_teachers_action_at_every_state() {
+    use rand::SeedableRng;
+    use vlngpt_common::sim::{Action, SimConfig};
+    use vlngpt_policy::observation::{action_of_index, noisy_expert_rollout, noisy_expert_trajectory};
+    let data = small_embedded(4, 1, 16);
+    let episodes = data.episodes("train").expect("train");
+    let (mut differ, mut steps) = (0, 0);
+    for (i, e) in episodes.iter().take(200).enumerate() {
+        let (noisy, labels) =
+            noisy_expert_rollout(e, SimConfig::default(), 0.3, &mut rand_pcg::Pcg64Mcg::seed_from_u64(i as u64))
+                .expect("rollout");
+        let same =
+            noisy_expert_trajectory(e, SimConfig::default(), 0.3, &mut rand_pcg::Pcg64Mcg::seed_from_u64(i as u64))
+                .expect("rollout");
+        assert_eq!(noisy.steps, same.steps, "the labels do not change the rollout");
+        assert_eq!(labels.len(), noisy.steps.len());
+        let goal = e.goal().expect("goal");
+        let paths = &e.scene.paths;
+        for (s, &label) in noisy.steps.iter().zip(&labels) {
+            match action_of_index(label) {
+                Action::Stop => assert_eq!(s.viewpoint, goal, "the teacher stops only on the goal"),
+                Action::Move(m) => {
+                    let next = e.scene.candidates_at(s.viewpoint)[m].viewpoint;
+                    let via = paths.distance(s.viewpoint, next) + paths.distance(next, goal);
+                    assert!(s.viewpoint != goal && (via - paths.distance(s.viewpoint, goal)).abs() < 1e-9);
+                }
+            }
+            differ += usize::from(label != s.action);
+            steps += 1;
+        }
+    }
+    assert!(differ > 20 && differ < steps / 2, "{differ} of {steps} steps took another action than the teacher's");
+}
+
+/// Pre-training batches with DART labels: where a window comes from a noisy rollout the
+/// label is the teacher's action (a valid choice, not always the one taken); without noisy
+/// rollouts the labels are the actions taken. Taken-action settings of the rollouts'
+/// returns are refused with teacher labels, naming both settings.
+#[test]
+fn teacher_labelled_noisy_windows_train_on_the_teachers_actions() {
+    use vlngpt_learner::pretrain::PerturbedLabels;
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let trainer = |edit: &dyn Fn(&mut PretrainConfig)| {
+        let mut config = PretrainConfig::for_preset(Preset::Tiny);
+        config.batch_size = 16;
+        edit(&mut config);
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Default::default(), Device::Cpu)
+    };
+    let mut plain = trainer(&|_| {}).expect("trainer");
+    let (batch, labels) = plain.sample_labelled_batch().expect("batch");
+    assert!(labels.equal(&batch.actions));
+
+    let mut dart = trainer(&|c| {
+        c.perturbed_fraction = 1.0;
+        c.perturb_noise = 0.5;
+        c.perturbed_labels = PerturbedLabels::Teacher;
+    })
+    .expect("trainer");
+    let mut differ = 0;
+    for _ in 0..4 {
+        let (batch, labels) = dart.sample_labelled_batch().expect("batch");
+        let valid = batch.cand_mask.gather(-1, &labels.unsqueeze(-1), false).squeeze_dim(-1);
+        let real = batch.step_mask.to_kind(tch::Kind::Bool);
+        assert!(valid.logical_or(&real.logical_not()).all().int64_value(&[]) == 1, "every label is a valid choice");
+        differ += (labels.ne_tensor(&batch.actions).logical_and(&real)).sum(tch::Kind::Int64).int64_value(&[]);
+        assert!(batch.returns.masked_select(&real).eq(1.0).all().int64_value(&[]) == 1, "the expert's return");
+    }
+    assert!(differ > 0, "some labels are the teacher's, not the random action taken");
+    assert!(dart.train_step().expect("step").is_finite());
+
+    let refused = trainer(&|c| {
+        c.perturbed_fraction = 0.3;
+        c.perturbed_labels = PerturbedLabels::Teacher;
+        c.perturbed_relabel = vlngpt_common::returns::Relabel::SplToGo;
+    })
+    .expect_err("refused");
+    let message = refused.to_string();
+    assert!(message.contains("perturbed_relabel") && message.contains("perturbed_labels"), "{message}");
+}

@@ -251,6 +251,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "shards": args.shards, "actors": args.actors, "slots": args.slots, "seed": args.seed,
             "windows": pretrain.windows, "perturbed_fraction": pretrain.perturbed_fraction,
             "perturb_noise": pretrain.perturb_noise, "perturbed_relabel": pretrain.perturbed_relabel.name(),
+            "perturbed_labels": pretrain.perturbed_labels,
             "label_smoothing": pretrain.label_smoothing,
             "weight_decay": pretrain.weight_decay,
             "observation_embedding": state.policy.observation_embedding,

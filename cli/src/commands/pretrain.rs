@@ -36,6 +36,11 @@ pub struct WindowArgs {
     /// step), `success` or `spl-to-go` (at every step the SPL of the rest of the rollout).
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_relabel)]
     pub perturbed_relabel: vlngpt_common::returns::Relabel,
+    /// What the noisy-teacher rollouts teach: `taken` (their actions, conditioned on what
+    /// those achieved) or `teacher` (at every state they reach, the shortest-path teacher's
+    /// action, conditioned on the expert's return: DART-style imitation, beyond the paper).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_labels)]
+    pub perturbed_labels: vlngpt_learner::pretrain::PerturbedLabels,
     /// Dropout of the transformer (default: the preset's).
     #[arg(long)]
     pub dropout: Option<f64>,
@@ -69,6 +74,7 @@ impl WindowArgs {
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
         config.perturbed_relabel = self.perturbed_relabel;
+        config.perturbed_labels = self.perturbed_labels;
         if self.dropout.is_some() {
             config.dropout = self.dropout;
         }
