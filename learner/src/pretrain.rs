@@ -171,7 +171,7 @@ impl Pretrainer {
         {
             return Err(Error::Config(format!(
                 "perturbed_relabel {} applies to the taken actions; with perturbed_labels teacher every step is \
-                 conditioned on the expert's return",
+                 conditioned on the expert's return (leave perturbed_relabel at its default, spl)",
                 config.perturbed_relabel
             )));
         }

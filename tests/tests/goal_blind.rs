@@ -206,8 +206,8 @@ fn noisy_rollouts_carry_the_teachers_action_at_every_state() {
 }
 
 /// Pre-training batches with DART labels: where a window comes from a noisy rollout the
-/// label is the teacher's action (a valid choice, not always the one taken); without noisy
-/// rollouts the labels are the actions taken. Taken-action settings of the rollouts'
+/// label is the teacher's action (a valid choice, not always the one taken); from a
+/// noiseless rollout they are the actions taken, step for step. Taken-action settings of the rollouts'
 /// returns are refused with teacher labels, naming both settings.
 #[test]
 fn teacher_labelled_noisy_windows_train_on_the_teachers_actions() {
@@ -221,9 +221,24 @@ fn teacher_labelled_noisy_windows_train_on_the_teachers_actions() {
         edit(&mut config);
         Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Default::default(), Device::Cpu)
     };
-    let mut plain = trainer(&|_| {}).expect("trainer");
-    let (batch, labels) = plain.sample_labelled_batch().expect("batch");
-    assert!(labels.equal(&batch.actions));
+    // without noise the teacher's actions are the ones taken: the labels must be the
+    // actions exactly, also for windows that start inside a rollout
+    let mut clean = trainer(&|c| {
+        c.perturbed_fraction = 1.0;
+        c.perturb_noise = 0.0;
+        c.perturbed_labels = PerturbedLabels::Teacher;
+        c.windows = vlngpt_learner::pretrain::WindowStart::Uniform;
+    })
+    .expect("trainer");
+    let mut inside = 0;
+    for _ in 0..4 {
+        let (batch, labels) = clean.sample_labelled_batch().expect("batch");
+        // windows whose first real step is not the rollout's first
+        let first = batch.timesteps.masked_fill(&batch.step_mask.logical_not(), i64::MAX).min_dim(1, false).0;
+        inside += first.gt(0).sum(tch::Kind::Int64).int64_value(&[]);
+        assert!(labels.equal(&batch.actions), "teacher labels of a noiseless rollout are its actions");
+    }
+    assert!(inside > 0, "some windows start inside their rollout");
 
     let mut dart = trainer(&|c| {
         c.perturbed_fraction = 1.0;
