@@ -200,12 +200,12 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
-  section "R2R objects-ahead with DART labels (vlngpt pretrain --perturbed-fraction 0.3 --perturbed-labels teacher: 30 % of the windows from one noisy-teacher rollout per train episode, labelled at every state with the shortest-path teacher's action), the reference settings otherwise (clause vectors, feature dropout 0.3, 1500 steps of 64 windows), seeds 0 and 1" \
-    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1
+  section "R2R objects-ahead with DART labels (vlngpt pretrain --perturbed-fraction 0.3 --perturbed-labels teacher: 30 % of the windows from one noisy-teacher rollout per train episode, labelled at every state with the shortest-path teacher's action), the reference settings otherwise (clause vectors, feature dropout 0.3, 1500 steps of 64 windows), seeds 0, 1 and 2" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2
   section "R2R objects-ahead with DART labels against the reference settings, seed 0 (runs/s32/r2r-oa-dart-s0 against runs/s31/r2r-oa-s0; both one libtorch thread, each beside one other run)" \
     runs/s31/r2r-oa-s0 runs/s32/r2r-oa-dart-s0 --against runs/s31/r2r-oa-s0
   sap_curve "R2R objects-ahead with DART labels: train against val_unseen SAP accuracy as they train (the runs of the sections above)" \
-    runs/s31/r2r-oa-s0 runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1
+    runs/s31/r2r-oa-s0 runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2
   section "The noisy-teacher pre-trained policy of runs/s31/dart-s0 fine-tuned at --online-lr 3e-4 with --relabel spl-to-go (runs/s32/dart-togo-lr3e4-s0, pre-training reused), against its fine-tuning at the defaults (runs/s31/dart-s0)" \
     runs/s31/dart-s0 runs/s32/dart-togo-lr3e4-s0 --against runs/s31/dart-s0
   section "Noisy-teacher pre-training data relabelled by what remains of each rollout, seed 0 (vlngpt local --seed 0 --perturbed-fraction 0.3 --perturbed-relabel spl-to-go: runs/s31/dart-s0), against make run's defaults on the same seed (runs/s31/pre-s0). dart-s0's pre-training ran beside R2R pre-trainings and was paused for a while, so its wall time is not comparable; its online phase ran alone" \
