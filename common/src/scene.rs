@@ -44,6 +44,16 @@ impl Scene {
         self.candidates.of(node)
     }
 
+    /// The shortest-path teacher's action at `at` towards `goal`: STOP on the goal, else the
+    /// move to the candidate on a shortest path (`None` when no candidate leads there).
+    pub fn teacher_action(&self, at: NodeId, goal: NodeId) -> Option<crate::sim::Action> {
+        if at == goal {
+            return Some(crate::sim::Action::Stop);
+        }
+        let hop = self.paths.next_hop(at, goal);
+        self.candidates_at(at).iter().position(|c| c.viewpoint == hop).map(crate::sim::Action::Move)
+    }
+
     /// Resolves viewpoint ids to nodes.
     pub fn nodes(&self, viewpoints: &[String]) -> Result<Vec<NodeId>> {
         viewpoints.iter().map(|v| self.graph.node(v)).collect()

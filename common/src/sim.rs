@@ -184,13 +184,7 @@ impl EpisodeSim {
     /// The expert's action: the shortest-path next hop, STOP at the goal; `None` for an
     /// episode without a goal or one whose goal is unreachable.
     pub fn expert_action(&self) -> Option<Action> {
-        let goal = self.episode.goal()?;
-        let at = self.state.viewpoint;
-        if at == goal {
-            return Some(Action::Stop);
-        }
-        let hop = self.episode.scene.paths.next_hop(at, goal);
-        self.candidates().iter().position(|c| c.viewpoint == hop).map(Action::Move)
+        self.episode.scene.teacher_action(self.state.viewpoint, self.episode.goal()?)
     }
 
     /// Takes an action.

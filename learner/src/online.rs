@@ -28,7 +28,7 @@ use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::returns::Relabel;
 use vlngpt_common::scene::Scene;
 use vlngpt_policy::model::VlnGpt;
-use vlngpt_policy::observation::{collate, expert_trajectory, spl_to_go_returns, StepRecord, Window};
+use vlngpt_policy::observation::{action_index, collate, expert_trajectory, spl_to_go_returns, StepRecord, Window};
 use vlngpt_policy::rollout::{rollout, RolloutConfig};
 use vlngpt_policy::trajectory::{RecordExt, RecordKey, TrajectoryRecord};
 
@@ -602,14 +602,8 @@ impl OnlineTrainer {
             let Some(&goal) = self.goals.get(&r.record.instr_id) else { continue };
             let pad = t - w.steps.len();
             for (j, s) in w.steps.iter().enumerate() {
-                let label = if s.viewpoint == goal {
-                    Some(0)
-                } else {
-                    let hop = w.scene.paths.next_hop(s.viewpoint, goal);
-                    w.scene.candidates_at(s.viewpoint).iter().position(|c| c.viewpoint == hop).map(|c| c as i64 + 1)
-                };
-                if let Some(label) = label {
-                    labels[i * t + pad + j] = label;
+                if let Some(action) = w.scene.teacher_action(s.viewpoint, goal) {
+                    labels[i * t + pad + j] = action_index(action);
                     mask[i * t + pad + j] = true;
                 }
             }

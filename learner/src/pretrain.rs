@@ -320,12 +320,14 @@ impl Pretrainer {
             let labels = batch.actions.shallow_clone();
             return Ok((batch, labels));
         }
+        // laid out as `collate` lays out the actions: left-padded to the longest window
         let t = batch.actions.size()[1] as usize;
-        let mut labels = Vec::<i64>::try_from(batch.actions.to_device(Device::Cpu).flatten(0, -1))?;
+        let mut labels = vec![0i64; picks.len() * t];
         for (row, (&(noisy, d, start), w)) in picks.iter().zip(&windows).enumerate() {
-            if let Some(teacher) = &demo(noisy, d).labels {
-                let pad = t - w.steps.len();
-                labels[row * t + pad..(row + 1) * t].copy_from_slice(&teacher[start..start + w.steps.len()]);
+            let out = &mut labels[row * t + t - w.steps.len()..(row + 1) * t];
+            match &demo(noisy, d).labels {
+                Some(teacher) => out.copy_from_slice(&teacher[start..start + w.steps.len()]),
+                None => out.iter_mut().zip(w.steps).for_each(|(l, s)| *l = s.action),
             }
         }
         let labels = Tensor::from_slice(&labels).view(batch.actions.size().as_slice()).to_device(self.device);
