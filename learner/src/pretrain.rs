@@ -175,15 +175,21 @@ impl Pretrainer {
                 config.perturbed_relabel
             )));
         }
+        if config.perturbed_rollouts == 0 || config.length_groups == 0 {
+            return Err(Error::Config(format!(
+                "perturbed_rollouts and length_groups must be at least 1, not {} and {}",
+                config.perturbed_rollouts, config.length_groups
+            )));
+        }
         let perturbed = if config.perturbed_fraction > 0.0 {
-            // one noisy-teacher rollout per train episode, from a generator of its own
+            // `perturbed_rollouts` noisy-teacher rollouts per train episode, from a
+            // generator of their own
             let mut rng = Pcg64Mcg::seed_from_u64(config.seed ^ 0x05EE_D0FD_07ED);
-            train_episodes
-                .iter()
-                .zip(&train)
-                .map(|(e, expert)| {
+            let mut perturbed = Vec::with_capacity(train.len() * config.perturbed_rollouts);
+            for (e, expert) in train_episodes.iter().zip(&train) {
+                for _ in 0..config.perturbed_rollouts {
                     let (trajectory, teacher) = noisy_expert_rollout(e, sim, config.perturb_noise, &mut rng)?;
-                    Ok(match config.perturbed_labels {
+                    perturbed.push(match config.perturbed_labels {
                         PerturbedLabels::Taken => {
                             let returns = trajectory.relabelled_returns(config.perturbed_relabel);
                             Demo { trajectory, returns, labels: None }
@@ -196,9 +202,10 @@ impl Pretrainer {
                             let returns = vec![expert_return; trajectory.steps.len()];
                             Demo { trajectory, returns, labels: Some(teacher) }
                         }
-                    })
-                })
-                .collect::<Result<Vec<_>>>()?
+                    });
+                }
+            }
+            perturbed
         } else {
             Vec::new()
         };
@@ -280,6 +287,12 @@ impl Pretrainer {
         &self.vs
     }
 
+    /// The noisy-teacher rollouts the perturbed share of the windows is drawn from
+    /// (`perturbed_rollouts` per train episode, in episode order).
+    pub fn noisy_rollouts(&self) -> impl Iterator<Item = &Trajectory> {
+        self.perturbed.iter().map(|d| &d.trajectory)
+    }
+
     /// The run identity.
     pub fn identity(&self) -> &RunIdentity {
         &self.identity
@@ -303,6 +316,12 @@ impl Pretrainer {
     /// taken, except on noisy rollouts labelled by the teacher (`[B, T]`, laid out as the
     /// batch's actions).
     pub fn sample_labelled_batch(&mut self) -> Result<(SequenceBatch, Tensor)> {
+        let picks = self.sample_picks();
+        self.labelled_batch(&picks)
+    }
+
+    /// Draws a batch's windows: (from a noisy rollout, which trajectory, first step).
+    fn sample_picks(&mut self) -> Vec<Pick> {
         let k = self.config.context_steps as usize;
         let mut picks = Vec::with_capacity(self.config.batch_size);
         for _ in 0..self.config.batch_size {
@@ -310,23 +329,35 @@ impl Pretrainer {
             let pool = if noisy { &self.perturbed } else { &self.train };
             let d = self.rng.random_range(0..pool.len());
             let start = self.config.windows.pick(pool[d].trajectory.steps.len(), k, &mut self.rng);
-            picks.push((noisy, d, start));
+            picks.push(Pick { noisy, demo: d, start });
         }
-        let demo = |noisy: bool, d: usize| if noisy { &self.perturbed[d] } else { &self.train[d] };
-        let windows =
-            picks.iter().map(|&(noisy, d, s)| self.window(demo(noisy, d), s, k)).collect::<Result<Vec<_>>>()?;
+        picks
+    }
+
+    fn demo(&self, pick: &Pick) -> &Demo {
+        if pick.noisy {
+            &self.perturbed[pick.demo]
+        } else {
+            &self.train[pick.demo]
+        }
+    }
+
+    /// The collated windows of `picks` with their labels.
+    fn labelled_batch(&self, picks: &[Pick]) -> Result<(SequenceBatch, Tensor)> {
+        let k = self.config.context_steps as usize;
+        let windows = picks.iter().map(|p| self.window(self.demo(p), p.start, k)).collect::<Result<Vec<_>>>()?;
         let batch = collate(&windows, &self.features, &self.policy, self.device)?;
-        if picks.iter().all(|&(noisy, d, _)| demo(noisy, d).labels.is_none()) {
+        if picks.iter().all(|p| self.demo(p).labels.is_none()) {
             let labels = batch.actions.shallow_clone();
             return Ok((batch, labels));
         }
         // laid out as `collate` lays out the actions: left-padded to the longest window
         let t = batch.actions.size()[1] as usize;
         let mut labels = vec![0i64; picks.len() * t];
-        for (row, (&(noisy, d, start), w)) in picks.iter().zip(&windows).enumerate() {
+        for (row, (p, w)) in picks.iter().zip(&windows).enumerate() {
             let out = &mut labels[row * t + t - w.steps.len()..(row + 1) * t];
-            match &demo(noisy, d).labels {
-                Some(teacher) => out.copy_from_slice(&teacher[start..start + w.steps.len()]),
+            match &self.demo(p).labels {
+                Some(teacher) => out.copy_from_slice(&teacher[p.start..p.start + w.steps.len()]),
                 None => out.iter_mut().zip(w.steps).for_each(|(l, s)| *l = s.action),
             }
         }
@@ -334,15 +365,47 @@ impl Pretrainer {
         Ok((batch, labels))
     }
 
+    /// The windows of `picks` sorted by length and cut into `groups` runs of consecutive
+    /// lengths, so each is padded only to its own longest window.
+    fn length_groups(&self, mut picks: Vec<Pick>, groups: usize) -> Vec<Vec<Pick>> {
+        if groups <= 1 {
+            return vec![picks];
+        }
+        let k = self.config.context_steps as usize;
+        let len =
+            |p: &Pick| (self.demo(p).trajectory.steps.len() - p.start.min(self.demo(p).trajectory.steps.len())).min(k);
+        picks.sort_by_key(|p| len(p));
+        let size = picks.len().div_ceil(groups).max(1);
+        picks.chunks(size).map(<[Pick]>::to_vec).collect()
+    }
+
     /// One optimizer step on a sampled batch; returns the loss.
+    ///
+    /// With `length_groups` above 1 the batch goes through the model in that many parts
+    /// of similar window lengths, each weighted by its share of the batch's steps: the
+    /// same loss (the mean over every real step of the batch) and gradient, less padding.
     pub fn train_step(&mut self) -> Result<f64> {
-        let (batch, labels) = self.sample_labelled_batch()?;
+        let picks = self.sample_picks();
+        let groups = self.length_groups(picks, self.config.length_groups);
+        let parts = groups.iter().map(|g| self.labelled_batch(g)).collect::<Result<Vec<_>>>()?;
+        let steps: Vec<f64> =
+            parts.iter().map(|(b, _)| b.step_mask.to_kind(Kind::Float).sum(Kind::Float).double_value(&[])).collect();
+        let total = steps.iter().sum::<f64>().max(1.0);
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
-        let logits = self.model.forward(&batch, true);
-        let loss =
-            smoothed_cross_entropy(&logits, &labels, &batch.cand_mask, &batch.step_mask, self.config.label_smoothing);
         self.optimizer.zero_grad();
-        loss.backward();
+        let mut loss_value = 0.0;
+        for ((batch, labels), n) in parts.iter().zip(&steps) {
+            let logits = self.model.forward(batch, true);
+            let loss = smoothed_cross_entropy(
+                &logits,
+                labels,
+                &batch.cand_mask,
+                &batch.step_mask,
+                self.config.label_smoothing,
+            ) * (n / total);
+            loss.backward();
+            loss_value += loss.double_value(&[]);
+        }
         self.optimizer.clip_grad_norm(self.config.grad_clip);
         let lr = learning_rate(self.optimizer.step, self.config.lr, self.config.warmup, self.config.iterations);
         self.optimizer.step(lr);
@@ -350,7 +413,7 @@ impl Pretrainer {
             // the policy the run ends with (evaluated, saved, fine-tuned) is the average
             self.optimizer.use_weight_average();
         }
-        Ok(loss.double_value(&[]))
+        Ok(loss_value)
     }
 
     /// Teacher-forced action accuracy (percent) on a validation split, or on the first
@@ -563,6 +626,15 @@ impl SapCounts {
 pub fn masked_cross_entropy(logits: &Tensor, actions: &Tensor, step_mask: &Tensor) -> Tensor {
     let log_probs = logits.log_softmax(-1, Kind::Float);
     mean_over_steps(&taken_nll(&log_probs, actions), step_mask)
+}
+
+/// One window of a training batch: from a noisy rollout or an expert trajectory, which
+/// one, and its first step.
+#[derive(Debug, Clone, Copy)]
+struct Pick {
+    noisy: bool,
+    demo: usize,
+    start: usize,
 }
 
 /// [`masked_cross_entropy`] with label smoothing `epsilon`: the target puts `1 − ε` on the

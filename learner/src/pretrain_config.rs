@@ -57,6 +57,11 @@ pub struct PretrainConfig {
     /// Probability of a random action at each step of a noisy-teacher rollout.
     #[serde(default = "default_perturb_noise")]
     pub perturb_noise: f64,
+    /// Noisy-teacher rollouts drawn per train episode (each from its own draws of the
+    /// noise; 1, as before this setting existed), so the perturbed share covers more of
+    /// the states a noisy teacher reaches.
+    #[serde(default = "default_perturbed_rollouts")]
+    pub perturbed_rollouts: usize,
     /// What the noisy-teacher rollouts are relabelled with in hindsight: their SPL held
     /// fixed (the default, as before this setting existed), or at every step the SPL of
     /// the rest of the rollout (`spl-to-go`), so the teacher's way back after a random
@@ -77,6 +82,11 @@ pub struct PretrainConfig {
     /// (Polyak averaging; 0: the last step's weights, as before this setting existed).
     #[serde(default)]
     pub weight_average: f64,
+    /// Parts of similar window length a training batch goes through the model in (1: the
+    /// whole batch at once, padded to its longest window, as before this setting
+    /// existed). The loss and gradient are the batch's either way; more parts pad less.
+    #[serde(default = "default_length_groups")]
+    pub length_groups: usize,
     /// Label smoothing of the SAP cross-entropy: this share of each step's target is spread
     /// evenly over the step's valid choices (0: the paper's plain cross-entropy, as before
     /// this setting existed).
@@ -131,6 +141,14 @@ fn default_perturb_noise() -> f64 {
     0.3
 }
 
+fn default_perturbed_rollouts() -> usize {
+    1
+}
+
+fn default_length_groups() -> usize {
+    1
+}
+
 pub use vlngpt_policy::observation::WindowStart;
 
 impl PretrainConfig {
@@ -160,10 +178,12 @@ impl PretrainConfig {
             windows: WindowStart::default(),
             perturbed_fraction: 0.0,
             perturb_noise: default_perturb_noise(),
+            perturbed_rollouts: default_perturbed_rollouts(),
             perturbed_relabel: vlngpt_common::returns::Relabel::Spl,
             perturbed_labels: PerturbedLabels::Taken,
             weight_average: 0.0,
             label_smoothing: 0.0,
+            length_groups: default_length_groups(),
         }
         .with_iterations(iterations)
     }

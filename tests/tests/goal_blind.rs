@@ -267,3 +267,82 @@ fn teacher_labelled_noisy_windows_train_on_the_teachers_actions() {
     let message = refused.to_string();
     assert!(message.contains("perturbed_relabel") && message.contains("perturbed_labels"), "{message}");
 }
+
+/// A batch that goes through the model in parts of similar window length gives the loss
+/// and the update of the whole batch at once (the same windows: the same generator), with
+/// the parts weighted by their steps; a wrong weighting (a plain mean of the parts' means)
+/// would give another loss, as the windows' lengths differ.
+#[test]
+fn length_groups_give_the_whole_batchs_loss_and_update() {
+    use vlngpt_learner::pretrain::PerturbedLabels;
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let trainer = |groups: usize| {
+        let mut config = PretrainConfig::for_preset(Preset::Tiny);
+        config.batch_size = 24;
+        config.dropout = Some(0.0);
+        config.perturbed_fraction = 0.5;
+        config.perturb_noise = 0.5;
+        config.perturbed_labels = PerturbedLabels::Teacher;
+        config.windows = vlngpt_learner::pretrain::WindowStart::Uniform;
+        config.length_groups = groups;
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Default::default(), Device::Cpu)
+            .expect("trainer")
+    };
+    let mut whole = trainer(1);
+    let mut parts = trainer(4);
+    // the same starting weights, whatever another test did to libtorch's global generator
+    tch::no_grad(|| {
+        parts.var_store().variables().iter().for_each(|(name, v)| {
+            v.shallow_clone().copy_(&whole.var_store().variables()[name]);
+        })
+    });
+    let before: Vec<(String, tch::Tensor)> =
+        whole.var_store().variables().into_iter().map(|(n, v)| (n, v.detach().copy())).collect();
+    for step in 0..3 {
+        let (a, b) = (whole.train_step().expect("step"), parts.train_step().expect("step"));
+        assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "step {step}: loss {a} whole, {b} in parts");
+    }
+    // Adam turns a gradient that is zero up to rounding (a bias shared by every logit)
+    // into a full step of either sign, so the updates are compared as a whole
+    let (whole_vars, parts_vars) = (whole.var_store().variables(), parts.var_store().variables());
+    let (mut moved, mut apart) = (0.0, 0.0);
+    for (name, v0) in &before {
+        moved += (&whole_vars[name] - v0).square().sum(tch::Kind::Double).double_value(&[]);
+        apart += (&parts_vars[name] - &whole_vars[name]).square().sum(tch::Kind::Double).double_value(&[]);
+    }
+    let (moved, apart) = (moved.sqrt(), apart.sqrt());
+    assert!(moved > 0.0 && apart < 0.01 * moved, "updates {moved} apart by {apart}");
+}
+
+/// Several noisy-teacher rollouts per train episode: each drawn with its own noise, in
+/// episode order; none is refused.
+#[test]
+fn several_noisy_rollouts_per_episode_differ() {
+    let data = small_embedded(3, 1, 16);
+    let encoder = HashEncoder::new(16);
+    let texts = embed_all(&data, &encoder);
+    let trainer = |rollouts: usize| {
+        let mut config = PretrainConfig::for_preset(Preset::Tiny);
+        config.perturbed_fraction = 0.3;
+        config.perturb_noise = 0.5;
+        config.perturbed_rollouts = rollouts;
+        Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, Default::default(), Device::Cpu)
+    };
+    let one = trainer(1).expect("trainer");
+    let three = trainer(3).expect("trainer");
+    let episodes = one.noisy_rollouts().count();
+    let rollouts: Vec<_> = three.noisy_rollouts().collect();
+    assert_eq!(rollouts.len(), 3 * episodes);
+    let mut distinct = 0;
+    for (i, group) in rollouts.chunks(3).enumerate() {
+        let ids: Vec<_> = group.iter().map(|t| t.episode.episode.instr_id.clone()).collect();
+        assert!(ids.iter().all(|id| *id == ids[0]), "episode {i}: rollouts of different episodes {ids:?}");
+        let paths: Vec<Vec<i64>> = group.iter().map(|t| t.steps.iter().map(|s| s.action).collect()).collect();
+        distinct += usize::from(paths[0] != paths[1] || paths[1] != paths[2]);
+    }
+    assert!(distinct > episodes / 2, "only {distinct} of {episodes} episodes' rollouts differ");
+    let refused = trainer(0).expect_err("refused");
+    assert!(refused.to_string().contains("perturbed_rollouts"), "{refused}");
+}

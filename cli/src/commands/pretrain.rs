@@ -32,6 +32,9 @@ pub struct WindowArgs {
     /// Probability of a random action at each step of a noisy-teacher rollout.
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturb_noise)]
     pub perturb_noise: f64,
+    /// Noisy-teacher rollouts drawn per train episode (each with its own noise).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_rollouts)]
+    pub perturbed_rollouts: usize,
     /// What the noisy-teacher rollouts are relabelled with: `spl` (their SPL at every
     /// step), `success` or `spl-to-go` (at every step the SPL of the rest of the rollout).
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).perturbed_relabel)]
@@ -65,6 +68,10 @@ pub struct WindowArgs {
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
     #[arg(long)]
     pub weight_decay: Option<f64>,
+    /// Parts of similar window length each training batch goes through the model in: the
+    /// same loss and gradient with less padding (1: the whole batch at once).
+    #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).length_groups)]
+    pub length_groups: usize,
 }
 
 impl WindowArgs {
@@ -73,6 +80,7 @@ impl WindowArgs {
         config.windows = self.windows;
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
+        config.perturbed_rollouts = self.perturbed_rollouts;
         config.perturbed_relabel = self.perturbed_relabel;
         config.perturbed_labels = self.perturbed_labels;
         if self.dropout.is_some() {
@@ -93,6 +101,7 @@ impl WindowArgs {
         if let Some(decay) = self.weight_decay {
             config.weight_decay = decay;
         }
+        config.length_groups = self.length_groups;
     }
 }
 

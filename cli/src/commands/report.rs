@@ -111,7 +111,14 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     // settings added later, shown where a run departs from their default
     let default_train = serde_json::to_value(PretrainConfig::for_preset(Preset::Small)).unwrap_or_default();
     // (top level in a local run's configuration, under "train" in a pre-training run's)
-    for k in ["label_smoothing", "weight_decay", "perturbed_relabel", "perturbed_labels"] {
+    for k in [
+        "label_smoothing",
+        "weight_decay",
+        "perturbed_relabel",
+        "perturbed_labels",
+        "perturb_noise",
+        "perturbed_rollouts",
+    ] {
         for v in [&config, &config["train"]] {
             if v.get(k).is_some_and(|x| *x != default_train[k]) {
                 settings.extend(pick(v, &[k]));
