@@ -8,6 +8,7 @@
 //! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
 
 mod decoding;
+mod pretrain_groups;
 mod replay_scale;
 mod runtime;
 mod training;
@@ -74,7 +75,13 @@ struct Args {
     /// Trajectories each actor sends in the many-actors benchmark.
     #[arg(long, default_value_t = 500)]
     replay_per_actor: u64,
-    /// Sections to run (env, runtime, replay-scale, replay-actors, policy); all when empty.
+    /// Alternating rounds of the length-groups pre-training comparison.
+    #[arg(long, default_value_t = 3)]
+    pretrain_rounds: usize,
+    /// Timed pre-training steps per round and setting.
+    #[arg(long, default_value_t = 10)]
+    pretrain_steps: usize,
+    /// Sections to run (env, runtime, replay-scale, replay-actors, pretrain-groups, policy); all when empty.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
 }
@@ -105,6 +112,10 @@ fn main() -> anyhow::Result<()> {
     if wants("replay-actors") {
         let result = replay_scale::run_actors(&args.replay_actors, args.replay_per_actor)?;
         write_result(&args.out.join("replay_actors.json"), &result)?;
+    }
+    if wants("pretrain-groups") {
+        let result = pretrain_groups::run(args.pretrain_rounds, args.pretrain_steps)?;
+        write_result(&args.out.join("pretrain_groups.json"), &result)?;
     }
     if wants("policy") {
         let result = policy(&args)?;
