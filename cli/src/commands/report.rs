@@ -118,6 +118,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         "perturbed_labels",
         "perturb_noise",
         "perturbed_rollouts",
+        "length_groups",
     ] {
         for v in [&config, &config["train"]] {
             if v.get(k).is_some_and(|x| *x != default_train[k]) {
