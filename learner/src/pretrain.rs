@@ -175,11 +175,11 @@ impl Pretrainer {
                 config.perturbed_relabel
             )));
         }
-        if config.perturbed_rollouts == 0 || config.length_groups == 0 {
-            return Err(Error::Config(format!(
-                "perturbed_rollouts and length_groups must be at least 1, not {} and {}",
-                config.perturbed_rollouts, config.length_groups
-            )));
+        if config.perturbed_rollouts == 0 {
+            return Err(Error::Config("perturbed_rollouts must be at least 1, not 0".into()));
+        }
+        if config.length_groups == 0 {
+            return Err(Error::Config("length_groups must be at least 1, not 0".into()));
         }
         let perturbed = if config.perturbed_fraction > 0.0 {
             // `perturbed_rollouts` noisy-teacher rollouts per train episode, from a
@@ -365,31 +365,25 @@ impl Pretrainer {
         Ok((batch, labels))
     }
 
-    /// The windows of `picks` sorted by length and cut into `groups` runs of consecutive
-    /// lengths, so each is padded only to its own longest window.
-    fn length_groups(&self, mut picks: Vec<Pick>, groups: usize) -> Vec<Vec<Pick>> {
-        if groups <= 1 {
-            return vec![picks];
-        }
-        let k = self.config.context_steps as usize;
-        let len =
-            |p: &Pick| (self.demo(p).trajectory.steps.len() - p.start.min(self.demo(p).trajectory.steps.len())).min(k);
-        picks.sort_by_key(|p| len(p));
-        let size = picks.len().div_ceil(groups).max(1);
-        picks.chunks(size).map(<[Pick]>::to_vec).collect()
+    /// Real steps of a pick's window (as [`Window::cut`] cuts it).
+    fn window_len(&self, pick: &Pick) -> usize {
+        self.demo(pick).trajectory.steps.len().saturating_sub(pick.start).min(self.config.context_steps as usize)
     }
 
     /// One optimizer step on a sampled batch; returns the loss.
     ///
-    /// With `length_groups` above 1 the batch goes through the model in that many parts
-    /// of similar window lengths, each weighted by its share of the batch's steps: the
-    /// same loss (the mean over every real step of the batch) and gradient, less padding.
+    /// With `length_groups` above 1 the batch goes through the model in up to that many
+    /// parts of similar window lengths, each weighted by its share of the batch's steps:
+    /// the same loss (the mean over every real step of the batch) and gradient, less
+    /// padding (exactly so without dropout; with it, its draws fall elsewhere).
     pub fn train_step(&mut self) -> Result<f64> {
         let picks = self.sample_picks();
-        let groups = self.length_groups(picks, self.config.length_groups);
+        let sized = picks.into_iter().map(|p| (self.window_len(&p), p)).collect();
+        let groups = group_by_length(sized, self.config.length_groups);
         let parts = groups.iter().map(|g| self.labelled_batch(g)).collect::<Result<Vec<_>>>()?;
+        // each part's share of the batch's real steps, counted on the host
         let steps: Vec<f64> =
-            parts.iter().map(|(b, _)| b.step_mask.to_kind(Kind::Float).sum(Kind::Float).double_value(&[])).collect();
+            groups.iter().map(|g| g.iter().map(|p| self.window_len(p)).sum::<usize>() as f64).collect();
         let total = steps.iter().sum::<f64>().max(1.0);
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
         self.optimizer.zero_grad();
@@ -402,7 +396,9 @@ impl Pretrainer {
                 &batch.cand_mask,
                 &batch.step_mask,
                 self.config.label_smoothing,
-            ) * (n / total);
+            );
+            // exactly the loss itself when the batch is one part
+            let loss = if parts.len() == 1 { loss } else { loss * (n / total) };
             loss.backward();
             loss_value += loss.double_value(&[]);
         }
@@ -628,6 +624,19 @@ pub fn masked_cross_entropy(logits: &Tensor, actions: &Tensor, step_mask: &Tenso
     mean_over_steps(&taken_nll(&log_probs, actions), step_mask)
 }
 
+/// Items sorted by their length (stable) and cut into at most `groups` runs of consecutive
+/// lengths, as even in size as the count allows, none empty (one run when `groups` is 1).
+fn group_by_length<T>(mut sized: Vec<(usize, T)>, groups: usize) -> Vec<Vec<T>> {
+    if groups <= 1 {
+        return vec![sized.into_iter().map(|(_, t)| t).collect()];
+    }
+    sized.sort_by_key(|(len, _)| *len);
+    let n = sized.len();
+    let groups = groups.min(n).max(1);
+    let mut items = sized.into_iter().map(|(_, t)| t);
+    (0..groups).map(|g| items.by_ref().take((g + 1) * n / groups - g * n / groups).collect()).collect()
+}
+
 /// One window of a training batch: from a noisy rollout or an expert trajectory, which
 /// one, and its first step.
 #[derive(Debug, Clone, Copy)]
@@ -669,3 +678,38 @@ fn mean_over_steps(per_step: &Tensor, step_mask: &Tensor) -> Tensor {
 }
 
 pub use crate::checkpoint::latest_checkpoint;
+
+#[cfg(test)]
+mod tests {
+    use super::group_by_length;
+
+    /// Padded steps of parts: each part costs its size times its longest item.
+    fn padded(parts: &[Vec<(usize, usize)>]) -> usize {
+        parts.iter().map(|p| p.len() * p.iter().map(|&(len, _)| len).max().unwrap_or(0)).sum()
+    }
+
+    #[test]
+    fn length_groups_sort_split_and_keep_every_window() {
+        let lens = [15, 5, 7, 16, 6, 5, 9, 12, 4, 8, 16, 5, 6];
+        let sized: Vec<(usize, (usize, usize))> = lens.iter().enumerate().map(|(i, &l)| (l, (l, i))).collect();
+        let whole = group_by_length(sized.clone(), 1);
+        assert_eq!(whole.len(), 1);
+        assert_eq!(whole[0].iter().map(|&(_, i)| i).collect::<Vec<_>>(), (0..lens.len()).collect::<Vec<_>>());
+        for groups in [2, 3, 4, 13, 40] {
+            let parts = group_by_length(sized.clone(), groups);
+            assert_eq!(parts.len(), groups.min(lens.len()), "{groups} groups");
+            assert!(parts.iter().all(|p| !p.is_empty()), "{groups} groups: an empty part");
+            let sizes: Vec<usize> = parts.iter().map(Vec::len).collect();
+            assert!(sizes.iter().max().unwrap_or(&0) - sizes.iter().min().unwrap_or(&0) <= 1, "{sizes:?}");
+            // consecutive lengths: no part holds a window shorter than the previous part's longest
+            for pair in parts.windows(2) {
+                let longest = pair[0].iter().map(|&(l, _)| l).max().unwrap_or(0);
+                assert!(pair[1].iter().all(|&(l, _)| l >= longest), "{groups} groups: {pair:?}");
+            }
+            let mut seen: Vec<usize> = parts.iter().flatten().map(|&(_, i)| i).collect();
+            seen.sort_unstable();
+            assert_eq!(seen, (0..lens.len()).collect::<Vec<_>>(), "{groups} groups: every window once");
+            assert!(padded(&parts) < padded(&whole), "{groups} groups pad less than the whole batch");
+        }
+    }
+}

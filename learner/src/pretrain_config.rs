@@ -82,9 +82,10 @@ pub struct PretrainConfig {
     /// (Polyak averaging; 0: the last step's weights, as before this setting existed).
     #[serde(default)]
     pub weight_average: f64,
-    /// Parts of similar window length a training batch goes through the model in (1: the
-    /// whole batch at once, padded to its longest window, as before this setting
-    /// existed). The loss and gradient are the batch's either way; more parts pad less.
+    /// Most parts of similar window length a training batch goes through the model in (1:
+    /// the whole batch at once, padded to its longest window, as before this setting
+    /// existed). The loss and gradient are the batch's either way (up to where dropout's
+    /// draws fall); more parts pad less.
     #[serde(default = "default_length_groups")]
     pub length_groups: usize,
     /// Label smoothing of the SAP cross-entropy: this share of each step's target is spread

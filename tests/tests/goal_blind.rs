@@ -314,6 +314,10 @@ fn length_groups_give_the_whole_batchs_loss_and_update() {
     }
     let (moved, apart) = (moved.sqrt(), apart.sqrt());
     assert!(moved > 0.0 && apart < 0.01 * moved, "updates {moved} apart by {apart}");
+    let refused = PretrainConfig { length_groups: 0, ..PretrainConfig::for_preset(Preset::Tiny) };
+    let refused = Pretrainer::new(&data, texts, &encoder.identity(), refused, Default::default(), Device::Cpu)
+        .expect_err("refused");
+    assert!(refused.to_string().contains("length_groups"), "{refused}");
 }
 
 /// Several noisy-teacher rollouts per train episode: each drawn with its own noise, in
@@ -343,6 +347,9 @@ fn several_noisy_rollouts_per_episode_differ() {
         distinct += usize::from(paths[0] != paths[1] || paths[1] != paths[2]);
     }
     assert!(distinct > episodes / 2, "only {distinct} of {episodes} episodes' rollouts differ");
+    // the same generator from the same seed: the first rollout is drawn as with one per episode
+    let (a, b) = (one.noisy_rollouts().next().expect("a rollout"), three.noisy_rollouts().next().expect("a rollout"));
+    assert!(a.steps.iter().map(|s| s.action).eq(b.steps.iter().map(|s| s.action)), "the first rollout differs");
     let refused = trainer(0).expect_err("refused");
     assert!(refused.to_string().contains("perturbed_rollouts"), "{refused}");
 }

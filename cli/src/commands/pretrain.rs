@@ -68,8 +68,9 @@ pub struct WindowArgs {
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
     #[arg(long)]
     pub weight_decay: Option<f64>,
-    /// Parts of similar window length each training batch goes through the model in: the
-    /// same loss and gradient with less padding (1: the whole batch at once).
+    /// Most parts of similar window length each training batch goes through the model in:
+    /// the same loss and gradient (up to where dropout's draws fall) with less padding (1:
+    /// the whole batch at once).
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).length_groups)]
     pub length_groups: usize,
 }
