@@ -25,15 +25,7 @@ pub fn run(rounds: usize, steps: usize) -> anyhow::Result<Value> {
     let env = EmbeddedEnv::generate(&EmbeddedConfig::default())?;
     let data = NavData::from_embedded(&env)?;
     let encoder = HashEncoder::new(384);
-    let episodes: Vec<_> = data
-        .split_names()
-        .iter()
-        .map(|s| data.episodes(s))
-        .collect::<Result<Vec<_>, _>>()?
-        .into_iter()
-        .flatten()
-        .map(|e| e.episode.clone())
-        .collect();
+    let episodes = data.instruction_episodes(|_| true)?;
     let texts = vlngpt_policy::text::cache::embed_episodes(&encoder, &episodes.iter().collect::<Vec<_>>(), None)?;
     let mut results = serde_json::Map::new();
     for (name, fraction) in [("experts", 0.0), ("dart-0.3", 0.3)] {

@@ -111,6 +111,16 @@ impl NavData {
         let source = self.sources.get(split).cloned().unwrap_or_default();
         resolve(&self.world, expand(paths), &source)
     }
+
+    /// The instructions' episodes of the splits `keep` accepts, in split order (what an
+    /// instruction encoder embeds before a run).
+    pub fn instruction_episodes(&self, keep: impl Fn(&str) -> bool) -> Result<Vec<crate::r2r::Episode>> {
+        let mut out = Vec::new();
+        for split in self.split_names().iter().filter(|s| keep(s)) {
+            out.extend(self.episodes(split)?.into_iter().map(|e| e.episode.clone()));
+        }
+        Ok(out)
+    }
 }
 
 /// Split names present under `dir/tasks` (files `R2R_<split>.json`).

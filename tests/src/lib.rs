@@ -98,12 +98,7 @@ pub fn small_embedded(train_houses: usize, unseen_houses: usize, feature_dim: us
 
 /// Instruction embeddings of every episode of every split (no cache).
 pub fn embed_all(data: &NavData, encoder: &dyn vlngpt_policy::text::TextEncoder) -> HashMap<String, Vec<f32>> {
-    let episodes: Vec<Episode> = data
-        .split_names()
-        .iter()
-        .flat_map(|s| data.episodes(s).expect("episodes"))
-        .map(|e| e.episode.clone())
-        .collect();
+    let episodes: Vec<Episode> = data.instruction_episodes(|_| true).expect("episodes");
     let refs: Vec<&Episode> = episodes.iter().collect();
     vlngpt_policy::text::cache::embed_episodes(encoder, &refs, None).expect("embeds")
 }

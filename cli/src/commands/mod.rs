@@ -204,16 +204,7 @@ pub fn embed_data(
     encoder: &dyn vlngpt_policy::text::TextEncoder,
     cache_dir: &Path,
 ) -> anyhow::Result<std::collections::HashMap<String, Vec<f32>>> {
-    let episodes: Vec<vlngpt_common::r2r::Episode> = data
-        .split_names()
-        .iter()
-        .filter(|s| s.as_str() != "test")
-        .map(|s| data.episodes(s))
-        .collect::<Result<Vec<_>, _>>()?
-        .into_iter()
-        .flatten()
-        .map(|e| e.episode.clone())
-        .collect();
+    let episodes = data.instruction_episodes(|s| s != "test")?;
     let refs: Vec<&vlngpt_common::r2r::Episode> = episodes.iter().collect();
     tracing::info!(count = refs.len(), encoder = %encoder.identity(), "embedding instructions");
     vlngpt_policy::text::cache::embed_episodes(encoder, &refs, Some(cache_dir)).context("embedding instructions")
