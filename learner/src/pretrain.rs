@@ -396,9 +396,7 @@ impl Pretrainer {
                 &batch.cand_mask,
                 &batch.step_mask,
                 self.config.label_smoothing,
-            );
-            // exactly the loss itself when the batch is one part
-            let loss = if parts.len() == 1 { loss } else { loss * (n / total) };
+            ) * (n / total);
             loss.backward();
             loss_value += loss.double_value(&[]);
         }
