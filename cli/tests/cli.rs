@@ -278,6 +278,28 @@ fn pretrain_then_eval_a_checkpoint() {
         metrics["episodes"].as_array().expect("episodes").len(),
         metrics["summary"]["episodes"].as_u64().expect("count") as usize
     );
+    // the checkpoint with itself as an ensemble: the mean of equal probabilities acts alike
+    let ensemble = dir.path().join("ensemble");
+    let text = ok(&[
+        "eval",
+        "--checkpoint",
+        run_s,
+        run_s,
+        "--split",
+        "val_seen",
+        "--out",
+        ensemble.to_str().expect("utf-8"),
+        "--cache-dir",
+        cache_s,
+        "--device",
+        "cpu",
+    ]);
+    assert!(text.contains("val_seen (ensemble of 2)"), "{text}");
+    assert_eq!(json(&ensemble.join("val_seen_preds.metrics.json"))["episodes"], metrics["episodes"]);
+    assert_eq!(json(&ensemble.join("ensemble.json")).as_array().map(Vec::len), Some(2));
+    let no_out = vlngpt(&["eval", "--checkpoint", run_s, run_s, "--split", "val_seen", "--device", "cpu"]);
+    let err = String::from_utf8_lossy(&no_out.stderr);
+    assert!(!no_out.status.success() && err.contains("--out"), "{err}");
     // a checkpoint evaluated against other features is refused
     let bad = vlngpt(&[
         "eval",
@@ -304,6 +326,55 @@ fn pretrain_then_eval_a_checkpoint() {
     let missing = vlngpt(&["export", "--checkpoint", dir.path().join("nope").to_str().expect("utf-8"), "--out", "x"]);
     let err = String::from_utf8_lossy(&missing.stderr);
     assert!(!missing.status.success() && err.contains("nope"), "{err}");
+}
+
+/// The opt-in clause attention: trains and evaluates with clause vectors, is recorded in the
+/// run's configuration, and is refused where it cannot apply (no clauses to attend over; the
+/// portable export, whose reference forward pass has the paper's scoring only).
+#[test]
+fn clause_attention_trains_and_is_refused_where_it_cannot_apply() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    let cache_s = cache.to_str().expect("utf-8");
+    let run = dir.path().join("run");
+    let run_s = run.to_str().expect("utf-8");
+    let pretrain = |run: &str, clauses: &[&str]| {
+        let mut args = vec![
+            "pretrain",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "12",
+            "--batch-size",
+            "8",
+            "--encoder",
+            "hash",
+            "--hash-dim",
+            "16",
+            "--clause-attention",
+            "--run-dir",
+            run,
+            "--cache-dir",
+            cache_s,
+            "--device",
+            "cpu",
+            "--eval-episodes",
+            "20",
+        ];
+        args.extend_from_slice(clauses);
+        vlngpt(&args)
+    };
+    let out = pretrain(run_s, &["--instruction-clauses", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(json(&run.join("config.json"))["train"]["clause_attention"], 2);
+    assert!(run.join("val_unseen_preds.metrics.json").exists());
+    let lone = dir.path().join("lone");
+    let out = pretrain(lone.to_str().expect("utf-8"), &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--instruction-clauses"), "{err}");
+    let out = vlngpt(&["export", "--checkpoint", run_s, "--out", dir.path().join("bundle").to_str().expect("utf-8")]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("clause_attention"), "{err}");
 }
 
 #[test]

@@ -228,6 +228,14 @@ fn json_error(path: &Path, e: serde_json::Error) -> Error {
 /// existing bundle there is replaced).
 pub fn export_checkpoint(checkpoint_dir: &Path, out_dir: &Path, dtype: ExportDtype) -> Result<ExportSummary> {
     let (state, vs, _model) = checkpoint::load_policy(checkpoint_dir, tch::Device::Cpu)?;
+    if state.policy.clause_attention > 0 {
+        return Err(Error::Checkpoint {
+            path: checkpoint_dir.to_path_buf(),
+            message: "policy.clause_attention: the bundle's reference forward pass (vlngpt_policy.py) has the \
+                      paper's scoring only; a policy with clause attention is not exported"
+                .into(),
+        });
+    }
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let (kind, dtype_name) = match dtype {
         ExportDtype::F32 => (Kind::Float, "float32"),

@@ -132,6 +132,7 @@ impl Pretrainer {
         if let Some(o) = config.observation_embedding {
             policy.observation_embedding = o;
         }
+        policy.clause_attention = config.clause_attention as i64;
         policy.validate()?;
         let identity = RunIdentity {
             data: data_identity(data),

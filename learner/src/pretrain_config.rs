@@ -88,6 +88,11 @@ pub struct PretrainConfig {
     /// draws fall); more parts pad less.
     #[serde(default = "default_length_groups")]
     pub length_groups: usize,
+    /// Beyond the paper (opt-in): the number of clause vectors the instruction embedding
+    /// holds, which each step's state attends over (`PolicyConfig::clause_attention`; 0,
+    /// the default and for runs saved before the setting existed: off).
+    #[serde(default)]
+    pub clause_attention: usize,
     /// Label smoothing of the SAP cross-entropy: this share of each step's target is spread
     /// evenly over the step's valid choices (0: the paper's plain cross-entropy, as before
     /// this setting existed).
@@ -185,6 +190,7 @@ impl PretrainConfig {
             weight_average: 0.0,
             label_smoothing: 0.0,
             length_groups: default_length_groups(),
+            clause_attention: 0,
         }
         .with_iterations(iterations)
     }

@@ -36,6 +36,12 @@ pub struct PolicyConfig {
     /// field is [`ObservationEmbedding::Feature`], what they were trained with).
     #[serde(default)]
     pub observation_embedding: ObservationEmbedding,
+    /// Beyond the paper (opt-in): the number of clause vectors the instruction embedding
+    /// holds side by side, which each step's state output attends over to gate the
+    /// candidates it scores ([`crate::model::ClauseAttention`]). 0 (the default, and for
+    /// policies saved without the field) leaves the paper's scoring as it is.
+    #[serde(default)]
+    pub clause_attention: i64,
 }
 
 /// The observation embedding `o^E` of a view (or candidate) that the instruction gates.
@@ -109,6 +115,7 @@ impl PolicyConfig {
             return_scale: 1.0,
             feature_dropout: 0.0,
             observation_embedding: ObservationEmbedding::FeatureAngle,
+            clause_attention: 0,
         }
     }
 
@@ -137,6 +144,9 @@ impl PolicyConfig {
         }
         if self.text_dim < 1 || self.view_dim < 1 || self.angle_repeat < 1 || self.return_scale <= 0.0 {
             return bad("text_dim, view_dim, angle_repeat and return_scale must be positive");
+        }
+        if self.clause_attention < 0 || (self.clause_attention > 0 && self.text_dim % self.clause_attention != 0) {
+            return bad("clause_attention must be 0 or a number of clauses that divides text_dim");
         }
         Ok(())
     }

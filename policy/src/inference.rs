@@ -193,7 +193,8 @@ impl<'m> IncrementalPolicy<'m> {
             out
         };
         let state_out = out.select(1, 2);
-        let logits = model.action_logits(&state_out, &e.candidates.select(1, 0), &batch.cand_mask.select(1, 0), false);
+        let logits =
+            model.action_logits(&state_out.unsqueeze(1), &e, &batch.text, &batch.cand_mask, false).squeeze_dim(1);
         self.prev_fused = Some(e.fused_candidates.select(1, 0));
         self.prev_timesteps = Some(batch.timesteps.select(1, 0).shallow_clone());
         logits

@@ -116,6 +116,66 @@ impl SapHead {
     }
 }
 
+/// Beyond the paper (opt-in, [`PolicyConfig::clause_attention`]): each step's state output
+/// attends over the instruction's clause vectors; the attended vector `x_t` gates the
+/// candidates' observation embeddings as `x` does (`x_t ⊙ o^E ⊕ angle`), projected to the
+/// transformer's width and added to the candidates f_SAP scores, so the step can match the
+/// part of the instruction it is at against what each candidate shows. STOP gets a
+/// projection of `x_t` itself. Clause slots that are all zeros (missing clauses) are masked.
+#[derive(Debug)]
+pub struct ClauseAttention {
+    clauses: i64,
+    query: nn::Linear,
+    key: nn::Linear,
+    value: nn::Linear,
+    cand_proj: nn::Linear,
+    stop_proj: nn::Linear,
+}
+
+impl ClauseAttention {
+    fn new(p: nn::Path, config: &PolicyConfig) -> Self {
+        let (h, v, vin) = (config.n_embd, config.view_dim, config.view_in());
+        let width = config.text_dim / config.clause_attention;
+        Self {
+            clauses: config.clause_attention,
+            query: nn::linear(&p / "query", h, h, Default::default()),
+            key: nn::linear(&p / "key", width, h, Default::default()),
+            value: nn::linear(&p / "value", width, v, Default::default()),
+            cand_proj: nn::linear(&p / "cand_proj", vin, h, Default::default()),
+            stop_proj: nn::linear(&p / "stop_proj", v, h, Default::default()),
+        }
+    }
+
+    /// What the attended clauses add to each candidate `[B, T, C + 1, H]` (STOP first), from
+    /// state outputs `[B, T, H]`, the instruction embeddings `[B, text_dim]`, the candidates'
+    /// observation embeddings `[B, T, C, V]` and angles `[B, T, C, A]`; `keep` is the
+    /// training's feature-dropout mask of the instruction gate `[B, 1, 1, V]`.
+    fn forward(
+        &self,
+        state_out: &Tensor,
+        text: &Tensor,
+        observed: &Tensor,
+        angles: &Tensor,
+        keep: Option<&Tensor>,
+    ) -> Tensor {
+        let size = state_out.size();
+        let (b, t, h) = (size[0], size[1], size[2]);
+        let clauses = text.view([b, self.clauses, -1]);
+        let present = clauses.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+        let scores =
+            self.query.forward(state_out).matmul(&self.key.forward(&clauses).transpose(1, 2)) / (h as f64).sqrt();
+        let weights = scores.masked_fill(&present.logical_not().unsqueeze(1), MASKED).softmax(-1, Kind::Float);
+        let x_t = weights.matmul(&self.value.forward(&clauses)).view([b, t, 1, -1]);
+        let x_t = match keep {
+            Some(keep) => x_t * keep,
+            None => x_t,
+        };
+        let cands = self.cand_proj.forward(&Tensor::cat(&[&x_t * observed, angles.shallow_clone()], -1));
+        let stop = self.stop_proj.forward(&x_t);
+        Tensor::cat(&[stop, cands], 2)
+    }
+}
+
 /// The policy network.
 #[derive(Debug)]
 pub struct VlnGpt {
@@ -131,6 +191,7 @@ pub struct VlnGpt {
     stop_feature: Tensor,
     cand_proj: nn::Linear,
     sap_head: SapHead,
+    clause_attention: Option<ClauseAttention>,
     transformer: Gpt2,
 }
 
@@ -147,6 +208,10 @@ pub struct StepEmbeddings {
     pub candidates: Tensor,
     /// Fused candidates `[B, T, C + 1, V + A]`, for embedding an action chosen later.
     pub fused_candidates: Tensor,
+    /// With [`PolicyConfig::clause_attention`]: the candidates' observation embeddings
+    /// `[B, T, C, V]`, their angles `[B, T, C, A]` and the feature-dropout mask of the
+    /// instruction gate, if any, which the attended clauses gate when scoring.
+    pub observed_candidates: Option<(Tensor, Tensor, Option<Tensor>)>,
 }
 
 impl VlnGpt {
@@ -171,6 +236,8 @@ impl VlnGpt {
             stop_feature: p.var("stop_feature", &[vin], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
             cand_proj: nn::linear(p / "cand_proj", vin, h, Default::default()),
             sap_head: SapHead::new(p / "sap_head", h, config.dropout),
+            clause_attention: (config.clause_attention > 0)
+                .then(|| ClauseAttention::new(p / "clause_attention", config)),
             transformer: Gpt2::new(p / "transformer", config),
         }
     }
@@ -214,11 +281,11 @@ impl VlnGpt {
         let (b, t) = (size[0], size[1]);
         let x = self.text_vector(&batch.text).view([b, 1, 1, -1]);
         let p = self.config.feature_dropout;
-        let x = if train && p > 0.0 {
-            let keep = Tensor::empty(x.size(), (Kind::Float, x.device())).bernoulli_float_(1.0 - p) / (1.0 - p);
-            x * keep
-        } else {
-            x
+        let keep = (train && p > 0.0)
+            .then(|| Tensor::empty(x.size(), (Kind::Float, x.device())).bernoulli_float_(1.0 - p) / (1.0 - p));
+        let x = match &keep {
+            Some(keep) => x * keep,
+            None => x,
         };
         // panorama: x ⊙ o^E_i ⊕ angle_i, pooled by attention and mean
         let views = self.observe(&batch.views, &batch.view_angles);
@@ -228,8 +295,10 @@ impl VlnGpt {
         let mean = fused.mean_dim(2, false, Kind::Float);
         let state_in = Tensor::cat(&[attended, mean], -1);
         // candidates: STOP first
-        let cands = self.observe(&batch.cand_feats, &batch.cand_angles);
-        let cands = Tensor::cat(&[&x * cands, batch.cand_angles.shallow_clone()], -1);
+        let observed = self.observe(&batch.cand_feats, &batch.cand_angles);
+        let cands = Tensor::cat(&[&x * &observed, batch.cand_angles.shallow_clone()], -1);
+        let observed_candidates =
+            self.clause_attention.as_ref().map(|_| (observed, batch.cand_angles.shallow_clone(), keep));
         let vin = self.config.view_in();
         let stop = self.stop_feature.view([1, 1, 1, vin]).expand([b, t, 1, vin], false);
         let fused_candidates = Tensor::cat(&[stop, cands], 2);
@@ -241,7 +310,7 @@ impl VlnGpt {
         let returns = self.embed_return.forward(&(batch.returns.unsqueeze(-1) / self.config.return_scale)) + &time;
         let states = self.embed_state.forward(&state_in) + &time;
         let actions = self.embed_action.forward(&chosen) + &time;
-        StepEmbeddings { returns, states, actions, candidates, fused_candidates }
+        StepEmbeddings { returns, states, actions, candidates, fused_candidates, observed_candidates }
     }
 
     /// The action token of a fused candidate `[B, V + A]` taken at `timesteps` `[B]`.
@@ -274,9 +343,24 @@ impl VlnGpt {
         self.transformer.forward(tokens, past, bias, train)
     }
 
-    /// Candidate logits `[.., C + 1]` from state outputs `[.., H]` and candidates
-    /// `[.., C + 1, H]`, masked by `mask` `[.., C + 1]`.
-    pub fn action_logits(&self, state_out: &Tensor, candidates: &Tensor, mask: &Tensor, train: bool) -> Tensor {
+    /// Candidate logits `[B, T, C + 1]` from state outputs `[B, T, H]` and the steps'
+    /// embeddings `e` (their candidates; with [`PolicyConfig::clause_attention`] also what
+    /// the attended clauses add, from the instruction embeddings `text` `[B, text_dim]`),
+    /// masked by `mask` `[B, T, C + 1]`.
+    pub fn action_logits(
+        &self,
+        state_out: &Tensor,
+        e: &StepEmbeddings,
+        text: &Tensor,
+        mask: &Tensor,
+        train: bool,
+    ) -> Tensor {
+        let candidates = match (&self.clause_attention, &e.observed_candidates) {
+            (Some(attention), Some((observed, angles, keep))) => {
+                &e.candidates + attention.forward(state_out, text, observed, angles, keep.as_ref())
+            }
+            _ => e.candidates.shallow_clone(),
+        };
         let scores = self.sap_head.forward(&(state_out.unsqueeze(-2) * candidates), train);
         scores.masked_fill(&mask.logical_not(), MASKED)
     }
@@ -291,7 +375,7 @@ impl VlnGpt {
         let bias = causal_bias(&valid, 3 * t);
         let (out, _) = self.transform(&tokens, &[], &bias, train);
         let state_out = out.view([b, t, 3, h]).select(2, 1);
-        self.action_logits(&state_out, &e.candidates, &batch.cand_mask, train)
+        self.action_logits(&state_out, &e, &batch.text, &batch.cand_mask, train)
     }
 }
 

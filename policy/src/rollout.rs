@@ -3,6 +3,10 @@
 //! (see [`vlngpt_common::returns`]). Greedy for evaluation, sampled for exploration. Produces
 //! official-format predictions, metrics and the trajectories.
 //!
+//! [`rollout_ensemble`] drives several policies over the same inputs and acts on the mean of
+//! their action probabilities (an ensemble of independently trained policies); [`rollout`]
+//! is the one-policy case.
+//!
 //! Goal-blind by construction: the policy's inputs at each decision are the instruction
 //! embedding, the observations (view features at the viewpoints visited), the agent's own
 //! previous actions and timesteps, and the constant target. The simulator's rewards and
@@ -14,6 +18,7 @@ use std::sync::Arc;
 
 use tch::{Device, Tensor};
 
+use super::config::PolicyConfig;
 use super::inference::{ActionDistribution, IncrementalPolicy};
 use super::model::VlnGpt;
 use super::observation::{action_of_index, collate, Behaviour, StepRecord, Trajectory, Window};
@@ -60,6 +65,55 @@ pub fn rollout(
     config: &RolloutConfig,
     device: Device,
 ) -> Result<RolloutResult> {
+    rollout_ensemble(&[model], episodes, texts, features, config, device)
+}
+
+/// The first input setting in which `b` differs from `a` (what [`collate`] builds a step's
+/// inputs from), or `None` when one batch of inputs serves both.
+pub fn input_mismatch(a: &PolicyConfig, b: &PolicyConfig) -> Option<&'static str> {
+    if a.text_dim != b.text_dim {
+        Some("text_dim")
+    } else if a.view_dim != b.view_dim {
+        Some("view_dim")
+    } else if a.angle_repeat != b.angle_repeat {
+        Some("angle_repeat")
+    } else {
+        None
+    }
+}
+
+/// The ensemble's log-probabilities `[B, C + 1]`: the log of the members' mean probability
+/// of each choice, from their log-probabilities (each `[B, C + 1]`). With one member, its own.
+pub fn mean_log_probs(members: &[Tensor]) -> Tensor {
+    match members {
+        [one] => one.shallow_clone(),
+        _ => Tensor::stack(members, 0).logsumexp([0], false) - (members.len() as f64).ln(),
+    }
+}
+
+/// Rolls the ensemble `models` out once over every episode: at every step each member sees
+/// the same inputs (its own history of them) and the action is chosen from the mean of their
+/// probabilities ([`mean_log_probs`]). The members must take the same inputs
+/// ([`input_mismatch`]); with one member this is [`rollout`].
+pub fn rollout_ensemble(
+    models: &[&VlnGpt],
+    episodes: &[Arc<NavEpisode>],
+    texts: &HashMap<String, Vec<f32>>,
+    features: &FeatureStore,
+    config: &RolloutConfig,
+    device: Device,
+) -> Result<RolloutResult> {
+    let Some(model) = models.first() else {
+        return Err(Error::invalid("<policies>", "an ensemble needs at least one policy"));
+    };
+    for (i, other) in models.iter().enumerate().skip(1) {
+        if let Some(field) = input_mismatch(model.config(), other.config()) {
+            return Err(Error::invalid(
+                "<policies>",
+                format!("policy {i} of the ensemble takes other inputs than policy 0: {field} differs"),
+            ));
+        }
+    }
     if episodes.is_empty() {
         return Ok(RolloutResult::default());
     }
@@ -70,7 +124,8 @@ pub fn rollout(
     let index_of: HashMap<&str, usize> =
         episodes.iter().enumerate().map(|(i, e)| (e.episode.instr_id.as_str(), i)).collect();
     let zeros = vec![0f32; model.config().text_dim as usize];
-    let mut policy = IncrementalPolicy::new(model, batch, device);
+    let mut policies: Vec<IncrementalPolicy> =
+        models.iter().map(|m| IncrementalPolicy::new(m, batch, device)).collect();
     // The conditioning return: constant, the same for every slot and step.
     let returns = vec![[config.target_return]; batch];
     let mut timestep = vec![0i64; batch];
@@ -115,8 +170,10 @@ pub fn rollout(
             });
         }
         let inputs = collate(&windows, features, model.config(), device)?;
-        let logits = policy.step(&inputs, &Tensor::from_slice(&prev).to_device(device));
-        let dist = ActionDistribution::from_logits(&logits);
+        let prev_t = Tensor::from_slice(&prev).to_device(device);
+        let members: Vec<Tensor> =
+            policies.iter_mut().map(|p| ActionDistribution::from_logits(&p.step(&inputs, &prev_t)).log_probs).collect();
+        let dist = ActionDistribution { log_probs: mean_log_probs(&members) };
         let chosen = if config.greedy { dist.greedy() } else { dist.sample() };
         let log_probs = Vec::<f32>::try_from(dist.log_prob(&chosen).to_device(Device::Cpu))?;
         let entropies = Vec::<f32>::try_from(dist.entropy().to_device(Device::Cpu))?;
@@ -159,11 +216,33 @@ pub fn rollout(
             timestep[slot] = 0;
             resets.push(slot);
         }
-        policy.reset_rows(&resets);
+        for policy in &mut policies {
+            policy.reset_rows(&resets);
+        }
     }
     Ok(RolloutResult {
         predictions: predictions.into_iter().flatten().collect(),
         metrics: metrics.into_iter().flatten().collect(),
         trajectories: trajectories.into_iter().flatten().collect(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use tch::{Kind, Tensor};
+
+    use super::mean_log_probs;
+
+    #[test]
+    fn the_ensemble_takes_the_mean_of_its_members_probabilities() {
+        let a = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.8]).view([2, 2]).log();
+        let b = Tensor::from_slice(&[0.9f32, 0.1, 0.6, 0.4]).view([2, 2]).log();
+        let mean = Vec::<f32>::try_from(mean_log_probs(&[a.shallow_clone(), b]).exp().view([-1])).expect("floats");
+        for (got, want) in mean.iter().zip([0.7f32, 0.3, 0.4, 0.6]) {
+            assert!((got - want).abs() < 1e-6, "{mean:?}");
+        }
+        // one member: its own log-probabilities, unchanged
+        let alone = mean_log_probs(std::slice::from_ref(&a));
+        assert_eq!((&alone - &a).abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
 }

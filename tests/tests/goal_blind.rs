@@ -11,7 +11,8 @@ use vlngpt_common::metrics::Summary;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_policy::config::Preset;
-use vlngpt_policy::rollout::{rollout, RolloutConfig};
+use vlngpt_policy::model::VlnGpt;
+use vlngpt_policy::rollout::{rollout, rollout_ensemble, RolloutConfig};
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_policy::text::TextEncoder;
 use vlngpt_tests::{embed_all, small_embedded};
@@ -31,16 +32,19 @@ fn moved_goal(e: &Arc<NavEpisode>) -> Arc<NavEpisode> {
     Arc::new(NavEpisode::new(episode, scene.clone(), path))
 }
 
-#[test]
-fn trajectories_do_not_depend_on_the_goal() {
-    let data = small_embedded(6, 2, 32);
-    let encoder = HashEncoder::new(64);
-    let texts = embed_all(&data, &encoder);
+/// A tiny policy pre-trained for 150 steps with `seed`.
+fn pretrained(
+    data: &vlngpt_common::dataset::NavData,
+    texts: &std::collections::HashMap<String, Vec<f32>>,
+    encoder: &HashEncoder,
+    seed: u64,
+) -> Pretrainer {
     let mut config = PretrainConfig::for_preset(Preset::Tiny).with_iterations(150);
     config.batch_size = 32;
     config.eval_every = 0;
+    config.seed = seed;
     let mut run = Pretrainer::new(
-        &data,
+        data,
         texts.clone(),
         &encoder.identity(),
         config,
@@ -50,8 +54,11 @@ fn trajectories_do_not_depend_on_the_goal() {
     .expect("run");
     let dir = tempfile::tempdir().expect("tempdir");
     run.run(dir.path(), false).expect("trains");
+    run
+}
 
-    let episodes = data.episodes("val_unseen").expect("episodes");
+/// Every episode with its goal moved ([`moved_goal`]); checks that nearly all moved far.
+fn moved_goals(episodes: &[Arc<NavEpisode>]) -> Vec<Arc<NavEpisode>> {
     let moved: Vec<Arc<NavEpisode>> = episodes.iter().map(moved_goal).collect();
     let far: usize = episodes
         .iter()
@@ -59,6 +66,17 @@ fn trajectories_do_not_depend_on_the_goal() {
         .filter(|(a, b)| a.scene.paths.distance(a.goal().expect("goal"), b.goal().expect("goal")) > 3.0)
         .count();
     assert!(far * 10 >= episodes.len() * 9, "only {far} of {} goals moved beyond 3 m", episodes.len());
+    moved
+}
+
+#[test]
+fn trajectories_do_not_depend_on_the_goal() {
+    let data = small_embedded(6, 2, 32);
+    let encoder = HashEncoder::new(64);
+    let texts = embed_all(&data, &encoder);
+    let run = pretrained(&data, &texts, &encoder, 0);
+    let episodes = data.episodes("val_unseen").expect("episodes");
+    let moved = moved_goals(&episodes);
     let features = data.features.clone().expect("features");
     for greedy in [true, false] {
         let roll = |eps: &[Arc<NavEpisode>]| {
@@ -89,6 +107,52 @@ fn trajectories_do_not_depend_on_the_goal() {
         assert!((a.ne - b.ne).abs() > 1.0, "greedy={greedy}: NE {:.2} vs {:.2}", a.ne, b.ne);
         eprintln!("greedy={greedy}: {} identical trajectories; NE {:.2} -> {:.2}", episodes.len(), a.ne, b.ne);
     }
+}
+
+/// An ensemble of two policies (the mean of their action probabilities) is as goal-blind as
+/// each of them, an ensemble of one policy with itself acts as that policy does, and
+/// policies that take other inputs are refused, naming the setting.
+#[test]
+fn an_ensemble_is_goal_blind_and_averages_its_members() {
+    let data = small_embedded(6, 2, 32);
+    let encoder = HashEncoder::new(64);
+    let texts = embed_all(&data, &encoder);
+    let (a, b) = (pretrained(&data, &texts, &encoder, 0), pretrained(&data, &texts, &encoder, 1));
+    let episodes = data.episodes("val_unseen").expect("episodes");
+    let moved = moved_goals(&episodes);
+    let features = data.features.clone().expect("features");
+    let config =
+        RolloutConfig { batch_size: 16, target_return: a.target_return, greedy: true, sim: a.sim, zero_text: false };
+    let roll = |models: &[&VlnGpt], eps: &[Arc<NavEpisode>]| {
+        tch::no_grad(|| rollout_ensemble(models, eps, &texts, &features, &config, Device::Cpu)).expect("rollout")
+    };
+    let both = [a.model(), b.model()];
+    let (original, blind) = (roll(&both, &episodes), roll(&both, &moved));
+    let differing =
+        original.predictions.iter().zip(&blind.predictions).filter(|(x, y)| x.trajectory != y.trajectory).count();
+    assert_eq!(differing, 0, "{differing} of {} ensemble trajectories changed with the goal", episodes.len());
+    // the members disagree somewhere, so the ensemble is not one of them in disguise
+    let alone = |m: &VlnGpt| roll(&[m], &episodes);
+    let (only_a, only_b) = (alone(a.model()), alone(b.model()));
+    let disagree =
+        only_a.predictions.iter().zip(&only_b.predictions).filter(|(x, y)| x.trajectory != y.trajectory).count();
+    assert!(disagree > 0, "two seeds' policies act alike on every episode");
+    // one policy twice: the mean of equal probabilities is that probability
+    let twice = roll(&[a.model(), a.model()], &episodes);
+    for (x, y) in twice.trajectories.iter().zip(&only_a.trajectories) {
+        assert_eq!(x.steps, y.steps);
+        for (p, q) in x.behaviour.iter().zip(&y.behaviour) {
+            assert!((p.log_prob - q.log_prob).abs() < 1e-5, "log-probabilities {} and {}", p.log_prob, q.log_prob);
+        }
+    }
+    // a policy fed other angle features cannot share the members' inputs
+    let mut other = a.model().config().clone();
+    other.angle_repeat += 1;
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let odd = VlnGpt::new(&vs.root(), &other);
+    let err = rollout_ensemble(&[a.model(), &odd], &episodes, &texts, &features, &config, Device::Cpu)
+        .expect_err("other inputs are refused");
+    assert!(err.to_string().contains("angle_repeat"), "{err}");
 }
 
 /// Noisy-teacher rollouts (pre-training data covering the returns exploration produces):

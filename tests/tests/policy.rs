@@ -132,7 +132,19 @@ fn tensor_names_follow_hf_gpt2() {
 
 #[test]
 fn incremental_decoding_equals_full_forward_with_resets_and_sliding_window() {
-    let c = config(4);
+    incremental_equals_full(config(4));
+}
+
+/// The same with the opt-in clause attention (the instruction as 2 clause vectors of 4).
+#[test]
+fn incremental_decoding_equals_full_forward_with_clause_attention() {
+    let mut c = config(4);
+    c.clause_attention = 2;
+    c.validate().expect("2 clauses divide text_dim 8");
+    incremental_equals_full(c);
+}
+
+fn incremental_equals_full(c: PolicyConfig) {
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), &c);
     // Row 0: one 7-step episode (slides past K = 4). Row 1: 2 steps, then a 5-step episode.

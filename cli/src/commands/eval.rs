@@ -1,22 +1,29 @@
 //! `vlngpt eval`: greedy rollouts of a checkpoint on a split, conditioned on the
 //! checkpoint's evaluation target return; prints the metrics table and writes the
-//! official-format predictions and the metrics.
+//! official-format predictions and the metrics. Several checkpoints (`--checkpoint A B C`)
+//! are evaluated as one ensemble: each step's action from the mean of their action
+//! probabilities. They must share the features, the text encoder, the simulator settings
+//! and the target return; the output directory must be given and gets `ensemble.json`,
+//! the members.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Args;
+use serde::Serialize;
+use tch::nn::VarStore;
 use vlngpt_common::metrics::{format_table, Summary};
 use vlngpt_common::predictions::write_predictions;
 use vlngpt_common::r2r::Episode;
-use vlngpt_learner::checkpoint::load_policy;
+use vlngpt_learner::checkpoint::{load_policy, CheckpointState};
 use vlngpt_learner::pretrain::{data_identity, feature_identity};
-use vlngpt_policy::rollout::{rollout, RolloutConfig};
+use vlngpt_policy::model::VlnGpt;
+use vlngpt_policy::rollout::{input_mismatch, rollout_ensemble, RolloutConfig};
 use vlngpt_policy::text::cache::embed_episodes;
 
 use super::encoder::{DeviceChoice, EncoderArgs};
-use super::{write_metrics, DataArgs};
+use super::{write_json, write_metrics, DataArgs};
 
 /// Arguments of `vlngpt eval`.
 #[derive(Debug, Args)]
@@ -24,13 +31,14 @@ pub struct EvalArgs {
     /// Where the episodes come from.
     #[command(flatten)]
     pub data: DataArgs,
-    /// Checkpoint directory (or a run directory: its latest checkpoint).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+    /// Checkpoint directory (or a run directory: its latest checkpoint); several are
+    /// evaluated as one ensemble (the mean of their action probabilities).
+    #[arg(long, num_args = 1.., required = true)]
+    pub checkpoint: Vec<PathBuf>,
     /// Split to evaluate.
     #[arg(long, default_value = "val_unseen")]
     pub split: String,
-    /// Output directory (default: the checkpoint directory).
+    /// Output directory (default: the checkpoint directory; required for an ensemble).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// sentence-transformers model directory, when the checkpoint used `minilm`.
@@ -50,23 +58,72 @@ pub struct EvalArgs {
     pub device: DeviceChoice,
 }
 
+/// One member of an ensemble in `ensemble.json`.
+#[derive(Debug, Serialize)]
+struct Member {
+    checkpoint: PathBuf,
+    step: i64,
+}
+
 /// Runs the command.
 pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let device = args.device.device()?;
-    let dir = vlngpt_learner::pretrain::latest_checkpoint(&args.checkpoint).unwrap_or_else(|| args.checkpoint.clone());
-    let (state, _vs, model) = load_policy(&dir, device).with_context(|| format!("loading {}", dir.display()))?;
+    let out = match (&args.out, args.checkpoint.as_slice()) {
+        (Some(out), _) => Some(out.clone()),
+        (None, [_]) => None,
+        (None, _) => {
+            bail!("an ensemble of {} checkpoints needs --out (where its evaluation goes)", args.checkpoint.len())
+        }
+    };
     let data = args.data.load()?;
     let features = data.features.clone().context("the data source has no view features (use --features)")?;
-    if !vlngpt_learner::pretrain::features_match(&state.identity.features, &feature_identity(&features)) {
-        bail!(
-            "features differ from the checkpoint's: '{}' vs '{}'",
-            feature_identity(&features),
-            state.identity.features
-        );
+    let mut members: Vec<(PathBuf, CheckpointState, VarStore, VlnGpt)> = Vec::with_capacity(args.checkpoint.len());
+    for path in &args.checkpoint {
+        let dir = vlngpt_learner::pretrain::latest_checkpoint(path).unwrap_or_else(|| path.clone());
+        let (state, vs, model) = load_policy(&dir, device).with_context(|| format!("loading {}", dir.display()))?;
+        if !vlngpt_learner::pretrain::features_match(&state.identity.features, &feature_identity(&features)) {
+            bail!(
+                "{}: features differ from the checkpoint's: '{}' vs '{}'",
+                dir.display(),
+                feature_identity(&features),
+                state.identity.features
+            );
+        }
+        if data_identity(&data) != state.identity.data {
+            tracing::warn!(checkpoint = %dir.display(), trained_on = %state.identity.data, now = %data_identity(&data), "evaluating on a different data source than trained on");
+        }
+        if let Some((first, first_state, _, first_model)) = members.first() {
+            let differs = |what: &str, a: &dyn std::fmt::Debug, b: &dyn std::fmt::Debug| {
+                anyhow::anyhow!(
+                    "{} and {} cannot be one ensemble: their {what} differ ({a:?} vs {b:?})",
+                    first.display(),
+                    dir.display()
+                )
+            };
+            if state.identity.encoder != first_state.identity.encoder {
+                return Err(differs("text encoders", &first_state.identity.encoder, &state.identity.encoder));
+            }
+            if state.sim != first_state.sim {
+                return Err(differs("simulator settings", &first_state.sim, &state.sim));
+            }
+            if args.target_return.is_none() && state.target_return != first_state.target_return {
+                return Err(differs(
+                    "target returns (give --target-return)",
+                    &first_state.target_return,
+                    &state.target_return,
+                ));
+            }
+            if let Some(field) = input_mismatch(first_model.config(), model.config()) {
+                bail!(
+                    "{} and {} cannot be one ensemble: their policies take other inputs ({field} differs)",
+                    first.display(),
+                    dir.display()
+                );
+            }
+        }
+        members.push((dir, state, vs, model));
     }
-    if data_identity(&data) != state.identity.data {
-        tracing::warn!(checkpoint = %state.identity.data, now = %data_identity(&data), "evaluating on a different data source than trained on");
-    }
+    let (dir, state) = (&members[0].0, &members[0].1);
     let encoder = EncoderArgs::from_identity(&state.identity.encoder, args.model_dir.clone(), args.vectors.clone())?;
     let episodes = data.episodes(&args.split)?;
     let refs: Vec<&Episode> = episodes.iter().map(|e| &e.episode).collect();
@@ -78,8 +135,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         sim: state.sim,
         zero_text: false,
     };
-    let result = rollout(&model, &episodes, &texts, &features, &config, device)?;
-    let out = args.out.clone().unwrap_or_else(|| dir.clone());
+    let models: Vec<&VlnGpt> = members.iter().map(|m| &m.3).collect();
+    let result = rollout_ensemble(&models, &episodes, &texts, &features, &config, device)?;
+    let out = out.unwrap_or_else(|| dir.clone());
+    if members.len() > 1 {
+        let listed: Vec<Member> = members.iter().map(|m| Member { checkpoint: m.0.clone(), step: m.1.step }).collect();
+        write_json(&out.join("ensemble.json"), &listed)?;
+    }
     let preds = out.join(format!("{}_preds.json", args.split));
     write_predictions(&preds, &result.predictions)?;
     println!("predictions written to {}", preds.display());
@@ -88,7 +150,11 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let summary = Summary::from_episodes(&result.metrics);
-    print!("{}", format_table(&[(format!("{} (step {})", args.split, state.step), summary.clone())]));
+    let label = match members.as_slice() {
+        [one] => format!("{} (step {})", args.split, one.1.step),
+        _ => format!("{} (ensemble of {})", args.split, members.len()),
+    };
+    print!("{}", format_table(&[(label, summary.clone())]));
     write_metrics(
         &out.join(format!("{}_preds.metrics.json", args.split)),
         &args.split,

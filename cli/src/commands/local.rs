@@ -129,7 +129,7 @@ fn pretrain_stage(
             if let Some(e) = args.pretrain_eval_every {
                 config.eval_every = e;
             }
-            args.windows.apply(&mut config);
+            args.windows.apply(&mut config, args.encoder.instruction_clauses)?;
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
             Pretrainer::new(data, texts.clone(), identity, config, vlngpt_common::sim::SimConfig::default(), device)?
         }
@@ -252,7 +252,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "windows": pretrain.windows, "perturbed_fraction": pretrain.perturbed_fraction,
             "perturb_noise": pretrain.perturb_noise, "perturbed_relabel": pretrain.perturbed_relabel.name(),
             "perturbed_labels": pretrain.perturbed_labels, "perturbed_rollouts": pretrain.perturbed_rollouts,
-            "length_groups": pretrain.length_groups,
+            "length_groups": pretrain.length_groups, "clause_attention": pretrain.clause_attention,
             "label_smoothing": pretrain.label_smoothing,
             "weight_decay": pretrain.weight_decay,
             "observation_embedding": state.policy.observation_embedding,

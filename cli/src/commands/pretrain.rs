@@ -73,11 +73,23 @@ pub struct WindowArgs {
     /// the whole batch at once).
     #[arg(long, default_value_t = PretrainConfig::for_preset(Preset::Small).length_groups)]
     pub length_groups: usize,
+    /// Beyond the paper (opt-in): each step's state output attends over the instruction's
+    /// clause vectors, and the attended vector gates the candidates it scores as the whole
+    /// instruction gates them (needs `--instruction-clauses N`).
+    #[arg(long)]
+    pub clause_attention: bool,
 }
 
 impl WindowArgs {
-    /// Sets these choices in a pre-training configuration.
-    pub fn apply(&self, config: &mut PretrainConfig) {
+    /// Sets these choices in a pre-training configuration; `instruction_clauses` is the
+    /// encoder's clause count (0 for a single vector), which `--clause-attention` needs.
+    pub fn apply(&self, config: &mut PretrainConfig, instruction_clauses: usize) -> anyhow::Result<()> {
+        if self.clause_attention {
+            if instruction_clauses == 0 {
+                anyhow::bail!("--clause-attention needs --instruction-clauses N (the clause vectors it attends over)");
+            }
+            config.clause_attention = instruction_clauses;
+        }
         config.windows = self.windows;
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
@@ -103,6 +115,7 @@ impl WindowArgs {
             config.weight_decay = decay;
         }
         config.length_groups = self.length_groups;
+        Ok(())
     }
 }
 
@@ -186,7 +199,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
             if let Some(n) = args.iterations {
                 config = config.with_iterations(n);
             }
-            args.windows.apply(&mut config);
+            args.windows.apply(&mut config, args.encoder.instruction_clauses)?;
             if let Some(lr) = args.lr {
                 config.lr = lr;
             }

@@ -119,6 +119,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         "perturb_noise",
         "perturbed_rollouts",
         "length_groups",
+        "clause_attention",
     ] {
         for v in [&config, &config["train"]] {
             if v.get(k).is_some_and(|x| *x != default_train[k]) {
