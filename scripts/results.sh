@@ -200,6 +200,9 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
+  paired "R2R objects-ahead: the three DART seeds of runs/s32 (r2r-oa-dart-s0, -s1, -s2) as one ensemble (vlngpt eval --checkpoint S0 S1 S2 --out runs/s34/ens-dart-s012: each step's action from the mean of their action probabilities), against each member, then against the members pooled (per episode, the members' success averaged)" \
+    runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012 \
+    --pool runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012
   section "R2R objects-ahead, DART variants on seed 0 (runs/s33), against DART at its first settings (runs/s32/r2r-oa-dart-s0: --perturbed-fraction 0.3, one noisy-teacher rollout per train episode, 1500 steps): half the windows from four rollouts per train episode (dart-f05-r4-s0: --perturbed-fraction 0.5 --perturbed-rollouts 4), the same for 3000 steps (dart-f05-r4-i3000-s0), and the first settings with the neighbours' objects at weight 1 instead of 0.5 (dart-ahead1-s0: features built with --ahead-weight 1). All one libtorch thread, two runs side by side, --length-groups 4" \
     runs/s32/r2r-oa-dart-s0 runs/s33/dart-f05-r4-s0 runs/s33/dart-f05-r4-i3000-s0 runs/s33/dart-ahead1-s0 --against runs/s32/r2r-oa-dart-s0
   sap_curve "R2R objects-ahead, DART variants: train against val_unseen SAP accuracy as they train (the runs of the section above)" \

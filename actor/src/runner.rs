@@ -282,6 +282,7 @@ pub async fn run(
                 greedy: false,
                 sim: p.manifest.sim,
                 zero_text: false,
+                progress: false,
             };
             let result = tch::no_grad(|| rollout(&p.model, &chunk, &texts, &features, &rollout_config, Device::Cpu))?;
             let mut steps = 0u64;

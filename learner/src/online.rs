@@ -633,6 +633,7 @@ impl OnlineTrainer {
             greedy: true,
             sim: self.sim(),
             zero_text: false,
+            progress: false,
         };
         let result =
             tch::no_grad(|| rollout(&self.model, &episodes[..n], &self.texts, &self.features, &config, self.device))?;

@@ -27,6 +27,7 @@ use vlngpt_common::batch_env::{BatchEnv, BatchEnvConfig, EpisodeOrder};
 use vlngpt_common::features::FeatureStore;
 use vlngpt_common::metrics::{EpisodeMetrics, SplLength};
 use vlngpt_common::predictions::Prediction;
+use vlngpt_common::progress::progress_bar;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_common::sim::{Action, SimConfig};
 
@@ -43,6 +44,8 @@ pub struct RolloutConfig {
     pub sim: SimConfig,
     /// Replace every instruction embedding by zeros (ablation: is language used?).
     pub zero_text: bool,
+    /// Show how many episodes are done (a bar on a terminal, log lines elsewhere).
+    pub progress: bool,
 }
 
 /// What a rollout produced, in episode order.
@@ -136,6 +139,7 @@ pub fn rollout_ensemble(
     let mut metrics: Vec<Option<EpisodeMetrics>> = vec![None; episodes.len()];
     let mut trajectories: Vec<Option<Trajectory>> = vec![None; episodes.len()];
     let mut actions = vec![Action::Stop; batch];
+    let bar = progress_bar(episodes.len() as u64, "episodes", "", config.progress);
     while !env.is_exhausted() {
         let stand_in = env.slots().iter().flatten().next().ok_or_else(|| Error::invalid_action("no active slot"))?;
         let mut records = Vec::with_capacity(batch);
@@ -207,6 +211,7 @@ pub fn rollout_ensemble(
         // never grow a history that would slide the window.
         let mut resets: Vec<usize> =
             env.slots().iter().enumerate().filter(|(_, s)| s.is_none()).map(|(i, _)| i).collect();
+        bar.inc(finished.len() as u64);
         for (slot, i, episode) in finished {
             trajectories[i] = Some(Trajectory {
                 episode,
@@ -220,6 +225,7 @@ pub fn rollout_ensemble(
             policy.reset_rows(&resets);
         }
     }
+    bar.finish_and_clear();
     Ok(RolloutResult {
         predictions: predictions.into_iter().flatten().collect(),
         metrics: metrics.into_iter().flatten().collect(),

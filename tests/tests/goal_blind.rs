@@ -86,6 +86,7 @@ fn trajectories_do_not_depend_on_the_goal() {
                 greedy,
                 sim: run.sim,
                 zero_text: false,
+                progress: false,
             };
             // sampling draws from libtorch's global generator: the same seed for both
             tch::manual_seed(11);
@@ -122,7 +123,7 @@ fn an_ensemble_is_goal_blind_and_averages_its_members() {
     let moved = moved_goals(&episodes);
     let features = data.features.clone().expect("features");
     let config =
-        RolloutConfig { batch_size: 16, target_return: a.target_return, greedy: true, sim: a.sim, zero_text: false };
+        RolloutConfig { batch_size: 16, target_return: a.target_return, greedy: true, sim: a.sim, zero_text: false, progress: false };
     let roll = |models: &[&VlnGpt], eps: &[Arc<NavEpisode>]| {
         tch::no_grad(|| rollout_ensemble(models, eps, &texts, &features, &config, Device::Cpu)).expect("rollout")
     };

@@ -134,6 +134,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         greedy: true,
         sim: state.sim,
         zero_text: false,
+        progress: true,
     };
     let models: Vec<&VlnGpt> = members.iter().map(|m| &m.3).collect();
     let result = rollout_ensemble(&models, &episodes, &texts, &features, &config, device)?;
