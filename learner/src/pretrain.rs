@@ -456,8 +456,14 @@ impl Pretrainer {
     pub fn rollouts(&self, split: &str, limit: Option<usize>, zero_text: bool) -> Result<RolloutResult> {
         let Some((episodes, _)) = self.val.get(split) else { return Ok(RolloutResult::default()) };
         let episodes = &episodes[..limit.unwrap_or(episodes.len()).min(episodes.len())];
-        let config =
-            RolloutConfig { batch_size: 64, target_return: self.target_return, greedy: true, sim: self.sim, zero_text, progress: false };
+        let config = RolloutConfig {
+            batch_size: 64,
+            target_return: self.target_return,
+            greedy: true,
+            sim: self.sim,
+            zero_text,
+            progress: false,
+        };
         Ok(rollout(&self.model, episodes, &self.texts, &self.features, &config, self.device)?)
     }
 

@@ -122,8 +122,14 @@ fn an_ensemble_is_goal_blind_and_averages_its_members() {
     let episodes = data.episodes("val_unseen").expect("episodes");
     let moved = moved_goals(&episodes);
     let features = data.features.clone().expect("features");
-    let config =
-        RolloutConfig { batch_size: 16, target_return: a.target_return, greedy: true, sim: a.sim, zero_text: false, progress: false };
+    let config = RolloutConfig {
+        batch_size: 16,
+        target_return: a.target_return,
+        greedy: true,
+        sim: a.sim,
+        zero_text: false,
+        progress: false,
+    };
     let roll = |models: &[&VlnGpt], eps: &[Arc<NavEpisode>]| {
         tch::no_grad(|| rollout_ensemble(models, eps, &texts, &features, &config, Device::Cpu)).expect("rollout")
     };
