@@ -375,6 +375,44 @@ fn clause_attention_trains_and_is_refused_where_it_cannot_apply() {
     let out = vlngpt(&["export", "--checkpoint", run_s, "--out", dir.path().join("bundle").to_str().expect("utf-8")]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("clause_attention"), "{err}");
+    // an ensemble of policies trained with other text encoders is refused, naming both
+    let other = dir.path().join("other");
+    let other_s = other.to_str().expect("utf-8");
+    ok(&[
+        "pretrain",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "4",
+        "--batch-size",
+        "8",
+        "--encoder",
+        "hash",
+        "--hash-dim",
+        "8",
+        "--run-dir",
+        other_s,
+        "--cache-dir",
+        cache_s,
+        "--device",
+        "cpu",
+        "--eval-episodes",
+        "4",
+    ]);
+    let out = vlngpt(&[
+        "eval",
+        "--checkpoint",
+        run_s,
+        other_s,
+        "--out",
+        dir.path().join("ensemble").to_str().expect("utf-8"),
+        "--cache-dir",
+        cache_s,
+        "--device",
+        "cpu",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("text encoders") && err.contains("other"), "{err}");
 }
 
 #[test]

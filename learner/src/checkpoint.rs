@@ -428,10 +428,10 @@ fn read_state_file(dir: &Path) -> Result<(CheckpointState, Option<PretrainState>
         version: u32,
     }
     match serde_json::from_slice::<Version>(&bytes).map_err(bad)?.version {
-        CHECKPOINT_VERSION => Ok((serde_json::from_slice(&bytes).map_err(bad)?, None)),
+        CHECKPOINT_VERSION => Ok((validated(dir, serde_json::from_slice(&bytes).map_err(bad)?)?, None)),
         2 => {
             let (state, pretrain) = serde_json::from_slice::<StateV2>(&bytes).map_err(bad)?.split();
-            Ok((state, Some(pretrain)))
+            Ok((validated(dir, state)?, Some(pretrain)))
         }
         version => Err(Error::Checkpoint {
             path: dir.to_path_buf(),
@@ -446,6 +446,16 @@ fn read_state_file(dir: &Path) -> Result<(CheckpointState, Option<PretrainState>
 /// Reads `state.json` of a checkpoint (layout 3, or 2 converted).
 pub fn read_state(dir: &Path) -> Result<CheckpointState> {
     read_state_file(dir).map(|(state, _)| state)
+}
+
+/// Refuses a state whose policy shape cannot be built (a hand-edited or damaged file),
+/// naming the checkpoint.
+fn validated(dir: &Path, state: CheckpointState) -> Result<CheckpointState> {
+    state
+        .policy
+        .validate()
+        .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("state.json: policy: {e}") })?;
+    Ok(state)
 }
 
 /// Reads the pre-training state of a checkpoint: its `pretrain.json` (layout 2: from

@@ -133,6 +133,15 @@ impl Pretrainer {
             policy.observation_embedding = o;
         }
         policy.clause_attention = config.clause_attention as i64;
+        if config.clause_attention > 0 {
+            let clauses = vlngpt_policy::text::clauses::ClauseEncoder::parse_identity(encoder_identity).map(|(k, _)| k);
+            if clauses != Some(config.clause_attention) {
+                return Err(Error::Config(format!(
+                    "clause_attention {} needs an encoder of as many clause vectors, not '{encoder_identity}'",
+                    config.clause_attention
+                )));
+            }
+        }
         policy.validate()?;
         let identity = RunIdentity {
             data: data_identity(data),

@@ -18,7 +18,8 @@
 //!
 //! Tensor names (exported as they are): `transformer.*` (HF GPT-2), `text_proj`,
 //! `obs_embed`, `view_pool`, `embed_state`, `embed_action`, `embed_return`, `embed_timestep`, `embed_ln`,
-//! `stop_feature`, `cand_proj`, `sap_head.{fc1,ln,fc2}`.
+//! `stop_feature`, `cand_proj`, `sap_head.{fc1,ln,fc2}`; with the opt-in clause attention
+//! also `clause_attention.{query,key,value,cand_proj,stop_proj}`.
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -359,7 +360,10 @@ impl VlnGpt {
             (Some(attention), Some((observed, angles, keep))) => {
                 &e.candidates + attention.forward(state_out, text, observed, angles, keep.as_ref())
             }
-            _ => e.candidates.shallow_clone(),
+            (None, _) => e.candidates.shallow_clone(),
+            (Some(_), None) => {
+                unreachable!("embed_steps keeps the candidates' observation embeddings for clause attention")
+            }
         };
         let scores = self.sap_head.forward(&(state_out.unsqueeze(-2) * candidates), train);
         scores.masked_fill(&mask.logical_not(), MASKED)

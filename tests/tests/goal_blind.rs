@@ -6,12 +6,13 @@
 
 use std::sync::Arc;
 
-use tch::Device;
+use tch::{Device, Kind, Tensor};
 use vlngpt_common::metrics::Summary;
 use vlngpt_common::r2r::NavEpisode;
 use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
 use vlngpt_policy::config::Preset;
 use vlngpt_policy::model::VlnGpt;
+use vlngpt_policy::observation::{collate, Window};
 use vlngpt_policy::rollout::{rollout, rollout_ensemble, RolloutConfig};
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_policy::text::TextEncoder;
@@ -138,12 +139,45 @@ fn an_ensemble_is_goal_blind_and_averages_its_members() {
     let differing =
         original.predictions.iter().zip(&blind.predictions).filter(|(x, y)| x.trajectory != y.trajectory).count();
     assert_eq!(differing, 0, "{differing} of {} ensemble trajectories changed with the goal", episodes.len());
-    // the members disagree somewhere, so the ensemble is not one of them in disguise
+    // the members disagree somewhere, and at every step of the ensemble's trajectories the
+    // probability of the action taken is the mean of the members' (each recomputed by a full
+    // forward over the trajectory so far)
     let alone = |m: &VlnGpt| roll(&[m], &episodes);
     let (only_a, only_b) = (alone(a.model()), alone(b.model()));
     let disagree =
         only_a.predictions.iter().zip(&only_b.predictions).filter(|(x, y)| x.trajectory != y.trajectory).count();
     assert!(disagree > 0, "two seeds' policies act alike on every episode");
+    let (mut checked, mut apart_from_a) = (0, 0f64);
+    for trajectory in original.trajectories.iter().take(24) {
+        let returns = vec![config.target_return; trajectory.steps.len()];
+        let window = Window {
+            text: &texts[&trajectory.episode.episode.instr_id],
+            scene: &trajectory.episode.scene,
+            scan: &trajectory.episode.episode.scan,
+            steps: &trajectory.steps,
+            returns: &returns,
+            first_timestep: 0,
+        };
+        let batch = collate(&[window], &features, a.model().config(), Device::Cpu).expect("collate");
+        let taken = Tensor::from_slice(&trajectory.steps.iter().map(|s| s.action).collect::<Vec<i64>>());
+        let member = |m: &VlnGpt| {
+            let logits = tch::no_grad(|| m.forward(&batch, false)).select(0, 0);
+            let log_probs = logits.log_softmax(-1, Kind::Float).gather(-1, &taken.unsqueeze(-1), false);
+            Vec::<f32>::try_from(log_probs.view([-1])).expect("floats")
+        };
+        let (pa, pb) = (member(a.model()), member(b.model()));
+        for (step, behaviour) in trajectory.behaviour.iter().enumerate() {
+            let mean = ((pa[step].exp() + pb[step].exp()) / 2.0).ln();
+            assert!(
+                (behaviour.log_prob - mean).abs() < 1e-4,
+                "step {step}: the ensemble's log-probability {} is not that of the members' mean {mean}",
+                behaviour.log_prob
+            );
+            apart_from_a = apart_from_a.max(f64::from((behaviour.log_prob - pa[step]).abs()));
+            checked += 1;
+        }
+    }
+    assert!(checked > 24 && apart_from_a > 1e-3, "{checked} steps; the ensemble differs from a by {apart_from_a}");
     // one policy twice: the mean of equal probabilities is that probability
     let twice = roll(&[a.model(), a.model()], &episodes);
     for (x, y) in twice.trajectories.iter().zip(&only_a.trajectories) {

@@ -144,6 +144,55 @@ fn incremental_decoding_equals_full_forward_with_clause_attention() {
     incremental_equals_full(c);
 }
 
+/// What clause attention adds to the paper's scoring: with its candidate and STOP
+/// projections at zero the logits are those of the policy without it (the same other
+/// weights); otherwise they differ. A missing clause (zeros) gets no attention: with one
+/// clause present, the query and key weights change nothing. With no clause at all (the
+/// language-blind control) the logits stay finite.
+#[test]
+fn clause_attention_adds_to_the_papers_scoring_and_skips_missing_clauses() {
+    let plain_config = config(8);
+    let mut c = plain_config.clone();
+    c.clause_attention = 2;
+    let (vs, plain_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
+    let (model, plain) = (VlnGpt::new(&vs.root(), &c), VlnGpt::new(&plain_vs.root(), &plain_config));
+    let vars = vs.variables();
+    tch::no_grad(|| {
+        for (name, v) in plain_vs.variables() {
+            v.shallow_clone().copy_(&vars[&name]);
+        }
+    });
+    let (text, steps) = random_episode(5, 4, &c);
+    let logits = |m: &VlnGpt, text: &Tensor| tch::no_grad(|| m.forward(&batch(&[(text, &steps)]), false));
+    let gap = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
+    let with = logits(&model, &text);
+    assert!(gap(&with, &logits(&plain, &text)) > 1e-3, "clause attention changes the scores");
+    let set = |prefix: &str, value: f64| {
+        tch::no_grad(|| {
+            for (_, v) in vs.variables().iter().filter(|(n, _)| n.starts_with(prefix)) {
+                let _ = v.shallow_clone().fill_(value);
+            }
+        })
+    };
+    // one clause present (the second slot zeros): its weight is 1 whatever query and key say
+    let one = text.copy();
+    let _ = one.narrow(0, 4, 4).fill_(0.0);
+    let before = logits(&model, &one);
+    set("clause_attention.query", 0.3);
+    set("clause_attention.key", -0.2);
+    assert!(gap(&before, &logits(&model, &one)) < 1e-5, "a missing clause took part in the attention");
+    // no clause at all: finite
+    let none = Tensor::zeros([c.text_dim], (Kind::Float, Device::Cpu));
+    assert!(logits(&model, &none).isfinite().all().int64_value(&[]) == 1, "all-zero instructions give finite logits");
+    // the projections at zero: the paper's scoring
+    set("clause_attention.cand_proj", 0.0);
+    set("clause_attention.stop_proj", 0.0);
+    assert!(
+        gap(&logits(&model, &text), &logits(&plain, &text)) < 1e-6,
+        "with nothing added the scores are the paper's"
+    );
+}
+
 fn incremental_equals_full(c: PolicyConfig) {
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), &c);

@@ -139,9 +139,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let models: Vec<&VlnGpt> = members.iter().map(|m| &m.3).collect();
     let result = rollout_ensemble(&models, &episodes, &texts, &features, &config, device)?;
     let out = out.unwrap_or_else(|| dir.clone());
+    let listing = out.join("ensemble.json");
     if members.len() > 1 {
         let listed: Vec<Member> = members.iter().map(|m| Member { checkpoint: m.0.clone(), step: m.1.step }).collect();
-        write_json(&out.join("ensemble.json"), &listed)?;
+        write_json(&listing, &listed)?;
+    } else if listing.exists() {
+        // an earlier ensemble's listing would mislabel this evaluation
+        std::fs::remove_file(&listing).with_context(|| format!("removing {}", listing.display()))?;
     }
     let preds = out.join(format!("{}_preds.json", args.split));
     write_predictions(&preds, &result.predictions)?;

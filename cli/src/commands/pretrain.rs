@@ -189,6 +189,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
     let device = args.device.device()?;
+    // refused before the data are loaded and embedded
+    args.windows.apply(&mut PretrainConfig::for_preset(args.preset), args.encoder.instruction_clauses)?;
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
