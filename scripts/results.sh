@@ -86,6 +86,39 @@ for d in sys.argv[1:]:
     print(f"| {name} | {cell(s['eval'])} | {cell(s['eval-rejoined'])} | {cell(s['eval-shuffled'])} | {mean:+.1f} [{boot[50]:+.1f}, {boot[1949]:+.1f}] |")
 PY
 }
+# Where greedy R2R val_unseen episodes go wrong: whether the first move stays on the
+# reference path (the tasks file of ${R2R_DIR:-../shared/data/r2r}), and SR either way.
+first_move() { # title, pre-training dirs...
+  heading "$@" || return 0
+  shift
+  python3 - "${R2R_DIR:-../shared/data/r2r}" "$@" <<'PY'
+import json, math, os, sys
+tasks = json.load(open(os.path.join(sys.argv[1], "tasks", "R2R_val_unseen.json")))
+reference = {f"{t['path_id']}_{i}": t["path"] for t in tasks for i in range(len(t["instructions"]))}
+print("Generated from the `val_unseen_preds.json` and `val_unseen_preds.metrics.json` of " + ", ".join(f"`{d}`" for d in sys.argv[2:]) + " and R2R's `R2R_val_unseen.json`: the first move is on the reference path when the first viewpoint the agent moves to is the path's second (turns in place do not count); SR with 95 % Wilson intervals.")
+print()
+print("| run | episodes | first move on the path | SR when on it | SR when off it | failures whose first move left the path |")
+print("|---|---|---|---|---|---|")
+def wilson(k, n):
+    if n == 0:
+        return "–"
+    p, z = k / n, 1.96
+    centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return f"{100 * p:.1f} [{100 * (centre - half):.1f}, {100 * (centre + half):.1f}]"
+for d in sys.argv[2:]:
+    success = {e["instr_id"]: e["success"] for e in json.load(open(os.path.join(d, "val_unseen_preds.metrics.json")))["episodes"]}
+    counts = {(on, s): 0 for on in (True, False) for s in (0.0, 1.0)}
+    for p in json.load(open(os.path.join(d, "val_unseen_preds.json"))):
+        visited = [t[0] for t in p["trajectory"]]
+        moved = [v for i, v in enumerate(visited) if i == 0 or v != visited[i - 1]]
+        on = len(moved) > 1 and moved[1] == reference[p["instr_id"]][1]
+        counts[(on, success[p["instr_id"]])] += 1
+    n = sum(counts.values())
+    on_n = counts[(True, 0.0)] + counts[(True, 1.0)]
+    failures = counts[(True, 0.0)] + counts[(False, 0.0)]
+    print(f"| `{d}` | {n} | {100 * on_n / n:.1f} % | {wilson(counts[(True, 1.0)], on_n)} | {wilson(counts[(False, 1.0)], n - on_n)} | {100 * counts[(False, 0.0)] / max(failures, 1):.1f} % |")
+PY
+}
 # The periodic greedy evaluations of online runs (`online/eval.jsonl`: the first
 # episodes of each split, the same at every step) as a table, with each run's drawn
 # curves copied to docs/figures/ (the file name is the run directory's, slashes as dashes).
@@ -200,6 +233,15 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
+  section "R2R objects-ahead with clause attention and DART labels (vlngpt pretrain --clause-attention --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, the reference settings otherwise: 8 clause vectors, feature dropout 0.3, 1500 steps of 64 windows), seeds 0 and 1, against DART without clause attention on the same seeds (runs/s32/r2r-oa-dart-s0, -s1). One libtorch thread each, two side by side" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
+  paired "Clause attention against none, seed by seed and pooled over the two seeds (vlngpt compare DART DART+CLAUSE-ATTENTION: the same seed, the same episodes)" \
+    runs/s32/r2r-oa-dart-s0 runs/s34/ca-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s1 \
+    --pool runs/s32/r2r-oa-dart-s0 runs/s34/ca-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s1
+  sap_curve "R2R objects-ahead with clause attention: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
+  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0, 1, 2; with clause attention, seeds 0, 1)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
   paired "R2R objects-ahead: the three DART seeds of runs/s32 (r2r-oa-dart-s0, -s1, -s2) as one ensemble (vlngpt eval --checkpoint S0 S1 S2 --out runs/s34/ens-dart-s012: each step's action from the mean of their action probabilities), against each member, then against the members pooled (per episode, the members' success averaged)" \
     runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012
