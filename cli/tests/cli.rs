@@ -567,6 +567,25 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
     let path = |p: &str| dir.path().join(p).to_str().expect("utf-8").to_string();
     let features = path("geometry.safetensors");
     ok(&["features", "build", "--data-dir", r2r_s, "--source", "geometry", "--encoder", "hash", "--out", &features]);
+    // more hops apply to objects-ahead only, and there must be at least one
+    for (source, hops) in [("geometry", "2"), ("objects-ahead", "0")] {
+        let out = vlngpt(&[
+            "features",
+            "build",
+            "--data-dir",
+            r2r_s,
+            "--source",
+            source,
+            "--ahead-hops",
+            hops,
+            "--encoder",
+            "hash",
+            "--out",
+            &path("refused.safetensors"),
+        ]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("--ahead-hops"), "{source} {hops}: {err}");
+    }
     let run = path("run");
     let cache = path("cache");
     ok(&[

@@ -132,11 +132,15 @@ pub struct ObjectWeights {
     /// What the neighbours hold (`objects-ahead`, `objects-visible`; [`AHEAD_WEIGHT`] by
     /// default).
     pub ahead: f32,
+    /// How far ahead `objects-ahead` looks along the navigation graph: 1 (the default) adds
+    /// what each navigable neighbour holds; 2 adds to it what the neighbours' own
+    /// `objects-ahead` rows hold (their neighbours, weighted once more), and so on.
+    pub hops: u32,
 }
 
 impl Default for ObjectWeights {
     fn default() -> Self {
-        Self { boxes: BoxWeight::default(), ahead: AHEAD_WEIGHT }
+        Self { boxes: BoxWeight::default(), ahead: AHEAD_WEIGHT, hops: 1 }
     }
 }
 
@@ -151,6 +155,9 @@ impl ObjectWeights {
         }
         if self.ahead != default.ahead {
             out.push_str(&format!(" ahead={}", self.ahead));
+        }
+        if self.hops != default.hops {
+            out.push_str(&format!(" hops={}", self.hops));
         }
         out
     }
@@ -256,7 +263,8 @@ pub fn build_features(
                 FeatureSource::Captions | FeatureSource::Geometry => unreachable!("an objects source"),
             };
             let weights = match source {
-                FeatureSource::Objects => ObjectWeights { ahead: AHEAD_WEIGHT, ..weights },
+                FeatureSource::Objects => ObjectWeights { ahead: AHEAD_WEIGHT, hops: 1, ..weights },
+                FeatureSource::ObjectsVisible => ObjectWeights { hops: 1, ..weights },
                 _ => weights,
             };
             store.set_metadata("source", &format!("{name} {}{}", encoder.identity(), weights.identity_suffix()));
@@ -305,9 +313,17 @@ pub fn build_features(
                     }
                 }
                 FeatureSource::ObjectsAhead => {
-                    let around = Around::new(&lines, &own, d, weights.ahead);
-                    for (i, l) in lines.iter().enumerate() {
-                        store.insert(&l.scan, &l.viewpoint, &around.ahead(world, i)?)?;
+                    // hop h: each viewpoint's own objects plus its neighbours' rows of hop h - 1
+                    // (hop 0: their own objects)
+                    let mut reach: Option<Vec<Vec<f32>>> = None;
+                    for _ in 0..weights.hops.max(1) {
+                        let around = Around::new(&lines, reach.as_deref().unwrap_or(&own[..]), d, weights.ahead);
+                        let next: Vec<Vec<f32>> =
+                            (0..lines.len()).map(|i| around.ahead(world, i, &own[i])).collect::<Result<_>>()?;
+                        reach = Some(next);
+                    }
+                    for (l, f) in lines.iter().zip(reach.unwrap_or(own)) {
+                        store.insert(&l.scan, &l.viewpoint, &f)?;
                     }
                 }
                 FeatureSource::ObjectsVisible => {
@@ -405,15 +421,16 @@ impl<'a> Around<'a> {
         }
     }
 
-    /// `objects-ahead`: row `i`, plus, in the view of each navigable neighbour,
+    /// `objects-ahead`: `base` (row `i`'s own objects), plus, in the view of each navigable
+    /// neighbour (its row here: its own objects, or at a further hop its `objects-ahead`),
     /// the neighbours' weight ([`AHEAD_WEIGHT`] by default) times the neighbour's own features in the views that look the same
     /// way ([`ahead_views`]: the candidate view's heading and the two beside it, at the
     /// three elevations, summed and divided by 3). Two neighbours in one view add both (a
     /// sum). Neighbours without annotations add nothing.
-    fn ahead(&self, world: &World, i: usize) -> Result<Vec<f32>> {
+    fn ahead(&self, world: &World, i: usize, base: &[f32]) -> Result<Vec<f32>> {
         let (scan, viewpoint) = self.keys[i];
         let d = self.d;
-        let mut out = self.own[i].clone();
+        let mut out = base.to_vec();
         let scene = world.scene(scan)?;
         let Some(node) = scene.graph.try_node(viewpoint) else { return Ok(out) };
         for c in scene.candidates_at(node) {

@@ -158,6 +158,35 @@ fn object_weights_change_the_sums_and_the_files_identity() {
     let source = |s: &vlngpt_common::features::FeatureStore| s.metadata()["source"].clone();
     assert_eq!(source(&default), format!("reverie-objects-ahead {}", encoder.identity()));
     assert_eq!(source(&heavier), format!("reverie-objects-ahead {} ahead=1", encoder.identity()));
+    // two hops: own objects plus, in the view of each neighbour, the weight times what the
+    // neighbour's own objects-ahead row holds looking the same way
+    let two = weighted_scan_features(
+        &dir,
+        &world,
+        FeatureSource::ObjectsAhead,
+        ObjectWeights { hops: 2, ..ObjectWeights::default() },
+    );
+    assert_eq!(source(&two), format!("reverie-objects-ahead {} hops=2", encoder.identity()));
+    let mut deeper = 0;
+    for node in 0..scene.graph.len() as u32 {
+        let id = scene.graph.id(node);
+        let mut expected = own.get(SCAN, id).expect("read").expect("present").into_owned();
+        let d = expected.len() / NUM_VIEWS;
+        for c in scene.candidates_at(node) {
+            let b = default.get(SCAN, scene.graph.id(c.viewpoint)).expect("read").expect("present").into_owned();
+            let view = c.view_index as usize;
+            for vb in ahead_views(view) {
+                for k in 0..d {
+                    expected[view * d + k] += AHEAD_WEIGHT / 3.0 * b[vb * d + k];
+                }
+            }
+        }
+        let got = two.get(SCAN, id).expect("read").expect("present").into_owned();
+        let worst = got.iter().zip(&expected).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        assert!(worst < 1e-5, "node {node}: two hops differ by {worst}");
+        deeper += usize::from(got != default.get(SCAN, id).expect("read").expect("present").into_owned());
+    }
+    assert!(deeper > scene.graph.len() / 2, "only {deeper} viewpoints see farther with two hops");
     assert_eq!(source(&objects), format!("reverie-objects {} boxes=presence", encoder.identity()));
     assert_eq!("presence".parse::<BoxWeight>(), Ok(BoxWeight::Presence));
     assert!("count".parse::<BoxWeight>().is_err());

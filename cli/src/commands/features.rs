@@ -41,6 +41,10 @@ pub struct BuildArgs {
     /// Weight of what the neighbours hold (objects-ahead, objects-visible).
     #[arg(long, default_value_t = ObjectWeights::default().ahead)]
     pub ahead_weight: f32,
+    /// How many steps along the navigation graph objects-ahead looks (1: the navigable
+    /// neighbours; 2: also their neighbours, through the neighbours' own objects-ahead rows).
+    #[arg(long, default_value_t = ObjectWeights::default().hops)]
+    pub ahead_hops: u32,
     /// Only these scans (comma separated).
     #[arg(long, value_delimiter = ',')]
     pub scans: Vec<String>,
@@ -61,7 +65,13 @@ pub fn run(command: FeaturesCommand) -> anyhow::Result<ExitCode> {
     if !(args.ahead_weight.is_finite() && args.ahead_weight >= 0.0) {
         anyhow::bail!("--ahead-weight must be a finite number >= 0, got {}", args.ahead_weight);
     }
-    let weights = ObjectWeights { boxes: args.box_weight, ahead: args.ahead_weight };
+    if args.ahead_hops == 0 {
+        anyhow::bail!("--ahead-hops must be at least 1, not 0");
+    }
+    if args.ahead_hops != ObjectWeights::default().hops && args.source != FeatureSource::ObjectsAhead {
+        anyhow::bail!("--ahead-hops applies to objects-ahead only, not to {}", args.source);
+    }
+    let weights = ObjectWeights { boxes: args.box_weight, ahead: args.ahead_weight, hops: args.ahead_hops };
     let adds_neighbours = matches!(args.source, FeatureSource::ObjectsAhead | FeatureSource::ObjectsVisible);
     if weights.boxes != ObjectWeights::default().boxes && !(adds_neighbours || args.source == FeatureSource::Objects) {
         anyhow::bail!("--box-weight applies to the objects sources only, not to {}", args.source);
