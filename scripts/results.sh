@@ -233,6 +233,10 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
+  section "R2R objects-ahead with DART labels, seen two hops ahead (vlngpt features build --source objects-ahead --ahead-hops 2: the neighbours' own objects-ahead rows instead of their own objects), seed 0, against DART with one hop (runs/s32/r2r-oa-dart-s0). hops2-dart-s0 ran alone on 2 cores with two libtorch threads and --length-groups 4" \
+    runs/s32/r2r-oa-dart-s0 runs/s34/hops2-dart-s0 --against runs/s32/r2r-oa-dart-s0
+  section "R2R objects-ahead with DART labels on four seeds: seeds 0, 1, 2 (runs/s32, one libtorch thread beside another run) and seed 3 (runs/s34/dart-alone-s3: --length-groups 4, alone on 2 cores with two libtorch threads, the pre-training budget measured whole)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3
   section "R2R objects-ahead with clause attention and DART labels (vlngpt pretrain --clause-attention --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, the reference settings otherwise: 8 clause vectors, feature dropout 0.3, 1500 steps of 64 windows), seeds 0 and 1, against DART without clause attention on the same seeds (runs/s32/r2r-oa-dart-s0, -s1). One libtorch thread each, two side by side" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
   paired "Clause attention against none, seed by seed and pooled over the two seeds (vlngpt compare DART DART+CLAUSE-ATTENTION: the same seed, the same episodes)" \
