@@ -244,8 +244,8 @@ HEAD
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ca-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s1
   sap_curve "R2R objects-ahead with clause attention: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
-  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0, 1, 2; with clause attention, seeds 0, 1)" \
-    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
+  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; two hops ahead, seed 0)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s34/hops2-dart-s0
   paired "R2R objects-ahead: the three DART seeds of runs/s32 (r2r-oa-dart-s0, -s1, -s2) as one ensemble (vlngpt eval --checkpoint S0 S1 S2 --out runs/s34/ens-dart-s012: each step's action from the mean of their action probabilities), against each member, then against the members pooled (per episode, the members' success averaged)" \
     runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012
