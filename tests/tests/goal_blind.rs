@@ -33,6 +33,14 @@ fn moved_goal(e: &Arc<NavEpisode>) -> Arc<NavEpisode> {
     Arc::new(NavEpisode::new(episode, scene.clone(), path))
 }
 
+/// libtorch's global generator is shared by the threads the tests run on: every test here
+/// that seeds it (building a trainer does) or draws from it holds this for its whole run, so
+/// a sampled rollout's draws are not reseeded from another test midway.
+fn torch_generator() -> std::sync::MutexGuard<'static, ()> {
+    static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// A tiny policy pre-trained for 150 steps with `seed`.
 fn pretrained(
     data: &vlngpt_common::dataset::NavData,
@@ -72,6 +80,7 @@ fn moved_goals(episodes: &[Arc<NavEpisode>]) -> Vec<Arc<NavEpisode>> {
 
 #[test]
 fn trajectories_do_not_depend_on_the_goal() {
+    let _generator = torch_generator();
     let data = small_embedded(6, 2, 32);
     let encoder = HashEncoder::new(64);
     let texts = embed_all(&data, &encoder);
@@ -116,6 +125,7 @@ fn trajectories_do_not_depend_on_the_goal() {
 /// policies that take other inputs are refused, naming the setting.
 #[test]
 fn an_ensemble_is_goal_blind_and_averages_its_members() {
+    let _generator = torch_generator();
     let data = small_embedded(6, 2, 32);
     let encoder = HashEncoder::new(64);
     let texts = embed_all(&data, &encoder);
@@ -316,6 +326,7 @@ fn noisy_rollouts_carry_the_teachers_action_at_every_state() {
 /// returns are refused with teacher labels, naming both settings.
 #[test]
 fn teacher_labelled_noisy_windows_train_on_the_teachers_actions() {
+    let _generator = torch_generator();
     use vlngpt_learner::pretrain::PerturbedLabels;
     let data = small_embedded(3, 1, 16);
     let encoder = HashEncoder::new(16);
@@ -379,6 +390,7 @@ fn teacher_labelled_noisy_windows_train_on_the_teachers_actions() {
 /// would give another loss, as the windows' lengths differ.
 #[test]
 fn length_groups_give_the_whole_batchs_loss_and_update() {
+    let _generator = torch_generator();
     use vlngpt_learner::pretrain::PerturbedLabels;
     let data = small_embedded(3, 1, 16);
     let encoder = HashEncoder::new(16);
@@ -429,6 +441,7 @@ fn length_groups_give_the_whole_batchs_loss_and_update() {
 /// episode order; none is refused.
 #[test]
 fn several_noisy_rollouts_per_episode_differ() {
+    let _generator = torch_generator();
     let data = small_embedded(3, 1, 16);
     let encoder = HashEncoder::new(16);
     let texts = embed_all(&data, &encoder);
