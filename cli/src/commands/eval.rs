@@ -107,11 +107,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
                 return Err(differs("simulator settings", &first_state.sim, &state.sim));
             }
             if args.target_return.is_none() && state.target_return != first_state.target_return {
-                return Err(differs(
-                    "target returns (give --target-return)",
-                    &first_state.target_return,
-                    &state.target_return,
-                ));
+                bail!(
+                    "{} and {} cannot be one ensemble: their target returns differ ({} vs {}); give --target-return \
+                     to condition every member on one",
+                    first.display(),
+                    dir.display(),
+                    first_state.target_return,
+                    state.target_return
+                );
             }
             if let Some(field) = input_mismatch(first_model.config(), model.config()) {
                 bail!(
