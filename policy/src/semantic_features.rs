@@ -315,8 +315,11 @@ pub fn build_features(
                 FeatureSource::ObjectsAhead => {
                     // hop h: each viewpoint's own objects plus its neighbours' rows of hop h - 1
                     // (hop 0: their own objects)
+                    if weights.hops == 0 {
+                        return Err(Error::invalid(&path, "objects-ahead looks at least one hop ahead, not 0"));
+                    }
                     let mut reach: Option<Vec<Vec<f32>>> = None;
-                    for _ in 0..weights.hops.max(1) {
+                    for _ in 0..weights.hops {
                         let around = Around::new(&lines, reach.as_deref().unwrap_or(&own[..]), d, weights.ahead);
                         let next: Vec<Vec<f32>> =
                             (0..lines.len()).map(|i| around.ahead(world, i, &own[i])).collect::<Result<_>>()?;
