@@ -318,15 +318,17 @@ pub fn build_features(
                     if weights.hops == 0 {
                         return Err(Error::invalid(&path, "objects-ahead looks at least one hop ahead, not 0"));
                     }
+                    // the hops before the last are kept in memory; the last goes to the store
                     let mut reach: Option<Vec<Vec<f32>>> = None;
-                    for _ in 0..weights.hops {
+                    for _ in 1..weights.hops {
                         let around = Around::new(&lines, reach.as_deref().unwrap_or(&own[..]), d, weights.ahead);
                         let next: Vec<Vec<f32>> =
                             (0..lines.len()).map(|i| around.ahead(world, i, &own[i])).collect::<Result<_>>()?;
                         reach = Some(next);
                     }
-                    for (l, f) in lines.iter().zip(reach.unwrap_or(own)) {
-                        store.insert(&l.scan, &l.viewpoint, &f)?;
+                    let around = Around::new(&lines, reach.as_deref().unwrap_or(&own[..]), d, weights.ahead);
+                    for (i, l) in lines.iter().enumerate() {
+                        store.insert(&l.scan, &l.viewpoint, &around.ahead(world, i, &own[i])?)?;
                     }
                 }
                 FeatureSource::ObjectsVisible => {

@@ -170,17 +170,7 @@ fn object_weights_change_the_sums_and_the_files_identity() {
     let mut deeper = 0;
     for node in 0..scene.graph.len() as u32 {
         let id = scene.graph.id(node);
-        let mut expected = own.get(SCAN, id).expect("read").expect("present").into_owned();
-        let d = expected.len() / NUM_VIEWS;
-        for c in scene.candidates_at(node) {
-            let b = default.get(SCAN, scene.graph.id(c.viewpoint)).expect("read").expect("present").into_owned();
-            let view = c.view_index as usize;
-            for vb in ahead_views(view) {
-                for k in 0..d {
-                    expected[view * d + k] += AHEAD_WEIGHT / 3.0 * b[vb * d + k];
-                }
-            }
-        }
+        let expected = ahead_of(scene, node, own.get(SCAN, id).expect("read").expect("present").into_owned(), &default);
         let got = two.get(SCAN, id).expect("read").expect("present").into_owned();
         let worst = got.iter().zip(&expected).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
         assert!(worst < 1e-5, "node {node}: two hops differ by {worst}");
@@ -190,6 +180,28 @@ fn object_weights_change_the_sums_and_the_files_identity() {
     assert_eq!(source(&objects), format!("reverie-objects {} boxes=presence", encoder.identity()));
     assert_eq!("presence".parse::<BoxWeight>(), Ok(BoxWeight::Presence));
     assert!("count".parse::<BoxWeight>().is_err());
+}
+
+/// `base` (a viewpoint's own row) plus, in the view of each navigable neighbour of `node`,
+/// AHEAD_WEIGHT / 3 times the neighbour's row of `rows` in the views looking the same way:
+/// objects-ahead computed from the raw rows.
+fn ahead_of(
+    scene: &vlngpt_common::scene::Scene,
+    node: u32,
+    mut base: Vec<f32>,
+    rows: &vlngpt_common::features::FeatureStore,
+) -> Vec<f32> {
+    let d = base.len() / NUM_VIEWS;
+    for c in scene.candidates_at(node) {
+        let b = rows.get(SCAN, scene.graph.id(c.viewpoint)).expect("read").expect("neighbour present").into_owned();
+        let view = c.view_index as usize;
+        for vb in ahead_views(view) {
+            for k in 0..d {
+                base[view * d + k] += AHEAD_WEIGHT / 3.0 * b[vb * d + k];
+            }
+        }
+    }
+    base
 }
 
 #[test]
@@ -204,16 +216,7 @@ fn objects_ahead_adds_each_neighbours_objects_to_the_view_that_sees_it() {
     let mut changed = 0;
     for node in 0..scene.graph.len() as u32 {
         let a = own.get(SCAN, scene.graph.id(node)).expect("read").expect("present").into_owned();
-        let mut expected = a.clone();
-        for c in scene.candidates_at(node) {
-            let b = own.get(SCAN, scene.graph.id(c.viewpoint)).expect("read").expect("neighbour present").into_owned();
-            let view = c.view_index as usize;
-            for vb in ahead_views(view) {
-                for k in 0..d {
-                    expected[view * d + k] += AHEAD_WEIGHT / 3.0 * b[vb * d + k];
-                }
-            }
-        }
+        let expected = ahead_of(scene, node, a.clone(), &own);
         let got = ahead.get(SCAN, scene.graph.id(node)).expect("read").expect("present").into_owned();
         let worst = got.iter().zip(&expected).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
         assert!(worst < 1e-5, "node {node}: objects-ahead differs by {worst}");

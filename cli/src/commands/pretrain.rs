@@ -81,15 +81,22 @@ pub struct WindowArgs {
 }
 
 impl WindowArgs {
-    /// Sets these choices in a pre-training configuration; `instruction_clauses` is the
-    /// encoder's clause count (0 for a single vector), which `--clause-attention` needs.
-    pub fn apply(&self, config: &mut PretrainConfig, instruction_clauses: usize) -> anyhow::Result<()> {
-        if self.clause_attention {
-            if instruction_clauses == 0 {
-                anyhow::bail!("--clause-attention needs --instruction-clauses N (the clause vectors it attends over)");
+    /// The clauses `--clause-attention` attends over (0: off), from the encoder's clause count
+    /// `instruction_clauses` (0 for a single vector), which it needs.
+    pub fn clause_attention(&self, instruction_clauses: usize) -> anyhow::Result<usize> {
+        match (self.clause_attention, instruction_clauses) {
+            (false, _) => Ok(0),
+            (true, 0) => {
+                anyhow::bail!("--clause-attention needs --instruction-clauses N (the clause vectors it attends over)")
             }
-            config.clause_attention = instruction_clauses;
+            (true, k) => Ok(k),
         }
+    }
+
+    /// Sets these choices in a pre-training configuration; `instruction_clauses` is the
+    /// encoder's clause count ([`Self::clause_attention`]).
+    pub fn apply(&self, config: &mut PretrainConfig, instruction_clauses: usize) -> anyhow::Result<()> {
+        config.clause_attention = self.clause_attention(instruction_clauses)?;
         config.windows = self.windows;
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
@@ -190,7 +197,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     };
     let device = args.device.device()?;
     // refused before the data are loaded and embedded
-    args.windows.apply(&mut PretrainConfig::for_preset(args.preset), args.encoder.instruction_clauses)?;
+    args.windows.clause_attention(args.encoder.instruction_clauses)?;
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
