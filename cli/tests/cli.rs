@@ -567,8 +567,13 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
     let path = |p: &str| dir.path().join(p).to_str().expect("utf-8").to_string();
     let features = path("geometry.safetensors");
     ok(&["features", "build", "--data-dir", r2r_s, "--source", "geometry", "--encoder", "hash", "--out", &features]);
-    // more hops apply to objects-ahead only, and there must be at least one
-    for (source, hops) in [("geometry", "2"), ("objects-ahead", "0")] {
+    // more hops and room kinds apply to objects-ahead only; at least one hop, no negative weight
+    for (source, flag, value) in [
+        ("geometry", "--ahead-hops", "2"),
+        ("objects-ahead", "--ahead-hops", "0"),
+        ("objects", "--room-weight", "0.2"),
+        ("objects-ahead", "--room-weight", "-1"),
+    ] {
         let out = vlngpt(&[
             "features",
             "build",
@@ -576,15 +581,15 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
             r2r_s,
             "--source",
             source,
-            "--ahead-hops",
-            hops,
+            flag,
+            value,
             "--encoder",
             "hash",
             "--out",
             &path("refused.safetensors"),
         ]);
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && err.contains("--ahead-hops"), "{source} {hops}: {err}");
+        assert!(!out.status.success() && err.contains(flag), "{source} {flag} {value}: {err}");
     }
     let run = path("run");
     let cache = path("cache");

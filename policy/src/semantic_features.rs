@@ -18,7 +18,7 @@
 //!
 //! Names and captions are embedded once each (deduplicated) with any [`TextEncoder`].
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::io::BufRead;
 use std::path::Path;
 
@@ -88,6 +88,42 @@ const IMAGE_AREA: f64 = 640.0 * 480.0;
 /// averaged over the elevations.
 pub const AHEAD_WEIGHT: f32 = 0.5;
 
+/// The kinds of room [`ObjectWeights::rooms`] reads from a viewpoint's objects: the region
+/// categories of Matterport3D's house segmentations (its "other room", "junk" and "no
+/// label" left out), in words an instruction would use.
+pub const ROOM_KINDS: [&str; 27] = [
+    "bathroom",
+    "bedroom",
+    "closet",
+    "dining room",
+    "entryway",
+    "family room",
+    "garage",
+    "hallway",
+    "library",
+    "laundry room",
+    "kitchen",
+    "living room",
+    "conference room",
+    "lounge",
+    "office",
+    "porch",
+    "game room",
+    "stairs",
+    "toilet",
+    "utility room",
+    "tv room",
+    "gym",
+    "garden",
+    "balcony",
+    "bar",
+    "classroom",
+    "spa",
+];
+/// Temperature of the softmax over [`ROOM_KINDS`] of the cosines between a viewpoint's
+/// objects and each kind's text vector.
+pub const ROOM_TEMPERATURE: f32 = 0.05;
+
 /// What each object box of a view weighs in its sum (`objects` sources).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum BoxWeight {
@@ -136,11 +172,18 @@ pub struct ObjectWeights {
     /// what each navigable neighbour holds; 2 adds to it what the neighbours' own
     /// `objects-ahead` rows hold (their neighbours, weighted once more), and so on.
     pub hops: u32,
+    /// Weight of the kinds of room read from the objects (`objects-ahead`; 0, the default,
+    /// adds none): each annotated viewpoint's distinct object names, averaged, are scored
+    /// against the text vectors of [`ROOM_KINDS`] (cosine, softmax at
+    /// [`ROOM_TEMPERATURE`]) and the softmax-weighted mix of those vectors is its room
+    /// vector; every view of a viewpoint adds `rooms` times its own, and the view of each
+    /// navigable neighbour also that neighbour's.
+    pub rooms: f32,
 }
 
 impl Default for ObjectWeights {
     fn default() -> Self {
-        Self { boxes: BoxWeight::default(), ahead: AHEAD_WEIGHT, hops: 1 }
+        Self { boxes: BoxWeight::default(), ahead: AHEAD_WEIGHT, hops: 1, rooms: 0.0 }
     }
 }
 
@@ -158,6 +201,9 @@ impl ObjectWeights {
         }
         if self.hops != default.hops {
             out.push_str(&format!(" hops={}", self.hops));
+        }
+        if self.rooms != default.rooms {
+            out.push_str(&format!(" rooms={}", self.rooms));
         }
         out
     }
@@ -263,8 +309,8 @@ pub fn build_features(
                 FeatureSource::Captions | FeatureSource::Geometry => unreachable!("an objects source"),
             };
             let weights = match source {
-                FeatureSource::Objects => ObjectWeights { ahead: AHEAD_WEIGHT, hops: 1, ..weights },
-                FeatureSource::ObjectsVisible => ObjectWeights { hops: 1, ..weights },
+                FeatureSource::Objects => ObjectWeights { ahead: AHEAD_WEIGHT, hops: 1, rooms: 0.0, ..weights },
+                FeatureSource::ObjectsVisible => ObjectWeights { hops: 1, rooms: 0.0, ..weights },
                 _ => weights,
             };
             store.set_metadata("source", &format!("{name} {}{}", encoder.identity(), weights.identity_suffix()));
@@ -327,8 +373,28 @@ pub fn build_features(
                         reach = Some(next);
                     }
                     let around = Around::new(&lines, reach.as_deref().unwrap_or(&own[..]), d, weights.ahead);
+                    let rooms = (weights.rooms > 0.0)
+                        .then(|| -> Result<Vec<Option<Vec<f32>>>> {
+                            let kinds: Vec<Vec<f32>> = encoder.embed(&ROOM_KINDS)?;
+                            let rooms: Vec<Option<Vec<f32>>> = lines
+                                .iter()
+                                .map(|l| {
+                                    let names: BTreeSet<String> =
+                                        l.objects.values().map(|o| o.name.replace('#', " ")).collect();
+                                    let names: Vec<&[f32]> = names.iter().map(|n| vectors[n].as_slice()).collect();
+                                    room_vector(&names, &kinds)
+                                })
+                                .collect();
+                            log_room_kinds(&rooms, &kinds);
+                            Ok(rooms)
+                        })
+                        .transpose()?;
                     for (i, l) in lines.iter().enumerate() {
-                        store.insert(&l.scan, &l.viewpoint, &around.ahead(world, i, &own[i])?)?;
+                        let mut row = around.ahead(world, i, &own[i])?;
+                        if let Some(rooms) = &rooms {
+                            around.add_rooms(world, i, rooms, weights.rooms, &mut row)?;
+                        }
+                        store.insert(&l.scan, &l.viewpoint, &row)?;
                     }
                 }
                 FeatureSource::ObjectsVisible => {
@@ -446,6 +512,39 @@ impl<'a> Around<'a> {
         Ok(out)
     }
 
+    /// Adds `weight` times row `i`'s room vector to each of its views, and in the view of
+    /// each navigable neighbour `weight` times the neighbour's ([`ObjectWeights::rooms`]).
+    /// Viewpoints without objects have no room vector and add nothing.
+    fn add_rooms(
+        &self,
+        world: &World,
+        i: usize,
+        rooms: &[Option<Vec<f32>>],
+        weight: f32,
+        row: &mut [f32],
+    ) -> Result<()> {
+        let (scan, viewpoint) = self.keys[i];
+        let d = self.d;
+        if let Some(own) = &rooms[i] {
+            for view in row.chunks_exact_mut(d) {
+                for (x, y) in view.iter_mut().zip(own) {
+                    *x += weight * y;
+                }
+            }
+        }
+        let scene = world.scene(scan)?;
+        let Some(node) = scene.graph.try_node(viewpoint) else { return Ok(()) };
+        for c in scene.candidates_at(node) {
+            let Some(&j) = self.index.get(&(scan, scene.graph.id(c.viewpoint))) else { continue };
+            let Some(theirs) = &rooms[j] else { continue };
+            let view = c.view_index as usize;
+            for (x, y) in row[view * d..(view + 1) * d].iter_mut().zip(theirs) {
+                *x += weight * y;
+            }
+        }
+        Ok(())
+    }
+
     /// `objects-visible`: row `i`, plus, in each view `v`, the neighbours' weight times the mean,
     /// over the viewpoints in line of sight within [`VISIBLE_RANGE`] whose direction falls
     /// in `v`, of what they hold in that direction (as [`Self::ahead`]).
@@ -519,6 +618,66 @@ impl SightLines {
     }
 }
 
+/// The room vector of a viewpoint whose distinct object names have the text vectors
+/// `names` ([`ObjectWeights::rooms`]): their mean is scored against each of `kinds` (the
+/// text vectors of [`ROOM_KINDS`]) by cosine, and the kinds are mixed by the softmax of
+/// those scores over [`ROOM_TEMPERATURE`]. `None` without names (or when their mean is 0).
+pub fn room_vector(names: &[&[f32]], kinds: &[Vec<f32>]) -> Option<Vec<f32>> {
+    let d = kinds.first()?.len();
+    let mut mean = vec![0f32; d];
+    for v in names {
+        for (m, x) in mean.iter_mut().zip(v.iter()) {
+            *m += x / names.len() as f32;
+        }
+    }
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let m_norm = norm(&mean);
+    if names.is_empty() || m_norm == 0.0 {
+        return None;
+    }
+    let scores: Vec<f32> = kinds
+        .iter()
+        .map(|k| {
+            let dot: f32 = k.iter().zip(&mean).map(|(a, b)| a * b).sum();
+            dot / (m_norm * norm(k).max(f32::MIN_POSITIVE)) / ROOM_TEMPERATURE
+        })
+        .collect();
+    let top = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let weights: Vec<f32> = scores.iter().map(|s| (s - top).exp()).collect();
+    let total: f32 = weights.iter().sum();
+    let mut out = vec![0f32; d];
+    for (k, w) in kinds.iter().zip(&weights) {
+        for (o, x) in out.iter_mut().zip(k) {
+            *o += w / total * x;
+        }
+    }
+    Some(out)
+}
+
+/// Logs how many viewpoints each room kind is the closest to (the kinds whose text vector
+/// is nearest each room vector), so a user sees what the objects were read as.
+fn log_room_kinds(rooms: &[Option<Vec<f32>>], kinds: &[Vec<f32>]) {
+    let mut counts = vec![0usize; kinds.len()];
+    for r in rooms.iter().flatten() {
+        let best = kinds
+            .iter()
+            .map(|k| k.iter().zip(r).map(|(a, b)| a * b).sum::<f32>())
+            .enumerate()
+            .fold((0, f32::NEG_INFINITY), |best, (i, s)| if s > best.1 { (i, s) } else { best });
+        counts[best.0] += 1;
+    }
+    let mut order: Vec<usize> = (0..kinds.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(counts[i]));
+    let summary: Vec<String> =
+        order.iter().filter(|&&i| counts[i] > 0).map(|&i| format!("{} {}", ROOM_KINDS[i], counts[i])).collect();
+    tracing::info!(
+        viewpoints = rooms.len(),
+        without_objects = rooms.iter().filter(|r| r.is_none()).count(),
+        "room kinds read from the objects: {}",
+        summary.join(", ")
+    );
+}
+
 /// The 9 views whose heading is `view`'s or one of the two beside it, at every elevation.
 pub fn ahead_views(view: usize) -> impl Iterator<Item = usize> {
     let heading = view % 12;
@@ -528,4 +687,33 @@ pub fn ahead_views(view: usize) -> impl Iterator<Item = usize> {
 /// The caption sector (0..8, 45 degrees each) containing view `view`'s heading.
 pub fn caption_sector(view: usize) -> usize {
     ((view_heading(view).to_degrees() + 1e-9) / 45.0).floor() as usize % 8
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_room_vector_mixes_the_kinds_nearest_the_objects() {
+        let kinds = vec![vec![1.0, 0.0, 0.0], vec![0.0, 1.0, 0.0], vec![0.0, 0.0, 1.0]];
+        // names whose mean points at the first kind: its vector, nearly alone
+        let (a, b) = ([1.0, 0.2, 0.0], [1.0, -0.2, 0.0]);
+        let room = room_vector(&[&a, &b], &kinds).expect("a room");
+        assert!(room[0] > 0.99 && room[1] < 0.01 && room[2] < 0.01, "{room:?}");
+        // halfway between two kinds: an even mix of them, the third left out
+        let c = [1.0, 1.0, 0.0];
+        let room = room_vector(&[&c], &kinds).expect("a room");
+        assert!((room[0] - room[1]).abs() < 1e-6 && room[2] < 1e-6 && (room[0] - 0.5).abs() < 1e-3, "{room:?}");
+        // softmax of cosines over the temperature: one kind at cosine 0.1 above another
+        // weighs e^(0.1 / T) times more
+        let t = [1.0, 0.0];
+        let kinds2 = vec![vec![1.0, 0.0], vec![0.9, (1.0f32 - 0.81).sqrt()]];
+        let room = room_vector(&[&t], &kinds2).expect("a room");
+        let ratio = (0.1 / ROOM_TEMPERATURE).exp();
+        let w1 = 1.0 / (1.0 + 1.0 / ratio);
+        assert!((room[0] - (w1 + (1.0 - w1) * 0.9)).abs() < 1e-4, "{room:?}");
+        // no names, or names that cancel out: no room
+        assert!(room_vector(&[], &kinds).is_none());
+        assert!(room_vector(&[&[1.0, 0.0, 0.0], &[-1.0, 0.0, 0.0]], &kinds).is_none());
+    }
 }

@@ -8,7 +8,7 @@ use vlngpt_common::geometry::NUM_VIEWS;
 use vlngpt_common::scene::World;
 use vlngpt_policy::semantic_features::{
     ahead_views, build_features, caption_sector, BoxWeight, FeatureSource, ObjectWeights, AHEAD_WEIGHT, GEOMETRY_DIM,
-    VISIBLE_RANGE,
+    ROOM_KINDS, ROOM_TEMPERATURE, VISIBLE_RANGE,
 };
 use vlngpt_policy::text::hash::HashEncoder;
 use vlngpt_policy::text::TextEncoder;
@@ -231,6 +231,103 @@ fn objects_ahead_adds_each_neighbours_objects_to_the_view_that_sees_it() {
     assert!(changed > scene.graph.len() / 2, "only {changed} viewpoints gained anything from their neighbours");
     assert_eq!(ahead_views(13).collect::<Vec<_>>(), vec![0, 1, 2, 12, 13, 14, 24, 25, 26]);
     assert_eq!(ahead_views(0).collect::<Vec<_>>(), vec![11, 0, 1, 23, 12, 13, 35, 24, 25]);
+}
+
+/// The room vector of every annotated viewpoint of the test scan, computed here in f64 from
+/// the raw annotation lines: the mean of its distinct names' vectors scored against each
+/// room kind's vector by cosine, the kinds mixed by the softmax of the scores over the
+/// temperature.
+fn room_vectors(dir: &std::path::Path, encoder: &HashEncoder) -> std::collections::HashMap<String, Vec<f64>> {
+    let file = std::fs::File::open(dir.join("semantics/reverie_bbox.jsonl.zst")).expect("annotation file");
+    let reader = std::io::BufReader::new(zstd::stream::read::Decoder::new(file).expect("zstd"));
+    let kinds: Vec<Vec<f64>> =
+        ROOM_KINDS.iter().map(|k| encoder.embed_one(k).iter().map(|&x| f64::from(x)).collect()).collect();
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let mut out = std::collections::HashMap::new();
+    for line in reader.lines() {
+        let v: serde_json::Value = serde_json::from_str(&line.expect("line")).expect("json");
+        if v["scan"] != SCAN {
+            continue;
+        }
+        let names: std::collections::BTreeSet<String> = v["objects"]
+            .as_object()
+            .expect("objects")
+            .values()
+            .map(|o| o["name"].as_str().expect("name").replace('#', " "))
+            .collect();
+        if names.is_empty() {
+            continue;
+        }
+        let mut mean = vec![0f64; kinds[0].len()];
+        for n in &names {
+            for (m, x) in mean.iter_mut().zip(encoder.embed_one(n)) {
+                *m += f64::from(x) / names.len() as f64;
+            }
+        }
+        let scores: Vec<f64> = kinds
+            .iter()
+            .map(|k| {
+                k.iter().zip(&mean).map(|(a, b)| a * b).sum::<f64>()
+                    / (norm(k) * norm(&mean))
+                    / f64::from(ROOM_TEMPERATURE)
+            })
+            .collect();
+        let total: f64 = scores.iter().map(|s| s.exp()).sum();
+        let mut room = vec![0f64; mean.len()];
+        for (k, s) in kinds.iter().zip(&scores) {
+            for (r, x) in room.iter_mut().zip(k) {
+                *r += s.exp() / total * x;
+            }
+        }
+        out.insert(v["viewpoint"].as_str().expect("viewpoint").to_string(), room);
+    }
+    out
+}
+
+#[test]
+fn room_kinds_add_each_viewpoints_room_to_its_views_and_the_neighbours_to_the_view_that_sees_it() {
+    let Some(dir) = r2r_dir() else { return };
+    let world = World::load_scans(&dir, &[SCAN.to_string()]).expect("scan loads");
+    let d = 16;
+    let encoder = HashEncoder::new(d);
+    let weight = 0.2f32;
+    let plain = scan_features(&dir, &world, FeatureSource::ObjectsAhead);
+    let with_rooms = weighted_scan_features(
+        &dir,
+        &world,
+        FeatureSource::ObjectsAhead,
+        ObjectWeights { rooms: weight, ..ObjectWeights::default() },
+    );
+    assert_eq!(with_rooms.metadata()["source"], format!("reverie-objects-ahead {} rooms=0.2", encoder.identity()));
+    let rooms = room_vectors(&dir, &encoder);
+    let scene = world.scene(SCAN).expect("scene");
+    assert!(rooms.len() > scene.graph.len() / 2, "only {} viewpoints of the scan hold objects", rooms.len());
+    let (mut own_added, mut neighbours_added) = (0, 0);
+    for node in 0..scene.graph.len() as u32 {
+        let id = scene.graph.id(node);
+        let mut expected: Vec<f64> =
+            plain.get(SCAN, id).expect("read").expect("present").iter().map(|&x| f64::from(x)).collect();
+        if let Some(own) = rooms.get(id) {
+            own_added += 1;
+            for view in expected.chunks_exact_mut(d) {
+                for (x, r) in view.iter_mut().zip(own) {
+                    *x += f64::from(weight) * r;
+                }
+            }
+        }
+        for c in scene.candidates_at(node) {
+            let Some(theirs) = rooms.get(scene.graph.id(c.viewpoint)) else { continue };
+            neighbours_added += 1;
+            let view = c.view_index as usize;
+            for (x, r) in expected[view * d..(view + 1) * d].iter_mut().zip(theirs) {
+                *x += f64::from(weight) * r;
+            }
+        }
+        let got = with_rooms.get(SCAN, id).expect("read").expect("present").into_owned();
+        let worst = got.iter().zip(&expected).map(|(x, y)| (f64::from(*x) - y).abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-5, "node {node}: rooms differ by {worst}");
+    }
+    assert!(own_added > 0 && neighbours_added > own_added, "{own_added} own rooms, {neighbours_added} neighbours'");
 }
 
 #[test]

@@ -45,6 +45,12 @@ pub struct BuildArgs {
     /// neighbours; 2: also their neighbours, through the neighbours' own objects-ahead rows).
     #[arg(long, default_value_t = ObjectWeights::default().hops)]
     pub ahead_hops: u32,
+    /// Weight of the kinds of room read from each viewpoint's objects (objects-ahead; 0
+    /// adds none): the mean of a viewpoint's object names is matched against Matterport3D's
+    /// room categories, and the mix of their text vectors is added to every view of the
+    /// viewpoint and to the view of each neighbour that leads to it.
+    #[arg(long, default_value_t = ObjectWeights::default().rooms)]
+    pub room_weight: f32,
     /// Only these scans (comma separated).
     #[arg(long, value_delimiter = ',')]
     pub scans: Vec<String>,
@@ -71,7 +77,18 @@ pub fn run(command: FeaturesCommand) -> anyhow::Result<ExitCode> {
     if args.ahead_hops != ObjectWeights::default().hops && args.source != FeatureSource::ObjectsAhead {
         anyhow::bail!("--ahead-hops applies to objects-ahead only, not to {}", args.source);
     }
-    let weights = ObjectWeights { boxes: args.box_weight, ahead: args.ahead_weight, hops: args.ahead_hops };
+    if !(args.room_weight.is_finite() && args.room_weight >= 0.0) {
+        anyhow::bail!("--room-weight must be a finite number >= 0, got {}", args.room_weight);
+    }
+    if args.room_weight != ObjectWeights::default().rooms && args.source != FeatureSource::ObjectsAhead {
+        anyhow::bail!("--room-weight applies to objects-ahead only, not to {}", args.source);
+    }
+    let weights = ObjectWeights {
+        boxes: args.box_weight,
+        ahead: args.ahead_weight,
+        hops: args.ahead_hops,
+        rooms: args.room_weight,
+    };
     let adds_neighbours = matches!(args.source, FeatureSource::ObjectsAhead | FeatureSource::ObjectsVisible);
     if weights.boxes != ObjectWeights::default().boxes && !(adds_neighbours || args.source == FeatureSource::Objects) {
         anyhow::bail!("--box-weight applies to the objects sources only, not to {}", args.source);
