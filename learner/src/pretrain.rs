@@ -167,6 +167,12 @@ impl Pretrainer {
         if !(0.0..1.0).contains(&config.weight_average) {
             return Err(Error::Config(format!("weight_average must be in [0, 1), not {}", config.weight_average)));
         }
+        if !(config.first_step_weight.is_finite() && config.first_step_weight > 0.0) {
+            return Err(Error::Config(format!(
+                "first_step_weight must be a finite number above 0, not {}",
+                config.first_step_weight
+            )));
+        }
         if !(0.0..1.0).contains(&config.label_smoothing) {
             return Err(Error::Config(format!("label_smoothing must be in [0, 1), not {}", config.label_smoothing)));
         }
@@ -400,12 +406,15 @@ impl Pretrainer {
         let mut loss_value = 0.0;
         for ((batch, labels), n) in parts.iter().zip(&steps) {
             let logits = self.model.forward(batch, true);
+            let weights = (self.config.first_step_weight != 1.0)
+                .then(|| first_step_weights(&batch.timesteps, self.config.first_step_weight));
             let loss = smoothed_cross_entropy(
                 &logits,
                 labels,
                 &batch.cand_mask,
                 &batch.step_mask,
                 self.config.label_smoothing,
+                weights.as_ref(),
             ) * (n / total);
             loss.backward();
             loss_value += loss.double_value(&[]);
@@ -663,21 +672,36 @@ struct Pick {
 /// [`masked_cross_entropy`] with label smoothing `epsilon`: the target puts `1 − ε` on the
 /// action taken and spreads `ε` evenly over the step's valid choices `cand_mask`
 /// `[.., C + 1]` (masked choices get nothing). `ε = 0` is the plain cross-entropy.
+/// `step_weights` (`[..]`, like `step_mask`) scales each step's term; the sum is still
+/// divided by the number of real steps, so the parts of a batch add up to the batch's loss
+/// (`None`: every step weighs 1).
 pub fn smoothed_cross_entropy(
     logits: &Tensor,
     actions: &Tensor,
     cand_mask: &Tensor,
     step_mask: &Tensor,
     epsilon: f64,
+    step_weights: Option<&Tensor>,
 ) -> Tensor {
-    if epsilon == 0.0 {
-        return masked_cross_entropy(logits, actions, step_mask);
-    }
     let log_probs = logits.log_softmax(-1, Kind::Float);
-    // masked log-probabilities are about −1e9: zeroed, so only valid choices count
-    let spread = -log_probs.masked_fill(&cand_mask.logical_not(), 0.0).sum_dim_intlist(-1, false, Kind::Float)
-        / cand_mask.to_kind(Kind::Float).sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
-    mean_over_steps(&(taken_nll(&log_probs, actions) * (1.0 - epsilon) + spread * epsilon), step_mask)
+    let per_step = if epsilon == 0.0 {
+        taken_nll(&log_probs, actions)
+    } else {
+        // masked log-probabilities are about −1e9: zeroed, so only valid choices count
+        let spread = -log_probs.masked_fill(&cand_mask.logical_not(), 0.0).sum_dim_intlist(-1, false, Kind::Float)
+            / cand_mask.to_kind(Kind::Float).sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
+        taken_nll(&log_probs, actions) * (1.0 - epsilon) + spread * epsilon
+    };
+    match step_weights {
+        Some(w) => mean_over_steps(&(per_step * w), step_mask),
+        None => mean_over_steps(&per_step, step_mask),
+    }
+}
+
+/// Per-step loss weights `[B, T]` for [`PretrainConfig::first_step_weight`]: `weight` at an
+/// episode's first step (timestep 0), 1 elsewhere.
+pub fn first_step_weights(timesteps: &Tensor, weight: f64) -> Tensor {
+    timesteps.eq(0).to_kind(Kind::Float) * (weight - 1.0) + 1.0
 }
 
 /// −log p of the actions taken, per step.

@@ -98,6 +98,16 @@ pub struct PretrainConfig {
     /// this setting existed).
     #[serde(default)]
     pub label_smoothing: f64,
+    /// Beyond the paper (opt-in): the weight of each episode's first step in the SAP loss
+    /// (the first move, chosen from the start panorama and the instruction alone), the
+    /// other steps weighing 1 (1: every step alike, the default and for runs saved before
+    /// the setting existed).
+    #[serde(default = "default_first_step_weight")]
+    pub first_step_weight: f64,
+}
+
+fn default_first_step_weight() -> f64 {
+    1.0
 }
 
 /// What the noisy-teacher rollouts of pre-training are trained to predict
@@ -189,6 +199,7 @@ impl PretrainConfig {
             perturbed_labels: PerturbedLabels::Taken,
             weight_average: 0.0,
             label_smoothing: 0.0,
+            first_step_weight: default_first_step_weight(),
             length_groups: default_length_groups(),
             clause_attention: 0,
         }

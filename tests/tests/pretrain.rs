@@ -108,6 +108,59 @@ print(len(acc.Scalars('pretrain/loss')), acc.Scalars('pretrain/sap_accuracy/val_
         .exists());
 }
 
+/// The first-step weight scales the loss of each episode's first step (timestep 0) only,
+/// and the sum is still divided by the number of real steps: checked by hand on one row of
+/// three steps (the last padding), and 1 is the unweighted loss.
+#[test]
+fn the_first_step_weight_scales_the_first_moves_loss() {
+    use tch::Tensor;
+    use vlngpt_learner::pretrain::{first_step_weights, smoothed_cross_entropy};
+    let logits = Tensor::from_slice(&[0.0f32, 1.0, 2.0, 0.0, 0.5, 0.5]).view([1, 3, 2]);
+    let cand_mask = Tensor::from_slice(&[true; 6]).view([1, 3, 2]);
+    let actions = Tensor::from_slice(&[0i64, 1, 0]).view([1, 3]);
+    let step_mask = Tensor::from_slice(&[true, true, false]).view([1, 3]);
+    let timesteps = Tensor::from_slice(&[0i64, 1, 2]).view([1, 3]);
+    let nll = |a: f64, b: f64| (a.exp() + b.exp()).ln() - a;
+    let (first, second) = (nll(0.0, 1.0), nll(0.0, 2.0));
+    let loss =
+        |w: &Tensor| smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, 0.0, Some(w)).double_value(&[]);
+    let weighted = loss(&first_step_weights(&timesteps, 3.0));
+    assert!((weighted - (3.0 * first + second) / 2.0).abs() < 1e-5, "weighted loss {weighted}");
+    let unweighted = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, 0.0, None).double_value(&[]);
+    assert!((loss(&first_step_weights(&timesteps, 1.0)) - unweighted).abs() < 1e-9);
+    assert!((unweighted - (first + second) / 2.0).abs() < 1e-5, "unweighted loss {unweighted}");
+    // a window starting later in its episode has no first step to weigh
+    let later = Tensor::from_slice(&[4i64, 5, 6]).view([1, 3]);
+    assert!((loss(&first_step_weights(&later, 3.0)) - unweighted).abs() < 1e-9);
+}
+
+/// A first-step weight that is not a positive number is refused, naming the setting.
+#[test]
+fn a_first_step_weight_must_be_positive() {
+    use vlngpt_policy::text::TextEncoder;
+    let data = vlngpt_common::dataset::NavData::load(&vlngpt_common::dataset::DataSource::Embedded(
+        vlngpt_common::embedded::EmbeddedConfig::default(),
+    ))
+    .expect("embedded");
+    let encoder = vlngpt_policy::text::hash::HashEncoder::new(16);
+    let texts = vlngpt_tests::embed_all(&data, &encoder);
+    for weight in [0.0, -1.0, f64::NAN] {
+        let mut config = vlngpt_learner::pretrain::PretrainConfig::for_preset(vlngpt_policy::config::Preset::Tiny);
+        config.first_step_weight = weight;
+        let err = vlngpt_learner::pretrain::Pretrainer::new(
+            &data,
+            texts.clone(),
+            &encoder.identity(),
+            config,
+            vlngpt_common::sim::SimConfig::default(),
+            tch::Device::Cpu,
+        )
+        .err()
+        .map(|e| e.to_string());
+        assert!(err.as_deref().is_some_and(|e| e.contains("first_step_weight")), "{weight}: {err:?}");
+    }
+}
+
 /// Label smoothing spreads its share over the step's valid choices only, checked against
 /// values computed by hand; ε = 0 is the plain cross-entropy; padding steps count for nothing.
 #[test]
@@ -123,15 +176,15 @@ fn label_smoothing_spreads_over_valid_choices() {
     let log_p = [1.0 - z, 2.0 - z, 0.5 - z];
     let eps = 0.2;
     let expected = -(1.0 - eps) * log_p[1] - eps * log_p.iter().sum::<f64>() / 3.0;
-    let got = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, eps).double_value(&[]);
+    let got = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, eps, None).double_value(&[]);
     assert!((got - expected).abs() < 1e-5, "smoothed loss {got}, expected {expected}");
     let plain = masked_cross_entropy(&logits, &actions, &step_mask).double_value(&[]);
-    let zero = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, 0.0).double_value(&[]);
+    let zero = smoothed_cross_entropy(&logits, &actions, &cand_mask, &step_mask, 0.0, None).double_value(&[]);
     assert!((plain + log_p[1]).abs() < 1e-5 && (zero - plain).abs() < 1e-12, "plain {plain}, ε = 0 {zero}");
     assert!(got.is_finite() && got > plain, "smoothing a confident choice costs more: {got} vs {plain}");
     // no gradient reaches the masked choice
     let leaf = logits.detach().set_requires_grad(true);
-    smoothed_cross_entropy(&leaf, &actions, &cand_mask, &step_mask, eps).backward();
+    smoothed_cross_entropy(&leaf, &actions, &cand_mask, &step_mask, eps, None).backward();
     let grad = leaf.grad().to_kind(Kind::Double);
     assert_eq!(grad.double_value(&[0, 0, 3]), 0.0, "masked choice got a gradient");
     assert!(grad.narrow(1, 1, 1).abs().sum(Kind::Double).double_value(&[]) == 0.0, "padding step got a gradient");

@@ -65,6 +65,10 @@ pub struct WindowArgs {
     /// includes the smoothing term).
     #[arg(long)]
     pub label_smoothing: Option<f64>,
+    /// Weight of each episode's first step in the SAP loss, the other steps weighing 1
+    /// (beyond the paper; 1: every step alike).
+    #[arg(long)]
+    pub first_step_weight: Option<f64>,
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
     #[arg(long)]
     pub weight_decay: Option<f64>,
@@ -117,6 +121,9 @@ impl WindowArgs {
         }
         if let Some(epsilon) = self.label_smoothing {
             config.label_smoothing = epsilon;
+        }
+        if let Some(weight) = self.first_step_weight {
+            config.first_step_weight = weight;
         }
         if let Some(decay) = self.weight_decay {
             config.weight_decay = decay;

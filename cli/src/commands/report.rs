@@ -113,6 +113,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     // (top level in a local run's configuration, under "train" in a pre-training run's)
     for k in [
         "label_smoothing",
+        "first_step_weight",
         "weight_decay",
         "perturbed_relabel",
         "perturbed_labels",
