@@ -573,6 +573,8 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
         ("objects-ahead", "--ahead-hops", "0"),
         ("objects", "--room-weight", "0.2"),
         ("objects-ahead", "--room-weight", "-1"),
+        ("objects-ahead", "--room-weight", "nan"),
+        ("objects-ahead", "--room-weight", "inf"),
     ] {
         let out = vlngpt(&[
             "features",

@@ -167,12 +167,7 @@ impl Pretrainer {
         if !(0.0..1.0).contains(&config.weight_average) {
             return Err(Error::Config(format!("weight_average must be in [0, 1), not {}", config.weight_average)));
         }
-        if !(config.first_step_weight.is_finite() && config.first_step_weight > 0.0) {
-            return Err(Error::Config(format!(
-                "first_step_weight must be a finite number above 0, not {}",
-                config.first_step_weight
-            )));
-        }
+        check_first_step_weight(config.first_step_weight)?;
         if !(0.0..1.0).contains(&config.label_smoothing) {
             return Err(Error::Config(format!("label_smoothing must be in [0, 1), not {}", config.label_smoothing)));
         }
@@ -701,7 +696,22 @@ pub fn smoothed_cross_entropy(
 /// Per-step loss weights `[B, T]` for [`PretrainConfig::first_step_weight`]: `weight` at an
 /// episode's first step (timestep 0), 1 elsewhere.
 pub fn first_step_weights(timesteps: &Tensor, weight: f64) -> Tensor {
-    timesteps.eq(0).to_kind(Kind::Float) * (weight - 1.0) + 1.0
+    Tensor::where_scalar(&timesteps.eq(0), weight, 1.0).to_kind(Kind::Float)
+}
+
+/// Largest [`PretrainConfig::first_step_weight`]: the loss is summed in f32, where a much
+/// larger weight would overflow.
+pub const MAX_FIRST_STEP_WEIGHT: f64 = 1e6;
+
+/// Checks a [`PretrainConfig::first_step_weight`].
+pub fn check_first_step_weight(weight: f64) -> Result<()> {
+    if weight.is_finite() && weight > 0.0 && weight <= MAX_FIRST_STEP_WEIGHT {
+        Ok(())
+    } else {
+        Err(Error::Config(format!(
+            "first_step_weight must be a number above 0 and at most {MAX_FIRST_STEP_WEIGHT}, not {weight}"
+        )))
+    }
 }
 
 /// −log p of the actions taken, per step.

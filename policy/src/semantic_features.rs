@@ -364,6 +364,12 @@ pub fn build_features(
                     if weights.hops == 0 {
                         return Err(Error::invalid(&path, "objects-ahead looks at least one hop ahead, not 0"));
                     }
+                    if !(weights.rooms.is_finite() && weights.rooms >= 0.0) {
+                        return Err(Error::invalid(
+                            &path,
+                            format!("the room weight must be a finite number >= 0, not {}", weights.rooms),
+                        ));
+                    }
                     // the hops before the last are kept in memory; the last goes to the store
                     let mut reach: Option<Vec<Vec<f32>>> = None;
                     for _ in 1..weights.hops {
@@ -654,14 +660,18 @@ pub fn room_vector(names: &[&[f32]], kinds: &[Vec<f32>]) -> Option<Vec<f32>> {
     Some(out)
 }
 
-/// Logs how many viewpoints each room kind is the closest to (the kinds whose text vector
-/// is nearest each room vector), so a user sees what the objects were read as.
+/// Logs how many viewpoints each room kind is the closest to (the kind whose text vector
+/// has the highest cosine with each room vector), so a user sees what the objects were
+/// read as.
 fn log_room_kinds(rooms: &[Option<Vec<f32>>], kinds: &[Vec<f32>]) {
     let mut counts = vec![0usize; kinds.len()];
     for r in rooms.iter().flatten() {
         let best = kinds
             .iter()
-            .map(|k| k.iter().zip(r).map(|(a, b)| a * b).sum::<f32>())
+            .map(|k| {
+                let norm = k.iter().map(|x| x * x).sum::<f32>().sqrt().max(f32::MIN_POSITIVE);
+                k.iter().zip(r).map(|(a, b)| a * b).sum::<f32>() / norm
+            })
             .enumerate()
             .fold((0, f32::NEG_INFINITY), |best, (i, s)| if s > best.1 { (i, s) } else { best });
         counts[best.0] += 1;

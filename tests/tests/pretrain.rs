@@ -110,16 +110,17 @@ print(len(acc.Scalars('pretrain/loss')), acc.Scalars('pretrain/sap_accuracy/val_
 
 /// The first-step weight scales the loss of each episode's first step (timestep 0) only,
 /// and the sum is still divided by the number of real steps: checked by hand on one row of
-/// three steps (the last padding), and 1 is the unweighted loss.
+/// three steps, left-padded as batches are (the padding slot has timestep 0 too, and
+/// counts for nothing), and 1 is the unweighted loss.
 #[test]
 fn the_first_step_weight_scales_the_first_moves_loss() {
     use tch::Tensor;
     use vlngpt_learner::pretrain::{first_step_weights, smoothed_cross_entropy};
-    let logits = Tensor::from_slice(&[0.0f32, 1.0, 2.0, 0.0, 0.5, 0.5]).view([1, 3, 2]);
+    let logits = Tensor::from_slice(&[0.5f32, 0.5, 0.0, 1.0, 2.0, 0.0]).view([1, 3, 2]);
     let cand_mask = Tensor::from_slice(&[true; 6]).view([1, 3, 2]);
-    let actions = Tensor::from_slice(&[0i64, 1, 0]).view([1, 3]);
-    let step_mask = Tensor::from_slice(&[true, true, false]).view([1, 3]);
-    let timesteps = Tensor::from_slice(&[0i64, 1, 2]).view([1, 3]);
+    let actions = Tensor::from_slice(&[0i64, 0, 1]).view([1, 3]);
+    let step_mask = Tensor::from_slice(&[false, true, true]).view([1, 3]);
+    let timesteps = Tensor::from_slice(&[0i64, 0, 1]).view([1, 3]);
     let nll = |a: f64, b: f64| (a.exp() + b.exp()).ln() - a;
     let (first, second) = (nll(0.0, 1.0), nll(0.0, 2.0));
     let loss =
@@ -130,7 +131,7 @@ fn the_first_step_weight_scales_the_first_moves_loss() {
     assert!((loss(&first_step_weights(&timesteps, 1.0)) - unweighted).abs() < 1e-9);
     assert!((unweighted - (first + second) / 2.0).abs() < 1e-5, "unweighted loss {unweighted}");
     // a window starting later in its episode has no first step to weigh
-    let later = Tensor::from_slice(&[4i64, 5, 6]).view([1, 3]);
+    let later = Tensor::from_slice(&[0i64, 5, 6]).view([1, 3]);
     assert!((loss(&first_step_weights(&later, 3.0)) - unweighted).abs() < 1e-9);
 }
 
@@ -144,7 +145,7 @@ fn a_first_step_weight_must_be_positive() {
     .expect("embedded");
     let encoder = vlngpt_policy::text::hash::HashEncoder::new(16);
     let texts = vlngpt_tests::embed_all(&data, &encoder);
-    for weight in [0.0, -1.0, f64::NAN] {
+    for weight in [0.0, -1.0, f64::NAN, f64::INFINITY, 1e9] {
         let mut config = vlngpt_learner::pretrain::PretrainConfig::for_preset(vlngpt_policy::config::Preset::Tiny);
         config.first_step_weight = weight;
         let err = vlngpt_learner::pretrain::Pretrainer::new(

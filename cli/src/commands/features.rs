@@ -49,7 +49,7 @@ pub struct BuildArgs {
     /// adds none): the mean of a viewpoint's object names is matched against Matterport3D's
     /// room categories, and the mix of their text vectors is added to every view of the
     /// viewpoint and to the view of each neighbour that leads to it.
-    #[arg(long, default_value_t = ObjectWeights::default().rooms)]
+    #[arg(long, default_value_t = ObjectWeights::default().rooms, allow_negative_numbers = true)]
     pub room_weight: f32,
     /// Only these scans (comma separated).
     #[arg(long, value_delimiter = ',')]

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
+use anyhow::Context;
 use clap::Args;
 use vlngpt_common::metrics::{format_table, Summary};
 use vlngpt_common::predictions::write_predictions;
@@ -67,7 +68,7 @@ pub struct WindowArgs {
     pub label_smoothing: Option<f64>,
     /// Weight of each episode's first step in the SAP loss, the other steps weighing 1
     /// (beyond the paper; 1: every step alike).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub first_step_weight: Option<f64>,
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
     #[arg(long)]
@@ -123,6 +124,7 @@ impl WindowArgs {
             config.label_smoothing = epsilon;
         }
         if let Some(weight) = self.first_step_weight {
+            vlngpt_learner::pretrain::check_first_step_weight(weight).context("--first-step-weight")?;
             config.first_step_weight = weight;
         }
         if let Some(decay) = self.weight_decay {
