@@ -235,6 +235,8 @@ HEAD
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
   section "R2R objects-ahead with DART labels and the kinds of room read from the objects (vlngpt features build --source objects-ahead --room-weight 0.2: each viewpoint's distinct object names, averaged, matched against Matterport3D's 27 room categories by cosine, softmax at temperature 0.05; the mix of the categories' text vectors added at weight 0.2 to every view of the viewpoint and to the view of each neighbour leading to it), seed 0, against DART without them (runs/s32/r2r-oa-dart-s0). rooms02-dart-s0: --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, one libtorch thread beside another run" \
     runs/s32/r2r-oa-dart-s0 runs/s35/rooms02-dart-s0 --against runs/s32/r2r-oa-dart-s0
+  section "R2R objects-ahead with DART labels and the first step of each episode weighing 3 in the SAP loss (vlngpt pretrain --first-step-weight 3 --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, one libtorch thread beside another run), seed 0, against DART without it (runs/s32/r2r-oa-dart-s0)" \
+    runs/s32/r2r-oa-dart-s0 runs/s35/fsw3-dart-s0 --against runs/s32/r2r-oa-dart-s0
   paired "R2R objects-ahead: six DART policies as one ensemble (the four DART seeds and the two clause-attention seeds: vlngpt eval --checkpoint runs/s32/r2r-oa-dart-s0 -s1 -s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 -s1 --out runs/s35/ens6), against the three-seed ensemble (runs/s34/ens-dart-s012) and against each member, then against the members pooled" \
     runs/s34/ens-dart-s012 runs/s35/ens6 runs/s32/r2r-oa-dart-s0 runs/s35/ens6 runs/s32/r2r-oa-dart-s1 runs/s35/ens6 runs/s32/r2r-oa-dart-s2 runs/s35/ens6 runs/s34/dart-alone-s3 runs/s35/ens6 runs/s34/ca-dart-s0 runs/s35/ens6 runs/s34/ca-dart-s1 runs/s35/ens6 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s35/ens6 runs/s32/r2r-oa-dart-s1 runs/s35/ens6 runs/s32/r2r-oa-dart-s2 runs/s35/ens6 runs/s34/dart-alone-s3 runs/s35/ens6 runs/s34/ca-dart-s0 runs/s35/ens6 runs/s34/ca-dart-s1 runs/s35/ens6
@@ -249,8 +251,8 @@ HEAD
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ca-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s1
   sap_curve "R2R objects-ahead with clause attention: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
-  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; two hops ahead, seed 0)" \
-    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s34/hops2-dart-s0
+  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; two hops ahead, seed 0; the kinds of room, seed 0; the first step weighing 3, seed 0; the six-policy ensemble)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s34/hops2-dart-s0 runs/s35/rooms02-dart-s0 runs/s35/fsw3-dart-s0 runs/s35/ens6
   paired "R2R objects-ahead: the three DART seeds of runs/s32 (r2r-oa-dart-s0, -s1, -s2) as one ensemble (vlngpt eval --checkpoint S0 S1 S2 --out runs/s34/ens-dart-s012: each step's action from the mean of their action probabilities), against each member, then against the members pooled (per episode, the members' success averaged)" \
     runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012
