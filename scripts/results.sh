@@ -237,6 +237,8 @@ HEAD
     runs/s32/r2r-oa-dart-s0 runs/s35/rooms02-dart-s0 --against runs/s32/r2r-oa-dart-s0
   section "R2R objects-ahead with DART labels and the first step of each episode weighing 3 in the SAP loss (vlngpt pretrain --first-step-weight 3 --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, one libtorch thread beside another run), seed 0, against DART without it (runs/s32/r2r-oa-dart-s0)" \
     runs/s32/r2r-oa-dart-s0 runs/s35/fsw3-dart-s0 --against runs/s32/r2r-oa-dart-s0
+  section "R2R objects-ahead with DART labels and label smoothing 0.1 (vlngpt pretrain --label-smoothing 0.1 --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4; alone on 2 cores with two libtorch threads, the reference with one beside another run), seed 0, against DART without it (runs/s32/r2r-oa-dart-s0)" \
+    runs/s32/r2r-oa-dart-s0 runs/s35/ls01-dart-s0 --against runs/s32/r2r-oa-dart-s0
   paired "R2R objects-ahead: six DART policies as one ensemble (the four DART seeds and the two clause-attention seeds: vlngpt eval --checkpoint runs/s32/r2r-oa-dart-s0 -s1 -s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 -s1 --out runs/s35/ens6), against the three-seed ensemble (runs/s34/ens-dart-s012) and against each member, then against the members pooled" \
     runs/s34/ens-dart-s012 runs/s35/ens6 runs/s32/r2r-oa-dart-s0 runs/s35/ens6 runs/s32/r2r-oa-dart-s1 runs/s35/ens6 runs/s32/r2r-oa-dart-s2 runs/s35/ens6 runs/s34/dart-alone-s3 runs/s35/ens6 runs/s34/ca-dart-s0 runs/s35/ens6 runs/s34/ca-dart-s1 runs/s35/ens6 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s35/ens6 runs/s32/r2r-oa-dart-s1 runs/s35/ens6 runs/s32/r2r-oa-dart-s2 runs/s35/ens6 runs/s34/dart-alone-s3 runs/s35/ens6 runs/s34/ca-dart-s0 runs/s35/ens6 runs/s34/ca-dart-s1 runs/s35/ens6
