@@ -135,7 +135,8 @@ fn the_first_step_weight_scales_the_first_moves_loss() {
     assert!((loss(&first_step_weights(&later, 3.0)) - unweighted).abs() < 1e-9);
 }
 
-/// A first-step weight that is not a positive number is refused, naming the setting.
+/// A first-step weight that is not a positive number, or above the f32-safe cap, is refused
+/// naming the setting.
 #[test]
 fn a_first_step_weight_must_be_positive() {
     use vlngpt_policy::text::TextEncoder;
