@@ -687,10 +687,11 @@ pub fn smoothed_cross_entropy(
             / cand_mask.to_kind(Kind::Float).sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
         taken_nll(&log_probs, actions) * (1.0 - epsilon) + spread * epsilon
     };
-    match step_weights {
-        Some(w) => mean_over_steps(&(per_step * w), step_mask),
-        None => mean_over_steps(&per_step, step_mask),
-    }
+    let per_step = match step_weights {
+        Some(w) => per_step * w,
+        None => per_step,
+    };
+    mean_over_steps(&per_step, step_mask)
 }
 
 /// Per-step loss weights `[B, T]` for [`PretrainConfig::first_step_weight`]: `weight` at an

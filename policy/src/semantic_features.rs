@@ -379,22 +379,7 @@ pub fn build_features(
                         reach = Some(next);
                     }
                     let around = Around::new(&lines, reach.as_deref().unwrap_or(&own[..]), d, weights.ahead);
-                    let rooms = (weights.rooms > 0.0)
-                        .then(|| -> Result<Vec<Option<Vec<f32>>>> {
-                            let kinds: Vec<Vec<f32>> = encoder.embed(&ROOM_KINDS)?;
-                            let rooms: Vec<Option<Vec<f32>>> = lines
-                                .iter()
-                                .map(|l| {
-                                    let names: BTreeSet<String> =
-                                        l.objects.values().map(|o| o.name.replace('#', " ")).collect();
-                                    let names: Vec<&[f32]> = names.iter().map(|n| vectors[n].as_slice()).collect();
-                                    room_vector(&names, &kinds)
-                                })
-                                .collect();
-                            log_room_kinds(&rooms, &kinds);
-                            Ok(rooms)
-                        })
-                        .transpose()?;
+                    let rooms = (weights.rooms > 0.0).then(|| room_vectors(&lines, &vectors, encoder)).transpose()?;
                     for (i, l) in lines.iter().enumerate() {
                         let mut row = around.ahead(world, i, &own[i])?;
                         if let Some(rooms) = &rooms {
@@ -624,6 +609,33 @@ impl SightLines {
     }
 }
 
+/// The room vector ([`room_vector`]) of each annotated viewpoint of `lines`, from the text
+/// vectors of its distinct object names (`vectors`) and of [`ROOM_KINDS`] (embedded with
+/// `encoder`); the kinds read are logged.
+fn room_vectors(
+    lines: &[ObjectLine],
+    vectors: &HashMap<String, Vec<f32>>,
+    encoder: &dyn TextEncoder,
+) -> Result<Vec<Option<Vec<f32>>>> {
+    let kinds = encoder.embed(&ROOM_KINDS)?;
+    let rooms: Vec<Option<Vec<f32>>> = lines
+        .iter()
+        .map(|l| {
+            let names: BTreeSet<String> = l.objects.values().map(|o| o.name.replace('#', " ")).collect();
+            let names: Vec<&[f32]> = names.iter().map(|n| vectors[n].as_slice()).collect();
+            room_vector(&names, &kinds)
+        })
+        .collect();
+    log_room_kinds(&rooms, &kinds);
+    Ok(rooms)
+}
+
+/// Cosine of two vectors (0 when either is 0).
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>() / (norm(a) * norm(b)).max(f32::MIN_POSITIVE)
+}
+
 /// The room vector of a viewpoint whose distinct object names have the text vectors
 /// `names` ([`ObjectWeights::rooms`]): their mean is scored against each of `kinds` (the
 /// text vectors of [`ROOM_KINDS`]) by cosine, and the kinds are mixed by the softmax of
@@ -636,18 +648,10 @@ pub fn room_vector(names: &[&[f32]], kinds: &[Vec<f32>]) -> Option<Vec<f32>> {
             *m += x / names.len() as f32;
         }
     }
-    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    let m_norm = norm(&mean);
-    if names.is_empty() || m_norm == 0.0 {
+    if names.is_empty() || mean.iter().all(|&x| x == 0.0) {
         return None;
     }
-    let scores: Vec<f32> = kinds
-        .iter()
-        .map(|k| {
-            let dot: f32 = k.iter().zip(&mean).map(|(a, b)| a * b).sum();
-            dot / (m_norm * norm(k).max(f32::MIN_POSITIVE)) / ROOM_TEMPERATURE
-        })
-        .collect();
+    let scores: Vec<f32> = kinds.iter().map(|k| cosine(k, &mean) / ROOM_TEMPERATURE).collect();
     let top = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let weights: Vec<f32> = scores.iter().map(|s| (s - top).exp()).collect();
     let total: f32 = weights.iter().sum();
@@ -666,14 +670,13 @@ pub fn room_vector(names: &[&[f32]], kinds: &[Vec<f32>]) -> Option<Vec<f32>> {
 fn log_room_kinds(rooms: &[Option<Vec<f32>>], kinds: &[Vec<f32>]) {
     let mut counts = vec![0usize; kinds.len()];
     for r in rooms.iter().flatten() {
-        let best = kinds
-            .iter()
-            .map(|k| {
-                let norm = k.iter().map(|x| x * x).sum::<f32>().sqrt().max(f32::MIN_POSITIVE);
-                k.iter().zip(r).map(|(a, b)| a * b).sum::<f32>() / norm
-            })
-            .enumerate()
-            .fold((0, f32::NEG_INFINITY), |best, (i, s)| if s > best.1 { (i, s) } else { best });
+        let best = kinds.iter().map(|k| cosine(k, r)).enumerate().fold((0, f32::NEG_INFINITY), |best, (i, s)| {
+            if s > best.1 {
+                (i, s)
+            } else {
+                best
+            }
+        });
         counts[best.0] += 1;
     }
     let mut order: Vec<usize> = (0..kinds.len()).collect();
