@@ -661,6 +661,70 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
     }
 }
 
+/// The opt-in clause match on R2R: object features built with the instructions' own encoder
+/// train and evaluate, the setting is recorded in the run's configuration and the portable
+/// export refuses the policy; without clause vectors, or on features of another kind
+/// (geometry), it is refused naming what is missing.
+#[test]
+fn clause_match_trains_on_object_features_and_is_refused_where_it_cannot_apply() {
+    let Some(r2r) = r2r_dir() else { return };
+    let r2r_s = r2r.to_str().expect("utf-8 path");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = |p: &str| dir.path().join(p).to_str().expect("utf-8").to_string();
+    let (objects, geometry) = (path("objects.safetensors"), path("geometry.safetensors"));
+    let encoder = ["--encoder", "hash", "--hash-dim", "16"];
+    for (source, out) in [("objects", &objects), ("geometry", &geometry)] {
+        let mut args = vec!["features", "build", "--data-dir", r2r_s, "--source", source, "--out", out];
+        args.extend_from_slice(&encoder);
+        ok(&args);
+    }
+    let cache = path("cache");
+    let pretrain = |features: &str, run: &str, clauses: &[&str]| {
+        let mut args = vec![
+            "pretrain",
+            "--data-dir",
+            r2r_s,
+            "--features",
+            features,
+            "--preset",
+            "tiny",
+            "--iterations",
+            "10",
+            "--batch-size",
+            "8",
+            "--eval-every",
+            "100",
+            "--eval-episodes",
+            "10",
+            "--clause-match",
+            "--device",
+            "cpu",
+            "--run-dir",
+            run,
+            "--cache-dir",
+            &cache,
+        ];
+        args.extend_from_slice(&encoder);
+        args.extend_from_slice(clauses);
+        vlngpt(&args)
+    };
+    let run = path("run");
+    let out = pretrain(&objects, &run, &["--instruction-clauses", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(json(&dir.path().join("run/config.json"))["train"]["clause_match"], 2);
+    assert_eq!(json(&dir.path().join("run/config.json"))["policy"]["clause_match"], 2);
+    assert!(dir.path().join("run/val_unseen_preds.metrics.json").exists());
+    let out = vlngpt(&["export", "--checkpoint", &run, "--out", &path("bundle")]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("clause_match"), "{err}");
+    let out = pretrain(&objects, &path("lone"), &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--instruction-clauses"), "{err}");
+    let out = pretrain(&geometry, &path("geometry-run"), &["--instruction-clauses", "2"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("clause_match") && err.contains("geometry"), "{err}");
+}
+
 /// A HAMT-style HDF5 file: `[36, 12]` datasets (10 features, then 2 "logit" columns) for
 /// every viewpoint of `store` but those in `leave_out`, a group and a dataset that are not
 /// features.

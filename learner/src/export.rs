@@ -236,6 +236,14 @@ pub fn export_checkpoint(checkpoint_dir: &Path, out_dir: &Path, dtype: ExportDty
                 .into(),
         });
     }
+    if state.policy.clause_match > 0 {
+        return Err(Error::Checkpoint {
+            path: checkpoint_dir.to_path_buf(),
+            message: "policy.clause_match: the bundle's reference forward pass (vlngpt_policy.py) has the paper's \
+                      inputs only; a policy with the clause match is not exported"
+                .into(),
+        });
+    }
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let (kind, dtype_name) = match dtype {
         ExportDtype::F32 => (Kind::Float, "float32"),

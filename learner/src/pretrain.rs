@@ -142,6 +142,10 @@ impl Pretrainer {
                 )));
             }
         }
+        policy.clause_match = config.clause_match as i64;
+        if config.clause_match > 0 {
+            check_clause_match(config.clause_match, encoder_identity, &feature_identity(&features))?;
+        }
         policy.validate()?;
         let identity = RunIdentity {
             data: data_identity(data),
@@ -713,6 +717,25 @@ pub fn check_first_step_weight(weight: f64) -> Result<()> {
             "first_step_weight must be a number above 0 and at most {MAX_FIRST_STEP_WEIGHT}, not {weight}"
         )))
     }
+}
+
+/// Refuses `clause_match` clauses unless the instruction encoder (`encoder_identity`) holds
+/// as many clause vectors and the view features (`features_identity`) are text vectors of
+/// its inner encoder: a cosine between vectors of two spaces means nothing.
+pub fn check_clause_match(clauses: usize, encoder_identity: &str, features_identity: &str) -> Result<()> {
+    let parsed = vlngpt_policy::text::clauses::ClauseEncoder::parse_identity(encoder_identity);
+    let Some((k, inner)) = parsed.filter(|&(k, _)| k == clauses) else {
+        return Err(Error::Config(format!(
+            "clause_match {clauses} needs an encoder of as many clause vectors, not '{encoder_identity}'"
+        )));
+    };
+    if !features_identity.split_whitespace().any(|word| word == inner) {
+        return Err(Error::Config(format!(
+            "clause_match {k}: the view features ('{features_identity}') are not text vectors of the instruction \
+             encoder '{inner}', so their cosines with its clauses mean nothing"
+        )));
+    }
+    Ok(())
 }
 
 /// −log p of the actions taken, per step.

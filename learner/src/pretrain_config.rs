@@ -93,6 +93,11 @@ pub struct PretrainConfig {
     /// the default and for runs saved before the setting existed: off).
     #[serde(default)]
     pub clause_attention: usize,
+    /// Beyond the paper (opt-in): the number of clause vectors whose cosines with the view
+    /// and candidate features the policy sees (`PolicyConfig::clause_match`; 0, the default
+    /// and for runs saved before the setting existed: off).
+    #[serde(default)]
+    pub clause_match: usize,
     /// Label smoothing of the SAP cross-entropy: this share of each step's target is spread
     /// evenly over the step's valid choices (0: the paper's plain cross-entropy, as before
     /// this setting existed).
@@ -202,6 +207,7 @@ impl PretrainConfig {
             first_step_weight: default_first_step_weight(),
             length_groups: default_length_groups(),
             clause_attention: 0,
+            clause_match: 0,
         }
         .with_iterations(iterations)
     }

@@ -42,6 +42,12 @@ pub struct PolicyConfig {
     /// policies saved without the field) leaves the paper's scoring as it is.
     #[serde(default)]
     pub clause_attention: i64,
+    /// Beyond the paper (opt-in): the number of clause vectors whose cosine with every view
+    /// and candidate feature the policy sees ([`crate::model::ClauseMatch`]); the features
+    /// must be text vectors in the instruction encoder's space (`objects*`, `captions`).
+    /// 0 (the default, and for policies saved without the field) adds nothing.
+    #[serde(default)]
+    pub clause_match: i64,
 }
 
 /// The observation embedding `o^E` of a view (or candidate) that the instruction gates.
@@ -116,6 +122,7 @@ impl PolicyConfig {
             feature_dropout: 0.0,
             observation_embedding: ObservationEmbedding::FeatureAngle,
             clause_attention: 0,
+            clause_match: 0,
         }
     }
 
@@ -147,6 +154,9 @@ impl PolicyConfig {
         }
         if self.clause_attention < 0 || (self.clause_attention > 0 && self.text_dim % self.clause_attention != 0) {
             return bad("clause_attention must be 0 or a number of clauses that divides text_dim");
+        }
+        if self.clause_match < 0 || (self.clause_match > 0 && self.text_dim != self.clause_match * self.view_dim) {
+            return bad("clause_match must be 0 or a number of clauses of the view feature's width each (text_dim = clause_match × view_dim)");
         }
         Ok(())
     }

@@ -19,7 +19,8 @@
 //! Tensor names (exported as they are): `transformer.*` (HF GPT-2), `text_proj`,
 //! `obs_embed`, `view_pool`, `embed_state`, `embed_action`, `embed_return`, `embed_timestep`, `embed_ln`,
 //! `stop_feature`, `cand_proj`, `sap_head.{fc1,ln,fc2}`; with the opt-in clause attention
-//! also `clause_attention.{query,key,value,cand_proj,stop_proj}`.
+//! also `clause_attention.{query,key,value,cand_proj,stop_proj}`, with the opt-in clause
+//! match `clause_match.{state,cand}`.
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -177,6 +178,68 @@ impl ClauseAttention {
     }
 }
 
+/// Beyond the paper (opt-in, [`PolicyConfig::clause_match`]): where the view features are
+/// text vectors in the instruction encoder's space (object names, captions), the cosine of
+/// every clause vector with every view and candidate feature, a match that needs no
+/// learning to carry over to unseen houses. Each candidate's `K` cosines, and the same less
+/// their mean over the step's candidates (which candidate matches a clause best), are
+/// projected to the model width and added to its projection `W c_i` (STOP gets nothing);
+/// the maximum and mean over the 36 views of each clause's cosine are projected and added
+/// to the state token (which clauses the panorama matches: how far along the instruction
+/// the agent is). Missing clauses (all zeros) and views without a feature give 0.
+#[derive(Debug)]
+pub struct ClauseMatch {
+    clauses: i64,
+    state: nn::Linear,
+    cand: nn::Linear,
+}
+
+impl ClauseMatch {
+    fn new(p: nn::Path, config: &PolicyConfig) -> Self {
+        let (k, h) = (config.clause_match, config.n_embd);
+        Self {
+            clauses: k,
+            state: nn::linear(&p / "state", 2 * k, h, Default::default()),
+            cand: nn::linear(&p / "cand", 2 * k, h, Default::default()),
+        }
+    }
+
+    /// What the views `[B, T, 36, V]` add to the state tokens `[B, T, H]`.
+    fn state(&self, views: &Tensor, text: &Tensor) -> Tensor {
+        let c = clause_cosines(views, text, self.clauses);
+        let (max, _) = c.max_dim(2, false);
+        self.state.forward(&Tensor::cat(&[max, c.mean_dim(2, false, Kind::Float)], -1))
+    }
+
+    /// What the candidates `[B, T, C, V]` (valid where `cand_mask` `[B, T, C + 1]`, STOP
+    /// first, says so) add to their projections `[B, T, C + 1, H]`.
+    fn candidates(&self, cand_feats: &Tensor, cand_mask: &Tensor, text: &Tensor) -> Tensor {
+        let c = clause_cosines(cand_feats, text, self.clauses);
+        let n = cand_feats.size()[2];
+        let valid = cand_mask.narrow(-1, 1, n).unsqueeze(-1).to_kind(Kind::Float);
+        let count = valid.sum_dim_intlist(2, true, Kind::Float).clamp_min(1.0);
+        let mean = (&c * &valid).sum_dim_intlist(2, true, Kind::Float) / count;
+        let relative = (&c - mean) * &valid;
+        let cands = self.cand.forward(&Tensor::cat(&[c, relative], -1));
+        let size = cands.size();
+        let stop = Tensor::zeros([size[0], size[1], 1, size[3]], (Kind::Float, cands.device()));
+        Tensor::cat(&[stop, cands], 2)
+    }
+}
+
+/// Cosines `[B, T, N, K]` of features `[B, T, N, V]` with the `clauses` clause vectors of
+/// the instruction embeddings `text` `[B, K × V]` (0 where either is all zeros).
+pub fn clause_cosines(feats: &Tensor, text: &Tensor, clauses: i64) -> Tensor {
+    let b = text.size()[0];
+    let clauses = unit(&text.view([b, clauses, -1]));
+    unit(feats).matmul(&clauses.transpose(1, 2).unsqueeze(1))
+}
+
+/// Rows of `x` scaled to unit length along the last axis (zero rows stay zero).
+fn unit(x: &Tensor) -> Tensor {
+    x / x.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-6)
+}
+
 /// The policy network.
 #[derive(Debug)]
 pub struct VlnGpt {
@@ -193,6 +256,7 @@ pub struct VlnGpt {
     cand_proj: nn::Linear,
     sap_head: SapHead,
     clause_attention: Option<ClauseAttention>,
+    clause_match: Option<ClauseMatch>,
     transformer: Gpt2,
 }
 
@@ -239,6 +303,7 @@ impl VlnGpt {
             sap_head: SapHead::new(p / "sap_head", h, config.dropout),
             clause_attention: (config.clause_attention > 0)
                 .then(|| ClauseAttention::new(p / "clause_attention", config)),
+            clause_match: (config.clause_match > 0).then(|| ClauseMatch::new(p / "clause_match", config)),
             transformer: Gpt2::new(p / "transformer", config),
         }
     }
@@ -303,13 +368,17 @@ impl VlnGpt {
         let vin = self.config.view_in();
         let stop = self.stop_feature.view([1, 1, 1, vin]).expand([b, t, 1, vin], false);
         let fused_candidates = Tensor::cat(&[stop, cands], 2);
-        let candidates = self.cand_proj.forward(&fused_candidates);
+        let mut candidates = self.cand_proj.forward(&fused_candidates);
         let chosen = fused_candidates
             .gather(2, &batch.actions.view([b, t, 1, 1]).expand([b, t, 1, vin], false), false)
             .squeeze_dim(2);
         let time = self.embed_timestep.forward(&batch.timesteps.clamp(0, self.config.max_timestep - 1));
         let returns = self.embed_return.forward(&(batch.returns.unsqueeze(-1) / self.config.return_scale)) + &time;
-        let states = self.embed_state.forward(&state_in) + &time;
+        let mut states = self.embed_state.forward(&state_in) + &time;
+        if let Some(matcher) = &self.clause_match {
+            states += matcher.state(&batch.views, &batch.text);
+            candidates += matcher.candidates(&batch.cand_feats, &batch.cand_mask, &batch.text);
+        }
         let actions = self.embed_action.forward(&chosen) + &time;
         StepEmbeddings { returns, states, actions, candidates, fused_candidates, observed_candidates }
     }

@@ -264,7 +264,9 @@ fn embed_unique(
     texts: HashSet<String>,
     progress: bool,
 ) -> Result<HashMap<String, Vec<f32>>> {
-    let texts: Vec<String> = texts.into_iter().collect();
+    // sorted, so that every build embeds the same batches and repeats bit for bit
+    let mut texts: Vec<String> = texts.into_iter().collect();
+    texts.sort_unstable();
     let b = progress_bar(texts.len() as u64, "embedding texts", "", progress);
     let mut out = HashMap::with_capacity(texts.len());
     for chunk in texts.chunks(256) {

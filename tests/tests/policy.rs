@@ -193,6 +193,99 @@ fn clause_attention_adds_to_the_papers_scoring_and_skips_missing_clauses() {
     );
 }
 
+/// A configuration with the opt-in clause match: 2 clause vectors of the view width.
+fn clause_match_config(context_steps: i64) -> PolicyConfig {
+    let mut c = PolicyConfig::preset(Preset::Tiny, 12, 6);
+    c.angle_repeat = 1;
+    c.context_steps = context_steps;
+    c.dropout = 0.0;
+    c.clause_match = 2;
+    c.validate().expect("2 clauses of the view width 6");
+    c
+}
+
+/// The same with the opt-in clause match.
+#[test]
+fn incremental_decoding_equals_full_forward_with_clause_match() {
+    incremental_equals_full(clause_match_config(4));
+}
+
+/// The clause match needs clauses of the view feature's width.
+#[test]
+fn clause_match_needs_clauses_of_the_view_width() {
+    let mut c = config(4);
+    c.clause_match = 2; // text_dim 8 = 2 × 4, views 6 wide
+    let err = c.validate().expect_err("clauses narrower than a view");
+    assert!(err.to_string().contains("clause_match"), "{err}");
+}
+
+/// The cosines against a computation by hand: each clause against each feature, 0 for a
+/// missing clause (zeros) and a view without a feature, and unchanged by a feature's scale.
+#[test]
+fn clause_cosines_match_a_computation_by_hand() {
+    use vlngpt_policy::model::clause_cosines;
+    let clauses: [[f64; 3]; 2] = [[1.0, 2.0, 2.0], [0.0, 0.0, 0.0]];
+    let feats: [[f64; 3]; 3] = [[2.0, 0.0, 0.0], [0.0, -3.0, 4.0], [0.0, 0.0, 0.0]];
+    let text: Vec<f32> = clauses.iter().flatten().map(|&x| x as f32).collect();
+    let f: Vec<f32> = feats.iter().flatten().map(|&x| x as f32).collect();
+    let got = clause_cosines(&Tensor::from_slice(&f).view([1, 1, 3, 3]), &Tensor::from_slice(&text).view([1, 6]), 2);
+    assert_eq!(got.size(), vec![1, 1, 3, 2]);
+    let norm = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    for (n, feat) in feats.iter().enumerate() {
+        for (k, clause) in clauses.iter().enumerate() {
+            let dot: f64 = feat.iter().zip(clause).map(|(a, b)| a * b).sum();
+            let (nf, nc) = (norm(feat), norm(clause));
+            let want = if nf == 0.0 || nc == 0.0 { 0.0 } else { dot / (nf * nc) };
+            let have = got.double_value(&[0, 0, n as i64, k as i64]);
+            assert!((have - want).abs() < 1e-6, "feature {n}, clause {k}: {have} against {want}");
+        }
+    }
+    assert!((got.double_value(&[0, 0, 1, 0]) - 2.0 / 15.0).abs() < 1e-6, "(0·1 − 3·2 + 4·2) / (5 · 3)");
+    let scaled =
+        clause_cosines(&(Tensor::from_slice(&f).view([1, 1, 3, 3]) * 7.5), &Tensor::from_slice(&text).view([1, 6]), 2);
+    assert!((scaled - got).abs().max().double_value(&[]) < 1e-6, "a feature's scale does not change its cosines");
+}
+
+/// What the clause match adds: with its projections at zero the logits are those of the
+/// policy without it (the same other weights); with only the candidates' projection, the
+/// state token is untouched, so STOP's score stays as it was while the candidates' change.
+#[test]
+fn clause_match_adds_to_candidates_and_state_and_not_to_stop() {
+    let c = clause_match_config(8);
+    let mut plain_config = c.clone();
+    plain_config.clause_match = 0;
+    let (vs, plain_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
+    let (model, plain) = (VlnGpt::new(&vs.root(), &c), VlnGpt::new(&plain_vs.root(), &plain_config));
+    let vars = vs.variables();
+    tch::no_grad(|| {
+        for (name, v) in plain_vs.variables() {
+            v.shallow_clone().copy_(&vars[&name]);
+        }
+    });
+    let (text, steps) = random_episode(5, 4, &c);
+    let logits = |m: &VlnGpt| tch::no_grad(|| m.forward(&batch(&[(&text, &steps)]), false));
+    let gap = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
+    let reference = logits(&plain);
+    assert!(gap(&logits(&model), &reference) > 1e-3, "the clause match changes the scores");
+    let set = |prefix: &str, value: f64| {
+        tch::no_grad(|| {
+            for (_, v) in vs.variables().iter().filter(|(n, _)| n.starts_with(prefix)) {
+                let _ = v.shallow_clone().fill_(value);
+            }
+        })
+    };
+    set("clause_match.state", 0.0);
+    let cands_only = logits(&model);
+    let stop = |x: &Tensor| x.select(2, 0);
+    assert!(gap(&stop(&cands_only), &stop(&reference)) < 1e-6, "STOP gets nothing from the candidates' match");
+    let valid = batch(&[(&text, &steps)]).cand_mask;
+    let moved =
+        (&cands_only - &reference).abs().narrow(2, 1, C).masked_select(&valid.narrow(2, 1, C)).max().double_value(&[]);
+    assert!(moved > 1e-4, "the candidates' match moves their scores");
+    set("clause_match.cand", 0.0);
+    assert!(gap(&logits(&model), &reference) < 1e-6, "with nothing added the scores are the paper's");
+}
+
 fn incremental_equals_full(c: PolicyConfig) {
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), &c);

@@ -163,6 +163,38 @@ fn a_first_step_weight_must_be_positive() {
     }
 }
 
+/// The clause match is refused unless the encoder holds as many clause vectors and the view
+/// features are text vectors of its inner encoder; the embedded environment's features are
+/// not, and a pre-training on them is refused naming the setting and the features.
+#[test]
+fn the_clause_match_needs_clauses_and_features_of_the_same_text_space() {
+    use vlngpt_learner::pretrain::check_clause_match;
+    let objects = "reverie-objects-ahead minilm-384 rooms=0.2 [36, 384] x 10567 content d963ef3cd63355f1";
+    assert!(check_clause_match(8, "clauses8-minilm-384", objects).is_ok());
+    assert!(check_clause_match(2, "clauses2-hash-16", "navgpt-captions hash-16 [36, 16] x 4 content 00").is_ok());
+    for (k, encoder, features, named) in [
+        (8, "minilm-384", objects, "minilm-384"),
+        (4, "clauses8-minilm-384", objects, "clauses8-minilm-384"),
+        (8, "clauses8-minilm-384", "reverie-objects-ahead hash-384 [36, 384] x 4 content 00", "hash-384"),
+        (8, "clauses8-minilm-384", "geometry [36, 384] x 4 content 00", "geometry"),
+    ] {
+        let err = check_clause_match(k, encoder, features).expect_err(features).to_string();
+        assert!(err.contains("clause_match") && err.contains(named), "{err}");
+    }
+    let data = vlngpt_common::dataset::NavData::load(&vlngpt_common::dataset::DataSource::Embedded(
+        vlngpt_common::embedded::EmbeddedConfig::default(),
+    ))
+    .expect("embedded");
+    let encoder = vlngpt_policy::text::clauses::ClauseEncoder::new(Box::new(HashEncoder::new(8)), 2);
+    let texts = vlngpt_tests::embed_all(&data, &encoder);
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.clause_match = 2;
+    let err = Pretrainer::new(&data, texts, &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+        .err()
+        .map(|e| e.to_string());
+    assert!(err.as_deref().is_some_and(|e| e.contains("clause_match") && e.contains("view features")), "{err:?}");
+}
+
 /// Label smoothing spreads its share over the step's valid choices only, checked against
 /// values computed by hand; ε = 0 is the plain cross-entropy; padding steps count for nothing.
 #[test]

@@ -253,6 +253,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "perturb_noise": pretrain.perturb_noise, "perturbed_relabel": pretrain.perturbed_relabel.name(),
             "perturbed_labels": pretrain.perturbed_labels, "perturbed_rollouts": pretrain.perturbed_rollouts,
             "length_groups": pretrain.length_groups, "clause_attention": pretrain.clause_attention,
+            "clause_match": pretrain.clause_match,
             "label_smoothing": pretrain.label_smoothing, "first_step_weight": pretrain.first_step_weight,
             "weight_decay": pretrain.weight_decay,
             "observation_embedding": state.policy.observation_embedding,

@@ -83,6 +83,11 @@ pub struct WindowArgs {
     /// instruction gates them (needs `--instruction-clauses N`).
     #[arg(long)]
     pub clause_attention: bool,
+    /// Beyond the paper (opt-in): the policy sees the cosine of each of the instruction's
+    /// clause vectors with every view and candidate feature (needs `--instruction-clauses N`
+    /// and features that are text vectors of the same encoder: `objects*` or `captions`).
+    #[arg(long)]
+    pub clause_match: bool,
 }
 
 impl WindowArgs {
@@ -98,10 +103,21 @@ impl WindowArgs {
         }
     }
 
+    /// The clauses `--clause-match` matches (0: off), from the encoder's clause count
+    /// `instruction_clauses` (0 for a single vector), which it needs.
+    pub fn clause_match(&self, instruction_clauses: usize) -> anyhow::Result<usize> {
+        match (self.clause_match, instruction_clauses) {
+            (false, _) => Ok(0),
+            (true, 0) => anyhow::bail!("--clause-match needs --instruction-clauses N (the clause vectors it matches)"),
+            (true, k) => Ok(k),
+        }
+    }
+
     /// Sets these choices in a pre-training configuration; `instruction_clauses` is the
     /// encoder's clause count ([`Self::clause_attention`]).
     pub fn apply(&self, config: &mut PretrainConfig, instruction_clauses: usize) -> anyhow::Result<()> {
         config.clause_attention = self.clause_attention(instruction_clauses)?;
+        config.clause_match = self.clause_match(instruction_clauses)?;
         config.windows = self.windows;
         config.perturbed_fraction = self.perturbed_fraction;
         config.perturb_noise = self.perturb_noise;
@@ -207,6 +223,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     let device = args.device.device()?;
     // refused before the data are loaded and embedded
     args.windows.clause_attention(args.encoder.instruction_clauses)?;
+    args.windows.clause_match(args.encoder.instruction_clauses)?;
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;

@@ -121,6 +121,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
         "perturbed_rollouts",
         "length_groups",
         "clause_attention",
+        "clause_match",
     ] {
         for v in [&config, &config["train"]] {
             if v.get(k).is_some_and(|x| *x != default_train[k]) {
