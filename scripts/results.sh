@@ -119,6 +119,28 @@ for d in sys.argv[2:]:
     print(f"| `{d}` | {n} | {100 * on_n / n:.1f} % | {wilson(counts[(True, 1.0)], on_n)} | {wilson(counts[(False, 1.0)], n - on_n)} | {100 * counts[(False, 0.0)] / max(failures, 1):.1f} % |")
 PY
 }
+# The landmarks R2R instructions name, against the words of the objects and captions annotations.
+landmarks() { # title, R2R data dir
+  heading "$@" || return 0
+  python3 - "$2" <<'PY'
+import json, os, subprocess, sys
+data = sys.argv[1]
+words = ["door", "stair", "hall", "bedroom", "kitchen", "bathroom", "table", "chair", "window", "picture"]
+def lines(name):
+    out = subprocess.run(["zstd", "-dc", os.path.join(data, "semantics", name)], check=True, capture_output=True).stdout
+    return [json.loads(l) for l in out.splitlines() if l.strip()]
+objects = [" ".join(o["name"].replace("#", " ") for o in l["objects"].values()).lower() for l in lines("reverie_bbox.jsonl.zst")]
+captions = [" ".join(c for sector in l["sectors"] for c in sector).lower() for l in lines("navgpt_captions.jsonl.zst")]
+splits = {s: [i.lower() for t in json.load(open(os.path.join(data, "tasks", f"R2R_{s}.json"))) for i in t["instructions"]] for s in ("train", "val_unseen")}
+print(f"Generated from R2R's `tasks/R2R_train.json` and `R2R_val_unseen.json` and the `semantics/` annotations in `{data}`: the share of instructions that contain each word (as a substring: \"stair\" counts \"stairs\" and \"staircase\"), and the share of viewpoints whose REVERIE object names (the `objects` sources) or whose BLIP-2 captions (`captions`) contain it.")
+print()
+print(f"| word | train instructions ({len(splits['train'])}) | val_unseen instructions ({len(splits['val_unseen'])}) | viewpoints with it among their objects ({len(objects)}) | viewpoints with it in their captions ({len(captions)}) |")
+print("|---|---|---|---|---|")
+share = lambda texts, w: f"{100 * sum(w in t for t in texts) / len(texts):.1f} %"
+for w in words:
+    print(f"| {w} | {share(splits['train'], w)} | {share(splits['val_unseen'], w)} | {share(objects, w)} | {share(captions, w)} |")
+PY
+}
 # The periodic greedy evaluations of online runs (`online/eval.jsonl`: the first
 # episodes of each split, the same at every step) as a table, with each run's drawn
 # curves copied to docs/figures/ (the file name is the run directory's, slashes as dashes).
@@ -233,6 +255,18 @@ HEAD
   paired "Batch 128 against 64, seed by seed and pooled over the three seeds (vlngpt compare DEFAULT BATCH128 on each seed, then vlngpt compare with the three pairs: per episode, each side averaged over the seeds)" \
     runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2 \
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
+  landmarks "R2R: the landmarks instructions name, and which annotations hold them (why objects features lack what captions carry)" \
+    "${R2R_DIR:-../shared/data/r2r}"
+  section "R2R objects-ahead with DART labels and the clause match (vlngpt pretrain --clause-match --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4: the cosine of each of the 8 clause vectors with every view and candidate feature, both MiniLM text vectors, added to the candidates' projections and to the state token), seeds 0 and 1, against DART without it on the same seeds (runs/s32/r2r-oa-dart-s0, -s1). cm-dart-s0 and -s1 ran side by side, one libtorch thread each, a test build beside them for most of their time" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1
+  paired "The clause match against none, seed by seed and pooled over the two seeds (vlngpt compare DART DART+CLAUSE-MATCH: the same seed, the same episodes)" \
+    runs/s32/r2r-oa-dart-s0 runs/s36/cm-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s1 \
+    --pool runs/s32/r2r-oa-dart-s0 runs/s36/cm-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s1
+  sap_curve "R2R objects-ahead with the clause match: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1
+  paired "R2R objects-ahead: four policies as one ensemble, two DART and two clause-match seeds (vlngpt eval --checkpoint runs/s32/r2r-oa-dart-s0 -s1 runs/s36/cm-dart-s0 -s1 --out runs/s36/ens4-d01-cm01), the four DART seeds (runs/s36/ens4-dart-s0123), and all eight DART-labelled policies (the six of runs/s35/ens6 and the two clause-match seeds: runs/s36/ens8), against the six-policy ensemble, the two four-policy ensembles against each other, and the mixed one against each of its members, then against them pooled" \
+    runs/s35/ens6 runs/s36/ens4-d01-cm01 runs/s35/ens6 runs/s36/ens8 runs/s35/ens6 runs/s36/ens4-dart-s0123 runs/s36/ens4-dart-s0123 runs/s36/ens4-d01-cm01 runs/s32/r2r-oa-dart-s0 runs/s36/ens4-d01-cm01 runs/s32/r2r-oa-dart-s1 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s0 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s1 runs/s36/ens4-d01-cm01 \
+    --pool runs/s32/r2r-oa-dart-s0 runs/s36/ens4-d01-cm01 runs/s32/r2r-oa-dart-s1 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s0 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s1 runs/s36/ens4-d01-cm01
   section "R2R objects-ahead with DART labels and the kinds of room read from the objects (vlngpt features build --source objects-ahead --room-weight 0.2: each viewpoint's distinct object names, averaged, matched against Matterport3D's 27 room categories by cosine, softmax at temperature 0.05; the mix of the categories' text vectors added at weight 0.2 to every view of the viewpoint and to the view of each neighbour leading to it), seed 0, against DART without them (runs/s32/r2r-oa-dart-s0). rooms02-dart-s0: --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, one libtorch thread beside another run" \
     runs/s32/r2r-oa-dart-s0 runs/s35/rooms02-dart-s0 --against runs/s32/r2r-oa-dart-s0
   section "R2R objects-ahead with DART labels and the first step of each episode weighing 3 in the SAP loss (vlngpt pretrain --first-step-weight 3 --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, one libtorch thread beside another run), seed 0, against DART without it (runs/s32/r2r-oa-dart-s0)" \
@@ -253,8 +287,8 @@ HEAD
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ca-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s1
   sap_curve "R2R objects-ahead with clause attention: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
-  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; two hops ahead, seed 0; the kinds of room, seed 0; the first step weighing 3, seed 0; the six-policy ensemble)" \
-    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s34/hops2-dart-s0 runs/s35/rooms02-dart-s0 runs/s35/fsw3-dart-s0 runs/s35/ens6
+  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; with the clause match, seeds 0, 1; two hops ahead, seed 0; the kinds of room, seed 0; the first step weighing 3, seed 0; the six- and eight-policy ensembles)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1 runs/s34/hops2-dart-s0 runs/s35/rooms02-dart-s0 runs/s35/fsw3-dart-s0 runs/s35/ens6 runs/s36/ens8
   paired "R2R objects-ahead: the three DART seeds of runs/s32 (r2r-oa-dart-s0, -s1, -s2) as one ensemble (vlngpt eval --checkpoint S0 S1 S2 --out runs/s34/ens-dart-s012: each step's action from the mean of their action probabilities), against each member, then against the members pooled (per episode, the members' success averaged)" \
     runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012

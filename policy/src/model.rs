@@ -231,7 +231,7 @@ impl ClauseMatch {
 /// the instruction embeddings `text` `[B, K × V]` (0 where either is all zeros).
 pub fn clause_cosines(feats: &Tensor, text: &Tensor, clauses: i64) -> Tensor {
     let b = text.size()[0];
-    let clauses = unit(&text.view([b, clauses, -1]));
+    let clauses = unit(&text.reshape([b, clauses, -1]));
     unit(feats).matmul(&clauses.transpose(1, 2).unsqueeze(1))
 }
 

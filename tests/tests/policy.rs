@@ -286,6 +286,41 @@ fn clause_match_adds_to_candidates_and_state_and_not_to_stop() {
     assert!(gap(&logits(&model), &reference) < 1e-6, "with nothing added the scores are the paper's");
 }
 
+/// The clause match compares a candidate only with the step's valid candidates: what the
+/// padded candidate slots hold does not move any valid candidate's score (nor STOP's).
+#[test]
+fn clause_match_ignores_padded_candidates() {
+    let c = clause_match_config(8);
+    let vs = VarStore::new(Device::Cpu);
+    let model = VlnGpt::new(&vs.root(), &c);
+    let (text, steps) = random_episode(5, 4, &c);
+    let assert_padded = steps.iter().any(|s| s.cand_mask.logical_not().any().int64_value(&[]) == 1);
+    assert!(assert_padded, "the episode has padded candidate slots");
+    let noisy: Vec<Step> = steps
+        .iter()
+        .map(|s| {
+            let padded = s.cand_mask.narrow(0, 1, C).logical_not().unsqueeze(-1);
+            let noise = Tensor::randn([C, c.view_dim], (Kind::Float, Device::Cpu)) * 5.0;
+            Step {
+                views: s.views.shallow_clone(),
+                view_angles: s.view_angles.shallow_clone(),
+                cand_feats: s.cand_feats.where_self(&padded.logical_not(), &noise),
+                cand_angles: s.cand_angles.shallow_clone(),
+                cand_mask: s.cand_mask.shallow_clone(),
+                action: s.action,
+                ret: s.ret,
+                t: s.t,
+            }
+        })
+        .collect();
+    let logits = |steps: &[Step]| tch::no_grad(|| model.forward(&batch(&[(&text, steps)]), false));
+    let (before, after) = (logits(&steps), logits(&noisy));
+    let valid = batch(&[(&text, &steps)]).cand_mask;
+    let moved = (&after - &before).abs().masked_select(&valid).max().double_value(&[]);
+    assert!(moved < 1e-5, "padded candidates moved a valid score by {moved}");
+    assert!((&after - &before).abs().max().double_value(&[]) < 1e-5, "masked scores stay masked");
+}
+
 fn incremental_equals_full(c: PolicyConfig) {
     let vs = VarStore::new(Device::Cpu);
     let model = VlnGpt::new(&vs.root(), &c);

@@ -220,6 +220,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
+    args.windows.check_clause_match(args.encoder.instruction_clauses, &encoder.identity(), &data)?;
     let texts = embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating {}", args.run_dir.display()))?;
     let (rt, cancel) = runtime_with_shutdown()?;

@@ -113,6 +113,23 @@ impl WindowArgs {
         }
     }
 
+    /// Refuses `--clause-match` where the encoder (`encoder_identity`) and the view features of
+    /// `data` cannot be compared, before the instructions are embedded
+    /// ([`vlngpt_learner::pretrain::check_clause_match`]).
+    pub fn check_clause_match(
+        &self,
+        instruction_clauses: usize,
+        encoder_identity: &str,
+        data: &vlngpt_common::dataset::NavData,
+    ) -> anyhow::Result<()> {
+        let k = self.clause_match(instruction_clauses)?;
+        if let (true, Some(features)) = (k > 0, &data.features) {
+            let features = vlngpt_learner::identity::feature_identity(features);
+            vlngpt_learner::pretrain::check_clause_match(k, encoder_identity, &features).context("--clause-match")?;
+        }
+        Ok(())
+    }
+
     /// Sets these choices in a pre-training configuration; `instruction_clauses` is the
     /// encoder's clause count ([`Self::clause_attention`]).
     pub fn apply(&self, config: &mut PretrainConfig, instruction_clauses: usize) -> anyhow::Result<()> {
@@ -226,6 +243,9 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     args.windows.clause_match(args.encoder.instruction_clauses)?;
     let data = args.data.load()?;
     let encoder = args.encoder.build()?;
+    if resume.is_none() {
+        args.windows.check_clause_match(args.encoder.instruction_clauses, &encoder.identity(), &data)?;
+    }
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
     let mut run = match &resume {
         Some(dir) => Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?,
