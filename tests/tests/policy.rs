@@ -144,6 +144,29 @@ fn incremental_decoding_equals_full_forward_with_clause_attention() {
     incremental_equals_full(c);
 }
 
+/// A policy of configuration `c` and one of `plain_config` that shares every variable they
+/// have in common with it (its store returned to change its own).
+fn paired_models(c: &PolicyConfig, plain_config: &PolicyConfig) -> (VarStore, VlnGpt, VlnGpt) {
+    let (vs, plain_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
+    let (model, plain) = (VlnGpt::new(&vs.root(), c), VlnGpt::new(&plain_vs.root(), plain_config));
+    let vars = vs.variables();
+    tch::no_grad(|| {
+        for (name, v) in plain_vs.variables() {
+            v.shallow_clone().copy_(&vars[&name]);
+        }
+    });
+    (vs, model, plain)
+}
+
+/// Sets every variable of `vs` whose name starts with `prefix` to `value`.
+fn fill(vs: &VarStore, prefix: &str, value: f64) {
+    tch::no_grad(|| {
+        for (_, v) in vs.variables().iter().filter(|(n, _)| n.starts_with(prefix)) {
+            let _ = v.shallow_clone().fill_(value);
+        }
+    })
+}
+
 /// What clause attention adds to the paper's scoring: with its candidate and STOP
 /// projections at zero the logits are those of the policy without it (the same other
 /// weights); otherwise they differ. A missing clause (zeros) gets no attention: with one
@@ -154,26 +177,13 @@ fn clause_attention_adds_to_the_papers_scoring_and_skips_missing_clauses() {
     let plain_config = config(8);
     let mut c = plain_config.clone();
     c.clause_attention = 2;
-    let (vs, plain_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
-    let (model, plain) = (VlnGpt::new(&vs.root(), &c), VlnGpt::new(&plain_vs.root(), &plain_config));
-    let vars = vs.variables();
-    tch::no_grad(|| {
-        for (name, v) in plain_vs.variables() {
-            v.shallow_clone().copy_(&vars[&name]);
-        }
-    });
+    let (vs, model, plain) = paired_models(&c, &plain_config);
     let (text, steps) = random_episode(5, 4, &c);
     let logits = |m: &VlnGpt, text: &Tensor| tch::no_grad(|| m.forward(&batch(&[(text, &steps)]), false));
     let gap = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
     let with = logits(&model, &text);
     assert!(gap(&with, &logits(&plain, &text)) > 1e-3, "clause attention changes the scores");
-    let set = |prefix: &str, value: f64| {
-        tch::no_grad(|| {
-            for (_, v) in vs.variables().iter().filter(|(n, _)| n.starts_with(prefix)) {
-                let _ = v.shallow_clone().fill_(value);
-            }
-        })
-    };
+    let set = |prefix: &str, value: f64| fill(&vs, prefix, value);
     // one clause present (the second slot zeros): its weight is 1 whatever query and key say
     let one = text.copy();
     let _ = one.narrow(0, 4, 4).fill_(0.0);
@@ -254,26 +264,13 @@ fn clause_match_adds_to_candidates_and_state_and_not_to_stop() {
     let c = clause_match_config(8);
     let mut plain_config = c.clone();
     plain_config.clause_match = 0;
-    let (vs, plain_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
-    let (model, plain) = (VlnGpt::new(&vs.root(), &c), VlnGpt::new(&plain_vs.root(), &plain_config));
-    let vars = vs.variables();
-    tch::no_grad(|| {
-        for (name, v) in plain_vs.variables() {
-            v.shallow_clone().copy_(&vars[&name]);
-        }
-    });
+    let (vs, model, plain) = paired_models(&c, &plain_config);
     let (text, steps) = random_episode(5, 4, &c);
     let logits = |m: &VlnGpt| tch::no_grad(|| m.forward(&batch(&[(&text, &steps)]), false));
     let gap = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
     let reference = logits(&plain);
     assert!(gap(&logits(&model), &reference) > 1e-3, "the clause match changes the scores");
-    let set = |prefix: &str, value: f64| {
-        tch::no_grad(|| {
-            for (_, v) in vs.variables().iter().filter(|(n, _)| n.starts_with(prefix)) {
-                let _ = v.shallow_clone().fill_(value);
-            }
-        })
-    };
+    let set = |prefix: &str, value: f64| fill(&vs, prefix, value);
     set("clause_match.state", 0.0);
     let cands_only = logits(&model);
     let stop = |x: &Tensor| x.select(2, 0);
