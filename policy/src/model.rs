@@ -182,7 +182,7 @@ impl ClauseAttention {
 /// text vectors in the instruction encoder's space (object names, captions), the cosine of
 /// every clause vector with every view and candidate feature, a match that needs no
 /// learning to carry over to unseen houses. Each candidate's `K` cosines, and the same less
-/// their mean over the step's candidates (which candidate matches a clause best), are
+/// their mean over the step's valid candidates (which candidate matches a clause best), are
 /// projected to the model width and added to its projection `W c_i` (STOP gets nothing);
 /// the maximum and mean over the 36 views of each clause's cosine are projected and added
 /// to the state token (which clauses the panorama matches: how far along the instruction
