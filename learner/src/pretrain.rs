@@ -134,13 +134,7 @@ impl Pretrainer {
         }
         policy.clause_attention = config.clause_attention as i64;
         if config.clause_attention > 0 {
-            let clauses = vlngpt_policy::text::clauses::ClauseEncoder::parse_identity(encoder_identity).map(|(k, _)| k);
-            if clauses != Some(config.clause_attention) {
-                return Err(Error::Config(format!(
-                    "clause_attention {} needs an encoder of as many clause vectors, not '{encoder_identity}'",
-                    config.clause_attention
-                )));
-            }
+            encoder_clauses("clause_attention", config.clause_attention, encoder_identity)?;
         }
         policy.clause_match = config.clause_match as i64;
         if config.clause_match > 0 {
@@ -719,19 +713,25 @@ pub fn check_first_step_weight(weight: f64) -> Result<()> {
     }
 }
 
+/// The inner encoder's identity of an encoder (`encoder_identity`) of `clauses` clause
+/// vectors, which `setting` needs; refused naming the setting for any other encoder.
+fn encoder_clauses<'a>(setting: &str, clauses: usize, encoder_identity: &'a str) -> Result<&'a str> {
+    match vlngpt_policy::text::clauses::ClauseEncoder::parse_identity(encoder_identity) {
+        Some((k, inner)) if k == clauses => Ok(inner),
+        _ => Err(Error::Config(format!(
+            "{setting} {clauses} needs an encoder of as many clause vectors, not '{encoder_identity}'"
+        ))),
+    }
+}
+
 /// Refuses `clause_match` clauses unless the instruction encoder (`encoder_identity`) holds
 /// as many clause vectors and the view features (`features_identity`) are text vectors of
 /// its inner encoder: a cosine between vectors of two spaces means nothing.
 pub fn check_clause_match(clauses: usize, encoder_identity: &str, features_identity: &str) -> Result<()> {
-    let parsed = vlngpt_policy::text::clauses::ClauseEncoder::parse_identity(encoder_identity);
-    let Some((k, inner)) = parsed.filter(|&(k, _)| k == clauses) else {
-        return Err(Error::Config(format!(
-            "clause_match {clauses} needs an encoder of as many clause vectors, not '{encoder_identity}'"
-        )));
-    };
+    let inner = encoder_clauses("clause_match", clauses, encoder_identity)?;
     if !features_identity.split_whitespace().any(|word| word == inner) {
         return Err(Error::Config(format!(
-            "clause_match {k}: the view features ('{features_identity}') are not text vectors of the instruction \
+            "clause_match {clauses}: the view features ('{features_identity}') are not text vectors of the instruction \
              encoder '{inner}', so their cosines with its clauses mean nothing"
         )));
     }

@@ -90,27 +90,28 @@ pub struct WindowArgs {
     pub clause_match: bool,
 }
 
+/// The clause count a setting `flag` that is `on` works with (0: off): the encoder's
+/// `instruction_clauses`, which it needs (refused when 0, a single vector); `what` says what
+/// the setting does with the clause vectors.
+fn clauses_for(on: bool, flag: &str, what: &str, instruction_clauses: usize) -> anyhow::Result<usize> {
+    match (on, instruction_clauses) {
+        (false, _) => Ok(0),
+        (true, 0) => anyhow::bail!("{flag} needs --instruction-clauses N (the clause vectors it {what})"),
+        (true, k) => Ok(k),
+    }
+}
+
 impl WindowArgs {
     /// The clauses `--clause-attention` attends over (0: off), from the encoder's clause count
     /// `instruction_clauses` (0 for a single vector), which it needs.
     pub fn clause_attention(&self, instruction_clauses: usize) -> anyhow::Result<usize> {
-        match (self.clause_attention, instruction_clauses) {
-            (false, _) => Ok(0),
-            (true, 0) => {
-                anyhow::bail!("--clause-attention needs --instruction-clauses N (the clause vectors it attends over)")
-            }
-            (true, k) => Ok(k),
-        }
+        clauses_for(self.clause_attention, "--clause-attention", "attends over", instruction_clauses)
     }
 
     /// The clauses `--clause-match` matches (0: off), from the encoder's clause count
     /// `instruction_clauses` (0 for a single vector), which it needs.
     pub fn clause_match(&self, instruction_clauses: usize) -> anyhow::Result<usize> {
-        match (self.clause_match, instruction_clauses) {
-            (false, _) => Ok(0),
-            (true, 0) => anyhow::bail!("--clause-match needs --instruction-clauses N (the clause vectors it matches)"),
-            (true, k) => Ok(k),
-        }
+        clauses_for(self.clause_match, "--clause-match", "matches", instruction_clauses)
     }
 
     /// Refuses `--clause-match` where the encoder (`encoder_identity`) and the view features of
