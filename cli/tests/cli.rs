@@ -554,7 +554,18 @@ fn local_mode_runs_every_stage_and_resumes() {
     // the same command again reuses pre-training and resumes the finished learner
     let text = ok(&args);
     assert!(text.contains("reusing the pre-training checkpoint"), "{text}");
+    assert!(!text.contains("warning:"), "the same flags take nothing away: {text}");
     assert_eq!(json(&run.join("summary.json"))["online_steps"], 12);
+    // a pre-training flag the reused checkpoint was not trained with is named, not taken
+    let changed: Vec<&str> = args.iter().copied().chain(["--label-smoothing", "0.1"]).collect();
+    let text = ok(&changed);
+    assert!(text.contains("warning:") && text.contains("label_smoothing 0.0 (asked: 0.1)"), "{text}");
+    let kept = vlngpt_learner::checkpoint::read_pretrain_state(
+        &vlngpt_learner::pretrain::latest_checkpoint(&pre).expect("a pre-training checkpoint"),
+    )
+    .expect("readable")
+    .expect("a pre-training state");
+    assert_eq!(kept.config.label_smoothing, 0.0);
 }
 
 /// R2R's test split has no goals: a checkpoint still rolls out on it goal-blind and writes

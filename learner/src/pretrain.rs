@@ -136,6 +136,8 @@ impl Pretrainer {
         if config.clause_attention > 0 {
             encoder_clauses("clause_attention", config.clause_attention, encoder_identity)?;
         }
+        check_progress_weight(config.progress_weight)?;
+        policy.progress_head = config.progress_weight > 0.0;
         policy.clause_match = config.clause_match as i64;
         if config.clause_match > 0 {
             check_clause_match(config.clause_match, encoder_identity, &feature_identity(&features))?;
@@ -374,9 +376,33 @@ impl Pretrainer {
         Ok((batch, labels))
     }
 
+    /// The progress targets `[B, T]` of `picks` ([`progress_targets`]), laid out as
+    /// `batch`'s actions: left-padded to the longest window.
+    fn progress_batch(&self, picks: &[Pick], batch: &SequenceBatch) -> Tensor {
+        let rows: Vec<(&Demo, usize)> = picks.iter().map(|p| (self.demo(p), p.start)).collect();
+        self.progress_rows(&rows, batch)
+    }
+
+    /// [`Pretrainer::progress_batch`] of the windows from `start` of each `(demo, start)`.
+    fn progress_rows(&self, rows: &[(&Demo, usize)], batch: &SequenceBatch) -> Tensor {
+        let t = batch.actions.size()[1] as usize;
+        let mut targets = vec![0f32; rows.len() * t];
+        for (row, (d, start)) in rows.iter().enumerate() {
+            let len = self.steps_from(d, *start);
+            let all = progress_targets(&d.trajectory);
+            targets[row * t + t - len..(row + 1) * t].copy_from_slice(&all[*start..*start + len]);
+        }
+        Tensor::from_slice(&targets).view(batch.actions.size().as_slice()).to_device(self.device)
+    }
+
     /// Real steps of a pick's window (as [`Window::cut`] cuts it).
     fn window_len(&self, pick: &Pick) -> usize {
-        self.demo(pick).trajectory.steps.len().saturating_sub(pick.start).min(self.config.context_steps as usize)
+        self.steps_from(self.demo(pick), pick.start)
+    }
+
+    /// Real steps of the window from `start` of `demo`.
+    fn steps_from(&self, demo: &Demo, start: usize) -> usize {
+        demo.trajectory.steps.len().saturating_sub(start).min(self.config.context_steps as usize)
     }
 
     /// One optimizer step on a sampled batch; returns the loss.
@@ -396,9 +422,11 @@ impl Pretrainer {
         let total = steps.iter().sum::<f64>().max(1.0);
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
         self.optimizer.zero_grad();
+        let progress = (self.config.progress_weight > 0.0)
+            .then(|| groups.iter().zip(&parts).map(|(g, (b, _))| self.progress_batch(g, b)).collect::<Vec<_>>());
         let mut loss_value = 0.0;
-        for ((batch, labels), n) in parts.iter().zip(&steps) {
-            let logits = self.model.forward(batch, true);
+        for (i, ((batch, labels), n)) in parts.iter().zip(&steps).enumerate() {
+            let (logits, state_out) = self.model.forward_with_states(batch, true);
             let weights = (self.config.first_step_weight != 1.0)
                 .then(|| first_step_weights(&batch.timesteps, self.config.first_step_weight));
             let loss = smoothed_cross_entropy(
@@ -408,7 +436,13 @@ impl Pretrainer {
                 &batch.step_mask,
                 self.config.label_smoothing,
                 weights.as_ref(),
-            ) * (n / total);
+            );
+            let loss = match (&progress, self.model.progress(&state_out)) {
+                (Some(targets), Some(predicted)) => {
+                    loss + progress_loss(&predicted, &targets[i], &batch.step_mask) * self.config.progress_weight
+                }
+                _ => loss,
+            } * (n / total);
             loss.backward();
             loss_value += loss.double_value(&[]);
         }
@@ -431,14 +465,7 @@ impl Pretrainer {
     /// Teacher-forced accuracy split by kind of expert action and by step index (`None`
     /// for a split the run does not have).
     pub fn sap_breakdown(&self, split: &str) -> Result<Option<SapBreakdown>> {
-        let demos: &[Demo] = if split == "train" {
-            &self.train[..self.train.len().min(TRAIN_ACCURACY_EPISODES)]
-        } else {
-            match self.val.get(split) {
-                Some((_, d)) => d,
-                None => return Ok(None),
-            }
-        };
+        let Some(demos) = self.eval_demos(split) else { return Ok(None) };
         let k = self.config.context_steps as usize;
         let mut counts = SapCounts::default();
         for chunk in demos.chunks(128) {
@@ -460,6 +487,37 @@ impl Pretrainer {
             }
         }
         Ok(Some(counts.finish()))
+    }
+
+    /// The expert demonstrations teacher-forced metrics are measured on: a validation split's,
+    /// or the first [`TRAIN_ACCURACY_EPISODES`] train episodes' for `"train"`.
+    fn eval_demos(&self, split: &str) -> Option<&[Demo]> {
+        if split == "train" {
+            Some(&self.train[..self.train.len().min(TRAIN_ACCURACY_EPISODES)])
+        } else {
+            self.val.get(split).map(|(_, d)| d.as_slice())
+        }
+    }
+
+    /// With a progress head ([`PretrainConfig::progress_weight`]): the mean squared error of
+    /// its predictions against [`progress_targets`] on the expert's steps of a split (as
+    /// [`Pretrainer::sap_breakdown`] reads them, teacher-forced); `None` without a head or
+    /// for a split the run does not have.
+    pub fn progress_error(&self, split: &str) -> Result<Option<f64>> {
+        let Some(demos) = self.eval_demos(split).filter(|_| self.policy.progress_head) else { return Ok(None) };
+        let k = self.config.context_steps as usize;
+        let (mut sum, mut steps) = (0.0, 0.0);
+        for chunk in demos.chunks(128) {
+            let windows = chunk.iter().map(|d| self.window(d, 0, k)).collect::<Result<Vec<_>>>()?;
+            let batch = collate(&windows, &self.features, &self.policy, self.device)?;
+            let targets = self.progress_rows(&chunk.iter().map(|d| (d, 0)).collect::<Vec<_>>(), &batch);
+            let (_, states) = tch::no_grad(|| self.model.forward_with_states(&batch, false));
+            let Some(predicted) = tch::no_grad(|| self.model.progress(&states)) else { return Ok(None) };
+            let n = batch.step_mask.to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
+            sum += progress_loss(&predicted, &targets, &batch.step_mask).double_value(&[]) * n;
+            steps += n;
+        }
+        Ok(Some(sum / steps.max(1.0)))
     }
 
     /// Greedy rollouts on a validation split (optionally the first `limit` episodes, and
@@ -556,6 +614,15 @@ impl Pretrainer {
                     let Some(b) = self.sap_breakdown(split)? else { continue };
                     record.sap_accuracy.insert(split.to_string(), b.all);
                     record.breakdown.insert(split.to_string(), b);
+                }
+                let mut progress = BTreeMap::new();
+                for split in std::iter::once("train").chain(self.val.keys().map(String::as_str)) {
+                    if let Some(error) = self.progress_error(split)? {
+                        progress.insert(split.to_string(), error);
+                    }
+                }
+                if !progress.is_empty() {
+                    line["progress_error"] = serde_json::to_value(&progress).unwrap_or_default();
                 }
                 line["sap_breakdown"] = serde_json::to_value(&record.breakdown).unwrap_or_default();
                 line["sap_accuracy"] = serde_json::to_value(&record.sap_accuracy).unwrap_or_default();
@@ -736,6 +803,53 @@ pub fn check_clause_match(clauses: usize, encoder_identity: &str, features_ident
         )));
     }
     Ok(())
+}
+
+/// Where each step of a trajectory stands on the way to the episode's goal, the target of
+/// [`PretrainConfig::progress_weight`]: `1 − d(here, goal) / d(start, goal)` by shortest
+/// paths, clamped to [0, 1] (a noisy rollout that strays behind its start gets 0); 1 at
+/// every step when the start is the goal, 0 for an episode without a reachable goal.
+pub fn progress_targets(trajectory: &Trajectory) -> Vec<f32> {
+    let episode = &trajectory.episode;
+    let Some(goal) = episode.goal() else {
+        return vec![0.0; trajectory.steps.len()];
+    };
+    let paths = &episode.scene.paths;
+    let total = paths.distance(episode.start(), goal);
+    if !total.is_finite() {
+        return vec![0.0; trajectory.steps.len()];
+    }
+    trajectory
+        .steps
+        .iter()
+        .map(
+            |s| {
+                if total > 0.0 {
+                    (1.0 - paths.distance(s.viewpoint, goal) / total).clamp(0.0, 1.0) as f32
+                } else {
+                    1.0
+                }
+            },
+        )
+        .collect()
+}
+
+/// Mean squared error of the predicted progress `[B, T]` against its targets over the
+/// real steps of `step_mask` ([`PretrainConfig::progress_weight`]).
+pub fn progress_loss(predicted: &Tensor, targets: &Tensor, step_mask: &Tensor) -> Tensor {
+    mean_over_steps(&(predicted - targets).square(), step_mask)
+}
+
+/// Largest [`PretrainConfig::progress_weight`].
+pub const MAX_PROGRESS_WEIGHT: f64 = 100.0;
+
+/// Checks a [`PretrainConfig::progress_weight`].
+pub fn check_progress_weight(weight: f64) -> Result<()> {
+    if (0.0..=MAX_PROGRESS_WEIGHT).contains(&weight) {
+        Ok(())
+    } else {
+        Err(Error::Config(format!("progress_weight must be a number from 0 to {MAX_PROGRESS_WEIGHT}, not {weight}")))
+    }
 }
 
 /// −log p of the actions taken, per step.

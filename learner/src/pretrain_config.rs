@@ -109,6 +109,15 @@ pub struct PretrainConfig {
     /// the setting existed).
     #[serde(default = "default_first_step_weight")]
     pub first_step_weight: f64,
+    /// Beyond the paper (opt-in): the weight of an auxiliary progress loss (the Self-Monitoring
+    /// agent's progress monitor): a head on each state output predicts how much of the way
+    /// from the start to the goal is done where the agent stands, `1 − d(here, goal) /
+    /// d(start, goal)` clamped to [0, 1], trained by squared error beside the SAP loss
+    /// (`PolicyConfig::progress_head`). The goal enters the target only; the head never feeds
+    /// the policy's actions. 0 (the default and for runs saved before the setting existed):
+    /// off, no head.
+    #[serde(default)]
+    pub progress_weight: f64,
 }
 
 fn default_first_step_weight() -> f64 {
@@ -173,6 +182,24 @@ fn default_length_groups() -> usize {
 pub use vlngpt_policy::observation::WindowStart;
 
 impl PretrainConfig {
+    /// What a command line asked of a pre-training (`self`) that a resumed or reused
+    /// checkpoint does not take: each setting that `self` holds away from what the same
+    /// command gives with no flags (`defaults`) and that differs from the checkpoint's
+    /// (`kept`), as `name kept (asked: value)`, by name. Empty when the command line
+    /// agrees with the checkpoint or asks nothing of its own.
+    pub fn settings_not_taken(&self, defaults: &PretrainConfig, kept: &PretrainConfig) -> Vec<String> {
+        let value = |c: &PretrainConfig| serde_json::to_value(c).unwrap_or_default();
+        let (asked, defaults, kept) = (value(self), value(defaults), value(kept));
+        let Some(fields) = asked.as_object() else { return Vec::new() };
+        fields
+            .iter()
+            .filter(|(name, v)| defaults.get(name.as_str()) != Some(v) && kept.get(name.as_str()) != Some(v))
+            .map(|(name, v)| {
+                format!("{name} {} (asked: {v})", kept.get(name.as_str()).unwrap_or(&serde_json::Value::Null))
+            })
+            .collect()
+    }
+
     /// Defaults for a preset.
     pub fn for_preset(preset: Preset) -> Self {
         let (iterations, lr) = match preset {
@@ -205,6 +232,7 @@ impl PretrainConfig {
             weight_average: 0.0,
             label_smoothing: 0.0,
             first_step_weight: default_first_step_weight(),
+            progress_weight: 0.0,
             length_groups: default_length_groups(),
             clause_attention: 0,
             clause_match: 0,

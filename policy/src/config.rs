@@ -48,6 +48,13 @@ pub struct PolicyConfig {
     /// 0 (the default, and for policies saved without the field) adds nothing.
     #[serde(default)]
     pub clause_match: i64,
+    /// Beyond the paper (opt-in): a progress head on each state output that predicts how
+    /// far along the path toward the goal the agent stands, a training signal only
+    /// ([`crate::model::VlnGpt::progress`]; it never feeds back into the action scores,
+    /// so acting is computed exactly as without it). False (the default, and for policies
+    /// saved without the field) declares no head.
+    #[serde(default)]
+    pub progress_head: bool,
 }
 
 /// The observation embedding `o^E` of a view (or candidate) that the instruction gates.
@@ -87,15 +94,26 @@ pub enum Preset {
     Tiny,
 }
 
+impl Preset {
+    const ALL: [Self; 3] = [Self::Paper, Self::Small, Self::Tiny];
+
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Small => "small",
+            Self::Tiny => "tiny",
+        }
+    }
+}
+
 impl std::str::FromStr for Preset {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
-        match s {
-            "paper" => Ok(Self::Paper),
-            "small" => Ok(Self::Small),
-            "tiny" => Ok(Self::Tiny),
-            other => Err(format!("unknown preset '{other}' (expected paper, small or tiny)")),
-        }
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown preset '{s}' (expected paper, small or tiny)"))
     }
 }
 
@@ -123,6 +141,7 @@ impl PolicyConfig {
             observation_embedding: ObservationEmbedding::FeatureAngle,
             clause_attention: 0,
             clause_match: 0,
+            progress_head: false,
         }
     }
 

@@ -257,6 +257,7 @@ pub struct VlnGpt {
     sap_head: SapHead,
     clause_attention: Option<ClauseAttention>,
     clause_match: Option<ClauseMatch>,
+    progress_head: Option<nn::Linear>,
     transformer: Gpt2,
 }
 
@@ -304,6 +305,7 @@ impl VlnGpt {
             clause_attention: (config.clause_attention > 0)
                 .then(|| ClauseAttention::new(p / "clause_attention", config)),
             clause_match: (config.clause_match > 0).then(|| ClauseMatch::new(p / "clause_match", config)),
+            progress_head: config.progress_head.then(|| nn::linear(p / "progress_head", h, 1, Default::default())),
             transformer: Gpt2::new(p / "transformer", config),
         }
     }
@@ -440,6 +442,11 @@ impl VlnGpt {
 
     /// Full-sequence forward: candidate logits at every state token, `[B, T, C + 1]`.
     pub fn forward(&self, batch: &SequenceBatch, train: bool) -> Tensor {
+        self.forward_with_states(batch, train).0
+    }
+
+    /// [`VlnGpt::forward`] with the state outputs `[B, T, H]` the logits were scored from.
+    pub fn forward_with_states(&self, batch: &SequenceBatch, train: bool) -> (Tensor, Tensor) {
         let e = self.embed_steps_with(batch, train);
         let tokens = self.interleave(&e, train);
         let size = e.states.size();
@@ -448,7 +455,15 @@ impl VlnGpt {
         let bias = causal_bias(&valid, 3 * t);
         let (out, _) = self.transform(&tokens, &[], &bias, train);
         let state_out = out.view([b, t, 3, h]).select(2, 1);
-        self.action_logits(&state_out, &e, &batch.text, &batch.cand_mask, train)
+        let logits = self.action_logits(&state_out, &e, &batch.text, &batch.cand_mask, train);
+        (logits, state_out)
+    }
+
+    /// With [`PolicyConfig::progress_head`]: the predicted progress `[B, T]` in (0, 1) of
+    /// state outputs `[B, T, H]` (how much of the way from the start to the goal is done),
+    /// a training signal that no action score reads.
+    pub fn progress(&self, state_out: &Tensor) -> Option<Tensor> {
+        self.progress_head.as_ref().map(|head| head.forward(state_out).squeeze_dim(-1).sigmoid())
     }
 }
 

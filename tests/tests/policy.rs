@@ -483,3 +483,28 @@ fn a_checkpoint_from_before_the_observation_embedding_resumes_as_it_was_trained(
     assert!(!resumed.var_store().variables().contains_key("obs_embed.weight"));
     assert_eq!(resumed.step(), 1);
 }
+
+/// The progress head is a training signal only: a policy with it scores every candidate
+/// exactly as the same weights without it (the head's own weights, set to anything, change
+/// no score), and it predicts one value in (0, 1) per step; a policy without it has none.
+#[test]
+fn the_progress_head_changes_no_score() {
+    let plain_config = config(8);
+    let mut c = plain_config.clone();
+    c.progress_head = true;
+    let (vs, model, plain) = paired_models(&c, &plain_config);
+    let (text, steps) = random_episode(5, 7, &c);
+    let b = batch(&[(&text, &steps)]);
+    let (with, states) = tch::no_grad(|| model.forward_with_states(&b, false));
+    let without = tch::no_grad(|| plain.forward(&b, false));
+    assert_eq!((&with - &without).abs().max().double_value(&[]), 0.0, "the head moves no score");
+    let progress = model.progress(&states).expect("a progress head");
+    assert_eq!(progress.size(), vec![1, 5]);
+    let values = Vec::<f32>::try_from(progress.flatten(0, -1)).expect("values");
+    assert!(values.iter().all(|p| *p > 0.0 && *p < 1.0), "{values:?}");
+    fill(&vs, "progress_head", 0.7);
+    let after = tch::no_grad(|| model.forward(&b, false));
+    assert_eq!((&after - &without).abs().max().double_value(&[]), 0.0, "its weights move no score");
+    assert!(plain.progress(&states).is_none(), "no head unless asked for");
+    assert!(vs.variables().keys().any(|n| n.starts_with("progress_head")));
+}

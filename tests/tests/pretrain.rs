@@ -223,3 +223,96 @@ fn label_smoothing_spreads_over_valid_choices() {
     assert_eq!(grad.double_value(&[0, 0, 3]), 0.0, "masked choice got a gradient");
     assert!(grad.narrow(1, 1, 1).abs().sum(Kind::Double).double_value(&[]) == 0.0, "padding step got a gradient");
 }
+
+/// The progress targets of an expert trajectory run from 0 at the start to 1 where it stops
+/// at the goal, never falling; those of a noisy rollout are `1 − d(here, goal) / d(start,
+/// goal)`, recomputed here from the scene's distances, clamped to [0, 1]. The progress loss
+/// is the squared error over real steps only, checked by hand.
+#[test]
+fn progress_targets_measure_the_way_done_and_the_loss_skips_padding() {
+    use rand::SeedableRng;
+    use tch::Tensor;
+    use vlngpt_learner::pretrain::{progress_loss, progress_targets};
+    use vlngpt_policy::observation::{expert_trajectory, noisy_expert_rollout};
+    let data = data();
+    let mut strayed = 0;
+    for (i, e) in data.episodes("train").expect("episodes").iter().enumerate() {
+        let goal = e.goal().expect("a goal");
+        let expert = progress_targets(&expert_trajectory(e, SimConfig::default()).expect("expert"));
+        assert_eq!(expert.first().copied(), Some(if e.start() == goal { 1.0 } else { 0.0 }));
+        assert_eq!(expert.last().copied(), Some(1.0), "the expert stops at the goal");
+        assert!(expert.windows(2).all(|w| w[0] <= w[1]), "{expert:?}");
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(i as u64);
+        let (noisy, _) = noisy_expert_rollout(e, SimConfig::default(), 0.5, &mut rng).expect("rollout");
+        let total = e.scene.paths.distance(e.start(), goal);
+        for (s, p) in noisy.steps.iter().zip(progress_targets(&noisy)) {
+            let by_hand = (1.0 - e.scene.paths.distance(s.viewpoint, goal) / total).clamp(0.0, 1.0) as f32;
+            assert!((p - by_hand).abs() < 1e-6, "{p} against {by_hand}");
+            strayed += usize::from(p == 0.0 && s.viewpoint != e.start());
+        }
+    }
+    eprintln!("noisy steps clamped at 0 away from the start: {strayed}");
+    let predicted = Tensor::from_slice(&[0.9f32, 0.2, 0.5]).view([1, 3]);
+    let targets = Tensor::from_slice(&[0.0f32, 0.0, 1.0]).view([1, 3]);
+    let step_mask = Tensor::from_slice(&[false, true, true]).view([1, 3]);
+    let loss = progress_loss(&predicted, &targets, &step_mask).double_value(&[]);
+    assert!((loss - (0.04 + 0.25) / 2.0).abs() < 1e-6, "loss {loss}");
+}
+
+/// A pre-training with a progress weight declares the head, trains it (its error on the
+/// expert's train steps falls well below the error of its first predictions) and saves it; a
+/// weight below 0, above the cap or not a number is refused naming the setting.
+#[test]
+fn the_progress_weight_trains_a_head_and_is_checked() {
+    let data = data();
+    let encoder = HashEncoder::new(64);
+    let texts = texts(&data, &encoder);
+    for weight in [-0.5, f64::NAN, 1e3] {
+        let mut config = PretrainConfig::for_preset(Preset::Tiny);
+        config.progress_weight = weight;
+        let err = Pretrainer::new(&data, texts.clone(), &encoder.identity(), config, SimConfig::default(), Device::Cpu)
+            .err()
+            .map(|e| e.to_string());
+        assert!(err.as_deref().is_some_and(|e| e.contains("progress_weight")), "{weight}: {err:?}");
+    }
+    let mut config = PretrainConfig::for_preset(Preset::Tiny);
+    config.progress_weight = 1.0;
+    config.batch_size = 32;
+    config.iterations = 300;
+    config.eval_every = 0;
+    let mut run =
+        Pretrainer::new(&data, texts, &encoder.identity(), config, SimConfig::default(), Device::Cpu).expect("run");
+    assert!(run.model().config().progress_head);
+    let error = |run: &Pretrainer| run.progress_error("train").expect("measured").expect("a head");
+    let first = error(&run);
+    for _ in 0..300 {
+        run.train_step().expect("step");
+    }
+    let last = error(&run);
+    eprintln!("progress error {first:.4} at the start, {last:.4} after 300 steps");
+    assert!(last < 0.5 * first, "progress error {first} at the start, {last} after training");
+    let dir = tempfile::tempdir().expect("tempdir");
+    run.save(dir.path()).expect("saved");
+    let (state, vs, _) = vlngpt_learner::checkpoint::load_policy(dir.path(), Device::Cpu).expect("loads");
+    assert!(state.policy.progress_head);
+    assert!(vs.variables().keys().any(|n| n.starts_with("progress_head")));
+}
+
+/// A resumed pre-training names the command line's settings it does not take: those set
+/// away from the command's defaults that differ from the checkpoint's, and no others.
+#[test]
+fn settings_not_taken_are_those_asked_that_the_checkpoint_lacks() {
+    let defaults = PretrainConfig::for_preset(Preset::Small);
+    let mut kept = defaults.clone();
+    kept.lr = 5e-4; // the checkpoint's own choice, not asked again: no word of it
+    kept.clause_match = 8;
+    let mut asked = defaults.clone();
+    assert!(asked.settings_not_taken(&defaults, &kept).is_empty());
+    asked.clause_match = 8; // asked and kept alike
+    asked.label_smoothing = 0.1;
+    asked.progress_weight = 1.0;
+    assert_eq!(
+        asked.settings_not_taken(&defaults, &kept),
+        vec!["label_smoothing 0.0 (asked: 0.1)".to_string(), "progress_weight 0.0 (asked: 1.0)".to_string()]
+    );
+}

@@ -96,6 +96,21 @@ type PretrainOutcome = (PathBuf, Vec<(String, Summary)>);
 /// measured 2.1 points of val_unseen SR better on three seeds at 800 steps.
 pub const SMALL_PRETRAIN_BATCH: usize = 128;
 
+/// The pre-training configuration `vlngpt local` asks for.
+fn pretrain_config(args: &LocalArgs) -> anyhow::Result<PretrainConfig> {
+    let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
+    config.seed = args.seed;
+    config.batch_size = args.pretrain_batch_size.unwrap_or(match args.preset {
+        Preset::Small => SMALL_PRETRAIN_BATCH,
+        Preset::Paper | Preset::Tiny => config.batch_size,
+    });
+    if let Some(e) = args.pretrain_eval_every {
+        config.eval_every = e;
+    }
+    args.windows.apply(&mut config, args.encoder.instruction_clauses)?;
+    Ok(config)
+}
+
 /// Pre-training, resumable: reuses a finished stage, resumes an interrupted one. Returns
 /// `None` when stopped by `stop`.
 fn pretrain_stage(
@@ -108,8 +123,13 @@ fn pretrain_stage(
     let dir = args.run_dir.join("pretrain");
     let baseline_path = dir.join("baseline.json");
     let existing = vlngpt_learner::pretrain::latest_checkpoint(&dir);
+    let asked = pretrain_config(args)?;
+    let defaults = pretrain_config(&super::pretrain::no_flags(&["--preset", args.preset.name()])?)?;
     if let (Some(ckpt), true) = (&existing, baseline_path.exists()) {
         println!("stage 1/3: reusing the pre-training checkpoint {}", ckpt.display());
+        if let Some(kept) = vlngpt_learner::checkpoint::read_pretrain_state(ckpt)? {
+            super::pretrain::warn_settings_not_taken(ckpt, &asked, &defaults, &kept.config);
+        }
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&baseline_path)?)?;
         return Ok(Some((ckpt.clone(), summaries_of(&v))));
     }
@@ -117,21 +137,13 @@ fn pretrain_stage(
     let mut trainer = match &existing {
         Some(ckpt) => {
             println!("stage 1/3: resuming pre-training from {}", ckpt.display());
-            Pretrainer::resume(ckpt, data, texts.clone(), identity, device)?
+            let trainer = Pretrainer::resume(ckpt, data, texts.clone(), identity, device)?;
+            super::pretrain::warn_settings_not_taken(ckpt, &asked, &defaults, &trainer.config);
+            trainer
         }
         None => {
-            let mut config = PretrainConfig::for_preset(args.preset).with_iterations(args.pretrain_iterations);
-            config.seed = args.seed;
-            config.batch_size = args.pretrain_batch_size.unwrap_or(match args.preset {
-                Preset::Small => SMALL_PRETRAIN_BATCH,
-                Preset::Paper | Preset::Tiny => config.batch_size,
-            });
-            if let Some(e) = args.pretrain_eval_every {
-                config.eval_every = e;
-            }
-            args.windows.apply(&mut config, args.encoder.instruction_clauses)?;
             println!("stage 1/3: pre-training the {:?} preset for {} steps", args.preset, args.pretrain_iterations);
-            Pretrainer::new(data, texts.clone(), identity, config, vlngpt_common::sim::SimConfig::default(), device)?
+            Pretrainer::new(data, texts.clone(), identity, asked, vlngpt_common::sim::SimConfig::default(), device)?
         }
     };
     trainer.run_until(&dir, true, stop)?;
@@ -256,6 +268,7 @@ pub fn run(args: &LocalArgs) -> anyhow::Result<ExitCode> {
             "length_groups": pretrain.length_groups, "clause_attention": pretrain.clause_attention,
             "clause_match": pretrain.clause_match,
             "label_smoothing": pretrain.label_smoothing, "first_step_weight": pretrain.first_step_weight,
+            "progress_weight": pretrain.progress_weight,
             "weight_decay": pretrain.weight_decay,
             "observation_embedding": state.policy.observation_embedding,
         }),

@@ -70,6 +70,11 @@ pub struct WindowArgs {
     /// (beyond the paper; 1: every step alike).
     #[arg(long, allow_negative_numbers = true)]
     pub first_step_weight: Option<f64>,
+    /// Beyond the paper (opt-in): weight of an auxiliary loss in which a head on each state
+    /// predicts how much of the way to the goal is done (the Self-Monitoring agent's progress
+    /// monitor; a training signal only, never an input of the actions; 0: off).
+    #[arg(long, allow_negative_numbers = true)]
+    pub progress_weight: Option<f64>,
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
     #[arg(long)]
     pub weight_decay: Option<f64>,
@@ -161,6 +166,10 @@ impl WindowArgs {
             vlngpt_learner::pretrain::check_first_step_weight(weight).context("--first-step-weight")?;
             config.first_step_weight = weight;
         }
+        if let Some(weight) = self.progress_weight {
+            vlngpt_learner::pretrain::check_progress_weight(weight).context("--progress-weight")?;
+            config.progress_weight = weight;
+        }
         if let Some(decay) = self.weight_decay {
             config.weight_decay = decay;
         }
@@ -226,6 +235,59 @@ pub struct PretrainArgs {
     pub if_missing: bool,
 }
 
+impl PretrainArgs {
+    /// The pre-training configuration these arguments ask for.
+    pub fn config(&self) -> anyhow::Result<PretrainConfig> {
+        let mut config = PretrainConfig::for_preset(self.preset);
+        if let Some(n) = self.iterations {
+            config = config.with_iterations(n);
+        }
+        self.windows.apply(&mut config, self.encoder.instruction_clauses)?;
+        if let Some(lr) = self.lr {
+            config.lr = lr;
+        }
+        if let Some(e) = self.eval_every {
+            config.eval_every = e;
+        }
+        config.batch_size = self.batch_size;
+        config.seed = self.seed;
+        config.checkpoint_every = self.checkpoint_every;
+        config.init_gpt2 = self.init_gpt2.clone();
+        Ok(config)
+    }
+
+    /// The arguments of `vlngpt pretrain --preset PRESET` and nothing else.
+    pub fn with_no_flags(preset: Preset) -> anyhow::Result<Self> {
+        no_flags(&["--preset", preset.name()])
+    }
+}
+
+/// The arguments `T` of a command given only `flags` (clap's defaults for the rest).
+pub fn no_flags<T: clap::Args + clap::FromArgMatches>(flags: &[&str]) -> anyhow::Result<T> {
+    let command = T::augment_args(clap::Command::new("vlngpt"));
+    let matches = command.try_get_matches_from(std::iter::once("vlngpt").chain(flags.iter().copied()))?;
+    Ok(T::from_arg_matches(&matches)?)
+}
+
+/// Says which settings of the command line (`asked`, against what it gives with no flags:
+/// `defaults`) a pre-training resumed or reused from `checkpoint` does not take (its own,
+/// `kept`, are kept).
+pub fn warn_settings_not_taken(
+    checkpoint: &std::path::Path,
+    asked: &PretrainConfig,
+    defaults: &PretrainConfig,
+    kept: &PretrainConfig,
+) {
+    let ignored = asked.settings_not_taken(defaults, kept);
+    if !ignored.is_empty() {
+        println!(
+            "warning: {} keeps its own settings; the command line's are not taken: {}",
+            checkpoint.display(),
+            ignored.join(", ")
+        );
+    }
+}
+
 /// Runs the command.
 pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
@@ -248,34 +310,24 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         args.windows.check_clause_match(args.encoder.instruction_clauses, &encoder.identity(), &data)?;
     }
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
-    let mut run = match &resume {
-        Some(dir) => Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?,
-        None => {
-            let mut config = PretrainConfig::for_preset(args.preset);
-            if let Some(n) = args.iterations {
-                config = config.with_iterations(n);
-            }
-            args.windows.apply(&mut config, args.encoder.instruction_clauses)?;
-            if let Some(lr) = args.lr {
-                config.lr = lr;
-            }
-            if let Some(e) = args.eval_every {
-                config.eval_every = e;
-            }
-            config.batch_size = args.batch_size;
-            config.seed = args.seed;
-            config.checkpoint_every = args.checkpoint_every;
-            config.init_gpt2 = args.init_gpt2.clone();
-            Pretrainer::new(
-                &data,
-                texts,
-                &encoder.identity(),
-                config,
-                vlngpt_common::sim::SimConfig::default(),
-                device,
-            )?
+    let config = args.config()?;
+    let run = match &resume {
+        Some(dir) => {
+            let run = Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?;
+            let defaults = PretrainArgs::with_no_flags(args.preset)?.config()?;
+            warn_settings_not_taken(dir, &config, &defaults, &run.config);
+            run
         }
+        None => Pretrainer::new(
+            &data,
+            texts,
+            &encoder.identity(),
+            config,
+            vlngpt_common::sim::SimConfig::default(),
+            device,
+        )?,
     };
+    let mut run = run;
     write_json(
         &args.run_dir.join("config.json"),
         &serde_json::json!({

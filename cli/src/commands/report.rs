@@ -114,6 +114,7 @@ fn load_run(dir: &Path) -> anyhow::Result<Run> {
     for k in [
         "label_smoothing",
         "first_step_weight",
+        "progress_weight",
         "weight_decay",
         "perturbed_relabel",
         "perturbed_labels",
