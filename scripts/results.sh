@@ -271,6 +271,13 @@ HEAD
     --pool runs/s32/r2r-oa-dart-s0 runs/s36/cm-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s1
   sap_curve "R2R objects-ahead with the clause match: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1
+  section "R2R objects-ahead with DART labels and the progress monitor (vlngpt pretrain --progress-weight 1 --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4: a head on each state output predicts how much of the way to the goal is done, 1 − d(here, goal) / d(start, goal), trained by squared error beside the SAP loss; the goal enters the target only, the head feeds no action), seeds 0 and 1, against DART without it on the same seeds (runs/s32/r2r-oa-dart-s0, -s1). pw1-dart-s0 and -s1 ran side by side, one libtorch thread each, a test build beside them for their last minutes" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s37/pw1-dart-s0 runs/s37/pw1-dart-s1
+  paired "The progress monitor against none, seed by seed and pooled over the two seeds (vlngpt compare DART DART+PROGRESS: the same seed, the same episodes)" \
+    runs/s32/r2r-oa-dart-s0 runs/s37/pw1-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s37/pw1-dart-s1 \
+    --pool runs/s32/r2r-oa-dart-s0 runs/s37/pw1-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s37/pw1-dart-s1
+  sap_curve "R2R objects-ahead with the progress monitor: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s37/pw1-dart-s0 runs/s37/pw1-dart-s1
   paired "R2R objects-ahead: four policies as one ensemble, two DART and two clause-match seeds (vlngpt eval --checkpoint runs/s32/r2r-oa-dart-s0 -s1 runs/s36/cm-dart-s0 -s1 --out runs/s36/ens4-d01-cm01), the four DART seeds (runs/s36/ens4-dart-s0123), and all eight DART-labelled policies (the six of runs/s35/ens6 and the two clause-match seeds: runs/s36/ens8), against the six-policy ensemble, the two four-policy ensembles against each other, and the mixed one against each of its members, then against them pooled" \
     runs/s35/ens6 runs/s36/ens4-d01-cm01 runs/s35/ens6 runs/s36/ens8 runs/s35/ens6 runs/s36/ens4-dart-s0123 runs/s36/ens4-dart-s0123 runs/s36/ens4-d01-cm01 runs/s32/r2r-oa-dart-s0 runs/s36/ens4-d01-cm01 runs/s32/r2r-oa-dart-s1 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s0 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s1 runs/s36/ens4-d01-cm01 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s36/ens4-d01-cm01 runs/s32/r2r-oa-dart-s1 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s0 runs/s36/ens4-d01-cm01 runs/s36/cm-dart-s1 runs/s36/ens4-d01-cm01
@@ -294,8 +301,8 @@ HEAD
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ca-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s1
   sap_curve "R2R objects-ahead with clause attention: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1
-  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; with the clause match, seeds 0, 1; two hops ahead, seed 0; the kinds of room, seed 0; the first step weighing 3, seed 0; the six- and eight-policy ensembles)" \
-    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1 runs/s34/hops2-dart-s0 runs/s35/rooms02-dart-s0 runs/s35/fsw3-dart-s0 runs/s35/ens6 runs/s36/ens8
+  first_move "R2R, where greedy val_unseen episodes go wrong: the first move (objects-ahead with DART labels, seeds 0 to 3; with clause attention, seeds 0, 1; with the clause match, seeds 0, 1; with the progress monitor, seeds 0, 1; two hops ahead, seed 0; the kinds of room, seed 0; the first step weighing 3, seed 0; the six- and eight-policy ensembles)" \
+    runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s32/r2r-oa-dart-s2 runs/s34/dart-alone-s3 runs/s34/ca-dart-s0 runs/s34/ca-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1 runs/s37/pw1-dart-s0 runs/s37/pw1-dart-s1 runs/s34/hops2-dart-s0 runs/s35/rooms02-dart-s0 runs/s35/fsw3-dart-s0 runs/s35/ens6 runs/s36/ens8
   paired "R2R objects-ahead: the three DART seeds of runs/s32 (r2r-oa-dart-s0, -s1, -s2) as one ensemble (vlngpt eval --checkpoint S0 S1 S2 --out runs/s34/ens-dart-s012: each step's action from the mean of their action probabilities), against each member, then against the members pooled (per episode, the members' success averaged)" \
     runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012 \
     --pool runs/s32/r2r-oa-dart-s0 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s1 runs/s34/ens-dart-s012 runs/s32/r2r-oa-dart-s2 runs/s34/ens-dart-s012
