@@ -673,8 +673,8 @@ fn eval_writes_predictions_for_the_r2r_test_split() {
 }
 
 /// The opt-in clause match on R2R: object features built with the instructions' own encoder
-/// train and evaluate, the setting is recorded in the run's configuration and the portable
-/// export refuses the policy; without clause vectors, or on features of another kind
+/// train and evaluate, the setting is recorded in the run's configuration and in the
+/// portable export's; without clause vectors, or on features of another kind
 /// (geometry), it is refused naming what is missing.
 #[test]
 fn clause_match_trains_on_object_features_and_is_refused_where_it_cannot_apply() {
@@ -725,9 +725,9 @@ fn clause_match_trains_on_object_features_and_is_refused_where_it_cannot_apply()
     assert_eq!(json(&dir.path().join("run/config.json"))["train"]["clause_match"], 2);
     assert_eq!(json(&dir.path().join("run/config.json"))["policy"]["clause_match"], 2);
     assert!(dir.path().join("run/val_unseen_preds.metrics.json").exists());
-    let out = vlngpt(&["export", "--checkpoint", &run, "--out", &path("bundle")]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("clause_match"), "{err}");
+    // the bundle carries it (its forward pass is checked against Rust's in tests/tests/export.rs)
+    ok(&["export", "--checkpoint", &run, "--out", &path("bundle")]);
+    assert_eq!(json(&dir.path().join("bundle/config.json"))["policy"]["clause_match"], 2);
     let out = pretrain(&objects, &path("lone"), &[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--instruction-clauses"), "{err}");

@@ -12,7 +12,9 @@ view_angles, cand_feats, cand_angles, cand_mask, actions, returns, timesteps, st
 Only torch and safetensors are needed. The computation mirrors the Rust model exactly:
 the Decision-Transformer token layout (return, state, action per step, timestep embedding
 added to each, LayerNorm, no position embedding), GPT-2 pre-LN blocks with HF tensor
-names and Conv1D weights `[in, out]`, and HAMT's f_SAP head over STOP + candidates.
+names and Conv1D weights `[in, out]`, and HAMT's f_SAP head over STOP + candidates;
+with `clause_match` in the configuration (beyond the paper), also the clause match of
+`policy/src/model.rs` (`clause_cosines`).
 """
 
 import json
@@ -153,6 +155,17 @@ class VlnGptPolicy:
         time = F.embedding(batch["timesteps"].long().clamp(0, c["max_timestep"] - 1), self.w["embed_timestep.weight"])
         returns = self._linear("embed_return", batch["returns"].float().unsqueeze(-1) / c["return_scale"]) + time
         states = self._linear("embed_state", state_in) + time
+        k = c.get("clause_match", 0)
+        if k:
+            # beyond the paper: each clause's cosine with every view and candidate feature
+            text = batch["text"].float()
+            cv = clause_cosines(views, text, k)
+            states = states + self._linear("clause_match.state", torch.cat([cv.amax(2), cv.mean(2)], -1))
+            cc = clause_cosines(batch["cand_feats"].float(), text, k)
+            valid = batch["cand_mask"].bool()[..., 1 : 1 + cc.shape[2]].unsqueeze(-1).float()
+            mean = (cc * valid).sum(2, keepdim=True) / valid.sum(2, keepdim=True).clamp_min(1.0)
+            matched = self._linear("clause_match.cand", torch.cat([cc, (cc - mean) * valid], -1))
+            candidates = candidates + torch.cat([torch.zeros_like(matched[:, :, :1]), matched], 2)
         acts = self._linear("embed_action", chosen) + time
         return {
             "returns": returns,
@@ -161,6 +174,18 @@ class VlnGptPolicy:
             "candidates": candidates,
             "fused_candidates": fused_cands,
         }
+
+
+def unit(x):
+    """Rows of `x` scaled to unit length along the last axis (zero rows stay zero)."""
+    return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+
+
+def clause_cosines(feats, text, clauses):
+    """Cosines `[B, T, N, K]` of features `[B, T, N, V]` with the `clauses` clause vectors
+    of the instruction embeddings `text` `[B, K * V]` (0 where either is all zeros)."""
+    b = text.shape[0]
+    return unit(feats) @ unit(text.reshape(b, clauses, -1)).transpose(1, 2).unsqueeze(1)
 
 
 class IncrementalPolicy:

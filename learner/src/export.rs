@@ -140,6 +140,14 @@ pub fn describe(name: &str) -> String {
         "sap_head.fc1" => "f_SAP first Linear, on h_t ⊙ candidate",
         "sap_head.ln" => "f_SAP LayerNorm after the ReLU",
         "sap_head.fc2" => "f_SAP output Linear: one score per candidate",
+        "clause_match.state" => {
+            "clause match: the max and mean over the views of each clause's cosine, added to the state token (Linear)"
+        }
+        "clause_match.cand" => {
+            "clause match: each candidate's clause cosines and the same less their mean, added to its projection \
+             (Linear)"
+        }
+        "progress_head" => "progress head: how much of the way to the goal is done, a training signal only (Linear)",
         _ => "model tensor",
     };
     if stem == "stop_feature" || what.is_empty() {
@@ -233,14 +241,6 @@ pub fn export_checkpoint(checkpoint_dir: &Path, out_dir: &Path, dtype: ExportDty
             path: checkpoint_dir.to_path_buf(),
             message: "policy.clause_attention: the bundle's reference forward pass (vlngpt_policy.py) has the \
                       paper's scoring only; a policy with clause attention is not exported"
-                .into(),
-        });
-    }
-    if state.policy.clause_match > 0 {
-        return Err(Error::Checkpoint {
-            path: checkpoint_dir.to_path_buf(),
-            message: "policy.clause_match: the bundle's reference forward pass (vlngpt_policy.py) has the paper's \
-                      inputs only; a policy with the clause match is not exported"
                 .into(),
         });
     }
