@@ -329,8 +329,8 @@ fn pretrain_then_eval_a_checkpoint() {
 }
 
 /// The opt-in clause attention: trains and evaluates with clause vectors, is recorded in the
-/// run's configuration, and is refused where it cannot apply (no clauses to attend over; the
-/// portable export, whose reference forward pass has the paper's scoring only).
+/// run's configuration and in the portable export's, and is refused where it cannot apply
+/// (no clauses to attend over).
 #[test]
 fn clause_attention_trains_and_is_refused_where_it_cannot_apply() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -372,9 +372,10 @@ fn clause_attention_trains_and_is_refused_where_it_cannot_apply() {
     let out = pretrain(lone.to_str().expect("utf-8"), &[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--instruction-clauses"), "{err}");
-    let out = vlngpt(&["export", "--checkpoint", run_s, "--out", dir.path().join("bundle").to_str().expect("utf-8")]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("clause_attention"), "{err}");
+    // the bundle carries it (its forward pass is checked against Rust's in tests/tests/export.rs)
+    let bundle = dir.path().join("bundle");
+    ok(&["export", "--checkpoint", run_s, "--out", bundle.to_str().expect("utf-8")]);
+    assert_eq!(json(&bundle.join("config.json"))["policy"]["clause_attention"], 2);
     // an ensemble of policies trained with other text encoders is refused, naming both
     let other = dir.path().join("other");
     let other_s = other.to_str().expect("utf-8");

@@ -13,8 +13,8 @@ Only torch and safetensors are needed. The computation mirrors the Rust model ex
 the Decision-Transformer token layout (return, state, action per step, timestep embedding
 added to each, LayerNorm, no position embedding), GPT-2 pre-LN blocks with HF tensor
 names and Conv1D weights `[in, out]`, and HAMT's f_SAP head over STOP + candidates;
-with `clause_match` in the configuration (beyond the paper), also the clause match of
-`policy/src/model.rs` (`clause_cosines`).
+with `clause_match` or `clause_attention` in the configuration (beyond the paper), also
+the clause match and clause attention of `policy/src/model.rs`.
 """
 
 import json
@@ -110,7 +110,26 @@ class VlnGptPolicy:
         bias = torch.zeros(allowed.shape, device=tokens.device).masked_fill(~allowed, MASKED).unsqueeze(1)
         out = self.transformer(tokens, bias, train)
         state_out = out.view(b, t, 3, h)[:, :, 1]
-        return self.action_logits(state_out, e["candidates"], batch["cand_mask"], train)
+        return self.action_logits(state_out, self.scored_candidates(state_out, e), batch["cand_mask"], train)
+
+    def scored_candidates(self, state_out, e):
+        """The candidates `[B, T, C + 1, H]` f_SAP scores against state outputs `[B, T, H]`:
+        the steps' projected candidates, plus with `clause_attention` in the configuration
+        (beyond the paper) what the clauses each state attends to add."""
+        k = self.config.get("clause_attention", 0)
+        if not k:
+            return e["candidates"]
+        b, t, h = state_out.shape
+        clauses = e["text"].view(b, k, -1)
+        present = clauses.abs().sum(-1) > 0
+        query = self._linear("clause_attention.query", state_out)
+        scores = query @ self._linear("clause_attention.key", clauses).transpose(1, 2) / math.sqrt(h)
+        weights = scores.masked_fill(~present.unsqueeze(1), MASKED).softmax(-1)
+        x_t = (weights @ self._linear("clause_attention.value", clauses)).view(b, t, 1, -1)
+        gated = torch.cat([x_t * e["observed_candidates"], e["cand_angles"]], -1)
+        cands = self._linear("clause_attention.cand_proj", gated)
+        stop = self._linear("clause_attention.stop_proj", x_t)
+        return e["candidates"] + torch.cat([stop, cands], 2)
 
     def action_logits(self, state_out, candidates, cand_mask, train=False):
         """f_SAP: logits `[.., C + 1]` of state outputs `[.., H]` over candidates `[.., C + 1, H]`."""
@@ -145,7 +164,8 @@ class VlnGptPolicy:
         weights = self._linear("view_pool", fused).softmax(2)
         state_in = torch.cat([(fused * weights).sum(2), fused.mean(2)], -1)
         cand_angles = batch["cand_angles"].float()
-        cands = torch.cat([x * self.observe(batch["cand_feats"].float(), cand_angles), cand_angles], -1)
+        observed = self.observe(batch["cand_feats"].float(), cand_angles)
+        cands = torch.cat([x * observed, cand_angles], -1)
         vin = cands.shape[-1]
         stop = self.w["stop_feature"].view(1, 1, 1, vin).expand(b, t, 1, vin)
         fused_cands = torch.cat([stop, cands], 2)
@@ -173,6 +193,9 @@ class VlnGptPolicy:
             "actions": acts,
             "candidates": candidates,
             "fused_candidates": fused_cands,
+            "observed_candidates": observed,
+            "cand_angles": cand_angles,
+            "text": batch["text"].float(),
         }
 
 
@@ -262,4 +285,5 @@ class IncrementalPolicy:
             self.caches, self.tokens, self.valid = caches, tokens, valid
         self.prev_fused = e["fused_candidates"][:, 0]
         self.prev_times = batch["timesteps"][:, 0]
-        return p.action_logits(out[:, 2], e["candidates"][:, 0], batch["cand_mask"][:, 0])
+        state = out[:, 2:3]
+        return p.action_logits(state[:, 0], p.scored_candidates(state, e)[:, 0], batch["cand_mask"][:, 0])

@@ -147,6 +147,14 @@ pub fn describe(name: &str) -> String {
             "clause match: each candidate's clause cosines and the same less their mean, added to its projection \
              (Linear)"
         }
+        "clause_attention.query" => "clause attention: query of each state output over the clause vectors (Linear)",
+        "clause_attention.key" => "clause attention: key of each clause vector (Linear)",
+        "clause_attention.value" => "clause attention: the attended clause vector x_t, at the view width (Linear)",
+        "clause_attention.cand_proj" => {
+            "clause attention: projects each candidate gated by x_t (x_t ⊙ c^E_i ⊕ angle_i), added to its projection \
+             (Linear)"
+        }
+        "clause_attention.stop_proj" => "clause attention: projects x_t, added to the STOP candidate (Linear)",
         "progress_head" => "progress head: how much of the way to the goal is done, a training signal only (Linear)",
         _ => "model tensor",
     };
@@ -236,14 +244,6 @@ fn json_error(path: &Path, e: serde_json::Error) -> Error {
 /// existing bundle there is replaced).
 pub fn export_checkpoint(checkpoint_dir: &Path, out_dir: &Path, dtype: ExportDtype) -> Result<ExportSummary> {
     let (state, vs, _model) = checkpoint::load_policy(checkpoint_dir, tch::Device::Cpu)?;
-    if state.policy.clause_attention > 0 {
-        return Err(Error::Checkpoint {
-            path: checkpoint_dir.to_path_buf(),
-            message: "policy.clause_attention: the bundle's reference forward pass (vlngpt_policy.py) has the \
-                      paper's scoring only; a policy with clause attention is not exported"
-                .into(),
-        });
-    }
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let (kind, dtype_name) = match dtype {
         ExportDtype::F32 => (Kind::Float, "float32"),

@@ -210,19 +210,21 @@ fn python_reproduces_a_policy_that_gates_the_view_feature_itself() {
     python_check(&python, &bundle, &io, 1e-4);
 }
 
-/// The clause match exports (the bundle's forward pass and its step-by-step decoder
-/// reproduce Rust's logits, the clause weights nonzero), and so does a policy with a
-/// progress head, whose tensors travel in the bundle unused. The policy is the trained one
-/// with clause-match weights added: the embedded environment's features are not text vectors
-/// (pre-training refuses the clause match on them), but the computation is the same.
+/// The clause match and clause attention export (the bundle's forward pass and its
+/// step-by-step decoder reproduce Rust's logits, each setting's weights nonzero), and so
+/// does a policy with a progress head, whose tensors travel in the bundle unused. The policy
+/// is the trained one with both settings' weights added: the embedded environment's features
+/// are not text vectors (pre-training refuses the clause match on them), but the
+/// computation is the same.
 #[test]
-fn python_reproduces_the_clause_match_and_carries_the_progress_head() {
+fn python_reproduces_the_clause_settings_and_carries_the_progress_head() {
     // 32 = 2 clauses of the view width, 16
     let encoder = HashEncoder::new(32);
     let (mut trainer, dir, ckpt, _) = trained_checkpoint(&encoder, 2, |c| c.progress_weight = 1.0);
     assert!(trainer.var_store().variables().contains_key("progress_head.weight"));
     let mut state = vlngpt_learner::checkpoint::read_state(&ckpt).expect("state");
     state.policy.clause_match = 2;
+    state.policy.clause_attention = 2;
     state.policy.validate().expect("two clauses of the view width");
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let model = vlngpt_policy::model::VlnGpt::new(&vs.root(), &state.policy);
@@ -231,7 +233,7 @@ fn python_reproduces_the_clause_match_and_carries_the_progress_head() {
         for (name, v) in vs.variables() {
             match trained.get(&name) {
                 Some(t) => v.shallow_clone().copy_(t),
-                None => assert!(name.starts_with("clause_match."), "{name}"),
+                None => assert!(name.starts_with("clause_match.") || name.starts_with("clause_attention."), "{name}"),
             }
         }
     });
@@ -241,7 +243,7 @@ fn python_reproduces_the_clause_match_and_carries_the_progress_head() {
     let batch = trainer.sample_batch().expect("batch");
     let logits = tch::no_grad(|| model.forward(&batch, false));
     let plain = tch::no_grad(|| trainer.model().forward(&batch, false));
-    assert!((&logits - &plain).abs().max().double_value(&[]) > 1e-4, "the clause match moves the scores");
+    assert!((&logits - &plain).abs().max().double_value(&[]) > 1e-4, "the clause settings move the scores");
     let io = dir.path().join("clause-match-io.safetensors");
     write_io(&io, &batch, &logits);
     let bundle = dir.path().join("bundle");
@@ -276,6 +278,8 @@ fn every_tensor_name_has_a_specific_description() {
         "sap_head.fc2.weight",
         "clause_match.state.weight",
         "clause_match.cand.bias",
+        "clause_attention.query.weight",
+        "clause_attention.stop_proj.bias",
         "progress_head.weight",
     ] {
         let text = describe(name);
