@@ -89,7 +89,7 @@ pub struct ExportSummary {
 
 /// The inputs of the forward pass (B episodes, T steps, C candidates, 36 views).
 pub const INPUTS: [(&str, &str); 10] = [
-    ("text", "[B, text_dim] float32: instruction embedding"),
+    ("text", "[B, text_dim] float32: instruction embedding (K clause vectors side by side with clause_match or clause_attention K)"),
     ("views", "[B, T, 36, view_dim] float32: the panorama's view features at each step"),
     (
         "view_angles",

@@ -259,16 +259,8 @@ impl Pretrainer {
         encoder_identity: &str,
         device: Device,
     ) -> Result<Self> {
-        let (state, pretrain) = checkpoint::read_states(dir)?;
-        let pretrain = pretrain.ok_or_else(|| Error::Checkpoint {
-            path: dir.to_path_buf(),
-            message: format!("has no {} (not a pre-training checkpoint)", checkpoint::PRETRAIN_STATE),
-        })?;
-        let mut config = pretrain.config;
-        // a run saved before the setting existed (or left at the preset's) keeps the
-        // observation embedding it was trained with, whatever the preset's is now
-        config.observation_embedding = Some(state.policy.observation_embedding);
-        let mut run = Self::new(data, texts, encoder_identity, config, state.sim, device)?;
+        let (state, pretrain) = resumed_states(dir)?;
+        let mut run = Self::new(data, texts, encoder_identity, pretrain.config, state.sim, device)?;
         checkpoint::check_identity(dir, &state.identity, &run.identity)?;
         if state.policy != run.policy {
             return Err(Error::Checkpoint {
@@ -650,6 +642,20 @@ impl Pretrainer {
         }
         Ok(last)
     }
+}
+
+/// What a pre-training checkpoint resumes with: its state and its pre-training settings,
+/// the observation embedding taken from its policy (a run saved before the setting existed,
+/// or left at the preset's, keeps the one it was trained with, whatever the preset's is
+/// now). Refused for a checkpoint that is not a pre-training's.
+pub fn resumed_states(dir: &Path) -> Result<(CheckpointState, PretrainState)> {
+    let (state, pretrain) = checkpoint::read_states(dir)?;
+    let mut pretrain = pretrain.ok_or_else(|| Error::Checkpoint {
+        path: dir.to_path_buf(),
+        message: format!("has no {} (not a pre-training checkpoint)", checkpoint::PRETRAIN_STATE),
+    })?;
+    pretrain.config.observation_embedding = Some(state.policy.observation_embedding);
+    Ok((state, pretrain))
 }
 
 /// Train episodes whose teacher-forced accuracy is reported beside the validation splits'.

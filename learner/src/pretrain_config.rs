@@ -187,13 +187,19 @@ impl PretrainConfig {
     /// command gives with no flags (`defaults`) and that differs from the checkpoint's
     /// (`kept`), as `name kept (asked: value)`, by name. Empty when the command line
     /// agrees with the checkpoint or asks nothing of its own.
+    /// `warmup` and `eval_every` at the values [`PretrainConfig::with_iterations`] derives
+    /// from the asked `iterations` count as not asked for (they follow the step count).
     pub fn settings_not_taken(&self, defaults: &PretrainConfig, kept: &PretrainConfig) -> Vec<String> {
         let value = |c: &PretrainConfig| serde_json::to_value(c).unwrap_or_default();
+        let derived = value(&PretrainConfig::for_preset(self.preset).with_iterations(self.iterations));
         let (asked, defaults, kept) = (value(self), value(defaults), value(kept));
         let Some(fields) = asked.as_object() else { return Vec::new() };
         fields
             .iter()
             .filter(|(name, v)| defaults.get(name.as_str()) != Some(v) && kept.get(name.as_str()) != Some(v))
+            .filter(|(name, v)| {
+                !(["warmup", "eval_every"].contains(&name.as_str()) && derived.get(name.as_str()) == Some(v))
+            })
             .map(|(name, v)| {
                 format!("{name} {} (asked: {v})", kept.get(name.as_str()).unwrap_or(&serde_json::Value::Null))
             })

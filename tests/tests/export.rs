@@ -210,50 +210,55 @@ fn python_reproduces_a_policy_that_gates_the_view_feature_itself() {
     python_check(&python, &bundle, &io, 1e-4);
 }
 
-/// The clause match and clause attention export (the bundle's forward pass and its
-/// step-by-step decoder reproduce Rust's logits, each setting's weights nonzero), and so
-/// does a policy with a progress head, whose tensors travel in the bundle unused. The policy
-/// is the trained one with both settings' weights added: the embedded environment's features
-/// are not text vectors (pre-training refuses the clause match on them), but the
-/// computation is the same.
+/// The clause match and clause attention export, each on its own (the bundle's forward pass
+/// and its step-by-step decoder reproduce Rust's logits; each setting moves the scores, and
+/// one row's second clause is missing, all zeros), and so does a policy with a progress
+/// head, whose tensors travel in the bundle unused. The policy is the trained one with the
+/// setting's weights added: the embedded environment's features are not text vectors
+/// (pre-training refuses the clause match on them), but the computation is the same.
 #[test]
 fn python_reproduces_the_clause_settings_and_carries_the_progress_head() {
     // 32 = 2 clauses of the view width, 16
     let encoder = HashEncoder::new(32);
     let (mut trainer, dir, ckpt, _) = trained_checkpoint(&encoder, 2, |c| c.progress_weight = 1.0);
     assert!(trainer.var_store().variables().contains_key("progress_head.weight"));
-    let mut state = vlngpt_learner::checkpoint::read_state(&ckpt).expect("state");
-    state.policy.clause_match = 2;
-    state.policy.clause_attention = 2;
-    state.policy.validate().expect("two clauses of the view width");
-    let vs = tch::nn::VarStore::new(Device::Cpu);
-    let model = vlngpt_policy::model::VlnGpt::new(&vs.root(), &state.policy);
-    let trained = trainer.var_store().variables();
-    tch::no_grad(|| {
-        for (name, v) in vs.variables() {
-            match trained.get(&name) {
-                Some(t) => v.shallow_clone().copy_(t),
-                None => assert!(name.starts_with("clause_match.") || name.starts_with("clause_attention."), "{name}"),
-            }
-        }
-    });
-    let matched = dir.path().join("clause-match");
-    let optimizer = vlngpt_learner::optim::AdamW::new(&vs, 0.0);
-    vlngpt_learner::checkpoint::save(&matched, &vs, &optimizer, &state, &[]).expect("saved");
     let batch = trainer.sample_batch().expect("batch");
-    let logits = tch::no_grad(|| model.forward(&batch, false));
+    let _ = batch.text.get(0).narrow(0, 16, 16).fill_(0.0);
     let plain = tch::no_grad(|| trainer.model().forward(&batch, false));
-    assert!((&logits - &plain).abs().max().double_value(&[]) > 1e-4, "the clause settings move the scores");
-    let io = dir.path().join("clause-match-io.safetensors");
-    write_io(&io, &batch, &logits);
-    let bundle = dir.path().join("bundle");
-    let summary = export_checkpoint(&matched, &bundle, ExportDtype::F32).expect("export");
-    assert_eq!(summary.tensors, vs.variables().len());
-    let steps_io = dir.path().join("incremental.safetensors");
-    write_incremental_io(&steps_io, &matched, &state.policy);
-    let Some(python) = venv_python() else { return };
-    python_check(&python, &bundle, &io, 1e-4);
-    run_check(&python, "check_incremental.py", &[bundle.as_os_str(), steps_io.as_os_str(), "1e-4".as_ref()]);
+    let trained = trainer.var_store().variables();
+    for setting in ["clause_match", "clause_attention"] {
+        let mut state = vlngpt_learner::checkpoint::read_state(&ckpt).expect("state");
+        match setting {
+            "clause_match" => state.policy.clause_match = 2,
+            _ => state.policy.clause_attention = 2,
+        }
+        state.policy.validate().expect("two clauses of the view width");
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let model = vlngpt_policy::model::VlnGpt::new(&vs.root(), &state.policy);
+        tch::no_grad(|| {
+            for (name, v) in vs.variables() {
+                match trained.get(&name) {
+                    Some(t) => v.shallow_clone().copy_(t),
+                    None => assert!(name.starts_with(&format!("{setting}.")), "{name}"),
+                }
+            }
+        });
+        let saved = dir.path().join(setting);
+        let optimizer = vlngpt_learner::optim::AdamW::new(&vs, 0.0);
+        vlngpt_learner::checkpoint::save(&saved, &vs, &optimizer, &state, &[]).expect("saved");
+        let logits = tch::no_grad(|| model.forward(&batch, false));
+        assert!((&logits - &plain).abs().max().double_value(&[]) > 1e-2, "{setting} moves the scores");
+        let io = dir.path().join(format!("{setting}-io.safetensors"));
+        write_io(&io, &batch, &logits);
+        let bundle = dir.path().join(format!("{setting}-bundle"));
+        let summary = export_checkpoint(&saved, &bundle, ExportDtype::F32).expect("export");
+        assert_eq!(summary.tensors, vs.variables().len());
+        let steps_io = dir.path().join(format!("{setting}-incremental.safetensors"));
+        write_incremental_io(&steps_io, &saved, &state.policy);
+        let Some(python) = venv_python() else { return };
+        python_check(&python, &bundle, &io, 1e-4);
+        run_check(&python, "check_incremental.py", &[bundle.as_os_str(), steps_io.as_os_str(), "1e-4".as_ref()]);
+    }
 }
 
 fn hf_check(python: &Path, bundle: &Path, tolerance: f64) {

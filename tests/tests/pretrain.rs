@@ -245,6 +245,7 @@ fn progress_targets_measure_the_way_done_and_the_loss_skips_padding() {
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(i as u64);
         let (noisy, _) = noisy_expert_rollout(e, SimConfig::default(), 0.5, &mut rng).expect("rollout");
         let total = e.scene.paths.distance(e.start(), goal);
+        assert!(total > 0.0, "the embedded paths have 4 to 7 viewpoints");
         for (s, p) in noisy.steps.iter().zip(progress_targets(&noisy)) {
             let by_hand = (1.0 - e.scene.paths.distance(s.viewpoint, goal) / total).clamp(0.0, 1.0) as f32;
             assert!((p - by_hand).abs() < 1e-6, "{p} against {by_hand}");
@@ -252,6 +253,7 @@ fn progress_targets_measure_the_way_done_and_the_loss_skips_padding() {
         }
     }
     eprintln!("noisy steps clamped at 0 away from the start: {strayed}");
+    assert!(strayed > 0, "some noisy rollout strays behind its start (the clamp is exercised)");
     let predicted = Tensor::from_slice(&[0.9f32, 0.2, 0.5]).view([1, 3]);
     let targets = Tensor::from_slice(&[0.0f32, 0.0, 1.0]).view([1, 3]);
     let step_mask = Tensor::from_slice(&[false, true, true]).view([1, 3]);
@@ -315,4 +317,11 @@ fn settings_not_taken_are_those_asked_that_the_checkpoint_lacks() {
         asked.settings_not_taken(&defaults, &kept),
         vec!["label_smoothing 0.0 (asked: 0.1)".to_string(), "progress_weight 0.0 (asked: 1.0)".to_string()]
     );
+    // another step count is named; the warm-up and evaluation interval it implies are not
+    let longer = defaults.clone().with_iterations(3000);
+    assert_eq!(longer.settings_not_taken(&defaults, &kept), vec!["iterations 1500 (asked: 3000)".to_string()]);
+    let mut evaluated = longer.clone();
+    evaluated.eval_every = 100;
+    let named = evaluated.settings_not_taken(&defaults, &kept);
+    assert!(named.contains(&"eval_every 300 (asked: 100)".to_string()), "{named:?}");
 }

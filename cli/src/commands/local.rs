@@ -127,7 +127,7 @@ fn pretrain_stage(
     let defaults = pretrain_config(&super::pretrain::no_flags(&["--preset", args.preset.name()])?)?;
     if let (Some(ckpt), true) = (&existing, baseline_path.exists()) {
         println!("stage 1/3: reusing the pre-training checkpoint {}", ckpt.display());
-        if let Some(kept) = vlngpt_learner::checkpoint::read_pretrain_state(ckpt)? {
+        if let Ok((_, kept)) = vlngpt_learner::pretrain::resumed_states(ckpt) {
             super::pretrain::warn_settings_not_taken(ckpt, &asked, &defaults, &kept.config);
         }
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&baseline_path)?)?;

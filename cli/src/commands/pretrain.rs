@@ -72,7 +72,8 @@ pub struct WindowArgs {
     pub first_step_weight: Option<f64>,
     /// Beyond the paper (opt-in): weight of an auxiliary loss in which a head on each state
     /// predicts how much of the way to the goal is done (the Self-Monitoring agent's progress
-    /// monitor; a training signal only, never an input of the actions; 0: off).
+    /// monitor; a training signal only, never an input of the actions; 0: off). The logged
+    /// loss then includes the weighted progress term.
     #[arg(long, allow_negative_numbers = true)]
     pub progress_weight: Option<f64>,
     /// Decoupled weight decay of pre-training (default: the preset's, 0.01).
@@ -311,7 +312,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     }
     let texts = super::embed_data(&data, encoder.as_ref(), &args.cache_dir)?;
     let config = args.config()?;
-    let run = match &resume {
+    let mut run = match &resume {
         Some(dir) => {
             let run = Pretrainer::resume(dir, &data, texts, &encoder.identity(), device)?;
             let defaults = PretrainArgs::with_no_flags(args.preset)?.config()?;
@@ -327,7 +328,6 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
             device,
         )?,
     };
-    let mut run = run;
     write_json(
         &args.run_dir.join("config.json"),
         &serde_json::json!({
