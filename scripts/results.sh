@@ -257,13 +257,16 @@ HEAD
     --pool runs/s29/base-s0 runs/s29/b128-s0 runs/s29/base-s1 runs/s29/b128-s1 runs/s29/base-s2 runs/s29/b128-s2
   landmarks "R2R: the landmarks instructions name, and which annotations hold them (why objects features lack what captions carry)" \
     "${R2R_DIR:-../shared/data/r2r}"
-  section "R2R captions with DART labels, with and without the clause match (vlngpt features build --source captions --encoder minilm; vlngpt pretrain --features runs/r2r/captions.safetensors --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, and the same with --clause-match; clause vectors, feature dropout 0.3, 1500 steps of 64 windows), seeds 0 and 1; each seed's two runs side by side, one libtorch thread each (seed 0 with a test build beside them)" \
-    runs/s36/cap-dart-s0 runs/s36/cap-dart-s1 runs/s36/cap-cm-dart-s0 runs/s36/cap-cm-dart-s1
-  paired "R2R captions: the clause match against none, seed by seed and pooled over the two seeds (vlngpt compare DART DART+CLAUSE-MATCH: the same seed, the same episodes)" \
-    runs/s36/cap-dart-s0 runs/s36/cap-cm-dart-s0 runs/s36/cap-dart-s1 runs/s36/cap-cm-dart-s1 \
-    --pool runs/s36/cap-dart-s0 runs/s36/cap-cm-dart-s0 runs/s36/cap-dart-s1 runs/s36/cap-cm-dart-s1
+  section "R2R captions with DART labels, with and without the clause match (vlngpt features build --source captions --encoder minilm; vlngpt pretrain --features runs/r2r/captions.safetensors --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4, and the same with --clause-match; clause vectors, feature dropout 0.3, 1500 steps of 64 windows), seeds 0 to 3; each seed's two runs side by side, one libtorch thread each (seeds 0 and 2 with test builds or tests beside them for part of their time)" \
+    runs/s36/cap-dart-s0 runs/s36/cap-dart-s1 runs/s37/cap-dart-s2 runs/s37/cap-dart-s3 runs/s36/cap-cm-dart-s0 runs/s36/cap-cm-dart-s1 runs/s37/cap-cm-dart-s2 runs/s37/cap-cm-dart-s3
+  paired "R2R captions: the clause match against none, seed by seed and pooled over the four seeds (vlngpt compare DART DART+CLAUSE-MATCH: the same seed, the same episodes)" \
+    runs/s36/cap-dart-s0 runs/s36/cap-cm-dart-s0 runs/s36/cap-dart-s1 runs/s36/cap-cm-dart-s1 runs/s37/cap-dart-s2 runs/s37/cap-cm-dart-s2 runs/s37/cap-dart-s3 runs/s37/cap-cm-dart-s3 \
+    --pool runs/s36/cap-dart-s0 runs/s36/cap-cm-dart-s0 runs/s36/cap-dart-s1 runs/s36/cap-cm-dart-s1 runs/s37/cap-dart-s2 runs/s37/cap-cm-dart-s2 runs/s37/cap-dart-s3 runs/s37/cap-cm-dart-s3
   sap_curve "R2R captions with the clause match: train against val_unseen SAP accuracy as they train (the runs of the section above)" \
-    runs/s36/cap-dart-s0 runs/s36/cap-dart-s1 runs/s36/cap-cm-dart-s0 runs/s36/cap-cm-dart-s1
+    runs/s36/cap-dart-s0 runs/s36/cap-dart-s1 runs/s37/cap-dart-s2 runs/s37/cap-dart-s3 runs/s36/cap-cm-dart-s0 runs/s36/cap-cm-dart-s1 runs/s37/cap-cm-dart-s2 runs/s37/cap-cm-dart-s3
+  paired "R2R captions: the four clause-match policies as one ensemble (vlngpt eval --checkpoint runs/s36/cap-cm-dart-s0 -s1 runs/s37/cap-cm-dart-s2 -s3 --out runs/s37/cap-ens4-cm: each step's action from the mean of their action probabilities; four pre-trainings, two at a time, about an hour on 2 cores), against each member, then against the members pooled" \
+    runs/s36/cap-cm-dart-s0 runs/s37/cap-ens4-cm runs/s36/cap-cm-dart-s1 runs/s37/cap-ens4-cm runs/s37/cap-cm-dart-s2 runs/s37/cap-ens4-cm runs/s37/cap-cm-dart-s3 runs/s37/cap-ens4-cm \
+    --pool runs/s36/cap-cm-dart-s0 runs/s37/cap-ens4-cm runs/s36/cap-cm-dart-s1 runs/s37/cap-ens4-cm runs/s37/cap-cm-dart-s2 runs/s37/cap-ens4-cm runs/s37/cap-cm-dart-s3 runs/s37/cap-ens4-cm
   section "R2R objects-ahead with DART labels and the clause match (vlngpt pretrain --clause-match --perturbed-fraction 0.3 --perturbed-labels teacher --length-groups 4: the cosine of each of the 8 clause vectors with every view and candidate feature, both MiniLM text vectors, added to the candidates' projections and to the state token), seeds 0 and 1, against DART without it on the same seeds (runs/s32/r2r-oa-dart-s0, -s1). cm-dart-s0 and -s1 ran side by side, one libtorch thread each, a test build beside them for most of their time" \
     runs/s32/r2r-oa-dart-s0 runs/s32/r2r-oa-dart-s1 runs/s36/cm-dart-s0 runs/s36/cm-dart-s1
   paired "The clause match against none, seed by seed and pooled over the two seeds (vlngpt compare DART DART+CLAUSE-MATCH: the same seed, the same episodes)" \
