@@ -77,6 +77,9 @@ fn a_kill_at_any_step_of_a_save_leaves_a_loadable_checkpoint() {
         let out = pretrain(&run, &cache, None);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         assert_eq!(latest_step(&run), Some(4), "killed before step {at}");
+        // the same flags ask nothing the resumed checkpoint does not hold
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(!text.contains("warning:"), "{text}");
     }
     eprintln!("killed inside a save at {killed} different steps");
     assert!(killed >= 8, "only {killed} steps of a save were tried");
