@@ -414,10 +414,8 @@ impl Pretrainer {
         let total = steps.iter().sum::<f64>().max(1.0);
         tch::manual_seed((self.config.seed as i64).wrapping_mul(1_000_003).wrapping_add(self.optimizer.step));
         self.optimizer.zero_grad();
-        let progress = (self.config.progress_weight > 0.0)
-            .then(|| groups.iter().zip(&parts).map(|(g, (b, _))| self.progress_batch(g, b)).collect::<Vec<_>>());
         let mut loss_value = 0.0;
-        for (i, ((batch, labels), n)) in parts.iter().zip(&steps).enumerate() {
+        for ((group, (batch, labels)), n) in groups.iter().zip(&parts).zip(&steps) {
             let (logits, state_out) = self.model.forward_with_states(batch, true);
             let weights = (self.config.first_step_weight != 1.0)
                 .then(|| first_step_weights(&batch.timesteps, self.config.first_step_weight));
@@ -429,11 +427,12 @@ impl Pretrainer {
                 self.config.label_smoothing,
                 weights.as_ref(),
             );
-            let loss = match (&progress, self.model.progress(&state_out)) {
-                (Some(targets), Some(predicted)) => {
-                    loss + progress_loss(&predicted, &targets[i], &batch.step_mask) * self.config.progress_weight
+            let loss = match self.model.progress(&state_out) {
+                Some(predicted) => {
+                    let targets = self.progress_batch(group, batch);
+                    loss + progress_loss(&predicted, &targets, &batch.step_mask) * self.config.progress_weight
                 }
-                _ => loss,
+                None => loss,
             } * (n / total);
             loss.backward();
             loss_value += loss.double_value(&[]);
@@ -457,13 +456,27 @@ impl Pretrainer {
     /// Teacher-forced accuracy split by kind of expert action and by step index (`None`
     /// for a split the run does not have).
     pub fn sap_breakdown(&self, split: &str) -> Result<Option<SapBreakdown>> {
+        Ok(self.teacher_forced(split)?.map(|(b, _)| b))
+    }
+
+    /// One teacher-forced pass over a split's expert steps ([`Pretrainer::eval_demos`]): the
+    /// SAP breakdown and, with a progress head, the mean squared error of its predictions
+    /// against [`progress_targets`] (`None` for a split the run does not have).
+    fn teacher_forced(&self, split: &str) -> Result<Option<(SapBreakdown, Option<f64>)>> {
         let Some(demos) = self.eval_demos(split) else { return Ok(None) };
         let k = self.config.context_steps as usize;
         let mut counts = SapCounts::default();
+        let (mut squared, mut steps) = (0.0, 0.0);
         for chunk in demos.chunks(128) {
             let windows = chunk.iter().map(|d| self.window(d, 0, k)).collect::<Result<Vec<_>>>()?;
             let batch = collate(&windows, &self.features, &self.policy, self.device)?;
-            let logits = tch::no_grad(|| self.model.forward(&batch, false));
+            let (logits, states) = tch::no_grad(|| self.model.forward_with_states(&batch, false));
+            if let Some(predicted) = tch::no_grad(|| self.model.progress(&states)) {
+                let targets = self.progress_rows(&chunk.iter().map(|d| (d, 0)).collect::<Vec<_>>(), &batch);
+                let n = batch.step_mask.to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
+                squared += progress_loss(&predicted, &targets, &batch.step_mask).double_value(&[]) * n;
+                steps += n;
+            }
             let predicted = Vec::<i64>::try_from(logits.argmax(-1, false).flatten(0, -1))?;
             let actions = Vec::<i64>::try_from(batch.actions.flatten(0, -1))?;
             let real = Vec::<bool>::try_from(batch.step_mask.flatten(0, -1))?;
@@ -478,7 +491,8 @@ impl Pretrainer {
                 }
             }
         }
-        Ok(Some(counts.finish()))
+        let progress = self.policy.progress_head.then(|| squared / steps.max(1.0));
+        Ok(Some((counts.finish(), progress)))
     }
 
     /// The expert demonstrations teacher-forced metrics are measured on: a validation split's,
@@ -496,20 +510,7 @@ impl Pretrainer {
     /// [`Pretrainer::sap_breakdown`] reads them, teacher-forced); `None` without a head or
     /// for a split the run does not have.
     pub fn progress_error(&self, split: &str) -> Result<Option<f64>> {
-        let Some(demos) = self.eval_demos(split).filter(|_| self.policy.progress_head) else { return Ok(None) };
-        let k = self.config.context_steps as usize;
-        let (mut sum, mut steps) = (0.0, 0.0);
-        for chunk in demos.chunks(128) {
-            let windows = chunk.iter().map(|d| self.window(d, 0, k)).collect::<Result<Vec<_>>>()?;
-            let batch = collate(&windows, &self.features, &self.policy, self.device)?;
-            let targets = self.progress_rows(&chunk.iter().map(|d| (d, 0)).collect::<Vec<_>>(), &batch);
-            let (_, states) = tch::no_grad(|| self.model.forward_with_states(&batch, false));
-            let Some(predicted) = tch::no_grad(|| self.model.progress(&states)) else { return Ok(None) };
-            let n = batch.step_mask.to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
-            sum += progress_loss(&predicted, &targets, &batch.step_mask).double_value(&[]) * n;
-            steps += n;
-        }
-        Ok(Some(sum / steps.max(1.0)))
+        Ok(self.teacher_forced(split)?.and_then(|(_, progress)| progress))
     }
 
     /// Greedy rollouts on a validation split (optionally the first `limit` episodes, and
@@ -602,14 +603,12 @@ impl Pretrainer {
             let at_end = step == self.config.iterations;
             if (self.config.eval_every > 0 && step % self.config.eval_every == 0) || at_end {
                 let mut record = EvalRecord { step, ..EvalRecord::default() };
-                for split in std::iter::once("train").chain(self.val.keys().map(String::as_str)) {
-                    let Some(b) = self.sap_breakdown(split)? else { continue };
-                    record.sap_accuracy.insert(split.to_string(), b.all);
-                    record.breakdown.insert(split.to_string(), b);
-                }
                 let mut progress = BTreeMap::new();
                 for split in std::iter::once("train").chain(self.val.keys().map(String::as_str)) {
-                    if let Some(error) = self.progress_error(split)? {
+                    let Some((b, error)) = self.teacher_forced(split)? else { continue };
+                    record.sap_accuracy.insert(split.to_string(), b.all);
+                    record.breakdown.insert(split.to_string(), b);
+                    if let Some(error) = error {
                         progress.insert(split.to_string(), error);
                     }
                 }
