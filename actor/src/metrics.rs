@@ -25,6 +25,10 @@ pub struct ActorMetrics {
     pub policy_lag: IntGauge,
     /// Trajectories waiting for replay's acknowledgement.
     pub buffered: IntGauge,
+    /// Replay shards taking inserts, as this actor's writer knows.
+    pub healthy_shards: IntGauge,
+    /// Trajectories sent to another shard because their first choice was unhealthy.
+    pub rerouted: IntGauge,
 }
 
 impl ActorMetrics {
@@ -57,6 +61,8 @@ impl ActorMetrics {
             policy_version: igauge("policy_version", "weight version in use"),
             policy_lag: igauge("policy_lag", "versions behind the newest received"),
             buffered: igauge("buffered_trajectories", "trajectories not yet acknowledged by replay"),
+            healthy_shards: igauge("replay_shards_healthy", "replay shards taking inserts (as the writer knows)"),
+            rerouted: igauge("rerouted_trajectories", "trajectories sent past an unhealthy first-choice shard"),
             registry,
         }
     }

@@ -203,6 +203,8 @@ pub async fn run(
                 );
                 let buffered = writer.stats().pending.load(Ordering::Relaxed);
                 metrics.buffered.set(buffered as i64);
+                metrics.healthy_shards.set(writer.shard_health().iter().filter(|h| **h).count() as i64);
+                metrics.rerouted.set(writer.stats().rerouted.load(Ordering::Relaxed) as i64);
                 let mut req = tonic::Request::new(pb::ActorStats {
                     schema_version: SCHEMA_VERSION,
                     actor_id: id.clone(),

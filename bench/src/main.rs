@@ -8,6 +8,7 @@
 //! Run with `make bench` (release build); targets are documented in `docs/benchmarks.md`.
 
 mod decoding;
+mod failover;
 mod pretrain_groups;
 mod replay_scale;
 mod runtime;
@@ -81,7 +82,7 @@ struct Args {
     /// Timed pre-training steps per round and setting.
     #[arg(long, default_value_t = 10)]
     pretrain_steps: usize,
-    /// Sections to run (env, runtime, replay-scale, replay-actors, pretrain-groups, policy); all when empty.
+    /// Sections to run (env, runtime, replay-scale, replay-actors, replay-failover, pretrain-groups, policy); all when empty.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
 }
@@ -112,6 +113,10 @@ fn main() -> anyhow::Result<()> {
     if wants("replay-actors") {
         let result = replay_scale::run_actors(&args.replay_actors, args.replay_per_actor)?;
         write_result(&args.out.join("replay_actors.json"), &result)?;
+    }
+    if wants("replay-failover") {
+        let result = failover::run()?;
+        write_result(&args.out.join("replay_failover.json"), &result)?;
     }
     if wants("pretrain-groups") {
         let result = pretrain_groups::run(args.pretrain_rounds, args.pretrain_steps)?;

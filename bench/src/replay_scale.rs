@@ -43,6 +43,7 @@ fn request(actor: u64, seq: u64) -> pb::InsertRequest {
         actor_id,
         sequence: seq,
         trajectory: vlngpt_proto::codec::encode_trajectory(&record).into(),
+        retry: false,
     }
 }
 

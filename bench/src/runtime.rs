@@ -39,6 +39,7 @@ fn request(seq: u64) -> pb::InsertRequest {
         actor_id: r.actor_id.clone(),
         sequence: seq,
         trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+        retry: false,
     }
 }
 

@@ -6,10 +6,7 @@
 //! than its last completed checkpoint.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::OpenOptions;
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
@@ -25,75 +22,11 @@ use vlngpt_proto::pb::learner_client::LearnerClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
 use vlngpt_tests::embed_all;
 
+mod common;
+use common::{tail, Proc};
+
 const KILLS: usize = 24;
 const SEED: u64 = 20261216;
-
-/// One process of the cluster, restartable on the port it first got.
-struct Proc {
-    name: String,
-    args: Vec<String>,
-    /// `--listen` value once known (None: not a server).
-    port: Option<u16>,
-    log: PathBuf,
-    child: Option<Child>,
-}
-
-impl Proc {
-    fn spawn(&mut self) {
-        let log = OpenOptions::new().create(true).append(true).open(&self.log).expect("log file");
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_vlngpt"));
-        cmd.args(&self.args).env("RUST_LOG", "info").stderr(Stdio::from(log));
-        let listen = self.port.map(|p| format!("127.0.0.1:{p}"));
-        if let Some(l) = &listen {
-            cmd.args(["--listen", l]);
-        } else if self.is_server() {
-            cmd.args(["--listen", "127.0.0.1:0"]);
-        }
-        cmd.stdout(if self.is_server() { Stdio::piped() } else { Stdio::null() });
-        let mut child = cmd.spawn().expect("spawn");
-        if self.is_server() {
-            // the first stdout line naming the address (servers print it before serving)
-            let out = child.stdout.take().expect("stdout");
-            let mut reader = BufReader::new(out);
-            let mut line = String::new();
-            loop {
-                line.clear();
-                let n = reader.read_line(&mut line).expect("stdout");
-                assert!(n > 0, "{} exited before listening; its log: {}", self.name, tail(&self.log));
-                if line.contains("listening on") {
-                    break;
-                }
-            }
-            let addr = line.trim().rsplit(' ').next().expect("address");
-            let port: u16 = addr.rsplit(':').next().and_then(|p| p.parse().ok()).expect("port");
-            self.port = Some(port);
-            // keep draining stdout so the process never blocks on a full pipe
-            std::thread::spawn(move || for _ in reader.lines() {});
-        }
-        self.child = Some(child);
-    }
-
-    fn is_server(&self) -> bool {
-        self.args.first().is_some_and(|a| a == "replay" || a == "learner")
-    }
-
-    fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    fn endpoint(&self) -> String {
-        format!("http://127.0.0.1:{}", self.port.expect("port known"))
-    }
-}
-
-fn tail(path: &Path) -> String {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let lines: Vec<&str> = text.lines().collect();
-    lines[lines.len().saturating_sub(20)..].join("\n")
-}
 
 /// (version, step) of the learner, waiting until it answers.
 async fn learner_state(endpoint: &str, within: Duration, log: &Path) -> (u64, u64) {
@@ -138,7 +71,6 @@ async fn random_sigkills_lose_nothing_acknowledged_and_nothing_goes_backwards() 
 
     let s = |x: &str| x.to_string();
     let path = |p: &Path| p.to_string_lossy().into_owned();
-    let cache = path(&root.join("cache"));
     let mut procs: Vec<Proc> = (0..2)
         .map(|i| Proc {
             name: format!("replay-{i}"),
@@ -164,73 +96,15 @@ async fn random_sigkills_lose_nothing_acknowledged_and_nothing_goes_backwards() 
     }
     let replay = format!("{},{}", procs[0].endpoint(), procs[1].endpoint());
     let run_dir = root.join("learner");
-    let mut learner = Proc {
-        name: s("learner"),
-        args: [
-            "learner",
-            "--encoder",
-            "hash",
-            "--hash-dim",
-            "32",
-            "--device",
-            "cpu",
-            "--online-iterations",
-            "1000000",
-            "--online-batch-size",
-            "8",
-            "--publish-every",
-            "2",
-            "--online-checkpoint-every",
-            "3",
-            "--online-eval-every",
-            "0",
-            "--seed-trajectories",
-            "0",
-            "--max-policy-lag",
-            "1000000",
-        ]
-        .map(s)
-        .into_iter()
-        .chain([s("--init"), path(&init), s("--replay"), replay.clone(), s("--run-dir"), path(&run_dir)])
-        .chain([s("--cache-dir"), cache.clone()])
-        .collect(),
-        port: None,
-        log: root.join("learner.log"),
-        child: None,
-    };
+    let cache = root.join("cache");
+    let paths = common::ClusterPaths { root, init: &init, cache: &cache, replay: &replay };
+    let mut learner = common::learner(&paths, &run_dir, 2, 3);
     learner.spawn();
     let learner_endpoint = learner.endpoint();
     let (mut max_version, _) = learner_state(&learner_endpoint, Duration::from_secs(120), &learner.log).await;
     procs.push(learner);
     for i in 0..2 {
-        let mut actor = Proc {
-            name: format!("actor-{i}"),
-            args: [
-                s("actor"),
-                s("--name"),
-                format!("chaos-{i}"),
-                s("--encoder"),
-                s("hash"),
-                s("--hash-dim"),
-                s("32"),
-                s("--slots"),
-                s("2"),
-                s("--seed"),
-                i.to_string(),
-                s("--learner"),
-                learner_endpoint.clone(),
-                s("--replay"),
-                replay.clone(),
-                s("--cache-dir"),
-                cache.clone(),
-                s("--ack-log"),
-                path(&root.join(format!("acks-{i}.log"))),
-            ]
-            .into(),
-            port: None,
-            log: root.join(format!("actor-{i}.log")),
-            child: None,
-        };
+        let mut actor = common::actor(&paths, &learner_endpoint, "chaos", i, 2);
         actor.spawn();
         procs.push(actor);
     }

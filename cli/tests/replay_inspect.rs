@@ -208,3 +208,139 @@ fn inspection_live_and_offline() {
     assert!(text.contains(&format!("at byte {item_offset}: checksum mismatch")), "{text}");
     assert_eq!(file_digests(&damaged), before, "verify modified nothing");
 }
+
+/// A trajectory that is small compressed and large decoded: `steps` steps of 64 candidates
+/// with 118-byte viewpoint ids (3 KB compressed, 8 MB decoded at 1,024 steps).
+fn bulky_request(sequence: u64, steps: usize) -> vlngpt_proto::pb::InsertRequest {
+    let mut r = synthetic_record("actor-bulk", sequence, 1 + sequence % 5, steps);
+    let id = |j: usize| format!("{:x<118}", format!("viewpoint-{j:03}-"));
+    for s in &mut r.steps {
+        s.viewpoint = id(999);
+        s.candidates = (0..64).map(id).collect();
+        s.action = 1;
+    }
+    vlngpt_proto::pb::InsertRequest {
+        schema_version: vlngpt_proto::SCHEMA_VERSION,
+        actor_id: r.actor_id.clone(),
+        sequence,
+        trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+        retry: false,
+    }
+}
+
+/// Writes a shard directory of `n` [`bulky_request`]s through a shard's own store.
+fn write_bulky_shard(dir: &std::path::Path, n: u64, steps: usize, segment_bytes: u64) {
+    use prost::Message;
+    use vlngpt_replay::config::ShardConfig;
+    use vlngpt_replay::store::{InsertOutcome, Item, Store};
+    let config = ShardConfig {
+        dir: Some(dir.to_path_buf()),
+        capacity_bytes: 1 << 40,
+        max_trajectory_bytes: 64 << 20,
+        segment_bytes,
+        ..ShardConfig::default()
+    };
+    let (mut store, _) = Store::open(config).expect("open");
+    for seq in 1..=n {
+        let req = bulky_request(seq, steps);
+        let item = Item::from_insert(&req).expect("valid");
+        let bytes: bytes::Bytes = req.encode_to_vec().into();
+        assert_eq!(store.insert_batch(vec![(item, bytes)]).expect("insert"), vec![InsertOutcome::Stored]);
+    }
+}
+
+/// The offline commands stream the log (one decoded trajectory at a time): on trajectories
+/// that are small compressed and large decoded they print what the live reader would, and
+/// stop early where they can.
+#[test]
+fn offline_commands_stream_bulky_trajectories() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("segments");
+    write_bulky_shard(&dir, 6, 256, 4096);
+    let d = dir.to_str().expect("utf8");
+    assert!(std::fs::read_dir(&dir).expect("ls").count() >= 2, "several segments");
+    let ls = ok(&["replay", "ls", "--dir", d]);
+    assert!(ls.starts_with("id ") && ls.ends_with("\n6 trajectories\n"), "{ls}");
+    let limited = ok(&["replay", "ls", "--dir", d, "--limit", "2"]);
+    assert!(limited.contains("actor-bulk:2 ") && !limited.contains("actor-bulk:3 "), "{limited}");
+    assert!(limited.ends_with("\n2 trajectories\n"), "{limited}");
+    let none = ok(&["replay", "ls", "--dir", d, "--min-version", "99"]);
+    assert_eq!(none.lines().count(), 2, "the header and the count:\n{none}");
+    let show = ok(&["replay", "show", "actor-bulk:5", "--dir", d]);
+    assert!(show.starts_with("trajectory actor-bulk:5 "), "{show}");
+    assert!(show.contains(&format!("candidates: STOP, {:x<118}", "viewpoint-000-")), "{show}");
+    let dump = ok(&["replay", "dump", "--dir", d, "--max-version", "4"]);
+    let rows: Vec<serde_json::Value> = dump.lines().map(|l| serde_json::from_str(l).expect("json")).collect();
+    // versions 1 + seq % 5: sequences 1..=6 have versions 2, 3, 4, 5, 1, 2
+    let seqs: Vec<u64> = rows.iter().map(|r| r["sequence"].as_u64().expect("seq")).collect();
+    assert_eq!(seqs, [1, 2, 3, 5, 6]);
+    for r in &rows {
+        assert_eq!(r["steps"].as_array().expect("steps").len(), 256);
+        assert_eq!(r["policy_lag"].as_u64(), Some(4 - r["policy_version"].as_u64().expect("version")));
+    }
+    let png = tmp.path().join("stats.png");
+    let stats = ok(&["replay", "stats", "--dir", d, "--out", png.to_str().expect("utf8")]);
+    assert!(stats.contains("6 trajectories") && stats.contains("steps               1536"), "{stats}");
+    let info = ok(&["replay", "info", "--dir", d]);
+    assert!(info.contains("trajectories        6 (0 demonstrations, 3 successes)"), "{info}");
+    let verify = ok(&["replay", "verify", "--dir", d]);
+    assert!(verify.contains("6 trajectories, 0 duplicate records, 0 problem(s)"), "{verify}");
+}
+
+/// Writes the shard of the memory measurement: 100 trajectories of 1,024 steps × 64
+/// candidates with 118-byte ids (3 KB compressed, 8 MB decoded each) into
+/// `$VLNGPT_BULKY_SHARD`. Measure by hand, e.g.
+/// `VLNGPT_BULKY_SHARD=/tmp/bulky cargo test -p vlngpt --test replay_inspect -- --ignored bulky`
+/// then `/usr/bin/time -v vlngpt replay dump --dir /tmp/bulky > /dev/null` (its maximum
+/// resident set size); the offline commands hold one decoded trajectory at a time (a few
+/// more decoded ahead, one per core up to `vlngpt_replay::recovery::DECODE_AHEAD`), not
+/// the log.
+#[test]
+#[ignore = "writes the shard of a by-hand memory measurement"]
+fn bulky_shard_for_memory_measurement() {
+    use vlngpt_replay::config::ShardConfig;
+    let Some(dir) = std::env::var_os("VLNGPT_BULKY_SHARD") else {
+        eprintln!("set VLNGPT_BULKY_SHARD to the directory to write");
+        return;
+    };
+    write_bulky_shard(std::path::Path::new(&dir), 100, 1024, ShardConfig::default().segment_bytes);
+}
+
+/// Peak resident memory of this process so far, in MiB (Linux).
+fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let kib = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok());
+    kib.unwrap_or(0.0) / 1024.0
+}
+
+/// By hand, on the shard [`bulky_shard_for_memory_measurement`] writes: the peak memory
+/// of streaming it ([`vlngpt_replay::inspect::visit_log`], what the offline commands do)
+/// against reading it whole ([`vlngpt_replay::inspect::read_log`], what they did), in
+/// one process, streaming first (the peak only grows).
+#[test]
+#[ignore = "a by-hand memory measurement"]
+fn bulky_shard_peak_memory() {
+    let Some(dir) = std::env::var_os("VLNGPT_BULKY_SHARD") else {
+        eprintln!("set VLNGPT_BULKY_SHARD to a directory bulky_shard_for_memory_measurement wrote");
+        return;
+    };
+    let dir = std::path::Path::new(&dir);
+    let before = peak_rss_mib();
+    let mut n = 0;
+    let filter = vlngpt_replay::inspect::Filter::default();
+    vlngpt_replay::inspect::visit_log(dir, &filter, |e| {
+        n += e.record.steps.len();
+        Ok::<_, vlngpt_replay::Error>(std::ops::ControlFlow::Continue(()))
+    })
+    .expect("stream");
+    let streamed = peak_rss_mib();
+    let whole = vlngpt_replay::inspect::read_log(dir).expect("read");
+    let held = peak_rss_mib();
+    println!(
+        "peak RSS: {before:.0} MiB at start, {streamed:.0} MiB after streaming {n} steps, {held:.0} MiB after reading {} trajectories whole",
+        whole.entries.len()
+    );
+}

@@ -35,6 +35,10 @@ pub struct LearnerMetrics {
     pub sample_failures: IntCounter,
     /// Trajectories in replay, as the shards' latest sample responses said.
     pub replay_size: IntGauge,
+    /// Shard calls of a sample that failed or timed out (that shard was skipped).
+    pub replay_shard_errors: IntCounter,
+    /// Shards that failed the latest sample (skipped until they answer again).
+    pub replay_shards_skipped: IntGauge,
 }
 
 impl LearnerMetrics {
@@ -77,6 +81,11 @@ impl LearnerMetrics {
             actor_lag: lag("actor_policy_lag", "policy lag reported by actors (versions)"),
             sample_failures: counter("sample_failures_total", "sample requests that failed or came back empty"),
             replay_size: igauge("replay_size", "trajectories in replay (from the shards' sample responses)"),
+            replay_shard_errors: counter(
+                "replay_shard_errors_total",
+                "sample calls to a replay shard that failed (skipped)",
+            ),
+            replay_shards_skipped: igauge("replay_shards_skipped", "replay shards that failed the latest sample"),
             registry,
         }
     }

@@ -102,6 +102,23 @@ impl TrajectoryRecord {
         trajectory_key(&self.actor_id, self.sequence)
     }
 
+    /// Bytes it takes in memory once decoded: the structs, and the text of every id they
+    /// own. What replay's capacity and response limits count, since that is what a
+    /// learner holds (a few kilobytes compressed can decode to megabytes).
+    pub fn decoded_bytes(&self) -> usize {
+        let string = std::mem::size_of::<String>();
+        let steps: usize = self
+            .steps
+            .iter()
+            .map(|s| {
+                std::mem::size_of::<RecordedStep>()
+                    + s.viewpoint.len()
+                    + s.candidates.iter().map(|c| string + c.len()).sum::<usize>()
+            })
+            .sum();
+        std::mem::size_of::<Self>() + self.actor_id.len() + self.instr_id.len() + self.scan.len() + steps
+    }
+
     /// Returns-to-go of every step: the outcome return, held fixed.
     pub fn returns_to_go(&self) -> Vec<f32> {
         crate::returns::conditioning_returns(self.steps.len(), self.conditioning_return())

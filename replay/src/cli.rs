@@ -29,9 +29,12 @@ pub struct ServeArgs {
     /// Most trajectories held (FIFO eviction).
     #[arg(long, default_value_t = 100_000)]
     pub capacity: u64,
-    /// Most compressed bytes held.
-    #[arg(long, default_value_t = 1 << 30)]
+    /// Most bytes held, counted as the trajectories take once decoded (FIFO eviction).
+    #[arg(long, default_value_t = ShardConfig::default().capacity_bytes)]
     pub capacity_bytes: u64,
+    /// Largest trajectory accepted, in bytes once decoded (larger ones are refused).
+    #[arg(long, default_value_t = ShardConfig::default().max_trajectory_bytes)]
+    pub max_trajectory_bytes: u64,
     /// Segment size in bytes.
     #[arg(long, default_value_t = 64 << 20)]
     pub segment_bytes: u64,
@@ -53,9 +56,15 @@ pub struct ServeArgs {
     /// Most insert streams open at once (further ones are refused).
     #[arg(long, default_value_t = ShardConfig::default().max_insert_streams)]
     pub max_insert_streams: usize,
-    /// Insert streams that send nothing for this long are closed, freeing their slot.
+    /// Insert streams that store nothing new for this long are closed, freeing their slot.
     #[arg(long, default_value_t = ShardConfig::default().insert_idle_timeout_ms)]
     pub insert_idle_timeout_ms: u64,
+    /// Most insert streams one connection may hold open.
+    #[arg(long, default_value_t = ShardConfig::default().max_streams_per_peer)]
+    pub max_streams_per_peer: usize,
+    /// Most insert streams that may start with one actor id at once.
+    #[arg(long, default_value_t = ShardConfig::default().max_streams_per_actor)]
+    pub max_streams_per_actor: usize,
     /// Most actors whose idempotency watermarks are kept (the least recently heard from are
     /// forgotten beyond it).
     #[arg(long, default_value_t = ShardConfig::default().max_watermarks)]
@@ -84,6 +93,9 @@ impl ServeArgs {
             max_insert_streams: self.max_insert_streams,
             insert_idle_timeout_ms: self.insert_idle_timeout_ms,
             max_watermarks: self.max_watermarks,
+            max_trajectory_bytes: self.max_trajectory_bytes,
+            max_streams_per_peer: self.max_streams_per_peer,
+            max_streams_per_actor: self.max_streams_per_actor,
             ..ShardConfig::default()
         }
     }
@@ -128,9 +140,12 @@ pub struct VerifyArgs {
 
 /// Checks a segment directory with the same reader as a shard's recovery, so what it
 /// reports is exactly what a shard opened on the directory would skip; prints a line per
-/// segment and per problem. Returns whether the log is clean.
+/// segment and per problem. Returns whether the log is clean. The log is streamed
+/// ([`crate::recovery::LogStream`]): each item is decoded to validate it and dropped, so a
+/// log of any size is checked in memory bounded by the size of a segment.
 pub fn verify(args: &VerifyArgs) -> Result<bool> {
-    let log = crate::inspect::read_log(&args.dir)?;
+    let log =
+        crate::recovery::stream_log_dir(&args.dir, false, |_| Ok::<_, Error>(std::ops::ControlFlow::Continue(())))?;
     for s in &log.segments {
         let status = if s.is_clean() { "ok" } else { "DAMAGED" };
         println!(
@@ -156,6 +171,9 @@ pub fn verify(args: &VerifyArgs) -> Result<bool> {
     for n in &log.missing {
         println!("MISSING  segment {n} (the log's headers expect it; its items are lost)");
     }
+    for n in &log.vanished {
+        println!("GONE     segment {n} (deleted while being read, as a running shard deletes old segments)");
+    }
     for p in &log.strays {
         println!("STRAY    {} (not a segment of this log; serve leaves it alone)", p.display());
     }
@@ -163,14 +181,14 @@ pub fn verify(args: &VerifyArgs) -> Result<bool> {
     println!(
         "{} segment(s), {} trajectories, {} duplicate records, {} problem(s)",
         log.segments.len(),
-        log.entries.len(),
+        log.items,
         log.duplicates,
         bad
     );
     if bad > 0 {
         println!(
             "serve recovers these {} trajectories, copies damaged segments to {}/ and cuts off the newest segment's damaged tail",
-            log.entries.len(),
+            log.items,
             crate::recovery::QUARANTINE
         );
     }

@@ -3,11 +3,14 @@
 //! - [`ShardSet`]: sampling for the learner. Each call has a deadline; a batch is split
 //!   over the shards in proportion to their sizes (refreshed by `Info`), and a shard that
 //!   is down or times out is skipped, so the learner keeps going on the others.
-//! - [`InsertWriter`]: inserts for an actor. Trajectories are routed by a hash of their
-//!   episode id; one task per shard keeps an insert stream open, and on any failure
-//!   reconnects with exponential backoff and resends everything not yet acknowledged
-//!   (inserts are idempotent, so a resend never duplicates). The queue in front of it is
-//!   bounded: when replay is unreachable long enough, `send` waits instead of growing
+//! - [`InsertWriter`]: inserts for an actor. Each trajectory goes to the first healthy
+//!   shard in an order of its own (rendezvous hashing of its episode id), so when a shard
+//!   fails its share spreads evenly over the others and comes back when it does. Once
+//!   handed to a shard a trajectory stays with it: one task per shard keeps an insert
+//!   stream open, and on any failure reconnects with exponential backoff and resends
+//!   everything not yet acknowledged (marked as retries; the shard's watermarks drop what
+//!   it already stored), so a trajectory is never stored by two shards. The queues are
+//!   bounded: when every shard is unreachable long enough, `send` waits instead of growing
 //!   memory.
 
 use std::collections::VecDeque;
@@ -26,13 +29,26 @@ use vlngpt_proto::{pb, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
 
 use crate::error::{Error, Result};
 
-/// Shard index of an episode id among `n` shards (a 64-bit mix, then modulo).
-pub fn shard_of(episode_id: u64, n: usize) -> usize {
-    let mut x = episode_id.wrapping_add(0x9E37_79B9_7F4A_7C15);
+/// A 64-bit mix (splitmix64's finaliser).
+fn mix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^= x >> 31;
-    (x % n.max(1) as u64) as usize
+    x ^ (x >> 31)
+}
+
+/// The shards in the order an episode prefers them (rendezvous hashing: by a mix of the
+/// episode id and each shard's index, highest first). Every shard is first for about
+/// `1/n` of the episodes, and without one shard its episodes spread evenly over the rest.
+pub fn shard_order(episode_id: u64, n: usize) -> Vec<usize> {
+    let mut order: Vec<(u64, usize)> = (0..n.max(1)).map(|i| (mix(episode_id ^ mix(i as u64)), i)).collect();
+    order.sort_unstable_by(|a, b| b.cmp(a));
+    order.into_iter().map(|(_, i)| i).collect()
+}
+
+/// The shard an episode goes to while every shard is healthy.
+pub fn shard_of(episode_id: u64, n: usize) -> usize {
+    shard_order(episode_id, n)[0]
 }
 
 /// Splits `total` over shards in proportion to `sizes` (largest remainders); shards with
@@ -322,20 +338,54 @@ pub struct WriterStats {
     pub reconnects: AtomicU64,
     /// Trajectories queued or in flight.
     pub pending: AtomicU64,
+    /// Refused by a shard (invalid, or a retry whose state it cannot tell) and dropped.
+    pub refused: AtomicU64,
+    /// Trajectories sent to another shard than their first choice, which was unhealthy.
+    pub rerouted: AtomicU64,
     /// Time from [`InsertWriter::send`] to the shard's acknowledgement.
     pub ack_latency: crate::latency::LatencyHistogram,
 }
 
-/// Actor-side inserts into a set of shards, with retry, backoff and a bounded queue.
+/// Actor-side inserts into a set of shards, with fail-over, retry, backoff and bounded
+/// queues.
 #[derive(Debug)]
 pub struct InsertWriter {
     queues: Vec<mpsc::Sender<(pb::InsertRequest, std::time::Instant)>>,
+    health: Vec<Arc<ShardHealth>>,
     stats: Arc<WriterStats>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
 
+/// What a writer task knows of its shard: whether it takes inserts now.
+#[derive(Debug)]
+pub struct ShardHealth {
+    endpoint: String,
+    healthy: std::sync::atomic::AtomicBool,
+}
+
+impl ShardHealth {
+    fn set(&self, healthy: bool, why: &str) {
+        if self.healthy.swap(healthy, Ordering::AcqRel) != healthy {
+            if healthy {
+                tracing::info!(endpoint = %self.endpoint, why, "replay shard takes inserts again");
+            } else {
+                tracing::warn!(endpoint = %self.endpoint, why, "replay shard unhealthy: new trajectories go to the others");
+            }
+        }
+    }
+
+    /// Whether the shard takes inserts, as far as its writer knows.
+    pub fn is_healthy(&self) -> bool {
+        self.healthy.load(Ordering::Acquire)
+    }
+}
+
 /// Most unacknowledged inserts per shard stream.
 pub const MAX_IN_FLIGHT: usize = 256;
+
+/// A shard that has acknowledged nothing for this long while inserts wait on it counts
+/// as unhealthy (hung, or held by its rate limiter) until it acknowledges again.
+pub const STALL: Duration = Duration::from_secs(2);
 
 impl InsertWriter {
     /// Starts one writer task per endpoint; each queue holds at most `queue` trajectories.
@@ -371,21 +421,29 @@ impl InsertWriter {
         }
         let stats = Arc::new(WriterStats::default());
         let mut queues = Vec::new();
+        let mut health = Vec::new();
         let mut tasks = Vec::new();
         for endpoint in endpoints {
             let ch = channel(endpoint, rpc_timeout, security)?;
             let (tx, rx) = mpsc::channel(queue.max(1));
             queues.push(tx);
+            let shard = Arc::new(ShardHealth { endpoint: endpoint.clone(), healthy: true.into() });
+            health.push(shard.clone());
             tasks.push(tokio::spawn(shard_writer(
-                endpoint.clone(),
-                client(ch),
+                ShardLink {
+                    endpoint: endpoint.clone(),
+                    client: client(ch.clone()),
+                    health_client: tonic_health::pb::health_client::HealthClient::new(ch),
+                    health: shard,
+                    rpc_timeout,
+                },
                 rx,
                 stats.clone(),
                 ack_log.clone(),
                 cancel.clone(),
             )));
         }
-        Ok(Self { queues, stats, tasks })
+        Ok(Self { queues, health, stats, tasks })
     }
 
     /// Counters.
@@ -393,20 +451,42 @@ impl InsertWriter {
         &self.stats
     }
 
-    /// Queues a trajectory for its shard; waits while that shard's queue is full.
+    /// Whether each shard takes inserts, as far as this writer knows.
+    pub fn shard_health(&self) -> Vec<bool> {
+        self.health.iter().map(|h| h.is_healthy()).collect()
+    }
+
+    /// Queues a trajectory for the first healthy shard in its order ([`shard_order`]) whose
+    /// queue has room; when every healthy queue is full it waits on the first healthy one
+    /// (or, with none healthy, on its first choice).
     pub async fn send(&self, record: &TrajectoryRecord) -> Result<()> {
-        let shard = shard_of(record.episode_id, self.queues.len());
+        let order = shard_order(record.episode_id, self.queues.len());
         let req = pb::InsertRequest {
             schema_version: SCHEMA_VERSION,
             actor_id: record.actor_id.clone(),
             sequence: record.sequence,
             trajectory: Bytes::from(vlngpt_proto::codec::encode_trajectory(record)),
+            retry: false,
         };
         self.stats.pending.fetch_add(1, Ordering::Relaxed);
-        self.queues[shard]
-            .send((req, std::time::Instant::now()))
-            .await
-            .map_err(|_| Error::Transport("the insert writer has stopped".into()))
+        let mut item = (req, std::time::Instant::now());
+        let healthy: Vec<usize> = order.iter().copied().filter(|&i| self.health[i].is_healthy()).collect();
+        for &i in &healthy {
+            match self.queues[i].try_send(item) {
+                Ok(()) => {
+                    if i != order[0] && !self.health[order[0]].is_healthy() {
+                        self.stats.rerouted.fetch_add(1, Ordering::Relaxed);
+                    }
+                    return Ok(());
+                }
+                Err(mpsc::error::TrySendError::Full(back)) => item = back,
+                Err(mpsc::error::TrySendError::Closed(_)) => {
+                    return Err(Error::Transport("the insert writer has stopped".into()))
+                }
+            }
+        }
+        let target = healthy.first().copied().unwrap_or(order[0]);
+        self.queues[target].send(item).await.map_err(|_| Error::Transport("the insert writer has stopped".into()))
     }
 
     /// Waits until everything queued so far is acknowledged, or `timeout` passes; returns
@@ -431,14 +511,36 @@ impl InsertWriter {
     }
 }
 
-async fn shard_writer(
+/// A writer task's shard: its insert and health clients and the health it reports.
+struct ShardLink {
     endpoint: String,
     client: ReplayClient<AuthChannel>,
+    health_client: tonic_health::pb::health_client::HealthClient<AuthChannel>,
+    health: Arc<ShardHealth>,
+    rpc_timeout: Duration,
+}
+
+impl ShardLink {
+    /// Asks the shard's `grpc.health.v1` whether it serves (when there is nothing to send,
+    /// that is the only way to learn it is back).
+    async fn serving(&self) -> bool {
+        let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest { service: String::new() });
+        req.set_timeout(self.rpc_timeout);
+        matches!(
+            self.health_client.clone().check(req).await,
+            Ok(r) if r.get_ref().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        )
+    }
+}
+
+async fn shard_writer(
+    link: ShardLink,
     mut queue: mpsc::Receiver<(pb::InsertRequest, std::time::Instant)>,
     stats: Arc<WriterStats>,
     ack_log: Option<Arc<std::sync::Mutex<std::fs::File>>>,
     cancel: CancellationToken,
 ) {
+    let endpoint = link.endpoint.clone();
     let mut unacked: VecDeque<(pb::InsertRequest, std::time::Instant)> = VecDeque::new();
     let mut backoff = Duration::from_millis(50);
     let mut queue_open = true;
@@ -446,13 +548,30 @@ async fn shard_writer(
         if cancel.is_cancelled() || (!queue_open && unacked.is_empty()) {
             return;
         }
+        if unacked.is_empty() && !link.health.is_healthy() {
+            // nothing to prove the shard back with: ask its health service
+            if link.serving().await {
+                link.health.set(true, "health check SERVING");
+            } else {
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = cancel.cancelled() => return,
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+        }
         let (tx, rx) = mpsc::channel::<pb::InsertRequest>(MAX_IN_FLIGHT);
+        // what was sent before and is resent now is marked as a retry
+        for (req, _) in unacked.iter_mut() {
+            req.retry = true;
+        }
         for (req, _) in &unacked {
             if tx.try_send(req.clone()).is_err() {
                 break;
             }
         }
-        let mut c = client.clone();
+        let mut c = link.client.clone();
         let opened = tokio::select! {
             r = c.insert(ReceiverStream::new(rx)) => r,
             _ = cancel.cancelled() => return,
@@ -460,6 +579,7 @@ async fn shard_writer(
         let mut acks = match opened {
             Ok(r) => r.into_inner(),
             Err(status) => {
+                link.health.set(false, "insert stream failed to open");
                 tracing::warn!(%endpoint, %status, backoff_ms = backoff.as_millis() as u64, "replay insert stream failed; retrying");
                 stats.reconnects.fetch_add(1, Ordering::Relaxed);
                 tokio::select! {
@@ -471,10 +591,18 @@ async fn shard_writer(
             }
         };
         let mut sent = unacked.len().min(MAX_IN_FLIGHT);
+        let mut last_ack = tokio::time::Instant::now();
         let failure = loop {
+            let stalled = !unacked.is_empty() && last_ack.elapsed() >= STALL;
+            if stalled {
+                link.health.set(false, "no acknowledgement while inserts wait");
+            }
             tokio::select! {
                 next = queue.recv(), if queue_open && unacked.len() < MAX_IN_FLIGHT => match next {
                     Some((req, queued)) => {
+                        if unacked.is_empty() {
+                            last_ack = tokio::time::Instant::now();
+                        }
                         unacked.push_back((req.clone(), queued));
                         if tx.send(req).await.is_err() {
                             break Some("request stream closed".to_string());
@@ -491,6 +619,8 @@ async fn shard_writer(
                 ack = acks.message() => match ack {
                     Ok(Some(ack)) => {
                         backoff = Duration::from_millis(50);
+                        last_ack = tokio::time::Instant::now();
+                        link.health.set(true, "acknowledged an insert");
                         if let Some(pos) = unacked.iter().position(|(r, _)| r.actor_id == ack.actor_id && r.sequence == ack.sequence) {
                             if let Some((_, queued)) = unacked.remove(pos) {
                                 stats.ack_latency.record(queued.elapsed());
@@ -533,12 +663,16 @@ async fn shard_writer(
                             // the shard refuses the first unacknowledged insert: drop it, or it blocks the rest forever
                             if let Some((bad, _)) = unacked.pop_front() {
                                 stats.pending.fetch_sub(1, Ordering::Relaxed);
+                                stats.refused.fetch_add(1, Ordering::Relaxed);
                                 tracing::error!(%endpoint, actor = %bad.actor_id, sequence = bad.sequence, %status, "replay refused a trajectory; dropped");
                             }
+                        } else {
+                            link.health.set(false, "insert stream broke");
                         }
                         break Some(status.to_string());
                     }
                 },
+                _ = tokio::time::sleep_until(last_ack + STALL), if !unacked.is_empty() && !stalled => {}
                 _ = cancel.cancelled() => return,
             }
         };

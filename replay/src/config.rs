@@ -17,7 +17,8 @@ pub struct ShardConfig {
     pub dir: Option<PathBuf>,
     /// Most trajectories held; the oldest are evicted first.
     pub capacity: u64,
-    /// Most compressed bytes held.
+    /// Most bytes held, counted as the stored trajectories take once decoded (what a
+    /// learner sampling them holds), not as compressed.
     pub capacity_bytes: u64,
     /// Segment size at which a new segment starts.
     pub segment_bytes: u64,
@@ -44,6 +45,17 @@ pub struct ShardConfig {
     /// never comes back). A forgotten actor's retried insert would be stored again.
     #[serde(default = "default_max_watermarks")]
     pub max_watermarks: usize,
+    /// Largest trajectory accepted, in bytes once decoded
+    /// ([`vlngpt_proto::trajectory::TrajectoryRecord::decoded_bytes`]); larger ones are
+    /// refused naming both sizes. The default holds about 60 times the longest real episode.
+    #[serde(default = "default_max_trajectory_bytes")]
+    pub max_trajectory_bytes: u64,
+    /// Most insert streams one connection (peer address) may hold open.
+    #[serde(default = "default_max_streams_per_peer")]
+    pub max_streams_per_peer: usize,
+    /// Most insert streams that may start with one actor id at once.
+    #[serde(default = "default_max_streams_per_actor")]
+    pub max_streams_per_actor: usize,
     /// Injected log faults (tests only; never configured from files).
     #[serde(skip)]
     pub faults: Option<FaultInjector>,
@@ -61,9 +73,22 @@ fn default_max_watermarks() -> usize {
     4096
 }
 
+fn default_max_trajectory_bytes() -> u64 {
+    2 << 20
+}
+
+fn default_max_streams_per_peer() -> usize {
+    8
+}
+
+fn default_max_streams_per_actor() -> usize {
+    4
+}
+
 /// Bytes one watermark entry can take in the JSON record: an actor id of at most
-/// `MAX_ID_LEN` bytes, each escaped to at most six, the quotes, a colon, a u64 and a comma.
-const WATERMARK_ENTRY_BYTES: usize = 6 * vlngpt_proto::convert::MAX_ID_LEN + 24;
+/// `MAX_ID_LEN` bytes, each escaped to at most six, the quotes, a colon, two u64 in
+/// brackets and commas.
+const WATERMARK_ENTRY_BYTES: usize = 6 * vlngpt_proto::convert::MAX_ID_LEN + 48;
 
 impl Default for ShardConfig {
     fn default() -> Self {
@@ -81,6 +106,9 @@ impl Default for ShardConfig {
             max_insert_streams: default_max_insert_streams(),
             insert_idle_timeout_ms: default_insert_idle_timeout_ms(),
             max_watermarks: default_max_watermarks(),
+            max_trajectory_bytes: default_max_trajectory_bytes(),
+            max_streams_per_peer: default_max_streams_per_peer(),
+            max_streams_per_actor: default_max_streams_per_actor(),
             faults: None,
         }
     }
@@ -102,6 +130,12 @@ impl ShardConfig {
         }
         if self.max_insert_streams == 0 {
             return Err("max_insert_streams must be positive".into());
+        }
+        if self.max_streams_per_peer == 0 || self.max_streams_per_actor == 0 {
+            return Err("max_streams_per_peer and max_streams_per_actor must be positive".into());
+        }
+        if self.max_trajectory_bytes < 4096 {
+            return Err(format!("max_trajectory_bytes must be at least 4096, got {}", self.max_trajectory_bytes));
         }
         if self.insert_idle_timeout_ms == 0 {
             return Err("insert_idle_timeout_ms must be positive".into());

@@ -25,7 +25,7 @@ pub enum Error {
         reason: String,
     },
     /// A segment that failed a write or sync: nothing more is appended to it.
-    #[error("{path}: segment poisoned ({reason}); the batch was not stored")]
+    #[error("{path}: segment poisoned ({reason}); the batch was refused")]
     Poisoned {
         /// The segment file.
         path: PathBuf,
@@ -74,6 +74,14 @@ impl Error {
     /// An I/O error on `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io { path: path.into(), source }
+    }
+
+    /// The shard a peer error came from.
+    pub fn endpoint(&self) -> Option<&str> {
+        match self {
+            Self::Peer { endpoint, .. } => Some(endpoint),
+            _ => None,
+        }
     }
 }
 

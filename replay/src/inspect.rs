@@ -1,15 +1,18 @@
 //! Looking inside replay without changing it: filters over stored trajectories (shared by
-//! the live `Scan` RPC and the offline reader), a read-only reader of a shard's segment
-//! directory that applies the same idempotency rules as recovery, an integrity check of
-//! every segment that reports damage with its offset, and summaries for `vlngpt replay`.
+//! the live `Scan` RPC and the offline reader), a read-only, streaming reader of a shard's
+//! segment directory that applies the same idempotency rules as recovery ([`visit_log`]),
+//! an integrity check of every segment that reports damage with its offset, and summaries
+//! for `vlngpt replay`.
 
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use vlngpt_proto::pb;
 use vlngpt_proto::trajectory::{TrajectoryMeta, TrajectoryRecord};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::recovery::LoggedItem;
 
 /// Which trajectories to show; unset fields match everything.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -126,7 +129,7 @@ impl Entry {
     }
 }
 
-pub use crate::recovery::SegmentReport;
+pub use crate::recovery::{LogReport, SegmentReport};
 
 /// What the log of a shard directory holds, read without modifying it.
 #[derive(Debug, Clone, Default)]
@@ -141,6 +144,8 @@ pub struct LogContents {
     pub missing: Vec<u64>,
     /// Files named like segments that the log did not write.
     pub strays: Vec<PathBuf>,
+    /// Segments deleted while the log was read (a running shard rotating; not a problem).
+    pub vanished: Vec<u64>,
     /// Bytes of every segment file.
     pub bytes_on_disk: u64,
 }
@@ -158,30 +163,73 @@ impl LogContents {
     }
 }
 
-/// Reads every segment of `dir` (read-only) through the reader recovery uses
-/// ([`crate::recovery::read_log_dir`]): the trajectories a shard opened on it would
-/// recover, and an integrity report per segment. A live shard may already have evicted
-/// the oldest of these from memory (its capacity is not recorded in the log).
-pub fn read_log(dir: &Path) -> Result<LogContents> {
-    let log = crate::recovery::read_log_dir_with(dir, true)?;
-    let entries = log
-        .items
-        .into_iter()
-        .map(|logged| Entry {
-            record: *logged.record.expect("read_log_dir_with(.., true) keeps every record"),
-            compressed_bytes: logged.item.payload.len() as u64,
-            raw_bytes: logged.item.raw_bytes,
-            segment: logged.item.segment,
-            offset: Some(logged.offset),
+impl Entry {
+    /// The entry of an item read from the log (decoding it unless the reader kept its
+    /// trajectory).
+    pub fn from_logged(logged: LoggedItem) -> Result<Self> {
+        let LoggedItem { item, offset, record } = logged;
+        let record = match record {
+            Some(r) => *r,
+            None => vlngpt_proto::codec::decode_trajectory(&item.payload)?.0,
+        };
+        Ok(Self {
+            record,
+            compressed_bytes: item.payload.len() as u64,
+            raw_bytes: item.raw_bytes,
+            segment: item.segment,
+            offset: Some(offset),
         })
-        .collect();
+    }
+}
+
+/// Streams the log of `dir` (read-only) through the reader recovery uses
+/// ([`crate::recovery::LogStream`]): hands each trajectory a shard opened on it would
+/// recover and that passes `filter` to `visit`, oldest first, one at a time (nothing of it
+/// is kept after `visit` returns), and stops after the filter's limit or when `visit`
+/// breaks. Returns the integrity report (of the segments read up to there). A live shard
+/// may already have evicted the oldest of these from memory (its capacity is not recorded
+/// in the log).
+pub fn visit_log<E: From<Error>>(
+    dir: &Path,
+    filter: &Filter,
+    mut visit: impl FnMut(Entry) -> std::result::Result<ControlFlow<()>, E>,
+) -> std::result::Result<LogReport, E> {
+    let limit = filter.limit.unwrap_or(usize::MAX);
+    let mut matched = 0usize;
+    crate::recovery::stream_log_dir(dir, true, |logged| {
+        if matched >= limit {
+            return Ok(ControlFlow::Break(()));
+        }
+        if !filter.admits(&logged.item.meta) {
+            return Ok(ControlFlow::Continue(()));
+        }
+        let entry = Entry::from_logged(logged)?;
+        if !filter.matches_instruction(&entry.record) {
+            return Ok(ControlFlow::Continue(()));
+        }
+        matched += 1;
+        let flow = visit(entry)?;
+        Ok(if matched >= limit { ControlFlow::Break(()) } else { flow })
+    })
+}
+
+/// Reads every segment of `dir` (read-only), as [`visit_log`] does, keeping every
+/// trajectory: what the whole log takes decoded, so only for logs known to be small
+/// (tests); the `vlngpt replay` commands stream instead.
+pub fn read_log(dir: &Path) -> Result<LogContents> {
+    let mut entries = Vec::new();
+    let report = visit_log(dir, &Filter::default(), |e| {
+        entries.push(e);
+        Ok::<_, Error>(ControlFlow::Continue(()))
+    })?;
     Ok(LogContents {
         entries,
-        segments: log.segments,
-        duplicates: log.duplicates,
-        missing: log.missing,
-        strays: log.strays,
-        bytes_on_disk: log.bytes_on_disk,
+        segments: report.segments,
+        duplicates: report.duplicates,
+        missing: report.missing,
+        strays: report.strays,
+        vanished: report.vanished,
+        bytes_on_disk: report.bytes_on_disk,
     })
 }
 
@@ -209,16 +257,21 @@ impl Totals {
     pub fn of(entries: &[Entry]) -> Self {
         let mut t = Totals::default();
         for e in entries {
-            t.count += 1;
-            t.offline += u64::from(e.record.offline);
-            t.successes += u64::from(e.record.outcome.success);
-            t.compressed_bytes += e.compressed_bytes;
-            t.raw_bytes += e.raw_bytes;
-            t.steps += e.record.steps.len() as u64;
-            let v = e.record.policy_version;
-            t.versions = Some(t.versions.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+            t.add(e);
         }
         t
+    }
+
+    /// Counts `e` in (for totals over a stream).
+    pub fn add(&mut self, e: &Entry) {
+        self.count += 1;
+        self.offline += u64::from(e.record.offline);
+        self.successes += u64::from(e.record.outcome.success);
+        self.compressed_bytes += e.compressed_bytes;
+        self.raw_bytes += e.raw_bytes;
+        self.steps += e.record.steps.len() as u64;
+        let v = e.record.policy_version;
+        self.versions = Some(self.versions.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
     }
 
     /// Uncompressed over compressed bytes.
@@ -321,34 +374,55 @@ pub fn render_text(h: &Histogram, width: usize) -> String {
     out
 }
 
+/// What `stats` keeps of each trajectory: the few numbers its histograms count (a stream
+/// of trajectories is summarised as it goes, not held).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    /// Policy version.
+    pub policy_version: u64,
+    /// Total return.
+    pub total_return: f32,
+    /// Steps.
+    pub steps: u64,
+    /// Success.
+    pub success: bool,
+}
+
+impl Summary {
+    /// The summary of `e`.
+    pub fn of(e: &Entry) -> Self {
+        Self {
+            policy_version: e.record.policy_version,
+            total_return: e.record.outcome.total_return,
+            steps: e.record.steps.len() as u64,
+            success: e.record.outcome.success,
+        }
+    }
+}
+
 /// The `stats` histograms: return, length, policy lag (against the newest version) and
 /// success.
-pub fn histograms(entries: &[Entry]) -> Vec<Histogram> {
-    let newest = entries.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
-    let col = |f: &dyn Fn(&Entry) -> f64| entries.iter().map(f).collect::<Vec<_>>();
+pub fn histograms(summaries: &[Summary]) -> Vec<Histogram> {
+    let newest = summaries.iter().map(|s| s.policy_version).max().unwrap_or(0);
+    let col = |f: &dyn Fn(&Summary) -> f64| summaries.iter().map(f).collect::<Vec<_>>();
     vec![
-        histogram("total return", &col(&|e| f64::from(e.record.outcome.total_return)), 12, false),
-        histogram("length (steps)", &col(&|e| e.record.steps.len() as f64), 12, true),
+        histogram("total return", &col(&|s| f64::from(s.total_return)), 12, false),
+        histogram("length (steps)", &col(&|s| s.steps as f64), 12, true),
         histogram(
             "policy lag (versions behind the newest)",
-            &col(&|e| newest.saturating_sub(e.record.policy_version) as f64),
+            &col(&|s| newest.saturating_sub(s.policy_version) as f64),
             12,
             true,
         ),
-        histogram(
-            "success (0 = failure, 1 = success)",
-            &col(&|e| f64::from(u8::from(e.record.outcome.success))),
-            2,
-            true,
-        ),
+        histogram("success (0 = failure, 1 = success)", &col(&|s| f64::from(u8::from(s.success))), 2, true),
     ]
 }
 
-/// Counts of entries by policy version.
-pub fn by_version(entries: &[Entry]) -> BTreeMap<u64, u64> {
+/// Counts of trajectories by policy version.
+pub fn by_version(summaries: &[Summary]) -> BTreeMap<u64, u64> {
     let mut out = BTreeMap::new();
-    for e in entries {
-        *out.entry(e.record.policy_version).or_insert(0) += 1;
+    for s in summaries {
+        *out.entry(s.policy_version).or_insert(0) += 1;
     }
     out
 }

@@ -4,7 +4,7 @@
 //! byte capacities, writes every accepted insert to an append-only log of zstd segment
 //! files before acknowledging it ([`wal`]), and recovers them after a crash, salvaging what
 //! damaged segments still hold ([`recovery`]). Inserts are
-//! idempotent by (actor id, sequence number). Sampling is uniform, length-weighted (ODT) or
+//! idempotent by (actor id, sequence number) ([`watermark`]). Sampling is uniform, length-weighted (ODT) or
 //! return-prioritized ([`sampler`]), gated by a Reverb-style rate limiter ([`rate_limiter`])
 //! and a policy-lag bound. [`service`] serves a shard over gRPC; [`client`] routes inserts
 //! over several shards by episode id and samples from all of them in proportion to their
@@ -28,5 +28,6 @@ pub mod server;
 pub mod service;
 pub mod store;
 pub mod wal;
+pub mod watermark;
 
 pub use error::{Error, Result};

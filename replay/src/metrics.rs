@@ -11,6 +11,10 @@ pub struct ReplayMetrics {
     pub size: IntGauge,
     /// Compressed bytes in memory.
     pub bytes: IntGauge,
+    /// Bytes the stored trajectories take once decoded (what the byte capacity bounds).
+    pub decoded_bytes: IntGauge,
+    /// Inserts refused: a field out of limits, or a sequence whose state is unknown.
+    pub refused_inserts: IntCounter,
     /// Accepted inserts.
     pub inserts: IntCounter,
     /// Dropped duplicates.
@@ -70,6 +74,8 @@ impl ReplayMetrics {
         Self {
             size: gauge("size", "trajectories stored"),
             bytes: gauge("bytes", "compressed bytes in memory"),
+            decoded_bytes: gauge("decoded_bytes", "bytes the stored trajectories take once decoded"),
+            refused_inserts: counter("refused_inserts_total", "inserts refused: out of limits or of unknown state"),
             inserts: counter("inserts_total", "accepted inserts"),
             duplicates: counter("duplicate_inserts_total", "retried inserts dropped as duplicates"),
             samples: counter("samples_total", "trajectories sampled"),

@@ -2,19 +2,19 @@
 //! `grpc.health.v1` on the given listener, `/metrics` on another, run the periodic sync of
 //! the `IntervalMs` policy, and shut down when the token is cancelled (syncing the log).
 
-use std::sync::atomic::AtomicUsize;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 use tonic::service::interceptor::InterceptedService;
+use tonic_health::server::HealthReporter;
+use tonic_health::ServingStatus;
 use vlngpt_proto::pb::replay_server::ReplayServer;
 use vlngpt_proto::security::SecuritySettings;
+use vlngpt_proto::telemetry::Health;
 use vlngpt_proto::MAX_MESSAGE_BYTES;
 
-use crate::client_limits::InsertRates;
 use crate::config::ShardConfig;
 use crate::error::{Error, Result};
 use crate::metrics::ReplayMetrics;
@@ -33,6 +33,52 @@ async fn sync_store(shard: &Arc<Shard>, when: &'static str) {
         }
     })
     .await;
+}
+
+/// How often a shard checks that it can write its log (and, while it cannot, tries again).
+pub const LOG_PROBE_INTERVAL: Duration = Duration::from_millis(500);
+
+/// Keeps both health checks truthful: `grpc.health.v1` (the overall status and the
+/// `Replay` service) says NOT_SERVING and `/healthz` answers 503 with the reason while the
+/// log cannot be written; every [`LOG_PROBE_INTERVAL`] the shard tries to start a fresh
+/// segment, and reports SERVING again by itself once writes succeed.
+async fn watch_log(shard: Arc<Shard>, reporter: HealthReporter, http: Health, cancel: CancellationToken) {
+    let mut writable = true;
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(LOG_PROBE_INTERVAL) => {}
+            _ = cancel.cancelled() => return,
+        }
+        let probe = shard.clone();
+        let state = tokio::task::spawn_blocking(move || {
+            let mut store = probe.store.lock().ok()?;
+            let ok = store.probe_log();
+            probe.metrics.log_writable.set(i64::from(ok));
+            Some(if ok { None } else { Some(store.log_error().unwrap_or("the log segment is poisoned").to_string()) })
+        })
+        .await
+        .ok()
+        .flatten();
+        let Some(error) = state else { continue };
+        match (writable, error) {
+            (true, Some(reason)) => {
+                writable = false;
+                tracing::error!(%reason, "replay log not writable: health NOT_SERVING, inserts refused");
+                reporter.set_not_serving::<ReplayServer<ReplayService>>().await;
+                reporter.set_service_status("", ServingStatus::NotServing).await;
+                http.set_unhealthy(format!("replay log not writable: {reason}"));
+            }
+            (false, None) => {
+                writable = true;
+                tracing::info!("replay log writable again: health SERVING");
+                reporter.set_serving::<ReplayServer<ReplayService>>().await;
+                reporter.set_service_status("", ServingStatus::Serving).await;
+                http.set_healthy();
+            }
+            (false, Some(reason)) => http.set_unhealthy(format!("replay log not writable: {reason}")),
+            (true, None) => {}
+        }
+    }
 }
 
 /// Serves a shard until `cancel` fires; every call must pass `security`'s token check.
@@ -64,15 +110,7 @@ pub async fn run(
     metrics.recovery_problems.set((recovery.damage.len() + recovery.missing.len() + recovery.strays.len()) as i64);
     metrics.log_writable.set(i64::from(store.log_error().is_none()));
     let security = security.server(&metrics.registry).map_err(|e| Error::Config(e.to_string()))?;
-    let insert_rates = Mutex::new(InsertRates::new(store.config().max_inserts_per_actor));
-    let shard = Arc::new(Shard {
-        store: Mutex::new(store),
-        changed: Notify::new(),
-        metrics,
-        cancel: cancel.clone(),
-        insert_rates,
-        insert_streams: AtomicUsize::new(0),
-    });
+    let shard = Arc::new(Shard::new(store, metrics, cancel.clone()));
     if let SyncPolicy::IntervalMs(ms) = sync {
         let shard = shard.clone();
         let cancel = cancel.clone();
@@ -87,9 +125,16 @@ pub async fn run(
             }
         });
     }
-    vlngpt_proto::telemetry::spawn_metrics(metrics_listener, shard.metrics.registry.clone(), cancel.clone());
+    let http_health = Health::default();
+    vlngpt_proto::telemetry::spawn_metrics_with_health(
+        metrics_listener,
+        shard.metrics.registry.clone(),
+        http_health.clone(),
+        cancel.clone(),
+    );
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<ReplayServer<ReplayService>>().await;
+    tokio::spawn(watch_log(shard.clone(), reporter, http_health, cancel.clone()));
     let service = ReplayServer::new(ReplayService::new(shard.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);

@@ -24,7 +24,7 @@ use crate::client_limits::InsertRates;
 use crate::inspect::Filter;
 use crate::metrics::ReplayMetrics;
 use crate::sampler::SamplerKind;
-use crate::store::{InsertOutcome, Item, SampleSpec, Store, RESPONSE_BUDGET};
+use crate::store::{InsertOutcome, Item, Refusal, SampleSpec, Store, RESPONSE_BUDGET, RESPONSE_DECODED_BUDGET};
 
 /// Most inserts committed together.
 pub const MAX_INSERT_BATCH: usize = 128;
@@ -48,9 +48,91 @@ pub struct Shard {
     pub insert_rates: Mutex<InsertRates>,
     /// Insert streams open now.
     pub insert_streams: AtomicUsize,
+    /// Insert streams open per connection and per actor id.
+    pub slots: Mutex<StreamSlots>,
+}
+
+/// Insert streams held per connection (peer address) and per actor id (the first insert's).
+#[derive(Debug, Default)]
+pub struct StreamSlots {
+    per_peer: std::collections::HashMap<String, usize>,
+    per_actor: std::collections::HashMap<String, usize>,
+}
+
+impl StreamSlots {
+    fn take(map: &mut std::collections::HashMap<String, usize>, key: &str, limit: usize) -> bool {
+        let n = map.entry(key.to_string()).or_insert(0);
+        if *n >= limit {
+            if *n == 0 {
+                map.remove(key);
+            }
+            return false;
+        }
+        *n += 1;
+        true
+    }
+
+    fn give(map: &mut std::collections::HashMap<String, usize>, key: &str) {
+        if let Some(n) = map.get_mut(key) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                map.remove(key);
+            }
+        }
+    }
+}
+
+/// One insert stream's slots, given back when the stream ends.
+struct SlotGuard {
+    shard: Arc<Shard>,
+    peer: Option<String>,
+    actor: Option<String>,
+}
+
+impl SlotGuard {
+    /// Takes a slot for the stream's first actor id, unless that actor already holds
+    /// `limit` streams.
+    fn claim_actor(&mut self, actor: &str, limit: usize) -> bool {
+        let Ok(mut slots) = self.shard.slots.lock() else { return true };
+        if StreamSlots::take(&mut slots.per_actor, actor, limit) {
+            self.actor = Some(actor.to_string());
+            true
+        } else {
+            false
+        }
+    }
+}
+
+impl Drop for SlotGuard {
+    fn drop(&mut self) {
+        if let Ok(mut slots) = self.shard.slots.lock() {
+            if let Some(peer) = &self.peer {
+                StreamSlots::give(&mut slots.per_peer, peer);
+            }
+            if let Some(actor) = &self.actor {
+                StreamSlots::give(&mut slots.per_actor, actor);
+            }
+        }
+        let now = self.shard.insert_streams.fetch_sub(1, Ordering::AcqRel).saturating_sub(1);
+        self.shard.metrics.insert_streams.set(now as i64);
+    }
 }
 
 impl Shard {
+    /// A shard serving `store`.
+    pub fn new(store: Store, metrics: ReplayMetrics, cancel: CancellationToken) -> Self {
+        let insert_rates = Mutex::new(InsertRates::new(store.config().max_inserts_per_actor));
+        Self {
+            store: Mutex::new(store),
+            changed: Notify::new(),
+            metrics,
+            cancel,
+            insert_rates,
+            insert_streams: AtomicUsize::new(0),
+            slots: Mutex::new(StreamSlots::default()),
+        }
+    }
+
     fn lock(&self) -> Result<std::sync::MutexGuard<'_, Store>, Status> {
         self.store.lock().map_err(|_| Status::internal("replay store lock poisoned"))
     }
@@ -59,6 +141,7 @@ impl Shard {
         // cheap accessors only: this runs after every insert batch
         self.metrics.size.set(store.counters().size as i64);
         self.metrics.bytes.set(store.bytes() as i64);
+        self.metrics.decoded_bytes.set(store.decoded_bytes() as i64);
         self.metrics.log_writable.set(i64::from(store.log_error().is_none()));
     }
 }
@@ -124,7 +207,15 @@ async fn throttle(shard: &Shard, items: &[(Item, Bytes)]) -> Result<(), Status> 
     Ok(())
 }
 
-async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<Vec<pb::InsertAck>, Status> {
+/// What one committed batch of a stream gave: the acknowledgements, in order, how many
+/// stored something new, and the refusal that ends the stream, if one item was refused.
+struct BatchAcks {
+    acks: Vec<pb::InsertAck>,
+    stored: usize,
+    refused: Option<Status>,
+}
+
+async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<BatchAcks, Status> {
     throttle(shard, &items).await?;
     let n = items.len() as u64;
     let deadline = Instant::now() + INSERT_WAIT;
@@ -151,8 +242,16 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<V
         let outcomes = store.insert_batch(items).map_err(|e| {
             worker.metrics.log_errors.inc();
             worker.refresh_gauges(&store);
-            tracing::error!(error = %e, "replay log append failed; batch not stored");
-            Status::unavailable(format!("insert not stored, retry later: {e}"))
+            if store.outcome_unknown() {
+                tracing::error!(error = %e, "replay log append failed and could not be cut off; batch refused");
+                Status::unavailable(format!(
+                    "insert failed and could not be cut off the log: {e}; it may be found after a restart, \
+                     so retry it on this shard (its watermark then keeps it once)"
+                ))
+            } else {
+                tracing::error!(error = %e, "replay log append failed; batch not stored");
+                Status::unavailable(format!("insert not stored, retry later: {e}"))
+            }
         })?;
         worker.refresh_gauges(&store);
         Ok::<_, Status>((outcomes, store.counters().size))
@@ -160,23 +259,34 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<V
     .await
     .map_err(|e| Status::internal(format!("insert worker: {e}")))??;
     shard.changed.notify_waiters();
-    Ok(keys
-        .into_iter()
-        .zip(outcomes)
-        .map(|((actor_id, sequence), outcome)| {
-            match outcome {
-                InsertOutcome::Stored => shard.metrics.inserts.inc(),
-                InsertOutcome::Duplicate => shard.metrics.duplicates.inc(),
+    let mut out = BatchAcks { acks: Vec::with_capacity(outcomes.len()), stored: 0, refused: None };
+    for ((actor_id, sequence), outcome) in keys.into_iter().zip(outcomes) {
+        let stored = match outcome {
+            InsertOutcome::Stored => {
+                shard.metrics.inserts.inc();
+                out.stored += 1;
+                true
             }
-            pb::InsertAck {
-                schema_version: SCHEMA_VERSION,
-                actor_id,
-                sequence,
-                stored: outcome == InsertOutcome::Stored,
-                size,
+            InsertOutcome::Duplicate => {
+                shard.metrics.duplicates.inc();
+                false
             }
-        })
-        .collect())
+            InsertOutcome::Refused(refusal) => {
+                shard.metrics.refused_inserts.inc();
+                out.refused = Some(match refusal {
+                    Refusal::Invalid(reason) => {
+                        Status::invalid_argument(format!("insert ({actor_id}, {sequence}): {reason}"))
+                    }
+                    Refusal::Unknown(reason) => {
+                        Status::failed_precondition(format!("insert ({actor_id}, {sequence}): {reason}"))
+                    }
+                });
+                break;
+            }
+        };
+        out.acks.push(pb::InsertAck { schema_version: SCHEMA_VERSION, actor_id, sequence, stored, size });
+    }
+    Ok(out)
 }
 
 /// Validates the requests of a batch in order (decoding each trajectory); returns the
@@ -207,29 +317,41 @@ fn valid_prefix(batch: Vec<pb::InsertRequest>) -> (Vec<(Item, Bytes)>, Option<St
     (ok, None)
 }
 
+/// Limits of one insert stream, read once from the shard's configuration.
+struct StreamLimits {
+    idle: Duration,
+    per_actor: usize,
+}
+
 async fn insert_stream(
     shard: Arc<Shard>,
     peer: String,
+    mut guard: SlotGuard,
     mut inbound: Streaming<pb::InsertRequest>,
     tx: mpsc::Sender<Result<pb::InsertAck, Status>>,
 ) {
-    let idle = match shard.lock().map(|store| store.config().insert_idle_timeout_ms) {
-        Ok(ms) => Duration::from_millis(ms),
+    let limits = match shard.lock().map(|store| StreamLimits {
+        idle: Duration::from_millis(store.config().insert_idle_timeout_ms),
+        per_actor: store.config().max_streams_per_actor,
+    }) {
+        Ok(l) => l,
         Err(status) => {
             let _ = tx.send(Err(status)).await;
             return;
         }
     };
+    // only inserts that store something new keep the stream open: a client trickling
+    // duplicates (or nothing) gives its slot back after `idle`
+    let mut idle_since = tokio::time::Instant::now();
     loop {
         let first = tokio::select! {
             m = inbound.message() => m,
-            _ = tokio::time::sleep(idle) => {
-                // frees the slot of a client that holds a stream open without sending
+            _ = tokio::time::sleep_until(idle_since + limits.idle) => {
                 shard.metrics.idle_streams.inc();
-                tracing::info!(%peer, idle_ms = idle.as_millis() as u64, "closing an idle insert stream");
+                tracing::info!(%peer, idle_ms = limits.idle.as_millis() as u64, "closing an idle insert stream");
                 let _ = tx.send(Err(Status::deadline_exceeded(format!(
-                    "insert stream idle for {} ms: closed (open a new one to insert again)",
-                    idle.as_millis()
+                    "insert stream idle (stored nothing new) for {} ms: closed (open a new one to insert again)",
+                    limits.idle.as_millis()
                 )))).await;
                 return;
             }
@@ -246,6 +368,18 @@ async fn insert_stream(
                 return;
             }
         };
+        if guard.actor.is_none() && !guard.claim_actor(&batch[0].actor_id, limits.per_actor) {
+            shard.metrics.refused_streams.inc();
+            tracing::warn!(%peer, actor = %batch[0].actor_id, limit = limits.per_actor,
+                "insert stream refused: that actor id holds every stream it may");
+            let _ = tx
+                .send(Err(Status::resource_exhausted(format!(
+                    "actor '{}' already holds {} insert streams on this shard (--max-streams-per-actor)",
+                    batch[0].actor_id, limits.per_actor
+                ))))
+                .await;
+            return;
+        }
         let mut ended = false;
         let mut receipt_error = None;
         while batch.len() < MAX_INSERT_BATCH {
@@ -268,11 +402,18 @@ async fn insert_stream(
         }
         if !valid.is_empty() {
             match insert_batch(&shard, valid).await {
-                Ok(acks) => {
-                    for ack in acks {
+                Ok(done) => {
+                    if done.stored > 0 {
+                        idle_since = tokio::time::Instant::now();
+                    }
+                    for ack in done.acks {
                         if tx.send(Ok(ack)).await.is_err() {
                             return;
                         }
+                    }
+                    if let Some(refused) = done.refused {
+                        // before anything received after it
+                        error = Some(refused);
                     }
                 }
                 Err(status) => {
@@ -304,7 +445,8 @@ fn sampler_kind(sampler: pb::Sampler, temperature: f64) -> SamplerKind {
 type AckStream = Pin<Box<dyn Stream<Item = Result<pb::InsertAck, Status>> + Send + 'static>>;
 type ScanStream = Pin<Box<dyn Stream<Item = Result<pb::ScanResponse, Status>> + Send + 'static>>;
 
-/// Most trajectories per scan page (pages are also cut at [`RESPONSE_BUDGET`] bytes).
+/// Most trajectories per scan page (pages are also cut at [`RESPONSE_BUDGET`] bytes and
+/// [`RESPONSE_DECODED_BUDGET`] decoded bytes).
 pub const SCAN_PAGE: usize = 64;
 
 /// Stored items collected per hold of the shard's lock during a scan.
@@ -319,9 +461,10 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
     let mut sent = 0usize;
     let mut page = Vec::with_capacity(SCAN_PAGE);
     let mut page_bytes = 0usize;
+    let mut page_decoded = 0u64;
     let mut cursor = 0u64;
     loop {
-        let chunk: Vec<(Bytes, u64)> = {
+        let chunk: Vec<(Bytes, u64, u64)> = {
             let Ok(store) = shard.store.lock() else {
                 let _ = tx.blocking_send(Err(Status::internal("replay store lock poisoned")));
                 return;
@@ -331,7 +474,7 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
                     .find(id)
                     .into_iter()
                     .filter(|i| filter.admits(&i.meta))
-                    .map(|i| (i.payload.clone(), i.segment))
+                    .map(|i| (i.payload.clone(), i.segment, i.decoded_bytes))
                     .collect()
             } else {
                 let mut chunk = Vec::new();
@@ -339,7 +482,7 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
                 for (ordinal, item) in store.items_from(cursor, SCAN_CHUNK) {
                     next = ordinal + 1;
                     if filter.admits(&item.meta) {
-                        chunk.push((item.payload.clone(), item.segment));
+                        chunk.push((item.payload.clone(), item.segment, item.decoded_bytes));
                     }
                 }
                 if next == cursor.max(store.first_ordinal()) {
@@ -351,7 +494,7 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
                 chunk
             }
         };
-        for (payload, segment) in chunk {
+        for (payload, segment, decoded) in chunk {
             if sent >= limit || shard.cancel.is_cancelled() {
                 break;
             }
@@ -363,15 +506,21 @@ fn scan_items(shard: Arc<Shard>, filter: Filter, tx: mpsc::Sender<Result<pb::Sca
                 }
             }
             let cost = payload.len() + 24;
-            if !page.is_empty() && (page.len() == SCAN_PAGE || page_bytes + cost > RESPONSE_BUDGET) {
+            if !page.is_empty()
+                && (page.len() == SCAN_PAGE
+                    || page_bytes + cost > RESPONSE_BUDGET
+                    || page_decoded + decoded > RESPONSE_DECODED_BUDGET)
+            {
                 let items = std::mem::take(&mut page);
                 page_bytes = 0;
+                page_decoded = 0;
                 if tx.blocking_send(Ok(pb::ScanResponse { schema_version: SCHEMA_VERSION, items })).is_err() {
                     return;
                 }
             }
             sent += 1;
             page_bytes += cost;
+            page_decoded += decoded;
             page.push(pb::ScannedItem { trajectory: payload, segment });
         }
         if filter.id.is_some() || cursor == u64::MAX || sent >= limit || shard.cancel.is_cancelled() {
@@ -397,24 +546,41 @@ impl Replay for ReplayService {
     }
 
     async fn insert(&self, request: Request<Streaming<pb::InsertRequest>>) -> Result<Response<AckStream>, Status> {
-        let limit = self.shard.lock()?.config().max_insert_streams;
+        let (limit, per_peer) = {
+            let store = self.shard.lock()?;
+            (store.config().max_insert_streams, store.config().max_streams_per_peer)
+        };
+        let addr = request.remote_addr().map(|a| a.to_string());
+        let peer = addr.clone().unwrap_or_else(|| "unknown peer".to_string());
         let open = self.shard.insert_streams.fetch_add(1, Ordering::AcqRel);
+        // from here on the guard gives back whatever it holds
+        let mut guard = SlotGuard { shard: self.shard.clone(), peer: None, actor: None };
+        self.shard.metrics.insert_streams.set(open as i64 + 1);
         if open >= limit {
-            self.shard.insert_streams.fetch_sub(1, Ordering::AcqRel);
             self.shard.metrics.refused_streams.inc();
-            tracing::warn!(peer = ?request.remote_addr(), limit, "insert stream refused: every slot is taken");
+            tracing::warn!(%peer, limit, "insert stream refused: every slot is taken");
             return Err(Status::resource_exhausted(format!("this shard already has {limit} insert streams open")));
         }
-        self.shard.metrics.insert_streams.set(open as i64 + 1);
-        let peer = request.remote_addr().map_or_else(|| "unknown peer".to_string(), |a| a.to_string());
+        if let Some(addr) = addr {
+            let taken = self
+                .shard
+                .slots
+                .lock()
+                .map(|mut slots| StreamSlots::take(&mut slots.per_peer, &addr, per_peer))
+                .unwrap_or(true);
+            if !taken {
+                self.shard.metrics.refused_streams.inc();
+                tracing::warn!(%peer, limit = per_peer, "insert stream refused: that connection holds every stream it may");
+                return Err(Status::resource_exhausted(format!(
+                    "connection {peer} already holds {per_peer} insert streams on this shard (--max-streams-per-peer)"
+                )));
+            }
+            guard.peer = Some(addr);
+        }
         let inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(2 * MAX_INSERT_BATCH);
         let shard = self.shard.clone();
-        tokio::spawn(async move {
-            insert_stream(shard.clone(), peer, inbound, tx).await;
-            let now = shard.insert_streams.fetch_sub(1, Ordering::AcqRel) - 1;
-            shard.metrics.insert_streams.set(now as i64);
-        });
+        tokio::spawn(insert_stream(shard, peer, guard, inbound, tx));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -498,6 +664,9 @@ impl Replay for ReplayService {
             size: s.size,
             capacity: c.capacity,
             bytes_in_memory: s.bytes,
+            decoded_bytes: s.decoded_bytes,
+            log_writable: store.log_error().is_none(),
+            log_error: store.log_error().unwrap_or_default().to_string(),
             capacity_bytes: c.capacity_bytes,
             bytes_on_disk: s.bytes_on_disk,
             inserts: s.inserts,

@@ -20,9 +20,8 @@ use crate::index::WeightIndex;
 use crate::rate_limiter::Counters;
 use crate::recovery::{read_log_dir, repair};
 use crate::sampler::SamplerKind;
-use crate::wal::{
-    encode_dropped, segment_path, Dropped, RecordKind, SegmentHeader, SegmentWriter, Watermarks, WriterOptions,
-};
+use crate::wal::{encode_dropped, segment_path, Dropped, RecordKind, SegmentHeader, SegmentWriter, WriterOptions};
+use crate::watermark::{Watermark, Watermarks, MAX_SEQUENCE};
 
 /// What the table knows of a stored trajectory without decompressing it.
 #[derive(Debug, Clone)]
@@ -31,14 +30,25 @@ pub struct Item {
     pub meta: TrajectoryMeta,
     /// The compressed trajectory as received.
     pub payload: Bytes,
-    /// Its uncompressed size.
+    /// Its uncompressed (protobuf) size.
     pub raw_bytes: u64,
+    /// What it takes in memory once decoded
+    /// ([`TrajectoryRecord::decoded_bytes`]): what capacities and response limits count.
+    pub decoded_bytes: u64,
+    /// The client sent it as a retry ([`pb::InsertRequest::retry`]); false for logged items.
+    pub retry: bool,
     /// Segment holding it (0 when in memory only).
     pub segment: u64,
 }
 
 /// Most trajectory bytes one sample or scan response carries, under the message limit.
 pub const RESPONSE_BUDGET: usize = vlngpt_proto::MAX_MESSAGE_BYTES - 32 * 1024;
+
+/// Most bytes the trajectories of one sample or scan response take once decoded (beside
+/// [`RESPONSE_BUDGET`] on the wire): what one response can make a client hold. At least
+/// 32 trajectories of the default [`ShardConfig::max_trajectory_bytes`]; a response always
+/// carries at least one.
+pub const RESPONSE_DECODED_BUDGET: u64 = 64 << 20;
 
 /// Largest compressed trajectory an insert may carry: a stored item must fit into one
 /// sample or scan response under the message limit, with room for the envelope.
@@ -64,6 +74,14 @@ impl Item {
             )
             .into());
         }
+        if req.sequence > MAX_SEQUENCE {
+            return Err(vlngpt_proto::WireError::field(
+                "InsertRequest",
+                "sequence",
+                format!("{} is above the largest sequence a shard accepts, {MAX_SEQUENCE}", req.sequence),
+            )
+            .into());
+        }
         let (record, raw) = vlngpt_proto::codec::decode_trajectory(&req.trajectory)?;
         if record.actor_id != req.actor_id || record.sequence != req.sequence {
             return Err(vlngpt_proto::WireError::field(
@@ -80,6 +98,8 @@ impl Item {
             meta: record.meta(),
             payload: Bytes::copy_from_slice(&req.trajectory),
             raw_bytes: raw as u64,
+            decoded_bytes: record.decoded_bytes() as u64,
+            retry: req.retry,
             segment: 0,
         };
         Ok((item, record))
@@ -99,12 +119,23 @@ impl Item {
 }
 
 /// The result of one insert.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum InsertOutcome {
     /// Stored (and logged).
     Stored,
     /// Already stored earlier: dropped.
     Duplicate,
+    /// Not stored, and the rest of its batch not looked at.
+    Refused(Refusal),
+}
+
+/// Why an insert was refused (nothing of it is stored).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Refusal {
+    /// A field is out of this shard's limits (named in the reason).
+    Invalid(String),
+    /// Whether it is stored already cannot be told (see [`crate::watermark`]).
+    Unknown(String),
 }
 
 /// A sample request, validated.
@@ -127,6 +158,8 @@ pub struct StoreStats {
     pub size: u64,
     /// Compressed bytes in memory.
     pub bytes: u64,
+    /// Bytes the stored items take once decoded (what `capacity_bytes` bounds).
+    pub decoded_bytes: u64,
     /// Uncompressed bytes of the stored items.
     pub raw_bytes: u64,
     /// Accepted inserts.
@@ -196,6 +229,8 @@ pub struct Store {
     voids: Vec<(u64, u64)>,
     /// Why the log cannot be written now (inserts are refused).
     log_error: Option<String>,
+    /// A void range is declared in memory only: no segment could be started since.
+    unsaved_void: bool,
     book: SegmentBook,
     rng: Pcg64Mcg,
     /// Ordinal (insertion number) of `items[0]`.
@@ -306,6 +341,7 @@ impl Store {
             next_segment: 1,
             voids: Vec::new(),
             log_error: None,
+            unsaved_void: false,
             book: SegmentBook::default(),
             head: 0,
             ids: IdIndex::default(),
@@ -333,9 +369,12 @@ impl Store {
             for p in &log.strays {
                 tracing::warn!(file = %p.display(), "not a segment of this log: left alone");
             }
-            for (actor, seq) in &log.watermarks {
-                store.note_watermark(actor, *seq);
+            for actor in log.watermarks.actors.keys() {
+                store.tick += 1;
+                store.recency.insert(actor.clone(), store.tick);
             }
+            store.watermarks = log.watermarks.clone();
+            store.prune_watermarks();
             store.voids = log.voids.clone();
             store.next_segment = log.last().map_or(1, |n| n + 1);
             let started = std::time::Instant::now();
@@ -368,39 +407,43 @@ impl Store {
         self.stats.bytes
     }
 
+    /// Bytes the stored items take once decoded.
+    pub fn decoded_bytes(&self) -> u64 {
+        self.stats.decoded_bytes
+    }
+
     /// The rate limiter's counters.
     pub fn counters(&self) -> Counters {
         Counters { size: self.items.len() as u64, inserts: self.stats.inserts, samples: self.stats.samples }
     }
 
-    fn is_duplicate(&self, item: &Item) -> bool {
-        self.watermarks.get(&item.meta.actor_id).is_some_and(|&hwm| item.meta.sequence <= hwm)
-    }
-
-    /// Raises `actor`'s watermark to `seq` and prunes the watermarks of the actors heard
-    /// from least recently beyond [`ShardConfig::max_watermarks`].
+    /// Notes `seq` as stored in `actor`'s watermark and prunes the watermarks of the
+    /// actors heard from least recently beyond [`ShardConfig::max_watermarks`].
     fn note_watermark(&mut self, actor: &str, seq: u64) {
         self.tick += 1;
         // known actors (nearly every insert) cost no allocation
-        match self.watermarks.get_mut(actor) {
-            Some(e) => *e = (*e).max(seq),
-            None => {
-                self.watermarks.insert(actor.to_string(), seq);
-            }
-        }
+        self.watermarks.record(actor, seq);
         match self.recency.get_mut(actor) {
             Some(t) => *t = self.tick,
             None => {
                 self.recency.insert(actor.to_string(), self.tick);
             }
         }
+        self.prune_watermarks();
+    }
+
+    /// Forgets the watermarks of the actors heard from least recently beyond
+    /// [`ShardConfig::max_watermarks`] (once the map is an eighth over it), counting them:
+    /// a retry from an actor the shard does not know is refused from then on.
+    fn prune_watermarks(&mut self) {
         let max = self.config.max_watermarks;
         if self.watermarks.len() > max + max / 8 {
             let mut by_age: Vec<(u64, String)> = self.recency.iter().map(|(a, t)| (*t, a.clone())).collect();
             by_age.sort_unstable();
             for (_, actor) in by_age.into_iter().take(self.watermarks.len() - max) {
-                self.watermarks.remove(&actor);
+                self.watermarks.actors.remove(&actor);
                 self.recency.remove(&actor);
+                self.watermarks.pruned += 1;
                 self.stats.pruned_watermarks += 1;
             }
         }
@@ -409,6 +452,24 @@ impl Store {
     /// Why inserts are refused now (`None`: the log is writable or there is none).
     pub fn log_error(&self) -> Option<&str> {
         self.log_error.as_deref()
+    }
+
+    /// After a failed insert: whether its batch could not be cut off the log. It is
+    /// declared void in the header of the next segment the shard starts; until one could be
+    /// started (a read-only disk allows none), a restart may find the batch in the log, so
+    /// the refusal cannot promise it is not stored.
+    pub fn outcome_unknown(&self) -> bool {
+        self.unsaved_void || self.writer.as_ref().is_some_and(|w| w.void_from().is_some())
+    }
+
+    /// Tries to make the log writable again after a failure (a new segment, declaring what
+    /// must be void); returns whether it is. Called periodically by the server so a shard
+    /// that stopped taking inserts notices by itself when the disk is back.
+    pub fn probe_log(&mut self) -> bool {
+        if self.log_error.is_none() && self.writer.as_ref().is_none_or(|w| w.poisoned().is_none()) {
+            return true;
+        }
+        self.ensure_writer().is_ok() && self.log_error.is_none()
     }
 
     /// Starts segment `next_segment`, with a header naming the segments still held and the
@@ -428,6 +489,7 @@ impl Store {
                 self.book.live.insert(number, (0, writer.bytes()));
                 self.writer = Some(writer);
                 self.log_error = None;
+                self.unsaved_void = false;
                 Ok(())
             }
             Err(e) => {
@@ -449,6 +511,7 @@ impl Store {
             }
             if let Some(from) = w.void_from() {
                 self.voids.push((w.number(), from));
+                self.unsaved_void = true;
             }
             self.writer = None;
         }
@@ -460,6 +523,7 @@ impl Store {
         self.note_watermark(&item.meta.actor_id, item.meta.sequence);
         self.stats.bytes += item.payload.len() as u64;
         self.stats.raw_bytes += item.raw_bytes;
+        self.stats.decoded_bytes += item.decoded_bytes;
         if let Some(entry) = self.book.live.get_mut(&item.segment) {
             entry.0 += 1;
         }
@@ -467,7 +531,7 @@ impl Store {
         self.index.insert((rank(&item), ordinal), item.meta.length, item.meta.total_return);
         self.ids.add_item(&item, ordinal);
         self.items.push_back(item);
-        while self.items.len() as u64 > self.config.capacity || self.stats.bytes > self.config.capacity_bytes {
+        while self.items.len() as u64 > self.config.capacity || self.stats.decoded_bytes > self.config.capacity_bytes {
             let Some(old) = self.items.pop_front() else { break };
             let ordinal = self.head;
             self.head += 1;
@@ -475,6 +539,7 @@ impl Store {
             self.ids.remove_item(&old, ordinal);
             self.stats.bytes -= old.payload.len() as u64;
             self.stats.raw_bytes -= old.raw_bytes;
+            self.stats.decoded_bytes -= old.decoded_bytes;
             self.stats.evictions += 1;
             if let Some(entry) = self.book.live.get_mut(&old.segment) {
                 entry.0 = entry.0.saturating_sub(1);
@@ -482,24 +547,57 @@ impl Store {
         }
     }
 
-    /// Inserts a batch of validated items: each is checked against the watermarks, logged,
-    /// and the log committed once (group commit) before this returns. `Ok` means every
-    /// stored item is in the log as durably as the sync policy promises; on `Err` none of
-    /// the batch is stored (and none of it comes back after a restart).
+    /// Whether `item` must be stored (`Ok(true)`), is a duplicate, or is refused, given
+    /// the watermarks as this batch has moved them so far (`moved`).
+    fn admission(&self, item: &Item, moved: &HashMap<String, Option<Watermark>>) -> std::result::Result<bool, Refusal> {
+        if item.decoded_bytes > self.config.max_trajectory_bytes {
+            return Err(Refusal::Invalid(format!(
+                "InsertRequest.trajectory: decodes to {} bytes, more than this shard's limit of {} \
+                 (--max-trajectory-bytes)",
+                item.decoded_bytes, self.config.max_trajectory_bytes
+            )));
+        }
+        let actor = item.meta.actor_id.as_str();
+        let mark = match moved.get(actor) {
+            Some(m) => m.as_ref(),
+            None => self.watermarks.get(actor),
+        };
+        crate::watermark::check(mark, self.watermarks.pruned, actor, item.meta.sequence, item.retry)
+            .map_err(Refusal::Unknown)
+    }
+
+    /// Inserts a batch of validated items: each is checked against the watermarks (as the
+    /// batch moves them, in order, exactly as recovery replays the log), logged, and the
+    /// log committed once (group commit) before this returns. `Ok` means every stored item
+    /// is in the log as durably as the sync policy promises; a refused item ends the
+    /// outcomes (the rest of the batch is not looked at). On `Err` none of the batch is
+    /// stored: the batch was cut off the log again, or, when even that failed
+    /// ([`Store::outcome_unknown`]), declared void in the next segment the shard starts.
     pub fn insert_batch(&mut self, items: Vec<(Item, Bytes)>) -> Result<Vec<InsertOutcome>> {
         self.ensure_writer()?;
         let mut outcomes = Vec::with_capacity(items.len());
         let mut fresh = Vec::new();
+        let mut moved: HashMap<String, Option<Watermark>> = HashMap::new();
         let mut written = 0;
         for (mut item, record) in items {
-            if self.is_duplicate(&item)
-                || fresh
-                    .iter()
-                    .any(|f: &Item| f.meta.actor_id == item.meta.actor_id && f.meta.sequence >= item.meta.sequence)
-            {
-                self.stats.duplicates += 1;
-                outcomes.push(InsertOutcome::Duplicate);
-                continue;
+            match self.admission(&item, &moved) {
+                Ok(true) => {}
+                Ok(false) => {
+                    self.stats.duplicates += 1;
+                    outcomes.push(InsertOutcome::Duplicate);
+                    continue;
+                }
+                Err(refusal) => {
+                    outcomes.push(InsertOutcome::Refused(refusal));
+                    break;
+                }
+            }
+            let actor = item.meta.actor_id.clone();
+            let base = self.watermarks.get(&actor).copied();
+            let mark = moved.entry(actor).or_insert(base);
+            match mark {
+                Some(m) => m.record(item.meta.sequence),
+                None => *mark = Some(Watermark::first(item.meta.sequence)),
             }
             if let Some(writer) = self.writer.as_mut() {
                 match writer.append(RecordKind::Item, &record) {
@@ -615,20 +713,24 @@ impl Store {
     /// Samples `spec.batch_size` eligible items (with replacement) through the index, in
     /// O(log n) each; returns their payloads, policy lags and whether each is a
     /// demonstration, counting them for the rate limiter. Stops early (at least one item)
-    /// where the payloads would pass [`RESPONSE_BUDGET`]: the caller asks again for the
-    /// rest. Empty when none is eligible.
+    /// where the payloads would pass [`RESPONSE_BUDGET`] or their decoded sizes
+    /// [`RESPONSE_DECODED_BUDGET`]: the caller asks again for the rest. Empty when none is eligible.
     pub fn sample(&mut self, spec: &SampleSpec) -> Vec<(Bytes, u64, bool)> {
         let picks = self.index.sample(Self::floor(spec), spec.sampler, spec.batch_size, &mut self.rng);
         let mut out = Vec::with_capacity(picks.len());
         let mut bytes = 0usize;
+        let mut decoded = 0u64;
         for ordinal in picks {
             let item = &self.items[(ordinal - self.head) as usize];
             // each item costs its bytes plus a few for the length prefix and the lag
             let cost = item.payload.len() + 16;
-            if !out.is_empty() && bytes + cost > RESPONSE_BUDGET {
+            if !out.is_empty()
+                && (bytes + cost > RESPONSE_BUDGET || decoded + item.decoded_bytes > RESPONSE_DECODED_BUDGET)
+            {
                 break;
             }
             bytes += cost;
+            decoded += item.decoded_bytes;
             out.push((
                 item.payload.clone(),
                 spec.current_version.saturating_sub(item.meta.policy_version),
@@ -694,7 +796,7 @@ mod tests {
 
     fn insert(actor: &str, seq: u64, version: u64, steps: usize) -> pb::InsertRequest {
         let record = TrajectoryRecord {
-            episode_id: seq * 31 + 7,
+            episode_id: seq.wrapping_mul(31).wrapping_add(7),
             actor_id: actor.into(),
             sequence: seq,
             policy_version: version,
@@ -721,13 +823,14 @@ mod tests {
             actor_id: actor.into(),
             sequence: seq,
             trajectory: vlngpt_proto::codec::encode_trajectory(&record).into(),
+            retry: false,
         }
     }
 
     fn put(store: &mut Store, req: pb::InsertRequest) -> InsertOutcome {
         let item = Item::from_insert(&req).expect("valid");
         let bytes: Bytes = req.encode_to_vec().into();
-        store.insert_batch(vec![(item, bytes)]).expect("insert")[0]
+        store.insert_batch(vec![(item, bytes)]).expect("insert").remove(0)
     }
 
     #[test]
@@ -839,7 +942,7 @@ mod tests {
     fn try_put(store: &mut Store, req: &pb::InsertRequest) -> Result<InsertOutcome> {
         let item = Item::from_insert(req).expect("valid");
         let bytes: Bytes = req.encode_to_vec().into();
-        Ok(store.insert_batch(vec![(item, bytes)])?[0])
+        Ok(store.insert_batch(vec![(item, bytes)])?.remove(0))
     }
 
     fn shard(dir: &std::path::Path, segment_bytes: u64, faults: Option<FaultInjector>) -> ShardConfig {
@@ -1063,5 +1166,141 @@ mod tests {
         assert!(!got.is_empty() && got.len() < 20, "{} items", got.len());
         assert!(bytes <= RESPONSE_BUDGET, "{bytes}");
         assert_eq!(store.stats().samples, got.len() as u64, "only what was returned is counted");
+    }
+
+    #[test]
+    fn out_of_order_sequences_are_stored_and_survive_a_restart() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = shard(dir.path(), 1 << 20, None);
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        for seq in [5, 3, 4, 6] {
+            assert_eq!(try_put(&mut store, &insert("a", seq, 1, 3)).expect("insert"), InsertOutcome::Stored, "{seq}");
+        }
+        assert_eq!(put(&mut store, insert("a", 4, 1, 3)), InsertOutcome::Duplicate);
+        // a batch that moves the watermark past the window before an older item: that item
+        // is refused, exactly as recovery would judge it, and the rest of the batch is not
+        // looked at
+        let batch: Vec<(Item, Bytes)> = [200, 100, 201]
+            .into_iter()
+            .map(|seq| {
+                let req = insert("a", seq, 1, 3);
+                (Item::from_insert(&req).expect("valid"), Bytes::from(req.encode_to_vec()))
+            })
+            .collect();
+        let outcomes = store.insert_batch(batch).expect("batch");
+        assert_eq!(outcomes.len(), 2, "{outcomes:?}");
+        assert_eq!(outcomes[0], InsertOutcome::Stored);
+        let InsertOutcome::Refused(Refusal::Unknown(reason)) = &outcomes[1] else { panic!("{outcomes:?}") };
+        assert!(reason.contains("InsertRequest.sequence") && reason.contains("200"), "{reason}");
+        drop(store);
+        let (mut store, rec) = Store::open(config).expect("reopen");
+        assert_eq!(rec.items, 5);
+        assert_eq!(sequences(&store), vec![5, 3, 4, 6, 200]);
+        assert_eq!(put(&mut store, insert("a", 200, 1, 3)), InsertOutcome::Duplicate, "after restart");
+        assert!(matches!(put(&mut store, insert("a", 3, 1, 3)), InsertOutcome::Refused(Refusal::Unknown(_))));
+        assert_eq!(put(&mut store, insert("a", 199, 1, 3)), InsertOutcome::Stored, "inside the window, never stored");
+        assert_eq!(put(&mut store, insert("a", 199, 1, 3)), InsertOutcome::Duplicate);
+    }
+
+    #[test]
+    fn absurd_sequences_are_refused_naming_the_field_and_lock_nobody_out() {
+        let (mut store, _) = Store::open(ShardConfig::default()).expect("open");
+        let e = Item::from_insert(&insert("a", u64::MAX, 1, 2)).expect_err("u64::MAX");
+        assert!(e.to_string().contains("sequence"), "{e}");
+        assert_eq!(put(&mut store, insert("a", 1, 1, 2)), InsertOutcome::Stored);
+        assert_eq!(put(&mut store, insert("a", crate::watermark::MAX_SEQUENCE, 1, 2)), InsertOutcome::Stored);
+    }
+
+    #[test]
+    fn retries_of_forgotten_actors_are_refused_and_never_stored_twice() {
+        let config = ShardConfig { capacity: 50, max_watermarks: 16, ..ShardConfig::default() };
+        let (mut store, _) = Store::open(config).expect("open");
+        assert_eq!(put(&mut store, insert("victim", 1, 1, 2)), InsertOutcome::Stored);
+        for i in 0..20 {
+            assert_eq!(put(&mut store, insert(&format!("other-{i}"), 1, 1, 2)), InsertOutcome::Stored);
+        }
+        assert!(store.watermarks.get("victim").is_none(), "forgotten");
+        let mut retry = insert("victim", 1, 1, 2);
+        retry.retry = true;
+        let InsertOutcome::Refused(Refusal::Unknown(reason)) = try_put(&mut store, &retry).expect("insert") else {
+            panic!("a retry of a forgotten actor must be refused")
+        };
+        assert!(reason.contains("InsertRequest.retry") && reason.contains("victim"), "{reason}");
+        assert_eq!(store.items().filter(|i| i.meta.actor_id == "victim").count(), 1, "stored once");
+        // a new actor's first attempt is stored
+        assert_eq!(put(&mut store, insert("newcomer", 1, 1, 2)), InsertOutcome::Stored);
+    }
+
+    fn wide_insert(actor: &str, seq: u64, steps: usize, candidates: usize) -> pb::InsertRequest {
+        let mut req = insert(actor, seq, 1, 1);
+        let mut record = vlngpt_proto::codec::decode_trajectory(&req.trajectory).expect("decode").0;
+        let step = record.steps[0].clone();
+        record.steps = (0..steps)
+            .map(|i| RecordedStep {
+                viewpoint: format!("{i:0>100}"),
+                candidates: (0..candidates).map(|c| format!("{i}-{c:0>110}")).collect(),
+                ..step.clone()
+            })
+            .collect();
+        req.trajectory = vlngpt_proto::codec::encode_trajectory(&record).into();
+        req
+    }
+
+    #[test]
+    fn capacity_and_the_size_limit_count_decoded_bytes() {
+        // within every wire limit, a few kilobytes compressed, megabytes decoded
+        let bomb = wide_insert("a", 1, 1024, 64);
+        let item = Item::from_insert(&bomb).expect("valid on the wire");
+        assert!(item.decoded_bytes > 8_000_000, "{}", item.decoded_bytes);
+        assert!(item.decoded_bytes > 100 * bomb.trajectory.len() as u64, "{} compressed", bomb.trajectory.len());
+        let (mut store, _) = Store::open(ShardConfig::default()).expect("open");
+        let InsertOutcome::Refused(Refusal::Invalid(reason)) = try_put(&mut store, &bomb).expect("insert") else {
+            panic!("over the decoded limit")
+        };
+        assert!(
+            reason.contains(&item.decoded_bytes.to_string()) && reason.contains("--max-trajectory-bytes"),
+            "{reason}"
+        );
+        assert_eq!(store.items().count(), 0);
+
+        let one = Item::from_insert(&wide_insert("b", 1, 40, 20)).expect("valid").decoded_bytes;
+        let config = ShardConfig { capacity_bytes: one * 3 + one / 2, ..ShardConfig::default() };
+        let (mut store, _) = Store::open(config).expect("open");
+        for seq in 1..=10 {
+            put(&mut store, wide_insert("b", seq, 40, 20));
+        }
+        assert_eq!(sequences(&store), vec![8, 9, 10], "evicted by decoded bytes");
+        assert!(store.decoded_bytes() <= one * 3 + one / 2);
+        assert!(store.bytes() * 5 < store.decoded_bytes(), "compressed bytes are far fewer");
+        let spec =
+            SampleSpec { batch_size: 3, sampler: SamplerKind::Uniform, current_version: 1, max_policy_lag: None };
+        assert_eq!(store.sample(&spec).len(), 3);
+    }
+
+    #[test]
+    fn a_read_only_disk_makes_refusals_say_the_outcome_is_unknown_and_the_probe_recovers() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let faults = FaultInjector::new();
+        let config = shard(dir.path(), 1 << 20, Some(faults.clone()));
+        let (mut store, _) = Store::open(config.clone()).expect("open");
+        let mut acked = put_all(&mut store, 1..=3);
+        // the disk turns read-only after the write reached the page cache: the fsync fails,
+        // and neither cutting the batch off nor a new segment can be written
+        faults.fail_always(FaultOp::Sync, Fault::Io);
+        faults.fail_always(FaultOp::Truncate, Fault::Io);
+        faults.fail_always(FaultOp::Create, Fault::Io);
+        assert!(try_put(&mut store, &insert("a", 4, 1, 3)).is_err());
+        assert!(store.outcome_unknown(), "the batch could not be cut off");
+        assert!(!store.probe_log(), "still read-only");
+        assert!(store.log_error().is_some());
+        assert!(store.outcome_unknown(), "the void is declared in memory only");
+        faults.clear();
+        assert!(store.probe_log(), "writable again");
+        assert!(store.log_error().is_none() && !store.outcome_unknown());
+        acked.extend(put_all(&mut store, 5..=6));
+        drop(store);
+        let (store, _) = Store::open(config).expect("reopen");
+        assert_eq!(sequences(&store), acked, "the void was declared once a segment could be started");
+        assert_eq!(acked, vec![1, 2, 3, 5, 6]);
     }
 }

@@ -6,8 +6,8 @@
 //! ```
 //!
 //! Kinds: 1 = an item (the prost `InsertRequest` as accepted: actor id, sequence and the
-//! compressed trajectory); 2 = the idempotency watermarks (JSON `{actor: highest
-//! sequence}`), written first in every segment so deleting old segments never forgets
+//! compressed trajectory); 2 = the idempotency watermarks (JSON, see
+//! [`crate::watermark`]), written first in every segment so deleting old segments never forgets
 //! which inserts were already stored; 3 = the segment header (JSON: the segments the shard
 //! still held when this one started, and byte ranges of older segments to ignore), written
 //! second; 4 = a segment about to be deleted (JSON `{"segment": n}`). Headers and deletion
@@ -19,7 +19,6 @@
 //! more is appended to it. Reading resynchronises after a bad frame on the next frame whose
 //! length and checksum are valid, so one bad byte costs one record ([`scan_bytes`]).
 
-use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -276,13 +275,11 @@ pub fn scan_segment(path: &Path) -> Result<SegmentScan> {
     Ok(scan_bytes(&buf))
 }
 
-/// The idempotency watermarks: highest stored sequence per actor.
-pub type Watermarks = BTreeMap<String, u64>;
+pub use crate::watermark::Watermarks;
 
 /// Encodes watermarks as a record payload; refuses (never writes) a record over the limit.
 pub fn encode_watermarks(w: &Watermarks) -> Result<Vec<u8>> {
-    // a map of strings to integers always serializes
-    let bytes = serde_json::to_vec(w).unwrap_or_default();
+    let bytes = w.to_json();
     if bytes.len() > MAX_RECORD_BYTES as usize {
         return Err(Error::Oversized { what: format!("the watermarks of {} actors", w.len()), bytes: bytes.len() });
     }
@@ -291,7 +288,7 @@ pub fn encode_watermarks(w: &Watermarks) -> Result<Vec<u8>> {
 
 /// Decodes a watermarks payload.
 pub fn decode_watermarks(payload: &[u8]) -> std::result::Result<Watermarks, String> {
-    serde_json::from_slice(payload).map_err(|e| e.to_string())
+    Watermarks::from_json(payload)
 }
 
 /// The header of a segment: what the shard held when the segment started.
@@ -562,7 +559,8 @@ mod tests {
     fn records_round_trip_and_a_torn_tail_is_reported_at_its_offset() {
         let dir = tempfile::tempdir().expect("tempdir");
         let mut marks = Watermarks::new();
-        marks.insert("a".into(), 3);
+        marks.record("a", 3);
+        marks.record("a", 1);
         let header = SegmentHeader { live: vec![4, 5], void: vec![(5, 100)] };
         let mut w =
             SegmentWriter::create(dir.path(), 1, options(SyncPolicy::Always, None), &marks, &header).expect("create");
@@ -698,7 +696,7 @@ mod tests {
         let mut marks = Watermarks::new();
         let long = "a".repeat(200);
         for i in 0..90_000u64 {
-            marks.insert(format!("{long}{i}"), i);
+            marks.record(&format!("{long}{i}"), i);
         }
         let e = encode_watermarks(&marks).expect_err("too large");
         assert!(e.to_string().contains("record limit"), "{e}");

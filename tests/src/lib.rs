@@ -163,6 +163,7 @@ pub fn synthetic_insert(actor: &str, sequence: u64, version: u64, steps: usize) 
         actor_id: r.actor_id.clone(),
         sequence,
         trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+        retry: false,
     }
 }
 
@@ -236,6 +237,7 @@ pub fn bulky_insert(actor: &str, sequence: u64, kib: usize) -> vlngpt_proto::pb:
         actor_id: r.actor_id.clone(),
         sequence,
         trajectory: vlngpt_proto::codec::encode_trajectory(&r).into(),
+        retry: false,
     }
 }
 

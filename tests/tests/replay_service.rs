@@ -15,6 +15,15 @@ use vlngpt_replay::rate_limiter::RateLimiterConfig;
 use vlngpt_tests::{bulky_insert, synthetic_insert, synthetic_record};
 
 async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient<tonic::transport::Channel>, String) {
+    let (client, metrics_addr, _) = serve_at(config, cancel).await;
+    (client, metrics_addr)
+}
+
+/// [`serve`], also returning the shard's address (for clients on connections of their own).
+async fn serve_at(
+    config: ShardConfig,
+    cancel: &CancellationToken,
+) -> (ReplayClient<tonic::transport::Channel>, String, String) {
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let metrics = TcpListener::bind("127.0.0.1:0").await.expect("bind metrics");
     let addr = format!("http://{}", listener.local_addr().expect("addr"));
@@ -23,7 +32,7 @@ async fn serve(config: ShardConfig, cancel: &CancellationToken) -> (ReplayClient
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
         if let Ok(c) = ReplayClient::connect(addr.clone()).await {
-            return (c, metrics_addr);
+            return (c, metrics_addr, addr);
         }
         assert!(Instant::now() < deadline, "server did not start");
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -351,5 +360,142 @@ async fn the_learner_client_samples_in_one_round_trip_per_batch() {
         .and_then(|v| v.parse().ok())
         .expect("info counter");
     assert_eq!(infos, 1, "sizes come from sample responses after the first batch");
+    cancel.cancel();
+}
+
+/// Acks of `requests` sent one every `gap` on a new stream, until the stream ends.
+async fn trickle(
+    client: &mut ReplayClient<tonic::transport::Channel>,
+    requests: Vec<pb::InsertRequest>,
+    gap: Duration,
+) -> (Vec<pb::InsertAck>, Option<tonic::Status>) {
+    let stream = async_stream_of(requests, gap);
+    let mut acks_stream = match client.insert(stream).await {
+        Ok(r) => r.into_inner(),
+        Err(s) => return (Vec::new(), Some(s)),
+    };
+    let mut acks = Vec::new();
+    loop {
+        match acks_stream.message().await {
+            Ok(Some(a)) => acks.push(a),
+            Ok(None) => return (acks, None),
+            Err(s) => return (acks, Some(s)),
+        }
+    }
+}
+
+fn async_stream_of(
+    requests: Vec<pb::InsertRequest>,
+    gap: Duration,
+) -> impl futures::Stream<Item = pb::InsertRequest> + Send + 'static {
+    use futures::StreamExt as _;
+    futures::stream::unfold(requests.into_iter(), move |mut it| async move {
+        let next = it.next()?;
+        tokio::time::sleep(gap).await;
+        Some((next, it))
+    })
+    .chain(futures::stream::pending())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn duplicates_do_not_keep_an_insert_stream_open() {
+    let cancel = CancellationToken::new();
+    let config = ShardConfig { insert_idle_timeout_ms: 600, ..ShardConfig::default() };
+    let (mut client, _) = serve(config, &cancel).await;
+    // one new insert, then the same one again every 100 ms
+    let requests: Vec<pb::InsertRequest> = std::iter::once(insert(1)).chain((0..40).map(|_| insert(1))).collect();
+    let started = Instant::now();
+    let (acks, status) = trickle(&mut client, requests, Duration::from_millis(100)).await;
+    let status = status.expect("closed");
+    assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
+    assert!(started.elapsed() < Duration::from_secs(3), "held open for {:?} by duplicates", started.elapsed());
+    assert!(acks[0].stored && acks[1..].iter().all(|a| !a.stored), "{acks:?}");
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hostile_client_cannot_hold_the_slots_real_actors_need() {
+    let cancel = CancellationToken::new();
+    // the default settings: 1,024 slots, 60 s idle timeout
+    let (mut hostile, _, addr) = serve_at(ShardConfig::default(), &cancel).await;
+    let mut held = Vec::new();
+    let mut refused = Vec::new();
+    for i in 0..32u64 {
+        // idle streams, and streams trickling duplicates of one actor id
+        let stream: std::pin::Pin<Box<dyn futures::Stream<Item = pb::InsertRequest> + Send>> = if i % 4 == 0 {
+            Box::pin(futures::stream::pending())
+        } else {
+            Box::pin(async_stream_of(vec![synthetic_insert("hostile", 1, 3, 5); 1000], Duration::from_millis(50)))
+        };
+        match hostile.insert(stream).await {
+            Ok(r) => held.push(r.into_inner()),
+            Err(s) => refused.push(s),
+        }
+    }
+    let defaults = ShardConfig::default();
+    assert_eq!(held.len(), defaults.max_streams_per_peer, "one connection holds a bounded number of streams");
+    assert_eq!(refused.len(), 32 - defaults.max_streams_per_peer);
+    for s in &refused {
+        assert_eq!(s.code(), tonic::Code::ResourceExhausted);
+        assert!(s.message().contains("connection") && s.message().contains("--max-streams-per-peer"), "{s:?}");
+    }
+    // the duplicate tricklers share one actor id: those beyond its limit are ended, naming it
+    let mut ended = 0;
+    let mut tricklers = 0;
+    for (i, s) in held.iter_mut().enumerate() {
+        if i % 4 == 0 {
+            continue;
+        }
+        tricklers += 1;
+        if let Ok(Err(status)) = tokio::time::timeout(Duration::from_millis(800), s.message()).await {
+            assert_eq!(status.code(), tonic::Code::ResourceExhausted);
+            assert!(status.message().contains("actor 'hostile'"), "{status:?}");
+            ended += 1;
+        }
+    }
+    assert_eq!(ended, tricklers - defaults.max_streams_per_actor, "{tricklers} streams of one actor id");
+    // a real actor, on a connection of its own, is served at once
+    let started = Instant::now();
+    let mut actor = ReplayClient::connect(addr).await.expect("connect");
+    let (acks, status) = run_stream(&mut actor, vec![insert(1), insert(2)]).await;
+    assert!(status.is_none(), "{status:?}");
+    assert!(acks.iter().all(|a| a.stored) && acks.len() == 2, "{acks:?}");
+    assert!(started.elapsed() < Duration::from_secs(2), "served after {:?}", started.elapsed());
+    drop(held);
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn out_of_order_sequences_are_stored_and_absurd_ones_refused_by_name() {
+    let cancel = CancellationToken::new();
+    let (mut client, _) = serve(ShardConfig::default(), &cancel).await;
+    let (acks, status) = run_stream(&mut client, [5, 3, 4, 6].map(insert).into()).await;
+    assert!(status.is_none(), "{status:?}");
+    assert_eq!(
+        acks.iter().map(|a| (a.sequence, a.stored)).collect::<Vec<_>>(),
+        [(5, true), (3, true), (4, true), (6, true)]
+    );
+    assert_eq!(size(&mut client).await, 4, "every acknowledged insert is stored");
+    let (acks, status) = run_stream(&mut client, vec![insert(4), insert(u64::MAX), insert(7)]).await;
+    assert_eq!(acks.iter().map(|a| (a.sequence, a.stored)).collect::<Vec<_>>(), [(4, false)]);
+    let status = status.expect("refused");
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(status.message().contains("sequence"), "{}", status.message());
+    // the actor is not locked out
+    let (acks, status) = run_stream(&mut client, vec![insert(7)]).await;
+    assert!(status.is_none() && acks[0].stored, "{acks:?} {status:?}");
+    // far below the window: refused, not acknowledged as a duplicate
+    let (acks, status) = run_stream(&mut client, vec![insert(500), insert(2)]).await;
+    assert_eq!(acks.len(), 1);
+    let status = status.expect("refused");
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+    assert!(
+        status.message().contains("InsertRequest.sequence") && status.message().contains("500"),
+        "{}",
+        status.message()
+    );
+    let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
+    assert!(info.log_writable && info.log_error.is_empty());
+    assert!(info.decoded_bytes > info.bytes_in_memory, "{info:?}");
     cancel.cancel();
 }

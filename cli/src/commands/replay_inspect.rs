@@ -3,6 +3,7 @@
 //! (`--dir`, no server needed; nothing is ever modified).
 
 use std::io::Write;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
@@ -12,7 +13,7 @@ use clap::{Args, ValueEnum};
 use vlngpt_common::dataset::{DataSource, NavData};
 use vlngpt_common::plot::{draw_bar_charts, BarChart};
 use vlngpt_replay::client::ShardInspector;
-use vlngpt_replay::inspect::{self, Entry, Filter, Totals};
+use vlngpt_replay::inspect::{self, Entry, Filter, Summary, Totals};
 
 use super::security::SecurityArgs;
 
@@ -172,8 +173,51 @@ fn inspectors(endpoints: &[String], security: &SecurityArgs, timeout: Duration) 
     endpoints.iter().map(|e| ShardInspector::new(e, timeout, &security).map_err(anyhow::Error::from)).collect()
 }
 
-/// The trajectories that pass `filter`, oldest first (per shard): read from the segment
-/// directory `dir` when given, else scanned from the live shards at `endpoints`.
+/// Hands each trajectory that passes `filter` to `visit`, oldest first (per shard), until
+/// `visit` breaks: streamed from the segment directory `dir` when given (one decoded
+/// trajectory at a time, whatever the log's size; damaged segments are warned about on
+/// standard error at the end), else scanned from the live shards at `endpoints`.
+pub fn for_each_entry(
+    dir: Option<&Path>,
+    endpoints: &[String],
+    security: &SecurityArgs,
+    timeout: Duration,
+    filter: &Filter,
+    mut visit: impl FnMut(Entry) -> anyhow::Result<ControlFlow<()>>,
+) -> anyhow::Result<()> {
+    if let Some(dir) = dir {
+        // the visitor's own failure (a closed pipe) is reported as it is, not as a read error
+        let mut failed = None;
+        let log = inspect::visit_log(dir, filter, |e| {
+            Ok::<_, vlngpt_replay::Error>(visit(e).unwrap_or_else(|e| {
+                failed = Some(e);
+                ControlFlow::Break(())
+            }))
+        });
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        let log = log.with_context(|| format!("reading {}", dir.display()))?;
+        for s in log.segments.iter().filter(|s| !s.is_clean()) {
+            eprintln!("warning: {} is damaged (run `vlngpt replay verify --dir {}`)", s.path.display(), dir.display());
+        }
+        return Ok(());
+    }
+    let rt = runtime()?;
+    rt.block_on(async {
+        for shard in inspectors(endpoints, security, timeout)? {
+            for e in shard.scan(filter).await? {
+                if visit(e)?.is_break() {
+                    return Ok(());
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+/// The trajectories that pass `filter`, oldest first (per shard), all in memory (see
+/// [`for_each_entry`], which streams them).
 pub fn load_entries(
     dir: Option<&Path>,
     endpoints: &[String],
@@ -181,25 +225,21 @@ pub fn load_entries(
     timeout: Duration,
     filter: &Filter,
 ) -> anyhow::Result<Vec<Entry>> {
-    if let Some(dir) = dir {
-        let log = inspect::read_log(dir).with_context(|| format!("reading {}", dir.display()))?;
-        for s in log.segments.iter().filter(|s| !s.is_clean()) {
-            eprintln!("warning: {} is damaged (run `vlngpt replay verify --dir {}`)", s.path.display(), dir.display());
-        }
-        return Ok(log.matching(filter));
-    }
-    let rt = runtime()?;
-    rt.block_on(async {
-        let mut out = Vec::new();
-        for shard in inspectors(endpoints, security, timeout)? {
-            out.extend(shard.scan(filter).await?);
-        }
-        Ok(out)
-    })
+    let mut out = Vec::new();
+    for_each_entry(dir, endpoints, security, timeout, filter, |e| {
+        out.push(e);
+        Ok(ControlFlow::Continue(()))
+    })?;
+    Ok(out)
 }
 
-fn entries(source: &SourceArgs, filter: &Filter) -> anyhow::Result<Vec<Entry>> {
-    load_entries(source.dir.as_deref(), &source.endpoint, &source.security, Duration::from_secs(source.timeout), filter)
+fn each_entry(
+    source: &SourceArgs,
+    filter: &Filter,
+    visit: impl FnMut(Entry) -> anyhow::Result<ControlFlow<()>>,
+) -> anyhow::Result<()> {
+    let timeout = Duration::from_secs(source.timeout);
+    for_each_entry(source.dir.as_deref(), &source.endpoint, &source.security, timeout, filter, visit)
 }
 
 fn print_totals(t: &Totals) {
@@ -213,8 +253,12 @@ fn print_totals(t: &Totals) {
 /// Runs `replay info`.
 pub fn info(args: &InfoArgs) -> anyhow::Result<ExitCode> {
     if let Some(dir) = &args.source.dir {
-        let log = inspect::read_log(dir).with_context(|| format!("reading {}", dir.display()))?;
-        let totals = Totals::of(&log.entries);
+        let mut totals = Totals::default();
+        let log = inspect::visit_log(dir, &Filter::default(), |e| {
+            totals.add(&e);
+            Ok::<_, vlngpt_replay::Error>(ControlFlow::Continue(()))
+        })
+        .with_context(|| format!("reading {}", dir.display()))?;
         println!("replay log {} (offline)", dir.display());
         println!("  segments            {}", log.segments.len());
         println!("  bytes on disk       {}", log.bytes_on_disk);
@@ -233,7 +277,11 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<ExitCode> {
             let i = shard.info().await?;
             println!("replay shard {} (live)", i.shard);
             println!("  trajectories        {} of {}", i.size, i.capacity);
-            println!("  bytes in memory     {} of {}", i.bytes_in_memory, i.capacity_bytes);
+            println!("  bytes decoded       {} of {}", i.decoded_bytes, i.capacity_bytes);
+            println!("  bytes in memory     {} compressed", i.bytes_in_memory);
+            if !i.log_writable {
+                println!("  log                 NOT WRITABLE: {} (inserts refused)", i.log_error);
+            }
             println!("  bytes on disk       {} in {} segment(s)", i.bytes_on_disk, i.segments);
             println!("  compression ratio   {:.2}", i.compression_ratio);
             println!(
@@ -251,12 +299,19 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<ExitCode> {
 
 /// Runs `replay ls`.
 pub fn ls(args: &LsArgs) -> anyhow::Result<ExitCode> {
-    let found = entries(&args.source, &args.filter.filter())?;
-    println!(
-        "{:<36} {:>20} {:>7} {:<12} {:<14} {:>5} {:>8} {:>7} {:>6} {:>7}",
-        "id", "episode", "version", "instr_id", "scan", "steps", "return", "success", "demo", "bytes"
-    );
-    for e in &found {
+    let header = || {
+        println!(
+            "{:<36} {:>20} {:>7} {:<12} {:<14} {:>5} {:>8} {:>7} {:>6} {:>7}",
+            "id", "episode", "version", "instr_id", "scan", "steps", "return", "success", "demo", "bytes"
+        )
+    };
+    // rows are printed as they are read; the header with the first one (or at the end)
+    let mut found = 0u64;
+    each_entry(&args.source, &args.filter.filter(), |e| {
+        if found == 0 {
+            header();
+        }
+        found += 1;
         let r = &e.record;
         println!(
             "{:<36} {:>20} {:>7} {:<12} {:<14} {:>5} {:>8.2} {:>7} {:>6} {:>7}",
@@ -271,8 +326,12 @@ pub fn ls(args: &LsArgs) -> anyhow::Result<ExitCode> {
             if r.offline { "yes" } else { "no" },
             e.compressed_bytes
         );
+        Ok(ControlFlow::Continue(()))
+    })?;
+    if found == 0 {
+        header();
     }
-    println!("{} trajectories", found.len());
+    println!("{found} trajectories");
     Ok(ExitCode::SUCCESS)
 }
 
@@ -288,8 +347,12 @@ fn instruction_text(args: &ShowArgs, instr_id: &str) -> Option<String> {
 /// Runs `replay show`.
 pub fn show(args: &ShowArgs) -> anyhow::Result<ExitCode> {
     let by_id = Filter { id: Some(args.id.clone()), limit: Some(1), ..Filter::default() };
-    let found = entries(&args.source, &by_id)?;
-    let Some(e) = found.first() else {
+    let mut found = None;
+    each_entry(&args.source, &by_id, |e| {
+        found = Some(e);
+        Ok(ControlFlow::Break(()))
+    })?;
+    let Some(e) = found else {
         bail!(
             "no trajectory '{}' in replay (ids are `<actor_id>:<sequence>` or episode ids; see `replay ls`)",
             args.id
@@ -338,8 +401,14 @@ pub fn show(args: &ShowArgs) -> anyhow::Result<ExitCode> {
 
 /// Runs `replay stats`.
 pub fn stats(args: &StatsArgs) -> anyhow::Result<ExitCode> {
-    let found = entries(&args.source, &args.filter.filter())?;
-    let totals = Totals::of(&found);
+    // a few numbers per trajectory, not the trajectories
+    let mut totals = Totals::default();
+    let mut found = Vec::new();
+    each_entry(&args.source, &args.filter.filter(), |e| {
+        totals.add(&e);
+        found.push(Summary::of(&e));
+        Ok(ControlFlow::Continue(()))
+    })?;
     println!("{} trajectories", found.len());
     print_totals(&totals);
     let hists = inspect::histograms(&found);
@@ -361,22 +430,50 @@ pub fn stats(args: &StatsArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Runs `replay dump`.
+/// Runs `replay dump`. Each line carries the policy lag against the newest version among
+/// the dumped trajectories: a segment directory is read twice (the first time for that
+/// version), one trajectory at a time either way; live shards are scanned once.
 pub fn dump(args: &DumpArgs) -> anyhow::Result<ExitCode> {
-    let found = entries(&args.source, &args.filter.filter())?;
-    let newest = found.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
+    let filter = args.filter.filter();
+    let mut scanned = None;
+    let newest = if args.source.dir.is_some() {
+        let mut newest = 0;
+        each_entry(&args.source, &filter, |e| {
+            newest = newest.max(e.record.policy_version);
+            Ok(ControlFlow::Continue(()))
+        })?;
+        newest
+    } else {
+        let found = load_entries(
+            None,
+            &args.source.endpoint,
+            &args.source.security,
+            Duration::from_secs(args.source.timeout),
+            &filter,
+        )?;
+        let newest = found.iter().map(|e| e.record.policy_version).max().unwrap_or(0);
+        scanned = Some(found);
+        newest
+    };
     let mut out: Box<dyn Write> = match &args.out {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
         )),
         None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
     };
-    for e in &found {
+    let mut written = 0u64;
+    let mut write = |e: &Entry| -> anyhow::Result<()> {
         writeln!(out, "{}", inspect::to_json(e, newest)).context("writing the dump")?;
+        written += 1;
+        Ok(())
+    };
+    match scanned {
+        Some(found) => found.iter().try_for_each(&mut write)?,
+        None => each_entry(&args.source, &filter, |e| write(&e).map(|()| ControlFlow::Continue(())))?,
     }
     out.flush().context("writing the dump")?;
     if let Some(p) = &args.out {
-        eprintln!("{} trajectories written to {}", found.len(), p.display());
+        eprintln!("{written} trajectories written to {}", p.display());
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,313 @@
+//! Idempotency watermarks: for each actor, the highest stored sequence and which of the
+//! [`WINDOW`] sequences below it are stored too. An insert is a duplicate only if its own
+//! sequence is known to be stored, so sequences that arrive out of order within the window
+//! are stored (5, 3, 4, 6 stores all four); one further below the window cannot be told
+//! from a stored one and is refused, never acknowledged as a duplicate.
+//!
+//! The shard keeps at most `max_watermarks` actors; when it forgets some it counts them
+//! ([`Watermarks::pruned`]), and a *retried* insert from an actor it does not know is then
+//! refused: it may be a retry of something stored before that actor was forgotten.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+/// Sequences below an actor's highest stored one whose state is kept.
+pub const WINDOW: u64 = 64;
+
+/// The largest sequence a shard accepts: a jump to `u64::MAX` would leave that actor no
+/// sequence above its watermark. Far above anything an actor numbers in its lifetime.
+pub const MAX_SEQUENCE: u64 = 1 << 48;
+
+/// One actor's watermark.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Watermark {
+    /// The highest stored sequence.
+    pub high: u64,
+    /// Bit `i` set: sequence `high - 1 - i` is stored.
+    pub below: u64,
+}
+
+/// What a watermark says of a sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Seen {
+    /// Not stored: store it.
+    New,
+    /// Stored already: a retry, dropped.
+    Stored,
+    /// More than [`WINDOW`] below the highest stored sequence: unknown, refused.
+    BeforeWindow {
+        /// The actor's highest stored sequence.
+        high: u64,
+    },
+}
+
+impl Watermark {
+    /// The watermark of an actor whose only stored sequence is `seq`.
+    pub fn first(seq: u64) -> Self {
+        Self { high: seq, below: 0 }
+    }
+
+    /// A watermark from a log written before windows were kept: everything up to `high`
+    /// counts as stored (what that log's shard assumed).
+    pub fn legacy(high: u64) -> Self {
+        Self { high, below: u64::MAX }
+    }
+
+    /// Whether `seq` is stored.
+    pub fn seen(&self, seq: u64) -> Seen {
+        if seq > self.high {
+            return Seen::New;
+        }
+        let distance = self.high - seq;
+        if distance == 0 {
+            Seen::Stored
+        } else if distance <= WINDOW {
+            if self.below >> (distance - 1) & 1 == 1 {
+                Seen::Stored
+            } else {
+                Seen::New
+            }
+        } else {
+            Seen::BeforeWindow { high: self.high }
+        }
+    }
+
+    /// Notes `seq` as stored (a sequence before the window changes nothing).
+    pub fn record(&mut self, seq: u64) {
+        if seq > self.high {
+            let shift = seq - self.high;
+            // the old high moves to distance `shift`, bit `shift - 1`
+            self.below = if shift > WINDOW {
+                0
+            } else if shift == WINDOW {
+                1 << (WINDOW - 1)
+            } else {
+                (self.below << shift) | (1 << (shift - 1))
+            };
+            self.high = seq;
+        } else {
+            let distance = self.high - seq;
+            if (1..=WINDOW).contains(&distance) {
+                self.below |= 1 << (distance - 1);
+            }
+        }
+    }
+
+    /// The stored sequences it knows, highest first.
+    pub fn stored(&self) -> impl Iterator<Item = u64> + '_ {
+        let high = self.high;
+        std::iter::once(high)
+            .chain((0..WINDOW).filter(move |i| self.below >> i & 1 == 1).filter_map(move |i| high.checked_sub(i + 1)))
+    }
+
+    /// The union of both.
+    pub fn merge(&mut self, other: &Watermark) {
+        let mut out = Watermark::first(self.high.max(other.high));
+        for s in self.stored().chain(other.stored()) {
+            out.record(s);
+        }
+        *self = out;
+    }
+}
+
+/// The watermarks of a shard.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Watermarks {
+    /// Per actor id.
+    pub actors: BTreeMap<String, Watermark>,
+    /// Actors forgotten so far (the shard's lifetime, across restarts).
+    pub pruned: u64,
+}
+
+/// [`Watermarks::check`] against one actor's watermark (`None`: unknown) and the count of
+/// actors forgotten.
+pub fn check(mark: Option<&Watermark>, pruned: u64, actor: &str, seq: u64, retry: bool) -> Result<bool, String> {
+    match mark {
+        Some(w) => match w.seen(seq) {
+            Seen::New => Ok(true),
+            Seen::Stored => Ok(false),
+            Seen::BeforeWindow { high } => Err(format!(
+                "InsertRequest.sequence: {seq} is more than {WINDOW} below the highest stored sequence \
+                     {high} of actor '{actor}', so whether it is stored cannot be told; refused"
+            )),
+        },
+        None if retry && pruned > 0 => Err(format!(
+            "InsertRequest.retry: this shard no longer keeps the watermark of actor '{actor}' ({} actors \
+                 forgotten under --max-watermarks), so whether the retried sequence {seq} is stored cannot be \
+                 told; refused",
+            pruned
+        )),
+        None => Ok(true),
+    }
+}
+
+/// The record's JSON form: `{"v": 2, "actors": {"<id>": [high, below]}, "pruned": n}`.
+#[derive(Serialize, Deserialize)]
+struct Stored {
+    v: u32,
+    actors: BTreeMap<String, (u64, u64)>,
+    pruned: u64,
+}
+
+impl Watermarks {
+    /// No actor known.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Actors known.
+    pub fn len(&self) -> usize {
+        self.actors.len()
+    }
+
+    /// Whether no actor is known.
+    pub fn is_empty(&self) -> bool {
+        self.actors.is_empty()
+    }
+
+    /// `actor`'s watermark.
+    pub fn get(&self, actor: &str) -> Option<&Watermark> {
+        self.actors.get(actor)
+    }
+
+    /// Notes `seq` of `actor` as stored.
+    pub fn record(&mut self, actor: &str, seq: u64) {
+        match self.actors.get_mut(actor) {
+            Some(w) => w.record(seq),
+            None => {
+                self.actors.insert(actor.to_string(), Watermark::first(seq));
+            }
+        }
+    }
+
+    /// Adds what `other` knows (the union per actor; the larger pruned count).
+    pub fn merge(&mut self, other: Watermarks) {
+        for (actor, w) in other.actors {
+            match self.actors.get_mut(&actor) {
+                Some(mine) => mine.merge(&w),
+                None => {
+                    self.actors.insert(actor, w);
+                }
+            }
+        }
+        self.pruned = self.pruned.max(other.pruned);
+    }
+
+    /// Whether `seq` of `actor` must be stored, is a duplicate, or is refused (the reason).
+    /// `retry`: the client says it sent this insert before.
+    pub fn check(&self, actor: &str, seq: u64, retry: bool) -> Result<bool, String> {
+        check(self.actors.get(actor), self.pruned, actor, seq, retry)
+    }
+
+    /// The record payload.
+    pub fn to_json(&self) -> Vec<u8> {
+        let stored = Stored {
+            v: 2,
+            actors: self.actors.iter().map(|(a, w)| (a.clone(), (w.high, w.below))).collect(),
+            pruned: self.pruned,
+        };
+        // a map of strings to integers always serializes
+        serde_json::to_vec(&stored).unwrap_or_default()
+    }
+
+    /// Reads a record payload: this form, or the older `{"<id>": high}`.
+    pub fn from_json(payload: &[u8]) -> Result<Self, String> {
+        if let Ok(s) = serde_json::from_slice::<Stored>(payload) {
+            if s.v != 2 {
+                return Err(format!("watermarks record version {}, expected 2", s.v));
+            }
+            let actors = s.actors.into_iter().map(|(a, (high, below))| (a, Watermark { high, below })).collect();
+            return Ok(Self { actors, pruned: s.pruned });
+        }
+        let legacy: BTreeMap<String, u64> = serde_json::from_slice(payload).map_err(|e| e.to_string())?;
+        Ok(Self { actors: legacy.into_iter().map(|(a, h)| (a, Watermark::legacy(h))).collect(), pruned: 0 })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use proptest::prelude::*;
+
+    use super::*;
+
+    #[test]
+    fn out_of_order_sequences_inside_the_window_are_new_once() {
+        let mut w = Watermark::first(5);
+        assert_eq!(w.seen(3), Seen::New);
+        w.record(3);
+        assert_eq!(w.seen(3), Seen::Stored);
+        assert_eq!(w.seen(4), Seen::New);
+        w.record(4);
+        w.record(6);
+        for s in 3..=6 {
+            assert_eq!(w.seen(s), Seen::Stored, "{s}");
+        }
+        assert_eq!(w.seen(2), Seen::New);
+        w.record(200);
+        assert_eq!(w.seen(6), Seen::BeforeWindow { high: 200 });
+        assert_eq!(w.seen(136), Seen::New, "exactly WINDOW below");
+        assert_eq!(w.seen(135), Seen::BeforeWindow { high: 200 });
+    }
+
+    #[test]
+    fn legacy_records_count_everything_below_as_stored() {
+        let marks = Watermarks::from_json(br#"{"a": 100}"#).expect("legacy");
+        assert_eq!(marks.check("a", 100, false), Ok(false));
+        assert_eq!(marks.check("a", 93, false), Ok(false));
+        assert_eq!(marks.check("a", 101, false), Ok(true));
+        assert!(marks.check("a", 100 - WINDOW - 1, false).is_err());
+        let again = Watermarks::from_json(&marks.to_json()).expect("round trip");
+        assert_eq!(again, marks);
+        assert!(Watermarks::from_json(b"{not json").is_err());
+    }
+
+    #[test]
+    fn retries_from_unknown_actors_are_refused_once_any_actor_was_forgotten() {
+        let mut marks = Watermarks::new();
+        assert_eq!(marks.check("new", 7, true), Ok(true), "nothing forgotten yet");
+        marks.pruned = 1;
+        assert_eq!(marks.check("new", 7, false), Ok(true), "a first attempt is stored");
+        let e = marks.check("new", 7, true).expect_err("a retry is refused");
+        assert!(e.contains("InsertRequest.retry") && e.contains("'new'"), "{e}");
+    }
+
+    proptest! {
+        /// Against a set of stored sequences: never a duplicate that was not stored, never
+        /// "new" for one that was, "before the window" only below it.
+        #[test]
+        fn agrees_with_a_set(ops in proptest::collection::vec(1u64..300, 1..200)) {
+            let mut w: Option<Watermark> = None;
+            let mut stored = std::collections::BTreeSet::new();
+            for seq in ops {
+                let seen = w.map_or(Seen::New, |w| w.seen(seq));
+                let high = *stored.iter().next_back().unwrap_or(&0);
+                match seen {
+                    Seen::Stored => prop_assert!(stored.contains(&seq)),
+                    Seen::New => {
+                        prop_assert!(!stored.contains(&seq));
+                        stored.insert(seq);
+                        match w.as_mut() {
+                            Some(w) => w.record(seq),
+                            None => w = Some(Watermark::first(seq)),
+                        }
+                    }
+                    Seen::BeforeWindow { high: h } => {
+                        prop_assert_eq!(h, high);
+                        prop_assert!(seq + WINDOW < high);
+                    }
+                }
+            }
+            // merging with itself and with a copy of part of it changes nothing it knows
+            if let Some(w) = w {
+                let mut m = w;
+                m.merge(&w);
+                prop_assert_eq!(m, w);
+                let known: Vec<u64> = w.stored().collect();
+                for s in known {
+                    prop_assert!(stored.contains(&s));
+                }
+            }
+        }
+    }
+}
