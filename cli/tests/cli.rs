@@ -52,6 +52,28 @@ fn every_subcommand_has_help() {
     }
 }
 
+/// `--keep-checkpoints` below 1, or not a number, is refused before anything runs, naming
+/// the flag, by every command that saves checkpoints in a run directory.
+#[test]
+fn keep_checkpoints_below_one_is_refused_naming_the_flag() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = dir.path().join("run");
+    let run = run.to_str().expect("utf-8");
+    for command in [
+        vec!["pretrain", "--run-dir", run],
+        vec!["learner", "--replay", "http://127.0.0.1:9", "--run-dir", run],
+        vec!["local", "--run-dir", run],
+    ] {
+        for (value, says) in [("0", "at least 1"), ("three", "whole number")] {
+            let out = vlngpt(&[command.as_slice(), &["--keep-checkpoints", value]].concat());
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{command:?} {value}: {err}");
+            assert!(err.contains("--keep-checkpoints") && err.contains(says), "{command:?} {value}: {err}");
+        }
+    }
+    assert!(!dir.path().join("run").exists(), "refused before anything is written");
+}
+
 #[test]
 fn doctor_reports_libtorch() {
     let text = ok(&["doctor"]);
@@ -435,6 +457,12 @@ fn local_mode_runs_every_stage_and_resumes() {
         "8",
         "--publish-every",
         "3",
+        "--online-checkpoint-every",
+        "4",
+        "--online-eval-every",
+        "4",
+        "--keep-checkpoints",
+        "1",
         "--seed-trajectories",
         "30",
         "--eval-episodes",
@@ -473,6 +501,9 @@ fn local_mode_runs_every_stage_and_resumes() {
         "online/eval.jsonl",
         "online/online_curves.png",
         "online/checkpoints/latest",
+        // the final evaluations of both stages, recorded as their best checkpoints
+        "online/checkpoints/best",
+        "pretrain/checkpoints/best",
         "replay-0",
         "replay-1",
     ] {
@@ -497,6 +528,28 @@ fn local_mode_runs_every_stage_and_resumes() {
         .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json")["step"].as_u64().expect("step"))
         .collect();
     assert_eq!(steps.first(), Some(&0), "{evals}");
+    // --keep-checkpoints 1: the newest online checkpoint and the best by periodic val_unseen
+    // SR among those evaluated at their step (4, 8 and, in the final evaluation, 12; a tie
+    // keeps the earliest)
+    let online_dirs: Vec<String> = std::fs::read_dir(run.join("online/checkpoints"))
+        .expect("checkpoints/")
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    let best = json(&run.join("online/checkpoints/best"));
+    let name = best["checkpoint"].as_str().expect("name");
+    assert!(online_dirs.len() <= 2 && online_dirs.iter().any(|d| d == name), "{online_dirs:?} {best}");
+    assert!(online_dirs.iter().any(|d| d == latest.trim()), "{online_dirs:?}");
+    let periodic: Vec<(u64, f64)> = evals
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json"))
+        .filter(|e| e["periodic"] == true && e["split"] == "val_unseen" && e["step"].as_u64().is_some_and(|s| s > 0))
+        .map(|e| (e["step"].as_u64().expect("step"), e["summary"]["sr"].as_f64().expect("sr")))
+        .collect();
+    let top = periodic.iter().map(|&(_, sr)| sr).fold(f64::NEG_INFINITY, f64::max);
+    let first_top = periodic.iter().find(|&&(_, sr)| sr == top).map(|&(step, _)| step);
+    assert_eq!((best["step"].as_u64(), best["sr"].as_f64()), (first_top, Some(top)), "{periodic:?} {best}");
     // every printed SR carries its interval
     assert!(text.contains("SR [95% CI]"), "{text}");
     // paired comparison of pre-trained and fine-tuned on the same episodes
@@ -557,6 +610,18 @@ fn local_mode_runs_every_stage_and_resumes() {
     assert!(text.contains("reusing the pre-training checkpoint"), "{text}");
     assert!(!text.contains("warning:"), "the same flags take nothing away: {text}");
     assert_eq!(json(&run.join("summary.json"))["online_steps"], 12);
+    // the resumed learner evaluated its final checkpoint again: each evaluation is logged
+    // once, and each step
+    let lines = |file: &str| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(run.join("online").join(file)).expect("log");
+        text.lines().map(|l| serde_json::from_str(l).expect("json")).collect()
+    };
+    let evals: Vec<String> =
+        lines("eval.jsonl").iter().map(|e| format!("{} {} {}", e["step"], e["split"], e["periodic"])).collect();
+    let unique: std::collections::BTreeSet<&String> = evals.iter().collect();
+    assert_eq!(unique.len(), evals.len(), "{evals:?}");
+    let steps: Vec<u64> = lines("metrics.jsonl").iter().map(|l| l["step"].as_u64().expect("step")).collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]) && steps.last() == Some(&12), "{steps:?}");
     // a pre-training flag the reused checkpoint was not trained with is named, not taken
     let changed: Vec<&str> = args.iter().copied().chain(["--label-smoothing", "0.1"]).collect();
     let text = ok(&changed);

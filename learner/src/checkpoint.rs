@@ -15,6 +15,14 @@
 //! (written beside, fsynced, renamed over, directory fsynced). Nothing is removed before
 //! the new checkpoint is in place, so a crash at any point leaves `latest` naming a
 //! complete checkpoint: the new one or the one before.
+//!
+//! A run keeps the newest K checkpoints ([`DEFAULT_KEPT_CHECKPOINTS`] by default) and the
+//! one of the best validation success rate measured so far, which the text file
+//! `checkpoints/best` records ([`record_evaluation`], [`BestCheckpoint`]). Pruning runs only
+//! after `latest` names the new checkpoint, and never removes the one `latest` names, the
+//! best one or a `*.partial` directory; each removed checkpoint is first renamed to
+//! `*.pruned`, so a crash while removing it leaves no half-removed directory under a
+//! checkpoint's name (the next prune removes what is left of it).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -27,6 +35,7 @@ use vlngpt_policy::config::PolicyConfig;
 
 use crate::error::{Error, Result};
 use crate::optim::AdamW;
+use vlngpt_common::metrics::Summary;
 use vlngpt_common::sim::SimConfig;
 
 use crate::pretrain_config::PretrainConfig;
@@ -131,6 +140,33 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
 /// Name of the pointer file (in `checkpoints/`) that names the newest complete checkpoint.
 pub const LATEST: &str = "latest";
 
+/// Name of the file (in `checkpoints/`) that records the checkpoint of the best validation
+/// success rate measured so far ([`BestCheckpoint`]); pruning never removes that one.
+pub const BEST: &str = "best";
+
+/// Checkpoints a run keeps by default besides the best one (`--keep-checkpoints`).
+pub const DEFAULT_KEPT_CHECKPOINTS: usize = 3;
+
+/// The validation splits whose success rate selects the best checkpoint, in order of
+/// preference: the first one evaluated counts.
+pub const SELECTION_SPLITS: [&str; 2] = ["val_unseen", "val_seen"];
+
+/// `checkpoints/best`: the checkpoint of a run with the highest validation success rate
+/// measured so far, and what that was measured on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BestCheckpoint {
+    /// Its directory name in `checkpoints/`.
+    pub checkpoint: String,
+    /// Its step.
+    pub step: i64,
+    /// The split the success rate was measured on (one of [`SELECTION_SPLITS`]).
+    pub split: String,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// The success rate, percent.
+    pub sr: f64,
+}
+
 /// Test hook: with `VLNGPT_CHECKPOINT_FAULT=S:N` set, the S-th save of the process
 /// (1-based) aborts the process just before its N-th file-system step (0-based), as a
 /// crash there would. Used by the fault tests.
@@ -182,11 +218,12 @@ impl Faults {
 
 /// fsyncs a file, or a directory (opened read-only) so its new entries and renames are
 /// durable.
-fn sync(path: &Path) -> Result<()> {
+pub(crate) fn sync(path: &Path) -> Result<()> {
     std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+/// Creates (or truncates) the file `path` with `bytes`, fsynced.
+pub(crate) fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     let mut f = std::fs::File::create(path).map_err(io(path))?;
     f.write_all(bytes).and_then(|()| f.sync_all()).map_err(io(path))
@@ -288,7 +325,8 @@ pub fn save(
 
 /// Saves the checkpoint of `step` in `run_dir` atomically (see the module docs), with the
 /// stage files `extras` inside it, and points `checkpoints/latest` at it. With `keep`, only
-/// that many newest checkpoints are kept afterwards (older ones are removed last).
+/// that many newest checkpoints (at least 1) are kept afterwards, with the one
+/// `checkpoints/best` records; older ones are removed last, once `latest` names the new one.
 /// Returns the new checkpoint's directory.
 pub fn save_in_run(
     run_dir: &Path,
@@ -361,17 +399,107 @@ fn save_with_faults(
     Ok(dir)
 }
 
-/// Removes all but the `keep` newest complete checkpoints (never the one `latest` names).
+/// Suffix a pruned checkpoint's directory is renamed to before it is removed.
+const PRUNED: &str = "pruned";
+
+/// Removes all but the `keep` newest complete checkpoints of `root` (`checkpoints/`), never
+/// the one `latest` names nor the one `checkpoints/best` records (a `*.partial` directory is
+/// not a complete checkpoint: never listed, never removed). Each goes by a rename to
+/// `*.pruned` first; what a crash left of such a directory is removed here. With a record of
+/// the best that cannot be read, nothing is removed (it may protect any of them).
 fn prune(root: &Path, latest: &str, keep: usize) -> Result<()> {
+    let best = match read_best_in(root) {
+        Ok(best) => best.map(|b| b.checkpoint),
+        Err(e) => {
+            tracing::warn!(error = %e, "older checkpoints kept: the record of the best one cannot be read");
+            return Ok(());
+        }
+    };
+    for entry in std::fs::read_dir(root).map_err(io(root))?.filter_map(|e| e.ok()) {
+        let name = entry.file_name().to_string_lossy().to_string();
+        if name.starts_with("step-") && name.ends_with(&format!(".{PRUNED}")) && entry.path().is_dir() {
+            std::fs::remove_dir_all(entry.path()).map_err(io(&entry.path()))?;
+        }
+    }
     let dirs = step_dirs(root)?;
     let excess = dirs.len().saturating_sub(keep);
     for (_, _, path) in dirs.into_iter().take(excess) {
-        if path.file_name().is_some_and(|n| n.to_string_lossy() == latest) {
+        let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        if name == latest || best.as_deref() == Some(name.as_str()) {
             continue;
         }
-        std::fs::remove_dir_all(&path).map_err(io(&path))?;
+        let doomed = root.join(format!("{name}.{PRUNED}"));
+        std::fs::rename(&path, &doomed).map_err(io(&path))?;
+        std::fs::remove_dir_all(&doomed).map_err(io(&doomed))?;
     }
     Ok(())
+}
+
+/// The record of the best checkpoint of a run directory (`checkpoints/best`), `None` when
+/// no evaluated checkpoint was recorded; a damaged file is an error naming it.
+pub fn read_best(run_dir: &Path) -> Result<Option<BestCheckpoint>> {
+    read_best_in(&run_dir.join("checkpoints"))
+}
+
+fn read_best_in(root: &Path) -> Result<Option<BestCheckpoint>> {
+    let path = root.join(BEST);
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes).map(Some).map_err(|e| Error::Checkpoint {
+            message: format!(
+                "expected {{\"checkpoint\": <name>, \"step\": .., \"split\": .., \"episodes\": .., \"sr\": ..}}: {e}"
+            ),
+            path,
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io(&path)(e)),
+    }
+}
+
+/// Records the evaluation of `checkpoint` (a checkpoint directory of `run_dir`, of `step`):
+/// `summaries` per split, of which the first of [`SELECTION_SPLITS`] present counts. It
+/// becomes `checkpoints/best` when none is recorded yet, when the recorded one no longer
+/// exists, or when its success rate is higher (a tie keeps the earlier one); the file is
+/// written beside, fsynced and renamed over. Returns the record when it became the best,
+/// `None` when it did not or when no selection split was evaluated.
+pub fn record_evaluation(
+    run_dir: &Path,
+    checkpoint: &Path,
+    step: i64,
+    summaries: &[(String, Summary)],
+) -> Result<Option<BestCheckpoint>> {
+    let Some((split, summary)) = SELECTION_SPLITS
+        .iter()
+        .find_map(|want| summaries.iter().find(|(split, s)| split == want && s.episodes > 0 && s.sr.is_finite()))
+    else {
+        return Ok(None);
+    };
+    let root = run_dir.join("checkpoints");
+    let name = checkpoint.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    if name.is_empty() || !root.join(&name).is_dir() {
+        return Err(Error::Checkpoint {
+            path: checkpoint.to_path_buf(),
+            message: format!("not a checkpoint of {}", run_dir.display()),
+        });
+    }
+    let current = read_best_in(&root).unwrap_or_else(|e| {
+        tracing::warn!(error = %e, "the record of the best checkpoint cannot be read: replaced");
+        None
+    });
+    if let Some(best) = current.filter(|b| root.join(&b.checkpoint).is_dir()) {
+        if best.checkpoint == name || summary.sr <= best.sr {
+            return Ok(None);
+        }
+    }
+    let best =
+        BestCheckpoint { checkpoint: name, step, split: split.clone(), episodes: summary.episodes, sr: summary.sr };
+    let bytes = serde_json::to_vec_pretty(&best)
+        .map_err(|e| Error::Checkpoint { path: root.join(BEST), message: e.to_string() })?;
+    let tmp = root.join(format!("{BEST}.tmp"));
+    write_synced(&tmp, &bytes)?;
+    let path = root.join(BEST);
+    std::fs::rename(&tmp, &path).map_err(io(&path))?;
+    sync(&root)?;
+    Ok(Some(best))
 }
 
 /// The checkpoint `checkpoints/latest` names in a run directory, if any. Where a crash
@@ -625,6 +753,102 @@ mod tests {
             assert!(kept <= 3, "older checkpoints are pruned ({kept} left)");
         }
         assert!(boundaries >= 10, "every step of a save was tried ({boundaries})");
+    }
+
+    /// The directories of `checkpoints/`, by name.
+    fn dirs(run: &Path) -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
+            .expect("dir")
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().is_dir())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .collect();
+        names.sort();
+        names
+    }
+
+    fn evaluated(split: &str, sr: f64) -> (String, Summary) {
+        (split.to_string(), Summary { episodes: 10, sr, ..Summary::default() })
+    }
+
+    #[test]
+    fn pruning_keeps_the_newest_k_the_best_and_latest() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let run = tmp.path();
+        let (vs, opt) = store();
+        let save = |step: i64, keep: usize| {
+            let faults = Faults { fault: None, step: 0 };
+            save_with_faults(run, step, &vs, &opt, &state(step), &[], Some(keep), faults).expect("save")
+        };
+        let names = |steps: &[i64]| steps.iter().map(|s| format!("step-{s:07}")).collect::<Vec<_>>();
+        for step in 1..=3 {
+            save(step, 3);
+        }
+        // step 2 evaluates best; at step 3 val_unseen counts, not val_seen
+        let best = record_evaluation(run, &step_dir(run, 2), 2, &[evaluated("val_unseen", 40.0)]).expect("records");
+        assert_eq!(best.map(|b| (b.checkpoint, b.step)), Some(("step-0000002".to_string(), 2)));
+        let worse = [evaluated("val_seen", 90.0), evaluated("val_unseen", 30.0)];
+        assert_eq!(record_evaluation(run, &step_dir(run, 3), 3, &worse).expect("records"), None);
+        let tie = [evaluated("val_unseen", 40.0)];
+        assert_eq!(
+            record_evaluation(run, &step_dir(run, 3), 3, &tie).expect("records"),
+            None,
+            "a tie keeps the earlier"
+        );
+        assert_eq!(read_best(run).expect("reads").map(|b| b.sr), Some(40.0));
+        // the old best stays however many newer ones come
+        for step in 4..=9 {
+            save(step, 3);
+        }
+        assert_eq!(dirs(run), names(&[2, 7, 8, 9]));
+        assert_eq!(loadable_step_of(run), 9);
+        // a better one takes its place, and the old best goes at the next save
+        let better = record_evaluation(run, &step_dir(run, 9), 9, &[evaluated("val_unseen", 50.0)]).expect("records");
+        assert_eq!(better.map(|b| b.checkpoint), Some("step-0000009".to_string()));
+        save(10, 3);
+        assert_eq!(dirs(run), names(&[8, 9, 10]));
+        // K = 1: the newest (latest) and the best
+        save(11, 1);
+        assert_eq!(dirs(run), names(&[9, 11]));
+        // what a crash left of a pruned directory goes; a checkpoint being written stays
+        std::fs::create_dir_all(run.join("checkpoints/step-0000005.pruned")).expect("mkdir");
+        std::fs::create_dir_all(run.join("checkpoints/step-0000012.partial")).expect("mkdir");
+        save(13, 1);
+        assert_eq!(dirs(run), vec!["step-0000009".to_string(), "step-0000012.partial".into(), "step-0000013".into()]);
+        // the checkpoint `latest` names is kept even where it is not among the newest
+        for step in 20..=22 {
+            save(step, 5);
+        }
+        prune(&run.join("checkpoints"), "step-0000020", 1).expect("prunes");
+        assert_eq!(
+            dirs(run),
+            vec![
+                "step-0000009".to_string(),
+                "step-0000012.partial".into(),
+                "step-0000020".into(),
+                "step-0000022".into()
+            ]
+        );
+        // an unreadable record of the best protects every checkpoint; a new evaluation replaces it
+        std::fs::write(run.join("checkpoints").join(BEST), "{").expect("write");
+        assert!(read_best(run).expect_err("damaged").to_string().contains("best"));
+        save(23, 1);
+        assert_eq!(dirs(run).len(), 5);
+        assert!(record_evaluation(run, &step_dir(run, 23), 23, &[evaluated("val_seen", 1.0)])
+            .expect("records")
+            .is_some());
+        save(24, 1);
+        assert_eq!(dirs(run), vec!["step-0000012.partial".to_string(), "step-0000023".into(), "step-0000024".into()]);
+        // an evaluation of a directory that is not a checkpoint of the run is refused; none of a
+        // selection split records nothing
+        let elsewhere = tmp.path().join("elsewhere");
+        assert!(record_evaluation(run, &elsewhere, 1, &[evaluated("val_seen", 99.0)]).is_err());
+        assert_eq!(record_evaluation(run, &step_dir(run, 24), 24, &[evaluated("train", 99.0)]).expect("ok"), None);
+    }
+
+    /// The step of the checkpoint `latest` names (its state alone).
+    fn loadable_step_of(run: &Path) -> i64 {
+        read_state(&latest_checkpoint(run).expect("latest")).expect("state").step
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod curves;
 pub mod error;
 pub mod export;
 pub mod identity;
+pub mod jsonl;
 pub mod metrics;
 pub mod online;
 pub mod optim;

@@ -62,6 +62,11 @@ pub struct OnlineConfig {
     pub publish_every: u64,
     /// Checkpoint every this many steps (0: only at the end).
     pub checkpoint_every: u64,
+    /// Checkpoints kept in the run directory besides the best one by periodic validation
+    /// SR (`checkpoints/best`): the newest this many, at least 1. A file written before
+    /// this setting existed gets the default.
+    #[serde(default = "default_keep_checkpoints")]
+    pub keep_checkpoints: usize,
     /// Evaluate every this many steps (0: only at the end).
     pub eval_every: u64,
     /// Episodes per split of the final evaluation (all when `None`).
@@ -151,6 +156,12 @@ impl OnlineConfig {
         if self.batch_size == 0 {
             return Err(Error::Config("online batch_size must be at least 1".into()));
         }
+        if self.keep_checkpoints == 0 {
+            return Err(Error::Config(
+                "online keep_checkpoints must be at least 1 (the newest checkpoint is what a resume starts from)"
+                    .into(),
+            ));
+        }
         if !(0.0..1.0).contains(&self.demo_share) {
             return Err(Error::Config(format!(
                 "online demo_share must be in [0, 1) (the rest of a batch comes from replay), got {}",
@@ -175,6 +186,7 @@ impl Default for OnlineConfig {
             target_entropy_fraction: 0.1,
             publish_every: 5,
             checkpoint_every: 100,
+            keep_checkpoints: default_keep_checkpoints(),
             eval_every: 50,
             eval_episodes: None,
             periodic_eval_episodes: default_periodic_eval_episodes(),
@@ -233,9 +245,6 @@ pub fn read_online_state(dir: &Path) -> Result<OnlineState> {
     serde_json::from_slice(&bytes)
         .map_err(|e| Error::Checkpoint { path: dir.to_path_buf(), message: format!("{ONLINE_STATE}: {e}") })
 }
-
-/// Online checkpoints kept in a run directory (the newest ones).
-pub const KEPT_CHECKPOINTS: usize = 2;
 
 /// `online.json` of an online checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -653,7 +662,7 @@ impl OnlineTrainer {
 
     /// Writes an online checkpoint (loadable by `eval`, `export` and a resume) into
     /// `run_dir` atomically, `online.json` inside it, keeping the newest
-    /// [`KEPT_CHECKPOINTS`]; returns its directory.
+    /// [`OnlineConfig::keep_checkpoints`] and the best one; returns its directory.
     pub fn save(&self, run_dir: &Path) -> Result<std::path::PathBuf> {
         let mut state = self.state.clone();
         state.step = self.step as i64;
@@ -678,7 +687,7 @@ impl OnlineTrainer {
             &self.optimizer,
             &state,
             &stages,
-            Some(KEPT_CHECKPOINTS),
+            Some(self.config.keep_checkpoints),
         )
     }
 }
@@ -693,6 +702,10 @@ impl OnlineConfig {
 
 fn default_periodic_eval_episodes() -> usize {
     200
+}
+
+fn default_keep_checkpoints() -> usize {
+    checkpoint::DEFAULT_KEPT_CHECKPOINTS
 }
 
 /// The `n` expert trajectories of the train split with the highest returns, as offline

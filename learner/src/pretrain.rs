@@ -80,6 +80,10 @@ pub struct Pretrainer {
     /// Return that evaluation rollouts are conditioned on (the best outcome return of the
     /// train demonstrations, see `vlngpt_common::returns`).
     pub target_return: f32,
+    /// Checkpoints kept in the run directory besides the best one (the newest this many, at
+    /// least 1; [`checkpoint::DEFAULT_KEPT_CHECKPOINTS`] unless set). Not a training setting:
+    /// not saved, so a resumed run takes the one it is given.
+    pub keep_checkpoints: usize,
 }
 
 impl std::fmt::Debug for Pretrainer {
@@ -248,6 +252,7 @@ impl Pretrainer {
             features: Arc::new(features),
             device,
             target_return,
+            keep_checkpoints: checkpoint::DEFAULT_KEPT_CHECKPOINTS,
         })
     }
 
@@ -530,7 +535,8 @@ impl Pretrainer {
     }
 
     /// Writes the checkpoint of the current step into `run_dir` atomically and points
-    /// `checkpoints/latest` at it; returns its directory.
+    /// `checkpoints/latest` at it, keeping the newest [`Pretrainer::keep_checkpoints`] and
+    /// the best one; returns its directory.
     pub fn save_in_run(&self, run_dir: &Path) -> Result<PathBuf> {
         checkpoint::save_in_run(
             run_dir,
@@ -539,7 +545,7 @@ impl Pretrainer {
             &self.optimizer,
             &self.checkpoint_state(),
             &[self.pretrain_state().to_stage_file()?],
-            None,
+            Some(self.keep_checkpoints),
         )
     }
 
@@ -566,6 +572,8 @@ impl Pretrainer {
 
     /// Trains to `config.iterations`, evaluating SAP accuracy every `eval_every` steps and
     /// greedy rollouts at the end; writes `metrics.jsonl` and checkpoints under `run_dir`.
+    /// The lines of `metrics.jsonl` past the step the run starts at (left by a run stopped
+    /// after its last checkpoint) are dropped first, so each step is logged once.
     pub fn run(&mut self, run_dir: &Path, progress: bool) -> Result<EvalRecord> {
         self.run_until(run_dir, progress, &std::sync::atomic::AtomicBool::new(false))
     }
@@ -579,6 +587,7 @@ impl Pretrainer {
     ) -> Result<EvalRecord> {
         std::fs::create_dir_all(run_dir).map_err(|source| Error::Io { path: run_dir.to_path_buf(), source })?;
         let metrics_path = run_dir.join("metrics.jsonl");
+        crate::jsonl::drop_steps_after(&metrics_path, self.optimizer.step)?;
         let mut metrics = std::fs::OpenOptions::new()
             .create(true)
             .append(true)

@@ -7,7 +7,10 @@
 //! all shards. Every `publish_every` steps a new version goes out; checkpoints and
 //! evaluations are periodic; metrics go to `metrics.jsonl` / `eval.jsonl` in the run
 //! directory and to `/metrics`. Cancelling the token stops training at the next step and
-//! leaves a resumable checkpoint.
+//! leaves a resumable checkpoint. The run directory keeps the newest
+//! `keep_checkpoints` checkpoints and the best one by periodic validation SR (an
+//! evaluation at a checkpoint's step, `checkpoints/best`); a resumed run first drops the
+//! log lines written after its checkpoint, so each step is logged once.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -155,17 +158,23 @@ fn log_evaluation(
     )
 }
 
+/// Evaluations per split: the whole set and the periodic subset.
+type Evaluations = (Vec<(String, Summary)>, Vec<(String, Summary)>);
+
 /// The final evaluation (`eval_episodes` per split): predictions and per-episode metrics
 /// written beside the checkpoint's run directory, a line of `eval.jsonl` for the whole
 /// set and one for the periodic subset (its first episodes, so the curves end here).
-fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summary)>> {
+/// Returns the summaries of both.
+fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Evaluations> {
     let mut out = Vec::new();
+    let mut subsets = Vec::new();
     let n = trainer.config().periodic_limit();
     for split in trainer.eval_splits() {
         if let Some((summary, result)) = trainer.evaluate(&split, trainer.config().eval_episodes)? {
             let subset = Summary::from_episodes(result.metrics.iter().take(n));
             if summary.episodes >= subset.episodes && subset.episodes > 0 {
                 log_evaluation(trainer, run_dir, &split, &subset, true)?;
+                subsets.push((split.clone(), subset));
             }
             log_evaluation(trainer, run_dir, &split, &summary, false)?;
             let preds = run_dir.join(format!("{split}_preds.json"));
@@ -175,7 +184,16 @@ fn evaluate(trainer: &OnlineTrainer, run_dir: &Path) -> Result<Vec<(String, Summ
             out.push((split, summary));
         }
     }
-    Ok(out)
+    Ok((out, subsets))
+}
+
+/// Records a periodic-subset evaluation of the checkpoint `dir` of `step` (the measure
+/// every point of the curves shares) as the run's best when it beats the recorded one.
+fn note_evaluation(run_dir: &Path, dir: &Path, step: u64, summaries: &[(String, Summary)]) -> Result<()> {
+    if let Some(best) = crate::checkpoint::record_evaluation(run_dir, dir, step as i64, summaries)? {
+        tracing::info!(step, checkpoint = %best.checkpoint, split = %best.split, sr = best.sr, "best checkpoint so far");
+    }
+    Ok(())
 }
 
 /// Runs the learner until its iterations are done or `cancel` fires.
@@ -222,6 +240,13 @@ pub async fn run(
     })
     .await
     .map_err(|e| Error::Task { what: "trainer setup", reason: e.to_string() })??;
+    // the lines a run stopped after its last checkpoint logged past it go, and so do the
+    // evaluations this run makes again: of the initial weights at step 0, the final one at
+    // the last step
+    let (start, iterations) = (trainer.step(), trainer.config().iterations);
+    let evaluates_again = (start == 0 && trainer.config().eval_every > 0 && iterations > 0) || start >= iterations;
+    crate::jsonl::drop_steps_after(&config.run_dir.join("metrics.jsonl"), start as i64)?;
+    crate::jsonl::drop_steps_after(&config.run_dir.join("eval.jsonl"), start as i64 - i64::from(evaluates_again))?;
 
     let metrics = LearnerMetrics::new();
     let server_security = config.security.server(&metrics.registry).map_err(|e| Error::Config(e.to_string()))?;
@@ -281,6 +306,13 @@ pub async fn run(
             while !cancel.is_cancelled() && !stop.load(Ordering::Relaxed) {
                 let (batch, errors) = shards.sample(batch_size, sampler, shared.version(), lag, wait).await;
                 metrics.replay_size.set(shards.known_size() as i64);
+                metrics.replay_shard_errors.inc_by(errors.len() as u64);
+                let skipped =
+                    errors.iter().filter_map(vlngpt_replay::Error::endpoint).collect::<std::collections::BTreeSet<_>>();
+                if skipped.len() as i64 != metrics.replay_shards_skipped.get() {
+                    tracing::warn!(skipped = ?skipped, "replay shards skipped by sampling (failed or timed out)");
+                }
+                metrics.replay_shards_skipped.set(skipped.len() as i64);
                 for e in &errors {
                     tracing::debug!(error = %e, "sample failed on a shard");
                 }
@@ -412,6 +444,9 @@ pub async fn run(
                 for (split, s) in &summaries {
                     tracing::info!(step, %split, sr = s.sr, spl = s.spl, "evaluation");
                 }
+                if let Some((_, dir)) = last_saved.as_ref().filter(|(saved, _)| *saved == step) {
+                    note_evaluation(&run_dir, dir, step, &summaries)?;
+                }
             }
         }
         bar.finish_and_clear();
@@ -421,7 +456,13 @@ pub async fn run(
             Some((step, dir)) if step == trainer.step() => dir,
             _ => trainer.save(&run_dir)?,
         };
-        let summaries = if interrupted { Vec::new() } else { evaluate(&trainer, &run_dir)? };
+        let summaries = if interrupted {
+            Vec::new()
+        } else {
+            let (summaries, subsets) = evaluate(&trainer, &run_dir)?;
+            note_evaluation(&run_dir, &checkpoint, trainer.step(), &subsets)?;
+            summaries
+        };
         Ok(LearnerOutcome {
             steps: trainer.step(),
             version: trainer.version(),

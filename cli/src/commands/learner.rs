@@ -83,6 +83,11 @@ pub struct OnlineArgs {
     /// Checkpoint every N steps.
     #[arg(long = "online-checkpoint-every", default_value_t = OnlineConfig::default().checkpoint_every)]
     pub checkpoint_every: u64,
+    /// Checkpoints kept in the run directory: the newest K, with the best one by periodic
+    /// validation SR (`checkpoints/best`) and the one `checkpoints/latest` names (at least
+    /// 1; `vlngpt local` keeps as many of its pre-training's).
+    #[arg(long, value_name = "K", default_value_t = OnlineConfig::default().keep_checkpoints, value_parser = super::parse_keep_checkpoints)]
+    pub keep_checkpoints: usize,
     /// Evaluate every N steps on the first `--periodic-eval-episodes` of each validation
     /// split, and once before the first step (0: only the final evaluation).
     #[arg(long = "online-eval-every", default_value_t = OnlineConfig::default().eval_every)]
@@ -128,6 +133,7 @@ impl OnlineArgs {
             seed_trajectories: self.seed_trajectories,
             half_weights: self.half_weights,
             checkpoint_every: self.checkpoint_every,
+            keep_checkpoints: self.keep_checkpoints,
             eval_every: self.eval_every,
             periodic_eval_episodes: self.periodic_eval_episodes,
             odt_weight: self.odt_weight,

@@ -146,6 +146,7 @@ fn pretrain_stage(
             Pretrainer::new(data, texts.clone(), identity, asked, vlngpt_common::sim::SimConfig::default(), device)?
         }
     };
+    trainer.keep_checkpoints = args.online.keep_checkpoints;
     trainer.run_until(&dir, true, stop)?;
     if trainer.step() < trainer.config.iterations {
         return Ok(None);
@@ -168,6 +169,7 @@ fn pretrain_stage(
             rows.push((split.to_string(), s));
         }
     }
+    super::pretrain::record_final_evaluation(&dir, trainer.step(), &rows)?;
     // the language-blind control: the same checkpoint with every instruction zeroed
     let r = trainer.rollouts("val_unseen", args.online.eval_episodes, true)?;
     if !r.metrics.is_empty() {

@@ -172,6 +172,16 @@ impl DataArgs {
     }
 }
 
+/// Parses `--keep-checkpoints K`: a whole number of at least 1 (the newest checkpoint is
+/// what a resume starts from).
+pub fn parse_keep_checkpoints(value: &str) -> Result<usize, String> {
+    match value.trim().parse::<usize>() {
+        Ok(0) => Err("must be at least 1: the newest checkpoint is what a resume starts from".into()),
+        Ok(k) => Ok(k),
+        Err(_) => Err(format!("expected a whole number of checkpoints (at least 1), not '{value}'")),
+    }
+}
+
 /// Writes a metrics JSON file: split, summary and per-episode metrics.
 pub fn write_metrics(
     path: &Path,

@@ -212,6 +212,11 @@ pub struct PretrainArgs {
     /// Steps between checkpoints (0: only at the end).
     #[arg(long, default_value_t = 0)]
     pub checkpoint_every: i64,
+    /// Checkpoints kept in the run directory: the newest K, with the best one by
+    /// validation SR (`checkpoints/best`, measured at the end) and the one
+    /// `checkpoints/latest` names (at least 1).
+    #[arg(long, value_name = "K", default_value_t = vlngpt_learner::checkpoint::DEFAULT_KEPT_CHECKPOINTS, value_parser = super::parse_keep_checkpoints)]
+    pub keep_checkpoints: usize,
     /// Run directory.
     #[arg(long, default_value = "runs/pretrain")]
     pub run_dir: PathBuf,
@@ -289,6 +294,17 @@ pub fn warn_settings_not_taken(
     }
 }
 
+/// Records the rollouts at the end of a pre-training (`rows`, per split) as the validation
+/// SR of its final checkpoint (the one `checkpoints/latest` in `run_dir` names, of `step`),
+/// which becomes `checkpoints/best` when it beats the recorded one.
+pub fn record_final_evaluation(run_dir: &std::path::Path, step: i64, rows: &[(String, Summary)]) -> anyhow::Result<()> {
+    let checkpoint = vlngpt_learner::pretrain::latest_checkpoint(run_dir)
+        .with_context(|| format!("pre-training left no checkpoint in {}", run_dir.display()))?;
+    vlngpt_learner::checkpoint::record_evaluation(run_dir, &checkpoint, step, rows)
+        .with_context(|| format!("recording the evaluation of {}", checkpoint.display()))?;
+    Ok(())
+}
+
 /// Runs the command.
 pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
@@ -339,6 +355,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         "pre-training {:?} preset ({} layers, {} wide) on {} for {} steps, device {device:?}",
         run.config.preset, run.policy.n_layer, run.policy.n_embd, data.name, run.config.iterations
     );
+    run.keep_checkpoints = args.keep_checkpoints;
     let record = run.run(&args.run_dir, true)?;
     let train_seconds = started.elapsed().as_secs_f64();
     let mut rows = Vec::new();
@@ -368,6 +385,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<ExitCode> {
         println!("SAP accuracy {split}: {acc:.2}%");
     }
     print!("{}", format_table(&rows));
+    record_final_evaluation(&args.run_dir, run.step(), &rows)?;
     summary.insert("train_seconds".into(), serde_json::json!(train_seconds));
     summary.insert("step".into(), serde_json::json!(run.step()));
     write_json(&args.run_dir.join("summary.json"), &summary)?;
