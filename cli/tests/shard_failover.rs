@@ -95,9 +95,14 @@ async fn grpc_status(endpoint: &str) -> Option<i32> {
 
 /// The status line and body of `GET /healthz`.
 fn healthz(port: u16) -> String {
+    get(port, "/healthz")
+}
+
+/// The status line and body of `GET <path>` on the metrics port.
+fn get(port: u16, path: &str) -> String {
     let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) else { return String::new() };
     let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
-    let _ = s.write_all(b"GET /healthz HTTP/1.0\r\nHost: localhost\r\n\r\n");
+    let _ = write!(s, "GET {path} HTTP/1.0\r\nHost: localhost\r\n\r\n");
     let mut body = String::new();
     let _ = s.read_to_string(&mut body);
     body
@@ -235,6 +240,8 @@ async fn a_dead_shard_and_a_full_disk_leave_the_fleet_inserting_and_lose_nothing
     assert!(unhealthy, "the full shard stayed SERVING; its log:\n{}", tail(&shards[1].log));
     let page = healthz(metrics_ports[1]);
     assert!(page.contains("503") && page.contains("not writable"), "{page}");
+    let live = get(metrics_ports[1], "/livez");
+    assert!(live.contains("200"), "liveness stays up while the disk is full: {live}");
     let (full, secs) = acks_during(root, Duration::from_secs(4)).await;
     let rate_full = total(&full) as f64 / secs;
     for e in [&endpoints[0], &endpoints[2]] {

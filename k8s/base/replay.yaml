@@ -8,6 +8,8 @@ metadata:
     app.kubernetes.io/component: replay
 spec:
   clusterIP: None
+  # a shard that cannot write (not ready) still serves samples and must stay resolvable
+  publishNotReadyAddresses: true
   selector:
     app.kubernetes.io/name: vlngpt
     app.kubernetes.io/component: replay
@@ -87,9 +89,11 @@ spec:
               path: /healthz
               port: metrics
             periodSeconds: 5
+          # a full or read-only disk makes /healthz 503 (not ready, still sampled from);
+          # restarting would not free the disk, so liveness asks /livez
           livenessProbe:
             httpGet:
-              path: /healthz
+              path: /livez
               port: metrics
             initialDelaySeconds: 10
             periodSeconds: 10

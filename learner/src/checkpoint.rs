@@ -394,7 +394,11 @@ fn save_with_faults(
     sync(&root)?;
     if let Some(keep) = keep {
         faults.boundary("remove older checkpoints")?;
-        prune(&root, &file_name, keep.max(1))?;
+        // the new checkpoint is complete and named by `latest`: a checkpoint that cannot be
+        // removed now costs disk, not the save
+        if let Err(e) = prune(&root, &file_name, keep.max(1)) {
+            tracing::warn!(error = %e, "older checkpoints not removed");
+        }
     }
     Ok(dir)
 }

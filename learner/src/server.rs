@@ -284,8 +284,10 @@ pub async fn run(
         };
         let writer =
             InsertWriter::start(&config.replay, 256, config.rpc_timeout, &client_security, cancel.child_token())?;
+        // pinned to each one's first-choice shard: seeding again after a restart then meets
+        // the earlier copies' watermarks instead of storing them on another shard
         for r in &records {
-            writer.send(r).await?;
+            writer.send_pinned(r).await?;
         }
         let all = writer.drain(Duration::from_secs(120)).await;
         tracing::info!(trajectories = records.len(), acknowledged = all, "replay seeded with expert trajectories");

@@ -1,6 +1,7 @@
 //! The HTTP side every vlngpt process serves next to its gRPC port: `/metrics`
-//! (Prometheus text format) and `/healthz` (200 while the process is healthy, 503 with the
-//! reason while it is not, for HTTP probes).
+//! (Prometheus text format), `/healthz` (200 while the process is healthy, 503 with the
+//! reason while it is not: readiness) and `/livez` (200 while the process runs: liveness,
+//! so a shard whose disk is full is taken out of rotation, not restarted in a loop).
 
 use axum::http::{header, StatusCode};
 use axum::response::IntoResponse;
@@ -68,6 +69,7 @@ pub async fn serve_metrics_with_health(
                 async move { ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], body) }
             }),
         )
+        .route("/livez", get(|| async { (StatusCode::OK, "ok").into_response() }))
         .route(
             "/healthz",
             get(move || {

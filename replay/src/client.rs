@@ -340,7 +340,7 @@ pub struct WriterStats {
     pub pending: AtomicU64,
     /// Refused by a shard (invalid, or a retry whose state it cannot tell) and dropped.
     pub refused: AtomicU64,
-    /// Trajectories sent to another shard than their first choice, which was unhealthy.
+    /// Trajectories sent to another shard than their first choice (unhealthy or full).
     pub rerouted: AtomicU64,
     /// Time from [`InsertWriter::send`] to the shard's acknowledgement.
     pub ack_latency: crate::latency::LatencyHistogram,
@@ -382,6 +382,9 @@ impl ShardHealth {
 
 /// Most unacknowledged inserts per shard stream.
 pub const MAX_IN_FLIGHT: usize = 256;
+
+/// How often a `send` that waits for room looks at the shards' health again.
+pub const REROUTE_EVERY: Duration = Duration::from_millis(100);
 
 /// A shard that has acknowledged nothing for this long while inserts wait on it counts
 /// as unhealthy (hung, or held by its rate limiter) until it acknowledges again.
@@ -457,9 +460,22 @@ impl InsertWriter {
     }
 
     /// Queues a trajectory for the first healthy shard in its order ([`shard_order`]) whose
-    /// queue has room; when every healthy queue is full it waits on the first healthy one
-    /// (or, with none healthy, on its first choice).
+    /// queue has room. When every healthy queue is full (or no shard is healthy) it waits
+    /// for room in any of them, routing again every [`REROUTE_EVERY`] as health changes.
     pub async fn send(&self, record: &TrajectoryRecord) -> Result<()> {
+        self.queue(record, true).await
+    }
+
+    /// Queues a trajectory for its first-choice shard only, whatever its health, waiting
+    /// while that queue is full: for trajectories sent again after a restart of their
+    /// sender (the learner's demonstrations), which must meet their earlier copy's
+    /// watermark on the same shard.
+    pub async fn send_pinned(&self, record: &TrajectoryRecord) -> Result<()> {
+        self.queue(record, false).await
+    }
+
+    async fn queue(&self, record: &TrajectoryRecord, fail_over: bool) -> Result<()> {
+        let stopped = || Error::Transport("the insert writer has stopped".into());
         let order = shard_order(record.episode_id, self.queues.len());
         let req = pb::InsertRequest {
             schema_version: SCHEMA_VERSION,
@@ -470,23 +486,38 @@ impl InsertWriter {
         };
         self.stats.pending.fetch_add(1, Ordering::Relaxed);
         let mut item = (req, std::time::Instant::now());
-        let healthy: Vec<usize> = order.iter().copied().filter(|&i| self.health[i].is_healthy()).collect();
-        for &i in &healthy {
-            match self.queues[i].try_send(item) {
-                Ok(()) => {
-                    if i != order[0] && !self.health[order[0]].is_healthy() {
-                        self.stats.rerouted.fetch_add(1, Ordering::Relaxed);
+        loop {
+            let healthy: Vec<usize> = if fail_over {
+                order.iter().copied().filter(|&i| self.health[i].is_healthy()).collect()
+            } else {
+                vec![order[0]]
+            };
+            for &i in &healthy {
+                match self.queues[i].try_send(item) {
+                    Ok(()) => {
+                        if i != order[0] {
+                            self.stats.rerouted.fetch_add(1, Ordering::Relaxed);
+                        }
+                        return Ok(());
                     }
-                    return Ok(());
-                }
-                Err(mpsc::error::TrySendError::Full(back)) => item = back,
-                Err(mpsc::error::TrySendError::Closed(_)) => {
-                    return Err(Error::Transport("the insert writer has stopped".into()))
+                    Err(mpsc::error::TrySendError::Full(back)) => item = back,
+                    Err(mpsc::error::TrySendError::Closed(_)) => return Err(stopped()),
                 }
             }
+            let candidates = if healthy.is_empty() { order.clone() } else { healthy };
+            let room = futures::future::select_all(candidates.iter().map(|&i| Box::pin(self.queues[i].reserve())));
+            tokio::select! {
+                (permit, index, _) = room => {
+                    let permit = permit.map_err(|_| stopped())?;
+                    if candidates[index] != order[0] {
+                        self.stats.rerouted.fetch_add(1, Ordering::Relaxed);
+                    }
+                    permit.send(item);
+                    return Ok(());
+                }
+                _ = tokio::time::sleep(REROUTE_EVERY) => {}
+            }
         }
-        let target = healthy.first().copied().unwrap_or(order[0]);
-        self.queues[target].send(item).await.map_err(|_| Error::Transport("the insert writer has stopped".into()))
     }
 
     /// Waits until everything queued so far is acknowledged, or `timeout` passes; returns
@@ -533,6 +564,28 @@ impl ShardLink {
     }
 }
 
+/// Whether an insert stream's final status leaves its unacknowledged inserts certainly not
+/// stored (the shard says so in [`crate::service::OUTCOME_KEY`]); otherwise a resend
+/// must be marked as a retry.
+fn certainly_not_stored(status: &tonic::Status) -> bool {
+    status.metadata().get(crate::service::OUTCOME_KEY).is_some_and(|v| v.as_bytes() == b"not-stored")
+}
+
+/// Marks the first `sent` unacknowledged inserts as possibly stored, unless `status` says
+/// none of them is.
+fn note_outcome(
+    unacked: &mut VecDeque<(pb::InsertRequest, std::time::Instant)>,
+    sent: usize,
+    status: Option<&tonic::Status>,
+) {
+    if status.is_some_and(certainly_not_stored) {
+        return;
+    }
+    for (req, _) in unacked.iter_mut().take(sent) {
+        req.retry = true;
+    }
+}
+
 async fn shard_writer(
     link: ShardLink,
     mut queue: mpsc::Receiver<(pb::InsertRequest, std::time::Instant)>,
@@ -541,6 +594,7 @@ async fn shard_writer(
     cancel: CancellationToken,
 ) {
     let endpoint = link.endpoint.clone();
+    // in order; `retry` is set on those that may have reached the shard before
     let mut unacked: VecDeque<(pb::InsertRequest, std::time::Instant)> = VecDeque::new();
     let mut backoff = Duration::from_millis(50);
     let mut queue_open = true;
@@ -561,16 +615,23 @@ async fn shard_writer(
                 continue;
             }
         }
-        let (tx, rx) = mpsc::channel::<pb::InsertRequest>(MAX_IN_FLIGHT);
-        // what was sent before and is resent now is marked as a retry
-        for (req, _) in unacked.iter_mut() {
-            req.retry = true;
+        if unacked.is_empty() && queue_open {
+            // open a stream only when there is something to send
+            tokio::select! {
+                next = queue.recv() => match next {
+                    Some(item) => unacked.push_back(item),
+                    None => return,
+                },
+                _ = cancel.cancelled() => return,
+            }
         }
+        let (tx, rx) = mpsc::channel::<pb::InsertRequest>(MAX_IN_FLIGHT);
         for (req, _) in &unacked {
             if tx.try_send(req.clone()).is_err() {
                 break;
             }
         }
+        let mut sent = unacked.len().min(MAX_IN_FLIGHT);
         let mut c = link.client.clone();
         let opened = tokio::select! {
             r = c.insert(ReceiverStream::new(rx)) => r,
@@ -579,6 +640,7 @@ async fn shard_writer(
         let mut acks = match opened {
             Ok(r) => r.into_inner(),
             Err(status) => {
+                note_outcome(&mut unacked, sent, Some(&status));
                 link.health.set(false, "insert stream failed to open");
                 tracing::warn!(%endpoint, %status, backoff_ms = backoff.as_millis() as u64, "replay insert stream failed; retrying");
                 stats.reconnects.fetch_add(1, Ordering::Relaxed);
@@ -590,7 +652,6 @@ async fn shard_writer(
                 continue;
             }
         };
-        let mut sent = unacked.len().min(MAX_IN_FLIGHT);
         let mut last_ack = tokio::time::Instant::now();
         let failure = loop {
             let stalled = !unacked.is_empty() && last_ack.elapsed() >= STALL;
@@ -605,7 +666,7 @@ async fn shard_writer(
                         }
                         unacked.push_back((req.clone(), queued));
                         if tx.send(req).await.is_err() {
-                            break Some("request stream closed".to_string());
+                            break Some(tonic::Status::unavailable("request stream closed"));
                         }
                         sent += 1;
                     }
@@ -625,8 +686,13 @@ async fn shard_writer(
                             if let Some((_, queued)) = unacked.remove(pos) {
                                 stats.ack_latency.record(queued.elapsed());
                             }
+                            sent = sent.saturating_sub(1);
                             stats.pending.fetch_sub(1, Ordering::Relaxed);
-                            if ack.stored {
+                            if !ack.refused.is_empty() {
+                                // never stored, and sending it again would be refused again
+                                stats.refused.fetch_add(1, Ordering::Relaxed);
+                                tracing::error!(%endpoint, actor = %ack.actor_id, sequence = ack.sequence, reason = %ack.refused, "replay refused a trajectory; dropped");
+                            } else if ack.stored {
                                 stats.acked.fetch_add(1, Ordering::Relaxed);
                                 if let Some(log) = &ack_log {
                                     use std::io::Write;
@@ -641,7 +707,7 @@ async fn shard_writer(
                                 stats.duplicates.fetch_add(1, Ordering::Relaxed);
                             }
                         }
-                        // resend what did not fit into the stream's buffer at reconnect
+                        // send what did not fit into the stream's buffer when it opened
                         while sent < unacked.len() {
                             if tx.send(unacked[sent].0.clone()).await.is_err() {
                                 break;
@@ -652,7 +718,7 @@ async fn shard_writer(
                             return;
                         }
                     }
-                    Ok(None) => break Some("the shard closed the stream".to_string()),
+                    Ok(None) => break Some(tonic::Status::unavailable("the shard closed the stream")),
                     Err(status) if status.code() == tonic::Code::DeadlineExceeded && unacked.is_empty() => {
                         // the shard closes streams that stay idle; open a new one when there is data
                         tracing::debug!(%endpoint, %status, "idle insert stream closed by the shard");
@@ -662,6 +728,7 @@ async fn shard_writer(
                         if status.code() == tonic::Code::InvalidArgument || status.code() == tonic::Code::FailedPrecondition {
                             // the shard refuses the first unacknowledged insert: drop it, or it blocks the rest forever
                             if let Some((bad, _)) = unacked.pop_front() {
+                                sent = sent.saturating_sub(1);
                                 stats.pending.fetch_sub(1, Ordering::Relaxed);
                                 stats.refused.fetch_add(1, Ordering::Relaxed);
                                 tracing::error!(%endpoint, actor = %bad.actor_id, sequence = bad.sequence, %status, "replay refused a trajectory; dropped");
@@ -669,15 +736,16 @@ async fn shard_writer(
                         } else {
                             link.health.set(false, "insert stream broke");
                         }
-                        break Some(status.to_string());
+                        break Some(status);
                     }
                 },
                 _ = tokio::time::sleep_until(last_ack + STALL), if !unacked.is_empty() && !stalled => {}
                 _ = cancel.cancelled() => return,
             }
         };
-        if let Some(reason) = failure {
-            tracing::warn!(%endpoint, %reason, unacked = unacked.len(), "replay insert stream broke; reconnecting");
+        if let Some(status) = failure {
+            note_outcome(&mut unacked, sent, Some(&status));
+            tracing::warn!(%endpoint, %status, unacked = unacked.len(), "replay insert stream broke; reconnecting");
             stats.reconnects.fetch_add(1, Ordering::Relaxed);
             tokio::select! {
                 _ = tokio::time::sleep(backoff) => {}
@@ -717,6 +785,39 @@ mod tests {
             prop_assert!(s < n);
             prop_assert_eq!(s, shard_of(id, n));
         }
+    }
+
+    #[test]
+    fn resends_are_retries_unless_the_shard_said_nothing_was_stored() {
+        let req = |seq| pb::InsertRequest { sequence: seq, ..pb::InsertRequest::default() };
+        let mut unacked: VecDeque<_> = (1..=4).map(|s| (req(s), std::time::Instant::now())).collect();
+        let mut definite = tonic::Status::unavailable("insert not stored, retry later");
+        definite.metadata_mut().insert(crate::service::OUTCOME_KEY, "not-stored".parse().expect("ascii"));
+        note_outcome(&mut unacked, 3, Some(&definite));
+        assert!(unacked.iter().all(|(r, _)| !r.retry), "the shard said none is stored");
+        let mut unknown = tonic::Status::unavailable("could not be cut off");
+        unknown.metadata_mut().insert(crate::service::OUTCOME_KEY, "unknown".parse().expect("ascii"));
+        note_outcome(&mut unacked, 2, Some(&unknown));
+        note_outcome(&mut unacked, 3, Some(&tonic::Status::unavailable("connection reset")));
+        assert_eq!(
+            unacked.iter().map(|(r, _)| r.retry).collect::<Vec<_>>(),
+            [true, true, true, false],
+            "only what was sent"
+        );
+    }
+
+    #[test]
+    fn without_a_shard_its_episodes_spread_over_the_others() {
+        let mut moved = [0usize; 3];
+        for id in 0..30_000u64 {
+            let order = shard_order(id, 3);
+            assert_eq!(order.len(), 3);
+            if order[0] == 0 {
+                moved[order[1]] += 1;
+            }
+        }
+        assert_eq!(moved[0], 0);
+        assert!((4_000..6_000).contains(&moved[1]) && (4_000..6_000).contains(&moved[2]), "{moved:?}");
     }
 
     #[test]

@@ -86,9 +86,10 @@ fn default_max_streams_per_actor() -> usize {
 }
 
 /// Bytes one watermark entry can take in the JSON record: an actor id of at most
-/// `MAX_ID_LEN` bytes, each escaped to at most six, the quotes, a colon, two u64 in
-/// brackets and commas.
-const WATERMARK_ENTRY_BYTES: usize = 6 * vlngpt_proto::convert::MAX_ID_LEN + 48;
+/// `MAX_ID_LEN` bytes, each escaped to at most six, the quotes, a colon, the high
+/// sequence and the window's words (20 digits and a comma each) in brackets.
+const WATERMARK_ENTRY_BYTES: usize =
+    6 * vlngpt_proto::convert::MAX_ID_LEN + 32 + 21 * (crate::watermark::WINDOW as usize / 64);
 
 impl Default for ShardConfig {
     fn default() -> Self {
@@ -137,8 +138,8 @@ impl ShardConfig {
         if self.max_trajectory_bytes < 4096 {
             return Err(format!("max_trajectory_bytes must be at least 4096, got {}", self.max_trajectory_bytes));
         }
-        if self.insert_idle_timeout_ms == 0 {
-            return Err("insert_idle_timeout_ms must be positive".into());
+        if self.insert_idle_timeout_ms < 100 {
+            return Err(format!("insert_idle_timeout_ms must be at least 100, got {}", self.insert_idle_timeout_ms));
         }
         // the pruned map may grow by an eighth before it is cut back
         let most = self.max_watermarks + self.max_watermarks / 8;

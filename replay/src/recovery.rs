@@ -259,9 +259,11 @@ impl Judge {
         if self.voids.get(&item.segment).is_some_and(|&from| offset >= from) {
             return Verdict::Void;
         }
-        // logged in the order they were stored: a sequence the watermarks know is a
-        // retry written twice (possible only in logs of older versions)
-        if self.marks.get(&item.meta.actor_id).is_some_and(|w| w.seen(item.meta.sequence) != Seen::New) {
+        // logged in the order they were stored, each after the shard judged it new: only a
+        // sequence the watermarks know to be stored is a copy written twice. One below the
+        // window is kept: the shard stored it after forgetting its actor, and acknowledged
+        // it
+        if self.marks.get(&item.meta.actor_id).is_some_and(|w| w.seen(item.meta.sequence) == Seen::Stored) {
             self.duplicates += 1;
             return Verdict::Duplicate;
         }

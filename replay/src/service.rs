@@ -207,12 +207,11 @@ async fn throttle(shard: &Shard, items: &[(Item, Bytes)]) -> Result<(), Status> 
     Ok(())
 }
 
-/// What one committed batch of a stream gave: the acknowledgements, in order, how many
-/// stored something new, and the refusal that ends the stream, if one item was refused.
+/// What one committed batch of a stream gave: the acknowledgements, in order (a refused
+/// insert's says why), and how many stored something new.
 struct BatchAcks {
     acks: Vec<pb::InsertAck>,
     stored: usize,
-    refused: Option<Status>,
 }
 
 async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<BatchAcks, Status> {
@@ -244,10 +243,12 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<B
             worker.refresh_gauges(&store);
             if store.outcome_unknown() {
                 tracing::error!(error = %e, "replay log append failed and could not be cut off; batch refused");
-                Status::unavailable(format!(
+                let mut status = Status::unavailable(format!(
                     "insert failed and could not be cut off the log: {e}; it may be found after a restart, \
                      so retry it on this shard (its watermark then keeps it once)"
-                ))
+                ));
+                status.metadata_mut().insert(OUTCOME_KEY, tonic::metadata::MetadataValue::from_static("unknown"));
+                status
             } else {
                 tracing::error!(error = %e, "replay log append failed; batch not stored");
                 Status::unavailable(format!("insert not stored, retry later: {e}"))
@@ -259,32 +260,25 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<B
     .await
     .map_err(|e| Status::internal(format!("insert worker: {e}")))??;
     shard.changed.notify_waiters();
-    let mut out = BatchAcks { acks: Vec::with_capacity(outcomes.len()), stored: 0, refused: None };
+    let mut out = BatchAcks { acks: Vec::with_capacity(outcomes.len()), stored: 0 };
     for ((actor_id, sequence), outcome) in keys.into_iter().zip(outcomes) {
-        let stored = match outcome {
+        let (stored, refused) = match outcome {
             InsertOutcome::Stored => {
                 shard.metrics.inserts.inc();
                 out.stored += 1;
-                true
+                (true, String::new())
             }
             InsertOutcome::Duplicate => {
                 shard.metrics.duplicates.inc();
-                false
+                (false, String::new())
             }
-            InsertOutcome::Refused(refusal) => {
+            InsertOutcome::Refused(Refusal::Invalid(reason) | Refusal::Unknown(reason)) => {
                 shard.metrics.refused_inserts.inc();
-                out.refused = Some(match refusal {
-                    Refusal::Invalid(reason) => {
-                        Status::invalid_argument(format!("insert ({actor_id}, {sequence}): {reason}"))
-                    }
-                    Refusal::Unknown(reason) => {
-                        Status::failed_precondition(format!("insert ({actor_id}, {sequence}): {reason}"))
-                    }
-                });
-                break;
+                tracing::warn!(actor = %actor_id, sequence, %reason, "insert refused");
+                (false, reason)
             }
         };
-        out.acks.push(pb::InsertAck { schema_version: SCHEMA_VERSION, actor_id, sequence, stored, size });
+        out.acks.push(pb::InsertAck { schema_version: SCHEMA_VERSION, actor_id, sequence, stored, size, refused });
     }
     Ok(out)
 }
@@ -317,6 +311,21 @@ fn valid_prefix(batch: Vec<pb::InsertRequest>) -> (Vec<(Item, Bytes)>, Option<St
     (ok, None)
 }
 
+/// Trailer key of an insert stream's final status saying what became of the inserts it
+/// had not acknowledged: `not-stored` (none of them is kept: send them again as first
+/// attempts) or `unknown` (a failed write could not be cut off: send them again to this
+/// shard, as retries). A status without it (the connection broke) means unknown.
+pub const OUTCOME_KEY: &str = "vlngpt-insert-outcome";
+
+/// Marks a status the shard ends an insert stream with as leaving every unacknowledged
+/// insert not stored, unless it already says otherwise.
+fn definite(mut status: Status) -> Status {
+    if !status.metadata().contains_key(OUTCOME_KEY) {
+        status.metadata_mut().insert(OUTCOME_KEY, tonic::metadata::MetadataValue::from_static("not-stored"));
+    }
+    status
+}
+
 /// Limits of one insert stream, read once from the shard's configuration.
 struct StreamLimits {
     idle: Duration,
@@ -336,7 +345,7 @@ async fn insert_stream(
     }) {
         Ok(l) => l,
         Err(status) => {
-            let _ = tx.send(Err(status)).await;
+            let _ = tx.send(Err(definite(status))).await;
             return;
         }
     };
@@ -345,14 +354,16 @@ async fn insert_stream(
     let mut idle_since = tokio::time::Instant::now();
     loop {
         let first = tokio::select! {
+            // a message that arrives as the idle deadline passes is taken, not refused
+            biased;
             m = inbound.message() => m,
             _ = tokio::time::sleep_until(idle_since + limits.idle) => {
                 shard.metrics.idle_streams.inc();
                 tracing::info!(%peer, idle_ms = limits.idle.as_millis() as u64, "closing an idle insert stream");
-                let _ = tx.send(Err(Status::deadline_exceeded(format!(
+                let _ = tx.send(Err(definite(Status::deadline_exceeded(format!(
                     "insert stream idle (stored nothing new) for {} ms: closed (open a new one to insert again)",
                     limits.idle.as_millis()
-                )))).await;
+                ))))).await;
                 return;
             }
             _ = shard.cancel.cancelled() => return,
@@ -364,7 +375,7 @@ async fn insert_stream(
                 // undecodable or oversized messages, or a client that went away
                 shard.metrics.rejected.inc();
                 tracing::warn!(%peer, %status, "insert stream failed on receipt");
-                let _ = tx.send(Err(status)).await;
+                let _ = tx.send(Err(definite(status))).await;
                 return;
             }
         };
@@ -373,10 +384,10 @@ async fn insert_stream(
             tracing::warn!(%peer, actor = %batch[0].actor_id, limit = limits.per_actor,
                 "insert stream refused: that actor id holds every stream it may");
             let _ = tx
-                .send(Err(Status::resource_exhausted(format!(
+                .send(Err(definite(Status::resource_exhausted(format!(
                     "actor '{}' already holds {} insert streams on this shard (--max-streams-per-actor)",
                     batch[0].actor_id, limits.per_actor
-                ))))
+                )))))
                 .await;
             return;
         }
@@ -411,13 +422,9 @@ async fn insert_stream(
                             return;
                         }
                     }
-                    if let Some(refused) = done.refused {
-                        // before anything received after it
-                        error = Some(refused);
-                    }
                 }
                 Err(status) => {
-                    let _ = tx.send(Err(status)).await;
+                    let _ = tx.send(Err(definite(status))).await;
                     return;
                 }
             }
@@ -425,7 +432,7 @@ async fn insert_stream(
         if let Some(status) = error {
             shard.metrics.rejected.inc();
             tracing::warn!(%peer, %status, "rejected insert");
-            let _ = tx.send(Err(status)).await;
+            let _ = tx.send(Err(definite(status))).await;
             return;
         }
         if ended {
@@ -559,7 +566,9 @@ impl Replay for ReplayService {
         if open >= limit {
             self.shard.metrics.refused_streams.inc();
             tracing::warn!(%peer, limit, "insert stream refused: every slot is taken");
-            return Err(Status::resource_exhausted(format!("this shard already has {limit} insert streams open")));
+            return Err(definite(Status::resource_exhausted(format!(
+                "this shard already has {limit} insert streams open"
+            ))));
         }
         if let Some(addr) = addr {
             let taken = self
@@ -571,9 +580,9 @@ impl Replay for ReplayService {
             if !taken {
                 self.shard.metrics.refused_streams.inc();
                 tracing::warn!(%peer, limit = per_peer, "insert stream refused: that connection holds every stream it may");
-                return Err(Status::resource_exhausted(format!(
+                return Err(definite(Status::resource_exhausted(format!(
                     "connection {peer} already holds {per_peer} insert streams on this shard (--max-streams-per-peer)"
-                )));
+                ))));
             }
             guard.peer = Some(addr);
         }

@@ -23,6 +23,29 @@ use crate::sampler::SamplerKind;
 use crate::wal::{encode_dropped, segment_path, Dropped, RecordKind, SegmentHeader, SegmentWriter, WriterOptions};
 use crate::watermark::{Watermark, Watermarks, MAX_SEQUENCE};
 
+/// Bytes a shard that stopped taking inserts must be able to write and sync before it
+/// takes them again: one insert at the message limit.
+pub const PROBE_BYTES: usize = vlngpt_proto::MAX_MESSAGE_BYTES;
+
+/// Writes, syncs and removes a file of `bytes` in `dir`: whether the disk takes writes.
+fn probe_space(
+    dir: &std::path::Path,
+    bytes: usize,
+    faults: Option<&crate::faults::FaultInjector>,
+) -> std::io::Result<()> {
+    use std::io::Write;
+    let path = dir.join("probe.tmp");
+    let written =
+        faults::check(faults, FaultOp::Create).and_then(|()| std::fs::File::create(&path)).and_then(|mut f| {
+            faults::check(faults, FaultOp::Write)?;
+            f.write_all(&vec![0u8; bytes])?;
+            faults::check(faults, FaultOp::Sync)?;
+            f.sync_all()
+        });
+    let _ = std::fs::remove_file(&path);
+    written
+}
+
 /// What the table knows of a stored trajectory without decompressing it.
 #[derive(Debug, Clone)]
 pub struct Item {
@@ -35,7 +58,8 @@ pub struct Item {
     /// What it takes in memory once decoded
     /// ([`TrajectoryRecord::decoded_bytes`]): what capacities and response limits count.
     pub decoded_bytes: u64,
-    /// The client sent it as a retry ([`pb::InsertRequest::retry`]); false for logged items.
+    /// The client sent it as a retry ([`pb::InsertRequest::retry`]); only the insert's
+    /// judging reads it.
     pub retry: bool,
     /// Segment holding it (0 when in memory only).
     pub segment: u64,
@@ -125,7 +149,7 @@ pub enum InsertOutcome {
     Stored,
     /// Already stored earlier: dropped.
     Duplicate,
-    /// Not stored, and the rest of its batch not looked at.
+    /// Not stored (the rest of the batch is judged as if it had not been sent).
     Refused(Refusal),
 }
 
@@ -231,6 +255,8 @@ pub struct Store {
     log_error: Option<String>,
     /// A void range is declared in memory only: no segment could be started since.
     unsaved_void: bool,
+    /// Replaying the log at open (watermarks are pruned after it).
+    recovering: bool,
     book: SegmentBook,
     rng: Pcg64Mcg,
     /// Ordinal (insertion number) of `items[0]`.
@@ -342,6 +368,7 @@ impl Store {
             voids: Vec::new(),
             log_error: None,
             unsaved_void: false,
+            recovering: false,
             book: SegmentBook::default(),
             head: 0,
             ids: IdIndex::default(),
@@ -374,14 +401,18 @@ impl Store {
                 store.recency.insert(actor.clone(), store.tick);
             }
             store.watermarks = log.watermarks.clone();
-            store.prune_watermarks();
             store.voids = log.voids.clone();
             store.next_segment = log.last().map_or(1, |n| n + 1);
             let started = std::time::Instant::now();
+            // pruned once every item is in, by the log's order: pruning while replaying
+            // would forget actors whose items come later
+            store.recovering = true;
             for logged in log.items {
                 recovery.items += 1;
                 store.admit(logged.item);
             }
+            store.recovering = false;
+            store.prune_watermarks();
             recovery.index_seconds = started.elapsed().as_secs_f64();
             recovery.missing = log.missing;
             recovery.strays = log.strays;
@@ -429,7 +460,9 @@ impl Store {
                 self.recency.insert(actor.to_string(), self.tick);
             }
         }
-        self.prune_watermarks();
+        if !self.recovering {
+            self.prune_watermarks();
+        }
     }
 
     /// Forgets the watermarks of the actors heard from least recently beyond
@@ -468,6 +501,14 @@ impl Store {
     pub fn probe_log(&mut self) -> bool {
         if self.log_error.is_none() && self.writer.as_ref().is_none_or(|w| w.poisoned().is_none()) {
             return true;
+        }
+        // room for at least one full-size insert first: a disk that frees only what a cut
+        // off batch held would otherwise flap between writable and not
+        if let Some(dir) = self.config.dir.clone() {
+            if let Err(e) = probe_space(&dir, PROBE_BYTES, self.config.faults.as_ref()) {
+                self.log_error = Some(format!("no room for a {PROBE_BYTES}-byte write: {e}"));
+                return false;
+            }
         }
         self.ensure_writer().is_ok() && self.log_error.is_none()
     }
@@ -569,8 +610,8 @@ impl Store {
     /// Inserts a batch of validated items: each is checked against the watermarks (as the
     /// batch moves them, in order, exactly as recovery replays the log), logged, and the
     /// log committed once (group commit) before this returns. `Ok` means every stored item
-    /// is in the log as durably as the sync policy promises; a refused item ends the
-    /// outcomes (the rest of the batch is not looked at). On `Err` none of the batch is
+    /// is in the log as durably as the sync policy promises; a refused item is not stored
+    /// and changes nothing for the rest. On `Err` none of the batch is
     /// stored: the batch was cut off the log again, or, when even that failed
     /// ([`Store::outcome_unknown`]), declared void in the next segment the shard starts.
     pub fn insert_batch(&mut self, items: Vec<(Item, Bytes)>) -> Result<Vec<InsertOutcome>> {
@@ -589,7 +630,7 @@ impl Store {
                 }
                 Err(refusal) => {
                     outcomes.push(InsertOutcome::Refused(refusal));
-                    break;
+                    continue;
                 }
             }
             let actor = item.meta.actor_id.clone();
@@ -649,12 +690,17 @@ impl Store {
         Ok(self.drop_dead_segments())
     }
 
-    /// fsyncs the current segment.
+    /// fsyncs the current segment; a failure makes the log unwritable until a new segment
+    /// can be started ([`Store::probe_log`]).
     pub fn sync(&mut self) -> Result<()> {
-        match self.writer.as_mut() {
+        let synced = match self.writer.as_mut() {
             Some(w) => w.sync_now(),
             None => Ok(()),
+        };
+        if let Err(e) = &synced {
+            self.log_error = Some(e.to_string());
         }
+        synced
     }
 
     /// Deletes segments without live items (never the active one). Each deletion is first
@@ -1178,9 +1224,8 @@ mod tests {
         }
         assert_eq!(put(&mut store, insert("a", 4, 1, 3)), InsertOutcome::Duplicate);
         // a batch that moves the watermark past the window before an older item: that item
-        // is refused, exactly as recovery would judge it, and the rest of the batch is not
-        // looked at
-        let batch: Vec<(Item, Bytes)> = [200, 100, 201]
+        // is refused (recovery would not keep it either), the rest is stored
+        let batch: Vec<(Item, Bytes)> = [2000, 100, 2001]
             .into_iter()
             .map(|seq| {
                 let req = insert("a", seq, 1, 3);
@@ -1188,18 +1233,19 @@ mod tests {
             })
             .collect();
         let outcomes = store.insert_batch(batch).expect("batch");
-        assert_eq!(outcomes.len(), 2, "{outcomes:?}");
+        assert_eq!(outcomes.len(), 3, "{outcomes:?}");
         assert_eq!(outcomes[0], InsertOutcome::Stored);
         let InsertOutcome::Refused(Refusal::Unknown(reason)) = &outcomes[1] else { panic!("{outcomes:?}") };
-        assert!(reason.contains("InsertRequest.sequence") && reason.contains("200"), "{reason}");
+        assert!(reason.contains("InsertRequest.sequence") && reason.contains("2000"), "{reason}");
+        assert_eq!(outcomes[2], InsertOutcome::Stored);
         drop(store);
         let (mut store, rec) = Store::open(config).expect("reopen");
-        assert_eq!(rec.items, 5);
-        assert_eq!(sequences(&store), vec![5, 3, 4, 6, 200]);
-        assert_eq!(put(&mut store, insert("a", 200, 1, 3)), InsertOutcome::Duplicate, "after restart");
+        assert_eq!(rec.items, 6);
+        assert_eq!(sequences(&store), vec![5, 3, 4, 6, 2000, 2001]);
+        assert_eq!(put(&mut store, insert("a", 2000, 1, 3)), InsertOutcome::Duplicate, "after restart");
         assert!(matches!(put(&mut store, insert("a", 3, 1, 3)), InsertOutcome::Refused(Refusal::Unknown(_))));
-        assert_eq!(put(&mut store, insert("a", 199, 1, 3)), InsertOutcome::Stored, "inside the window, never stored");
-        assert_eq!(put(&mut store, insert("a", 199, 1, 3)), InsertOutcome::Duplicate);
+        assert_eq!(put(&mut store, insert("a", 1999, 1, 3)), InsertOutcome::Stored, "inside the window, never stored");
+        assert_eq!(put(&mut store, insert("a", 1999, 1, 3)), InsertOutcome::Duplicate);
     }
 
     #[test]

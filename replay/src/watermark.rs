@@ -12,8 +12,13 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-/// Sequences below an actor's highest stored one whose state is kept.
-pub const WINDOW: u64 = 64;
+/// Sequences below an actor's highest stored one whose state is kept: more than a writer
+/// can have in flight to all shards together (256 per shard), so a resend after a crash is
+/// always judged exactly.
+pub const WINDOW: u64 = 1024;
+
+/// Words of the window bitmap.
+const WORDS: usize = (WINDOW / 64) as usize;
 
 /// The largest sequence a shard accepts: a jump to `u64::MAX` would leave that actor no
 /// sequence above its watermark. Far above anything an actor numbers in its lifetime.
@@ -24,8 +29,8 @@ pub const MAX_SEQUENCE: u64 = 1 << 48;
 pub struct Watermark {
     /// The highest stored sequence.
     pub high: u64,
-    /// Bit `i` set: sequence `high - 1 - i` is stored.
-    pub below: u64,
+    /// Bit `i` (word `i / 64`, bit `i % 64`) set: sequence `high - 1 - i` is stored.
+    pub below: [u64; WORDS],
 }
 
 /// What a watermark says of a sequence.
@@ -45,13 +50,39 @@ pub enum Seen {
 impl Watermark {
     /// The watermark of an actor whose only stored sequence is `seq`.
     pub fn first(seq: u64) -> Self {
-        Self { high: seq, below: 0 }
+        Self { high: seq, below: [0; WORDS] }
     }
 
     /// A watermark from a log written before windows were kept: everything up to `high`
     /// counts as stored (what that log's shard assumed).
     pub fn legacy(high: u64) -> Self {
-        Self { high, below: u64::MAX }
+        Self { high, below: [u64::MAX; WORDS] }
+    }
+
+    fn bit(&self, i: u64) -> bool {
+        self.below[(i / 64) as usize] >> (i % 64) & 1 == 1
+    }
+
+    fn set(&mut self, i: u64) {
+        self.below[(i / 64) as usize] |= 1 << (i % 64);
+    }
+
+    /// Moves every bit `n` places up (to greater distances), dropping what leaves the window.
+    fn shift_up(&mut self, n: u64) {
+        if n >= WINDOW {
+            self.below = [0; WORDS];
+            return;
+        }
+        let (words, bits) = ((n / 64) as usize, (n % 64) as u32);
+        let old = self.below;
+        for j in 0..WORDS {
+            let lo = j.checked_sub(words).map_or(0, |k| old[k]);
+            let carry = match j.checked_sub(words + 1) {
+                Some(k) if bits > 0 => old[k] >> (64 - bits),
+                _ => 0,
+            };
+            self.below[j] = if bits == 0 { lo } else { (lo << bits) | carry };
+        }
     }
 
     /// Whether `seq` is stored.
@@ -63,7 +94,7 @@ impl Watermark {
         if distance == 0 {
             Seen::Stored
         } else if distance <= WINDOW {
-            if self.below >> (distance - 1) & 1 == 1 {
+            if self.bit(distance - 1) {
                 Seen::Stored
             } else {
                 Seen::New
@@ -77,19 +108,16 @@ impl Watermark {
     pub fn record(&mut self, seq: u64) {
         if seq > self.high {
             let shift = seq - self.high;
-            // the old high moves to distance `shift`, bit `shift - 1`
-            self.below = if shift > WINDOW {
-                0
-            } else if shift == WINDOW {
-                1 << (WINDOW - 1)
-            } else {
-                (self.below << shift) | (1 << (shift - 1))
-            };
+            self.shift_up(shift);
+            // the old high moves to distance `shift`
+            if shift <= WINDOW {
+                self.set(shift - 1);
+            }
             self.high = seq;
         } else {
             let distance = self.high - seq;
             if (1..=WINDOW).contains(&distance) {
-                self.below |= 1 << (distance - 1);
+                self.set(distance - 1);
             }
         }
     }
@@ -98,7 +126,7 @@ impl Watermark {
     pub fn stored(&self) -> impl Iterator<Item = u64> + '_ {
         let high = self.high;
         std::iter::once(high)
-            .chain((0..WINDOW).filter(move |i| self.below >> i & 1 == 1).filter_map(move |i| high.checked_sub(i + 1)))
+            .chain((0..WINDOW).filter(move |&i| self.bit(i)).filter_map(move |i| high.checked_sub(i + 1)))
     }
 
     /// The union of both.
@@ -142,11 +170,12 @@ pub fn check(mark: Option<&Watermark>, pruned: u64, actor: &str, seq: u64, retry
     }
 }
 
-/// The record's JSON form: `{"v": 2, "actors": {"<id>": [high, below]}, "pruned": n}`.
+/// The record's JSON form: `{"v": 2, "actors": {"<id>": [high, [word, ...]]}, "pruned": n}`,
+/// the window's words from distance 1 up, trailing zero words left out.
 #[derive(Serialize, Deserialize)]
 struct Stored {
     v: u32,
-    actors: BTreeMap<String, (u64, u64)>,
+    actors: BTreeMap<String, (u64, Vec<u64>)>,
     pruned: u64,
 }
 
@@ -204,7 +233,14 @@ impl Watermarks {
     pub fn to_json(&self) -> Vec<u8> {
         let stored = Stored {
             v: 2,
-            actors: self.actors.iter().map(|(a, w)| (a.clone(), (w.high, w.below))).collect(),
+            actors: self
+                .actors
+                .iter()
+                .map(|(a, w)| {
+                    let used = w.below.iter().rposition(|&x| x != 0).map_or(0, |i| i + 1);
+                    (a.clone(), (w.high, w.below[..used].to_vec()))
+                })
+                .collect(),
             pruned: self.pruned,
         };
         // a map of strings to integers always serializes
@@ -217,7 +253,15 @@ impl Watermarks {
             if s.v != 2 {
                 return Err(format!("watermarks record version {}, expected 2", s.v));
             }
-            let actors = s.actors.into_iter().map(|(a, (high, below))| (a, Watermark { high, below })).collect();
+            let mut actors = BTreeMap::new();
+            for (a, (high, words)) in s.actors {
+                if words.len() > WORDS {
+                    return Err(format!("watermark of '{a}': {} window words, at most {WORDS}", words.len()));
+                }
+                let mut below = [0; WORDS];
+                below[..words.len()].copy_from_slice(&words);
+                actors.insert(a, Watermark { high, below });
+            }
             return Ok(Self { actors, pruned: s.pruned });
         }
         let legacy: BTreeMap<String, u64> = serde_json::from_slice(payload).map_err(|e| e.to_string())?;
@@ -245,18 +289,30 @@ mod tests {
         }
         assert_eq!(w.seen(2), Seen::New);
         w.record(200);
-        assert_eq!(w.seen(6), Seen::BeforeWindow { high: 200 });
-        assert_eq!(w.seen(136), Seen::New, "exactly WINDOW below");
-        assert_eq!(w.seen(135), Seen::BeforeWindow { high: 200 });
+        assert_eq!(w.seen(6), Seen::Stored, "still inside the window");
+        w.record(1100);
+        assert_eq!(w.seen(200), Seen::Stored);
+        assert_eq!(w.seen(6), Seen::BeforeWindow { high: 1100 });
+        assert_eq!(w.seen(76), Seen::New, "exactly WINDOW below");
+        assert_eq!(w.seen(75), Seen::BeforeWindow { high: 1100 });
+        // shifts by whole words and by parts of one
+        for step in [64, 1, 63, 65, 128, 1023] {
+            let mut w = Watermark::first(10);
+            w.record(9);
+            w.record(10 + step);
+            assert_eq!(w.seen(9), Seen::Stored, "{step}");
+            assert_eq!(w.seen(10), Seen::Stored, "{step}");
+            assert_eq!(w.seen(8), if step + 2 > WINDOW { Seen::BeforeWindow { high: 10 + step } } else { Seen::New });
+        }
     }
 
     #[test]
     fn legacy_records_count_everything_below_as_stored() {
-        let marks = Watermarks::from_json(br#"{"a": 100}"#).expect("legacy");
-        assert_eq!(marks.check("a", 100, false), Ok(false));
-        assert_eq!(marks.check("a", 93, false), Ok(false));
-        assert_eq!(marks.check("a", 101, false), Ok(true));
-        assert!(marks.check("a", 100 - WINDOW - 1, false).is_err());
+        let marks = Watermarks::from_json(br#"{"a": 5000}"#).expect("legacy");
+        assert_eq!(marks.check("a", 5000, false), Ok(false));
+        assert_eq!(marks.check("a", 4993, false), Ok(false));
+        assert_eq!(marks.check("a", 5001, false), Ok(true));
+        assert!(marks.check("a", 5000 - WINDOW - 1, false).is_err());
         let again = Watermarks::from_json(&marks.to_json()).expect("round trip");
         assert_eq!(again, marks);
         assert!(Watermarks::from_json(b"{not json").is_err());
@@ -276,7 +332,7 @@ mod tests {
         /// Against a set of stored sequences: never a duplicate that was not stored, never
         /// "new" for one that was, "before the window" only below it.
         #[test]
-        fn agrees_with_a_set(ops in proptest::collection::vec(1u64..300, 1..200)) {
+        fn agrees_with_a_set(ops in proptest::collection::vec(1u64..3000, 1..400)) {
             let mut w: Option<Watermark> = None;
             let mut stored = std::collections::BTreeSet::new();
             for seq in ops {
@@ -307,6 +363,9 @@ mod tests {
                 for s in known {
                     prop_assert!(stored.contains(&s));
                 }
+                let mut marks = Watermarks::new();
+                marks.actors.insert("a".into(), w);
+                prop_assert_eq!(Watermarks::from_json(&marks.to_json()).expect("round trip"), marks);
             }
         }
     }

@@ -234,6 +234,7 @@ async fn idle_insert_streams_are_closed_and_their_slots_freed() {
     }
     let body = http_get(&metrics_addr, "/metrics").await;
     assert!(body.contains("vlngpt_replay_idle_insert_streams_closed_total{shard=\"replay-0\"} 3"), "{body}");
+    assert!(http_get(&metrics_addr, "/livez").await.contains("ok"));
     cancel.cancel();
 }
 
@@ -484,16 +485,16 @@ async fn out_of_order_sequences_are_stored_and_absurd_ones_refused_by_name() {
     // the actor is not locked out
     let (acks, status) = run_stream(&mut client, vec![insert(7)]).await;
     assert!(status.is_none() && acks[0].stored, "{acks:?} {status:?}");
-    // far below the window: refused, not acknowledged as a duplicate
-    let (acks, status) = run_stream(&mut client, vec![insert(500), insert(2)]).await;
-    assert_eq!(acks.len(), 1);
-    let status = status.expect("refused");
-    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
-    assert!(
-        status.message().contains("InsertRequest.sequence") && status.message().contains("500"),
-        "{}",
-        status.message()
+    // far below the window: refused in its acknowledgement, never taken for a duplicate,
+    // and the stream goes on
+    let (acks, status) = run_stream(&mut client, vec![insert(5000), insert(2), insert(5001)]).await;
+    assert!(status.is_none(), "{status:?}");
+    assert_eq!(
+        acks.iter().map(|a| (a.sequence, a.stored)).collect::<Vec<_>>(),
+        [(5000, true), (2, false), (5001, true)]
     );
+    assert!(acks[0].refused.is_empty() && acks[2].refused.is_empty());
+    assert!(acks[1].refused.contains("InsertRequest.sequence") && acks[1].refused.contains("5000"), "{:?}", acks[1]);
     let info = client.info(pb::InfoRequest { schema_version: SCHEMA_VERSION }).await.expect("info").into_inner();
     assert!(info.log_writable && info.log_error.is_empty());
     assert!(info.decoded_bytes > info.bytes_in_memory, "{info:?}");
