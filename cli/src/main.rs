@@ -7,9 +7,7 @@ use clap::Parser;
 fn main() -> std::process::ExitCode {
     exit_quietly_on_broken_pipe();
     let cli = commands::Cli::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(cli.log_level.as_str()));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    vlngpt_replay::cli::init_logging(&cli.log_level, cli.log_format);
     match commands::run(cli) {
         Ok(code) => code,
         Err(error) if is_broken_pipe(&error) => std::process::ExitCode::from(BROKEN_PIPE_STATUS),

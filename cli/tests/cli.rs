@@ -81,6 +81,23 @@ fn doctor_reports_libtorch() {
 }
 
 #[test]
+fn doctor_finds_the_data_directory_named_by_vlngpt_data_dir() {
+    let Some(r2r) = r2r_dir() else { return };
+    let r2r = r2r.canonicalize().expect("canonical");
+    let elsewhere = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+        .args(["doctor", "--json"])
+        .current_dir(elsewhere.path())
+        .env("VLNGPT_DATA_DIR", &r2r)
+        .output()
+        .expect("runs");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("doctor json");
+    let data = report["findings"].as_array().expect("findings").iter().find(|f| f["name"] == "R2R data").expect("R2R");
+    let found = data["found"].as_str().unwrap_or_default();
+    assert!(found.contains(r2r.to_str().expect("utf-8")), "{data}");
+}
+
+#[test]
 fn gen_embedded_then_check_baseline_and_score() {
     let dir = tempfile::tempdir().expect("tempdir");
     let data = dir.path().join("data");
@@ -859,4 +876,42 @@ fn hamt_features_are_checked_narrowed_and_identified_by_content() {
     row[3] += 1.0;
     changed.insert(scan, vp, &row).expect("insert");
     assert_ne!(changed.content_hash(), narrowed.content_hash());
+}
+
+/// A replay shard's log lines, written to a file (not a terminal), in `format`.
+fn shard_log(format: &str, env: &[(&str, &str)]) -> String {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let log = dir.path().join("stderr.log");
+    let (mut child, _) = vlngpt_tests::spawn_listening(
+        Command::new(env!("CARGO_BIN_EXE_vlngpt"))
+            .args(["--log-format", format, "replay", "serve", "--listen", "127.0.0.1:0", "--dir"])
+            .arg(dir.path().join("shard"))
+            .envs(env.iter().copied())
+            .env_remove("RUST_LOG")
+            .stderr(std::fs::File::create(&log).expect("log file")),
+    );
+    // SIGTERM: the shard logs its shutdown and exits
+    Command::new("kill").arg(child.id().to_string()).status().expect("kill");
+    child.wait().expect("exits");
+    std::fs::read_to_string(&log).expect("log")
+}
+
+#[test]
+fn logs_are_plain_off_a_terminal_and_json_when_asked() {
+    let text = shard_log("text", &[]);
+    assert!(text.contains("replay shard opened") && text.contains("replay shard stopped"), "{text}");
+    assert!(!text.contains('\u{1b}'), "colour codes in a log file:\n{text}");
+    let json = shard_log("json", &[("NO_COLOR", "1")]);
+    let lines: Vec<serde_json::Value> = json
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not one JSON object a line ({e}): {l}")))
+        .collect();
+    assert!(lines.len() >= 3, "{json}");
+    let opened = lines.iter().find(|v| v["fields"]["message"] == "replay shard opened").expect("opened line");
+    assert_eq!(opened["level"], "INFO");
+    assert_eq!(opened["fields"]["shard"], "replay-0", "{opened}");
+    assert!(opened["timestamp"].is_string() && opened["target"].is_string(), "{opened}");
+    let bad = vlngpt(&["--log-format", "yaml", "doctor"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--log-format"));
 }

@@ -95,6 +95,8 @@ fn inspection_live_and_offline() {
     assert!(one.contains("1 trajectories") && one.contains("actor-x:9 "), "{one}");
     let show = ok(&["replay", "show", "actor-x:3", "--endpoint", &endpoint]);
     assert!(show.contains("trajectory actor-x:3"), "{show}");
+    // not a house of the embedded environment: its text is not looked for there
+    assert!(show.contains("pass --data-dir"), "{show}");
     assert!(show.contains("candidates: STOP, viewpointa, viewpointb, viewpointc"), "{show}");
     // a failure is conditioned on return 0 at every step, a success on its SPL (0.75)
     let rtg_of = |text: &str| -> Vec<String> {

@@ -35,6 +35,7 @@ spec:
           command: ["vlngpt"]
           args:
             - --log-level=$(VLNGPT_LOG)
+            - --log-format=json
             - actor
             - --name=$(POD_NAME)
             - --learner=$(VLNGPT_LEARNER_ENDPOINT)

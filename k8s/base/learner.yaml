@@ -56,6 +56,7 @@ spec:
           command: ["vlngpt"]
           args:
             - --log-level=$(VLNGPT_LOG)
+            - --log-format=json
             - pretrain
             - --if-missing
             - --run-dir=state/pretrain
@@ -94,6 +95,7 @@ spec:
           command: ["vlngpt"]
           args:
             - --log-level=$(VLNGPT_LOG)
+            - --log-format=json
             - learner
             - --linger
             - --listen=0.0.0.0:50061

@@ -60,6 +60,7 @@ spec:
           command: ["vlngpt-replay"]
           args:
             - --log-level=$(VLNGPT_LOG)
+            - --log-format=json
             - --name=$(POD_NAME)
             - --listen=0.0.0.0:50051
             - --metrics-listen=0.0.0.0:9090

@@ -194,3 +194,32 @@ pub fn verify(args: &VerifyArgs) -> Result<bool> {
     }
     Ok(bad == 0)
 }
+
+/// How log lines are written to stderr (`--log-format`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines; coloured only on a terminal, and never with `NO_COLOR` set.
+    #[default]
+    Text,
+    /// One JSON object a line (timestamp, level, target, fields), for log pipelines.
+    Json,
+}
+
+/// Whether text logs get colour: stderr is a terminal and `NO_COLOR` is unset or empty
+/// (<https://no-color.org>). Pods, files and pipes get plain text.
+pub fn colour_logs() -> bool {
+    use std::io::IsTerminal;
+    std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
+}
+
+/// Sets up logging to stderr for a vlngpt binary: `level` in tracing's filter syntax
+/// (`RUST_LOG` overrides it), in `format`.
+pub fn init_logging(level: &str, format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => logs.with_ansi(colour_logs()).init(),
+        LogFormat::Json => logs.json().with_current_span(false).with_span_list(false).init(),
+    }
+}

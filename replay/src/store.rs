@@ -21,7 +21,7 @@ use crate::rate_limiter::Counters;
 use crate::recovery::{read_log_dir, repair};
 use crate::sampler::SamplerKind;
 use crate::wal::{encode_dropped, segment_path, Dropped, RecordKind, SegmentHeader, SegmentWriter, WriterOptions};
-use crate::watermark::{Watermark, Watermarks, MAX_SEQUENCE};
+use crate::watermark::{Admission, Watermark, Watermarks, MAX_SEQUENCE};
 
 /// Bytes a shard that stopped taking inserts must be able to write and sync before it
 /// takes them again: one insert at the message limit.
@@ -603,8 +603,11 @@ impl Store {
             Some(m) => m.as_ref(),
             None => self.watermarks.get(actor),
         };
-        crate::watermark::check(mark, self.watermarks.pruned, actor, item.meta.sequence, item.retry)
-            .map_err(Refusal::Unknown)
+        match crate::watermark::check(mark, self.watermarks.pruned, actor, item.meta.sequence, item.retry) {
+            Admission::Store => Ok(true),
+            Admission::Duplicate => Ok(false),
+            Admission::Refuse(reason) => Err(Refusal::Unknown(reason)),
+        }
     }
 
     /// Inserts a batch of validated items: each is checked against the watermarks (as the

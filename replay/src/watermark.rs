@@ -148,25 +148,36 @@ pub struct Watermarks {
     pub pruned: u64,
 }
 
+/// What the watermarks make of an insert.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Admission {
+    /// Not stored yet: store it.
+    Store,
+    /// Stored already: drop it, acknowledged as a duplicate.
+    Duplicate,
+    /// Whether it is stored cannot be told: refuse it (the reason names the field).
+    Refuse(String),
+}
+
 /// [`Watermarks::check`] against one actor's watermark (`None`: unknown) and the count of
 /// actors forgotten.
-pub fn check(mark: Option<&Watermark>, pruned: u64, actor: &str, seq: u64, retry: bool) -> Result<bool, String> {
+pub fn check(mark: Option<&Watermark>, pruned: u64, actor: &str, seq: u64, retry: bool) -> Admission {
     match mark {
         Some(w) => match w.seen(seq) {
-            Seen::New => Ok(true),
-            Seen::Stored => Ok(false),
-            Seen::BeforeWindow { high } => Err(format!(
+            Seen::New => Admission::Store,
+            Seen::Stored => Admission::Duplicate,
+            Seen::BeforeWindow { high } => Admission::Refuse(format!(
                 "InsertRequest.sequence: {seq} is more than {WINDOW} below the highest stored sequence \
                      {high} of actor '{actor}', so whether it is stored cannot be told; refused"
             )),
         },
-        None if retry && pruned > 0 => Err(format!(
+        None if retry && pruned > 0 => Admission::Refuse(format!(
             "InsertRequest.retry: this shard no longer keeps the watermark of actor '{actor}' ({} actors \
                  forgotten under --max-watermarks), so whether the retried sequence {seq} is stored cannot be \
                  told; refused",
             pruned
         )),
-        None => Ok(true),
+        None => Admission::Store,
     }
 }
 
@@ -223,9 +234,9 @@ impl Watermarks {
         self.pruned = self.pruned.max(other.pruned);
     }
 
-    /// Whether `seq` of `actor` must be stored, is a duplicate, or is refused (the reason).
+    /// Whether `seq` of `actor` must be stored, is a duplicate, or is refused.
     /// `retry`: the client says it sent this insert before.
-    pub fn check(&self, actor: &str, seq: u64, retry: bool) -> Result<bool, String> {
+    pub fn check(&self, actor: &str, seq: u64, retry: bool) -> Admission {
         check(self.actors.get(actor), self.pruned, actor, seq, retry)
     }
 
@@ -309,10 +320,10 @@ mod tests {
     #[test]
     fn legacy_records_count_everything_below_as_stored() {
         let marks = Watermarks::from_json(br#"{"a": 5000}"#).expect("legacy");
-        assert_eq!(marks.check("a", 5000, false), Ok(false));
-        assert_eq!(marks.check("a", 4993, false), Ok(false));
-        assert_eq!(marks.check("a", 5001, false), Ok(true));
-        assert!(marks.check("a", 5000 - WINDOW - 1, false).is_err());
+        assert_eq!(marks.check("a", 5000, false), Admission::Duplicate);
+        assert_eq!(marks.check("a", 4993, false), Admission::Duplicate);
+        assert_eq!(marks.check("a", 5001, false), Admission::Store);
+        assert!(matches!(marks.check("a", 5000 - WINDOW - 1, false), Admission::Refuse(_)));
         let again = Watermarks::from_json(&marks.to_json()).expect("round trip");
         assert_eq!(again, marks);
         assert!(Watermarks::from_json(b"{not json").is_err());
@@ -321,10 +332,10 @@ mod tests {
     #[test]
     fn retries_from_unknown_actors_are_refused_once_any_actor_was_forgotten() {
         let mut marks = Watermarks::new();
-        assert_eq!(marks.check("new", 7, true), Ok(true), "nothing forgotten yet");
+        assert_eq!(marks.check("new", 7, true), Admission::Store, "nothing forgotten yet");
         marks.pruned = 1;
-        assert_eq!(marks.check("new", 7, false), Ok(true), "a first attempt is stored");
-        let e = marks.check("new", 7, true).expect_err("a retry is refused");
+        assert_eq!(marks.check("new", 7, false), Admission::Store, "a first attempt is stored");
+        let Admission::Refuse(e) = marks.check("new", 7, true) else { panic!("a retry is refused") };
         assert!(e.contains("InsertRequest.retry") && e.contains("'new'"), "{e}");
     }
 

@@ -14,8 +14,8 @@ pub struct DoctorArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
-    /// R2R data directory to look for.
-    #[arg(long, default_value = "../shared/data/r2r")]
+    /// R2R data directory to look for (as every other command, `VLNGPT_DATA_DIR` sets it).
+    #[arg(long, env = "VLNGPT_DATA_DIR", default_value = "../shared/data/r2r")]
     pub data_dir: PathBuf,
 }
 

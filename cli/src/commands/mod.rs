@@ -36,6 +36,10 @@ pub struct Cli {
     /// Log filter (tracing syntax); RUST_LOG overrides it.
     #[arg(long, global = true, default_value = "info")]
     pub log_level: String,
+    /// Log lines as text (coloured only on a terminal, never with NO_COLOR) or JSON (one
+    /// object a line, for log pipelines).
+    #[arg(long, global = true, value_enum, default_value_t, env = "VLNGPT_LOG_FORMAT")]
+    pub log_format: vlngpt_replay::cli::LogFormat,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,

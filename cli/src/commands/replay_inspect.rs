@@ -335,7 +335,12 @@ pub fn ls(args: &LsArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn instruction_text(args: &ShowArgs, instr_id: &str) -> Option<String> {
+fn instruction_text(args: &ShowArgs, scan: &str, instr_id: &str) -> Option<String> {
+    if args.data_dir.is_none() && !scan.starts_with(&vlngpt_common::embedded::scan_prefix(args.env_seed)) {
+        // not a house of the embedded environment: generating it (a few hundred MB) would
+        // not find the text
+        return None;
+    }
     let data = NavData::load(&DataSource::from_args(args.data_dir.as_deref(), args.env_seed)).ok()?;
     data.split_names().iter().filter_map(|s| data.paths(s).ok()).flatten().find_map(|p| {
         let (path_id, k) = instr_id.rsplit_once('_')?;
@@ -362,7 +367,7 @@ pub fn show(args: &ShowArgs) -> anyhow::Result<ExitCode> {
     let rtg = r.returns_to_go();
     println!("trajectory {} (episode {})", e.key(), r.episode_id);
     println!("  instruction {} in scan {}", r.instr_id, r.scan);
-    match instruction_text(args, &r.instr_id) {
+    match instruction_text(args, &r.scan, &r.instr_id) {
         Some(text) => println!("  \"{text}\""),
         None => println!("  (instruction text not in this data source: pass --data-dir)"),
     }

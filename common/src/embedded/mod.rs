@@ -121,12 +121,18 @@ fn house_stream(config: &EmbeddedConfig, i: usize) -> usize {
     }
 }
 
+/// What the scan id of every house of the environment generated with `seed` starts with.
+pub fn scan_prefix(seed: u64) -> String {
+    format!("emb{seed:x}")
+}
+
 /// The scan id of house `i`.
 fn house_scan(config: &EmbeddedConfig, i: usize) -> String {
+    let prefix = scan_prefix(config.seed);
     if i < config.train_houses {
-        format!("emb{:x}h{i:03}", config.seed)
+        format!("{prefix}h{i:03}")
     } else {
-        format!("emb{:x}u{:03}", config.seed, i - config.train_houses)
+        format!("{prefix}u{:03}", i - config.train_houses)
     }
 }
 

@@ -13,6 +13,9 @@ struct Cli {
     /// Log filter (tracing syntax), as `vlngpt --log-level`; RUST_LOG overrides it.
     #[arg(long, global = true, default_value = "info")]
     log_level: String,
+    /// Log lines as text (coloured only on a terminal, never with NO_COLOR) or JSON.
+    #[arg(long, global = true, value_enum, default_value_t, env = "VLNGPT_LOG_FORMAT")]
+    log_format: vlngpt_replay::cli::LogFormat,
     /// Serve (the default) or check a segment directory.
     #[command(subcommand)]
     command: Option<Command>,
@@ -29,9 +32,7 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(cli.log_level.as_str()));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    vlngpt_replay::cli::init_logging(&cli.log_level, cli.log_format);
     let result = match &cli.command {
         Some(Command::Verify(args)) => vlngpt_replay::cli::verify(args)
             .map(|clean| if clean { ExitCode::SUCCESS } else { ExitCode::from(1) })
