@@ -297,6 +297,16 @@ fn pretrain_then_eval_a_checkpoint() {
         .map(|v| v["step"].as_u64().expect("step"))
         .collect();
     assert_eq!(evaluated, vec![15, 30], "SAP accuracy every --eval-every steps and at the end");
+    // the final rollouts reach TensorBoard too
+    let summary = json(&run.join("summary.json"));
+    let events: Vec<_> =
+        std::fs::read_dir(run.join("tb")).expect("tb").filter_map(|e| e.ok()).map(|e| e.path()).collect();
+    let scalars: Vec<(i64, String, f32)> =
+        events.iter().flat_map(|p| vlngpt_learner::tensorboard::read_scalars(p).expect("events")).collect();
+    let sr =
+        scalars.iter().find(|(step, tag, _)| *step == 30 && tag == "pretrain_eval/val_unseen/sr").expect("final SR");
+    let reported = summary["val_unseen"]["rollouts"]["sr"].as_f64().expect("sr");
+    assert!((f64::from(sr.2) - reported).abs() < 1e-3, "TensorBoard {} against {reported}", sr.2);
     let out = dir.path().join("eval");
     let text = ok(&[
         "eval",

@@ -104,6 +104,65 @@ pub struct LearnerOutcome {
 
 pub use crate::checkpoint::latest_checkpoint;
 
+/// How long seeding replay may take: training then starts without what is left.
+const SEEDING_DEADLINE: Duration = Duration::from_secs(120);
+
+/// Written in the run directory when seeding starts and when it finished: a learner that
+/// finds the first resends as retries, one that finds the second seeds nothing.
+const SEEDING_STARTED: &str = "seeding.started";
+const SEEDING_DONE: &str = "seeding.done";
+
+/// Seeds replay with `records` (demonstrations: a fixed actor id and sequences), each
+/// pinned to its first-choice shard, so seeding again after a restart meets the earlier
+/// copies' watermarks instead of storing them on another shard. Best effort within
+/// [`SEEDING_DEADLINE`]: a shard that is down costs its share, never the start.
+async fn seed_replay(
+    run_dir: &Path,
+    replay: &[String],
+    rpc_timeout: Duration,
+    security: &vlngpt_proto::security::ClientSecurity,
+    records: &[TrajectoryRecord],
+    cancel: &CancellationToken,
+) -> Result<()> {
+    if run_dir.join(SEEDING_DONE).exists() {
+        tracing::info!("replay was seeded by an earlier start of this run");
+        return Ok(());
+    }
+    let retry = run_dir.join(SEEDING_STARTED).exists();
+    let marker = run_dir.join(SEEDING_STARTED);
+    std::fs::write(&marker, b"").map_err(|source| Error::Io { path: marker.clone(), source })?;
+    let token = cancel.child_token();
+    let writer = InsertWriter::start(replay, 256, rpc_timeout, security, token.clone())?;
+    let deadline = tokio::time::Instant::now() + SEEDING_DEADLINE;
+    let mut queued = 0;
+    for r in records {
+        match tokio::time::timeout_at(deadline, writer.send_pinned(r, retry)).await {
+            Ok(sent) => {
+                sent?;
+                queued += 1;
+            }
+            Err(_) => break,
+        }
+    }
+    let all = writer.drain(deadline.saturating_duration_since(tokio::time::Instant::now())).await;
+    // what a shard that is down still holds is given up, not waited for
+    token.cancel();
+    writer.close().await;
+    if all && queued == records.len() {
+        let done = run_dir.join(SEEDING_DONE);
+        std::fs::write(&done, b"").map_err(|source| Error::Io { path: done.clone(), source })?;
+        tracing::info!(trajectories = records.len(), "replay seeded with expert trajectories");
+    } else {
+        tracing::warn!(
+            queued,
+            of = records.len(),
+            acknowledged_all = all,
+            "seeding replay ran out of time: training starts without the rest"
+        );
+    }
+    Ok(())
+}
+
 /// Appends a record to a JSONL file of `run_dir`, mirrored into its TensorBoard events
 /// under `section` ([`crate::tensorboard::mirror`]).
 fn append_jsonl(run_dir: &Path, file: &str, section: &str, value: &serde_json::Value) -> Result<()> {
@@ -282,16 +341,7 @@ pub async fn run(
             [] => seed_records(&data, config.online.seed_trajectories, trainer.sim(), trainer.eval_return())?,
             all => all.iter().take(config.online.seed_trajectories).cloned().collect(),
         };
-        let writer =
-            InsertWriter::start(&config.replay, 256, config.rpc_timeout, &client_security, cancel.child_token())?;
-        // pinned to each one's first-choice shard: seeding again after a restart then meets
-        // the earlier copies' watermarks instead of storing them on another shard
-        for r in &records {
-            writer.send_pinned(r).await?;
-        }
-        let all = writer.drain(Duration::from_secs(120)).await;
-        tracing::info!(trajectories = records.len(), acknowledged = all, "replay seeded with expert trajectories");
-        writer.close().await;
+        seed_replay(&config.run_dir, &config.replay, config.rpc_timeout, &client_security, &records, &cancel).await?;
     }
 
     let shards = ShardSet::new(&config.replay, config.rpc_timeout, &client_security)?;

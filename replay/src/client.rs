@@ -463,18 +463,19 @@ impl InsertWriter {
     /// queue has room. When every healthy queue is full (or no shard is healthy) it waits
     /// for room in any of them, routing again every [`REROUTE_EVERY`] as health changes.
     pub async fn send(&self, record: &TrajectoryRecord) -> Result<()> {
-        self.queue(record, true).await
+        self.queue(record, true, false).await
     }
 
     /// Queues a trajectory for its first-choice shard only, whatever its health, waiting
     /// while that queue is full: for trajectories sent again after a restart of their
     /// sender (the learner's demonstrations), which must meet their earlier copy's
-    /// watermark on the same shard.
-    pub async fn send_pinned(&self, record: &TrajectoryRecord) -> Result<()> {
-        self.queue(record, false).await
+    /// watermark on the same shard. `retry`: an earlier life of the sender may have sent
+    /// it.
+    pub async fn send_pinned(&self, record: &TrajectoryRecord, retry: bool) -> Result<()> {
+        self.queue(record, false, retry).await
     }
 
-    async fn queue(&self, record: &TrajectoryRecord, fail_over: bool) -> Result<()> {
+    async fn queue(&self, record: &TrajectoryRecord, fail_over: bool, retry: bool) -> Result<()> {
         let stopped = || Error::Transport("the insert writer has stopped".into());
         let order = shard_order(record.episode_id, self.queues.len());
         let req = pb::InsertRequest {
@@ -482,7 +483,7 @@ impl InsertWriter {
             actor_id: record.actor_id.clone(),
             sequence: record.sequence,
             trajectory: Bytes::from(vlngpt_proto::codec::encode_trajectory(record)),
-            retry: false,
+            retry,
         };
         self.stats.pending.fetch_add(1, Ordering::Relaxed);
         let mut item = (req, std::time::Instant::now());
@@ -632,15 +633,25 @@ async fn shard_writer(
             }
         }
         let mut sent = unacked.len().min(MAX_IN_FLIGHT);
+        // what the transport took from the stream may have reached the shard; the rest not
+        let pulled = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let counted = {
+            use futures::StreamExt as _;
+            let pulled = pulled.clone();
+            ReceiverStream::new(rx).inspect(move |_| {
+                pulled.fetch_add(1, Ordering::Relaxed);
+            })
+        };
+        let mut acked_here = 0usize;
         let mut c = link.client.clone();
         let opened = tokio::select! {
-            r = c.insert(ReceiverStream::new(rx)) => r,
+            r = c.insert(counted) => r,
             _ = cancel.cancelled() => return,
         };
         let mut acks = match opened {
             Ok(r) => r.into_inner(),
             Err(status) => {
-                note_outcome(&mut unacked, sent, Some(&status));
+                note_outcome(&mut unacked, pulled.load(Ordering::Relaxed), Some(&status));
                 link.health.set(false, "insert stream failed to open");
                 tracing::warn!(%endpoint, %status, backoff_ms = backoff.as_millis() as u64, "replay insert stream failed; retrying");
                 stats.reconnects.fetch_add(1, Ordering::Relaxed);
@@ -687,6 +698,7 @@ async fn shard_writer(
                                 stats.ack_latency.record(queued.elapsed());
                             }
                             sent = sent.saturating_sub(1);
+                            acked_here += 1;
                             stats.pending.fetch_sub(1, Ordering::Relaxed);
                             if !ack.refused.is_empty() {
                                 // never stored, and sending it again would be refused again
@@ -719,8 +731,10 @@ async fn shard_writer(
                         }
                     }
                     Ok(None) => break Some(tonic::Status::unavailable("the shard closed the stream")),
-                    Err(status) if status.code() == tonic::Code::DeadlineExceeded && unacked.is_empty() => {
-                        // the shard closes streams that stay idle; open a new one when there is data
+                    Err(status) if status.code() == tonic::Code::DeadlineExceeded
+                        && (unacked.is_empty() || certainly_not_stored(&status)) => {
+                        // the shard closes streams that stay idle (one may cross an insert
+                        // sent just then, which it did not store); open a new one for the data
                         tracing::debug!(%endpoint, %status, "idle insert stream closed by the shard");
                         break None;
                     }
@@ -729,6 +743,7 @@ async fn shard_writer(
                             // the shard refuses the first unacknowledged insert: drop it, or it blocks the rest forever
                             if let Some((bad, _)) = unacked.pop_front() {
                                 sent = sent.saturating_sub(1);
+                                acked_here += 1;
                                 stats.pending.fetch_sub(1, Ordering::Relaxed);
                                 stats.refused.fetch_add(1, Ordering::Relaxed);
                                 tracing::error!(%endpoint, actor = %bad.actor_id, sequence = bad.sequence, %status, "replay refused a trajectory; dropped");
@@ -744,7 +759,7 @@ async fn shard_writer(
             }
         };
         if let Some(status) = failure {
-            note_outcome(&mut unacked, sent, Some(&status));
+            note_outcome(&mut unacked, pulled.load(Ordering::Relaxed).saturating_sub(acked_here), Some(&status));
             tracing::warn!(%endpoint, %status, unacked = unacked.len(), "replay insert stream broke; reconnecting");
             stats.reconnects.fetch_add(1, Ordering::Relaxed);
             tokio::select! {

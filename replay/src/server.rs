@@ -51,8 +51,11 @@ async fn watch_log(shard: Arc<Shard>, reporter: HealthReporter, http: Health, ca
         }
         let probe = shard.clone();
         let state = tokio::task::spawn_blocking(move || {
+            // the probe write runs outside the lock: samples go on meanwhile
+            let needed = probe.store.lock().ok()?.log_probe();
+            let space = needed.map(|p| p.run());
             let mut store = probe.store.lock().ok()?;
-            let ok = store.probe_log();
+            let ok = store.resume_log(space);
             probe.metrics.log_writable.set(i64::from(ok));
             Some(if ok { None } else { Some(store.log_error().unwrap_or("the log segment is poisoned").to_string()) })
         })

@@ -258,7 +258,12 @@ async fn insert_batch(shard: &Arc<Shard>, items: Vec<(Item, Bytes)>) -> Result<B
         Ok::<_, Status>((outcomes, store.counters().size))
     })
     .await
-    .map_err(|e| Status::internal(format!("insert worker: {e}")))??;
+    .map_err(|e| {
+        // it may have failed after the commit
+        let mut status = Status::internal(format!("insert worker: {e}"));
+        status.metadata_mut().insert(OUTCOME_KEY, tonic::metadata::MetadataValue::from_static("unknown"));
+        status
+    })??;
     shard.changed.notify_waiters();
     let mut out = BatchAcks { acks: Vec::with_capacity(outcomes.len()), stored: 0 };
     for ((actor_id, sequence), outcome) in keys.into_iter().zip(outcomes) {

@@ -27,6 +27,20 @@ use crate::watermark::{Admission, Watermark, Watermarks, MAX_SEQUENCE};
 /// takes them again: one insert at the message limit.
 pub const PROBE_BYTES: usize = vlngpt_proto::MAX_MESSAGE_BYTES;
 
+/// A probe write a shard makes before it takes inserts again ([`Store::log_probe`]).
+#[derive(Debug, Clone)]
+pub struct LogProbe {
+    dir: std::path::PathBuf,
+    faults: Option<crate::faults::FaultInjector>,
+}
+
+impl LogProbe {
+    /// Writes, syncs and removes a file of [`PROBE_BYTES`] in the shard's directory.
+    pub fn run(&self) -> std::io::Result<()> {
+        probe_space(&self.dir, PROBE_BYTES, self.faults.as_ref())
+    }
+}
+
 /// Writes, syncs and removes a file of `bytes` in `dir`: whether the disk takes writes.
 fn probe_space(
     dir: &std::path::Path,
@@ -497,20 +511,40 @@ impl Store {
 
     /// Tries to make the log writable again after a failure (a new segment, declaring what
     /// must be void); returns whether it is. Called periodically by the server so a shard
-    /// that stopped taking inserts notices by itself when the disk is back.
+    /// that stopped taking inserts notices by itself when the disk is back; the server runs
+    /// the probe write of [`Store::log_probe`] outside the store's lock and hands its result
+    /// to [`Store::resume_log`], which is what this does in one go.
     pub fn probe_log(&mut self) -> bool {
-        if self.log_error.is_none() && self.writer.as_ref().is_none_or(|w| w.poisoned().is_none()) {
-            return true;
+        let space = self.log_probe().map(|probe| probe.run());
+        self.resume_log(space)
+    }
+
+    fn log_writable(&self) -> bool {
+        self.log_error.is_none() && self.writer.as_ref().is_none_or(|w| w.poisoned().is_none())
+    }
+
+    /// What to write before the log counts as writable again (`None`: it is writable, or
+    /// there is no log).
+    pub fn log_probe(&self) -> Option<LogProbe> {
+        if self.log_writable() {
+            return None;
         }
-        // room for at least one full-size insert first: a disk that frees only what a cut
-        // off batch held would otherwise flap between writable and not
-        if let Some(dir) = self.config.dir.clone() {
-            if let Err(e) = probe_space(&dir, PROBE_BYTES, self.config.faults.as_ref()) {
+        self.config.dir.clone().map(|dir| LogProbe { dir, faults: self.config.faults.clone() })
+    }
+
+    /// With the result of the probe write (`None`: none was needed), tries to start a fresh
+    /// segment; returns whether the log is writable.
+    pub fn resume_log(&mut self, space: Option<std::io::Result<()>>) -> bool {
+        match space {
+            None if self.log_writable() => true,
+            Some(Err(e)) => {
+                // room for at least one full-size insert first: a disk that frees only what a
+                // cut off batch held would otherwise flap between writable and not
                 self.log_error = Some(format!("no room for a {PROBE_BYTES}-byte write: {e}"));
-                return false;
+                false
             }
+            _ => self.ensure_writer().is_ok() && self.log_error.is_none(),
         }
-        self.ensure_writer().is_ok() && self.log_error.is_none()
     }
 
     /// Starts segment `next_segment`, with a header naming the segments still held and the

@@ -181,12 +181,20 @@ pub fn check(mark: Option<&Watermark>, pruned: u64, actor: &str, seq: u64, retry
     }
 }
 
-/// The record's JSON form: `{"v": 2, "actors": {"<id>": [high, [word, ...]]}, "pruned": n}`,
+/// The record's JSON form: `{"v": 3, "actors": {"<id>": [high, [word, ...]]}, "pruned": n}`,
 /// the window's words from distance 1 up, trailing zero words left out.
 #[derive(Serialize, Deserialize)]
 struct Stored {
     v: u32,
     actors: BTreeMap<String, (u64, Vec<u64>)>,
+    pruned: u64,
+}
+
+/// Version 2, a 64-sequence window: `{"v": 2, "actors": {"<id>": [high, word]}, ...}`.
+#[derive(Deserialize)]
+struct StoredV2 {
+    v: u32,
+    actors: BTreeMap<String, (u64, u64)>,
     pruned: u64,
 }
 
@@ -243,7 +251,7 @@ impl Watermarks {
     /// The record payload.
     pub fn to_json(&self) -> Vec<u8> {
         let stored = Stored {
-            v: 2,
+            v: 3,
             actors: self
                 .actors
                 .iter()
@@ -258,11 +266,24 @@ impl Watermarks {
         serde_json::to_vec(&stored).unwrap_or_default()
     }
 
-    /// Reads a record payload: this form, or the older `{"<id>": high}`.
+    /// Reads a record payload: this form, version 2 (a one-word window), or the older
+    /// `{"<id>": high}`.
     pub fn from_json(payload: &[u8]) -> Result<Self, String> {
+        if let Some(s) = serde_json::from_slice::<StoredV2>(payload).ok().filter(|s| s.v == 2) {
+            let actors = s
+                .actors
+                .into_iter()
+                .map(|(a, (high, word))| {
+                    let mut below = [0; WORDS];
+                    below[0] = word;
+                    (a, Watermark { high, below })
+                })
+                .collect();
+            return Ok(Self { actors, pruned: s.pruned });
+        }
         if let Ok(s) = serde_json::from_slice::<Stored>(payload) {
-            if s.v != 2 {
-                return Err(format!("watermarks record version {}, expected 2", s.v));
+            if s.v != 3 {
+                return Err(format!("watermarks record version {}, expected 3", s.v));
             }
             let mut actors = BTreeMap::new();
             for (a, (high, words)) in s.actors {
@@ -326,6 +347,14 @@ mod tests {
         assert!(matches!(marks.check("a", 5000 - WINDOW - 1, false), Admission::Refuse(_)));
         let again = Watermarks::from_json(&marks.to_json()).expect("round trip");
         assert_eq!(again, marks);
+        let v2 = Watermarks::from_json(br#"{"v": 2, "actors": {"a": [70, 5]}, "pruned": 4}"#).expect("version 2");
+        assert_eq!(
+            (v2.check("a", 69, false), v2.check("a", 68, false), v2.check("a", 67, false)),
+            (Admission::Duplicate, Admission::Store, Admission::Duplicate)
+        );
+        assert_eq!(v2.pruned, 4);
+        let empty = Watermarks { actors: BTreeMap::new(), pruned: 2 };
+        assert_eq!(Watermarks::from_json(&empty.to_json()).expect("no actors"), empty);
         assert!(Watermarks::from_json(b"{not json").is_err());
     }
 

@@ -296,8 +296,17 @@ pub fn warn_settings_not_taken(
 
 /// Records the rollouts at the end of a pre-training (`rows`, per split) as the validation
 /// SR of its final checkpoint (the one `checkpoints/latest` in `run_dir` names, of `step`),
-/// which becomes `checkpoints/best` when it beats the recorded one.
+/// which becomes `checkpoints/best` when it beats the recorded one, and writes their SR,
+/// SPL, NE, OSR and nDTW to TensorBoard under `pretrain_eval/<split>/`.
 pub fn record_final_evaluation(run_dir: &std::path::Path, step: i64, rows: &[(String, Summary)]) -> anyhow::Result<()> {
+    for (split, s) in rows {
+        let metrics = serde_json::json!({ "sr": s.sr, "spl": s.spl, "ne": s.ne, "osr": s.osr, "ndtw": s.ndtw });
+        vlngpt_learner::tensorboard::mirror(
+            run_dir,
+            "pretrain_eval",
+            &serde_json::json!({ "step": step, split: metrics }),
+        );
+    }
     let checkpoint = vlngpt_learner::pretrain::latest_checkpoint(run_dir)
         .with_context(|| format!("pre-training left no checkpoint in {}", run_dir.display()))?;
     vlngpt_learner::checkpoint::record_evaluation(run_dir, &checkpoint, step, rows)
