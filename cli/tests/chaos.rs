@@ -10,17 +10,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
-use tch::Device;
-use vlngpt_common::dataset::{DataSource, NavData};
-use vlngpt_common::embedded::EmbeddedConfig;
-use vlngpt_common::sim::SimConfig;
-use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
-use vlngpt_policy::config::Preset;
-use vlngpt_policy::text::hash::HashEncoder;
-use vlngpt_policy::text::TextEncoder;
 use vlngpt_proto::pb::learner_client::LearnerClient;
 use vlngpt_proto::{pb, SCHEMA_VERSION};
-use vlngpt_tests::embed_all;
 
 mod common;
 use common::{tail, Proc};
@@ -56,18 +47,7 @@ fn saved_step(run_dir: &Path) -> u64 {
 async fn random_sigkills_lose_nothing_acknowledged_and_nothing_goes_backwards() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let root = tmp.path();
-    // a pre-trained starting point (tiny, one step: what is tested is the plumbing)
-    let data = NavData::load(&DataSource::Embedded(EmbeddedConfig::default())).expect("embedded data");
-    let encoder = HashEncoder::new(32);
-    let texts = embed_all(&data, &encoder);
-    let mut config = PretrainConfig::for_preset(Preset::Tiny);
-    config.batch_size = 8;
-    let mut pre = Pretrainer::new(&data, texts, &encoder.identity(), config, SimConfig::default(), Device::Cpu)
-        .expect("pretrainer");
-    pre.train_step().expect("step");
-    let init = root.join("init");
-    pre.save(&init).expect("save");
-    drop(pre);
+    let init = common::tiny_init(root);
 
     let s = |x: &str| x.to_string();
     let path = |p: &Path| p.to_string_lossy().into_owned();

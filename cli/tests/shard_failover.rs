@@ -16,18 +16,9 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use tch::Device;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
-use vlngpt_common::dataset::{DataSource, NavData};
-use vlngpt_common::embedded::EmbeddedConfig;
-use vlngpt_common::sim::SimConfig;
-use vlngpt_learner::pretrain::{PretrainConfig, Pretrainer};
-use vlngpt_policy::config::Preset;
-use vlngpt_policy::text::hash::HashEncoder;
-use vlngpt_policy::text::TextEncoder;
-use vlngpt_tests::embed_all;
 
 mod common;
 use common::{tail, Proc};
@@ -138,24 +129,7 @@ async fn a_dead_shard_and_a_full_disk_leave_the_fleet_inserting_and_lose_nothing
         Err(e) => panic!("cannot mount a tmpfs for the full-disk shard: {e}"),
     };
 
-    // a pre-trained starting point (tiny, one step: what is tested is the plumbing)
-    let data = NavData::load(&DataSource::Embedded(EmbeddedConfig::default())).expect("embedded data");
-    let encoder = HashEncoder::new(32);
-    let mut config = PretrainConfig::for_preset(Preset::Tiny);
-    config.batch_size = 8;
-    let mut pre = Pretrainer::new(
-        &data,
-        embed_all(&data, &encoder),
-        &encoder.identity(),
-        config,
-        SimConfig::default(),
-        Device::Cpu,
-    )
-    .expect("pretrainer");
-    pre.train_step().expect("step");
-    let init = root.join("init");
-    pre.save(&init).expect("save");
-    drop(pre);
+    let init = common::tiny_init(root);
 
     let s = |x: &str| x.to_string();
     let path = |p: &Path| p.to_string_lossy().into_owned();

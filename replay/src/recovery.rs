@@ -645,44 +645,13 @@ pub fn repair(dir: &Path, log: &LogRead, faults: Option<&FaultInjector>) -> Resu
 #[cfg(test)]
 mod tests {
     use prost::Message;
-    use vlngpt_proto::pb;
-    use vlngpt_proto::trajectory::{EpisodeOutcome, RecordedStep};
 
     use super::*;
     use crate::wal::{encode_dropped, SegmentWriter, SyncPolicy, WriterOptions};
 
+    /// A logged insert record: the store's test insert, version `seq`, three steps.
     fn insert(actor: &str, seq: u64) -> Vec<u8> {
-        let record = TrajectoryRecord {
-            episode_id: seq * 31 + 7,
-            actor_id: actor.into(),
-            sequence: seq,
-            policy_version: seq,
-            instr_id: format!("{seq}_0"),
-            scan: "scan".into(),
-            target_return: 2.0,
-            steps: (0..3)
-                .map(|i| RecordedStep {
-                    viewpoint: format!("vp{i}"),
-                    heading: 0.1,
-                    elevation: 0.0,
-                    candidates: vec!["a".into(), "b".into()],
-                    action: 1,
-                    reward: 0.5,
-                    log_prob: -0.7,
-                    entropy: 0.6,
-                })
-                .collect(),
-            outcome: EpisodeOutcome { success: true, nav_error: 1.0, path_length: 5.0, total_return: 1.5, spl: 0.8 },
-            offline: false,
-        };
-        pb::InsertRequest {
-            schema_version: vlngpt_proto::SCHEMA_VERSION,
-            actor_id: actor.into(),
-            sequence: seq,
-            trajectory: vlngpt_proto::codec::encode_trajectory(&record).into(),
-            retry: false,
-        }
-        .encode_to_vec()
+        crate::store::tests::insert(actor, seq, seq, 3).encode_to_vec()
     }
 
     struct Log {

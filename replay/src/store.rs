@@ -870,14 +870,15 @@ impl Store {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use vlngpt_proto::trajectory::{EpisodeOutcome, RecordedStep, TrajectoryRecord};
 
     use super::*;
     use crate::faults::{Fault, FaultInjector};
     use crate::wal::SyncPolicy;
 
-    fn insert(actor: &str, seq: u64, version: u64, steps: usize) -> pb::InsertRequest {
+    /// An insert of a small trajectory of `actor` (episode id `31 · seq + 7`).
+    pub(crate) fn insert(actor: &str, seq: u64, version: u64, steps: usize) -> pb::InsertRequest {
         let record = TrajectoryRecord {
             episode_id: seq.wrapping_mul(31).wrapping_add(7),
             actor_id: actor.into(),

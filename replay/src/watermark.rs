@@ -129,13 +129,20 @@ impl Watermark {
             .chain((0..WINDOW).filter(move |&i| self.bit(i)).filter_map(move |i| high.checked_sub(i + 1)))
     }
 
-    /// The union of both.
+    /// The union of both (what the lower one knows beyond the higher one's window is lost).
     pub fn merge(&mut self, other: &Watermark) {
-        let mut out = Watermark::first(self.high.max(other.high));
-        for s in self.stored().chain(other.stored()) {
-            out.record(s);
+        let (mut high, low) = if self.high >= other.high { (*self, *other) } else { (*other, *self) };
+        let distance = high.high - low.high;
+        // the lower one's bits, counted from the higher high
+        let mut shifted = low;
+        shifted.shift_up(distance);
+        for (w, x) in high.below.iter_mut().zip(shifted.below) {
+            *w |= x;
         }
-        *self = out;
+        if (1..=WINDOW).contains(&distance) {
+            high.set(distance - 1);
+        }
+        *self = high;
     }
 }
 
@@ -399,6 +406,15 @@ mod tests {
                 let mut m = w;
                 m.merge(&w);
                 prop_assert_eq!(m, w);
+                let mut older = Watermark::first(w.high / 2 + 1);
+                older.record(w.high / 3 + 1);
+                let mut merged = w;
+                merged.merge(&older);
+                let mut by_records = Watermark::first(w.high.max(older.high));
+                for s in w.stored().chain(older.stored()) {
+                    by_records.record(s);
+                }
+                prop_assert_eq!(merged, by_records);
                 let known: Vec<u64> = w.stored().collect();
                 for s in known {
                     prop_assert!(stored.contains(&s));

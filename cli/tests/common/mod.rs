@@ -157,3 +157,30 @@ pub fn actor(paths: &ClusterPaths, learner: &str, name: &str, i: usize, slots: u
     ];
     Proc { name: format!("actor-{i}"), args, port: None, log: paths.root.join(format!("actor-{i}.log")), child: None }
 }
+
+/// A pre-trained starting point in `root/init`: the tiny preset, one step on the embedded
+/// environment with the hash encoder (what the cluster tests test is the plumbing).
+pub fn tiny_init(root: &Path) -> PathBuf {
+    use vlngpt_policy::text::TextEncoder;
+    let data = vlngpt_common::dataset::NavData::load(&vlngpt_common::dataset::DataSource::Embedded(
+        vlngpt_common::embedded::EmbeddedConfig::default(),
+    ))
+    .expect("embedded data");
+    let encoder = vlngpt_policy::text::hash::HashEncoder::new(32);
+    let texts = vlngpt_tests::embed_all(&data, &encoder);
+    let mut config = vlngpt_learner::pretrain::PretrainConfig::for_preset(vlngpt_policy::config::Preset::Tiny);
+    config.batch_size = 8;
+    let mut pre = vlngpt_learner::pretrain::Pretrainer::new(
+        &data,
+        texts,
+        &encoder.identity(),
+        config,
+        vlngpt_common::sim::SimConfig::default(),
+        tch::Device::Cpu,
+    )
+    .expect("pretrainer");
+    pre.train_step().expect("step");
+    let init = root.join("init");
+    pre.save(&init).expect("save");
+    init
+}
